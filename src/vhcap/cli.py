@@ -1,0 +1,64 @@
+"""``vhcap``: the umbrella command (demo, eval, bench)."""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+from pathlib import Path
+
+from vhcap import __version__, console
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from vhcap.bench import STAGES
+
+    p = argparse.ArgumentParser(
+        prog="vhcap",
+        description="vhcap: marker-free motion capture from a few calibrated cameras. Tools: vhcap-synth (synthetic "
+                    "studio), vhcap-calib, vhcap-client, vhcap-server, vhcap-fit; this command runs the demo, "
+                    "scores takes and benchmarks stages.",
+    )
+    p.add_argument("--version", action="version", version=f"vhcap {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("demo", help="the whole live pipeline on the built-in synthetic take",
+                   description="Make (or reuse) the default synthetic take, run the server and two clients on "
+                               "127.0.0.1, record, fit, and report fps and accuracy.")
+    ev = sub.add_parser("eval", help="score a take against its truth",
+                        description="Score what the pipeline produces on a synthetic take against truth.npz.")
+    ev.add_argument("take", type=Path, help="take folder (from vhcap-synth)")
+    ev.add_argument("--json", action="store_true", help="print a JSON list of {name, value, unit} rows")
+    be = sub.add_parser("bench", help="benchmark one stage",
+                        description="Measure a stage's speed on this machine; baselines run in the same process.")
+    be.add_argument("stage", choices=sorted(STAGES), help="the stage to benchmark")
+    be.add_argument("--json", action="store_true", help="print a JSON list of {name, value, unit} rows")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    console.setup_logging()
+    if args.command == "demo":
+        return console.not_yet("vhcap demo", "live capture (server and clients)", issue=7)
+    if args.command == "eval":
+        from vhcap.evaluate import evaluate
+        from vhcap.take import Take
+
+        try:
+            rows = evaluate(Take(args.take))
+        except ValueError as exc:
+            return console.fail(str(exc))
+        console.print_rows(rows, as_json=args.json, title=f"vhcap eval {args.take}")
+        return 0
+    if args.command == "bench":
+        from vhcap.bench import STAGES
+
+        rows = STAGES[args.stage]()
+        title = f"vhcap bench {args.stage} on {platform.node()} ({platform.processor() or platform.machine()})"
+        console.print_rows(rows, as_json=args.json, title=title)
+        return 0
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,14 @@
+"""The synthetic capture studio: renders takes (videos, backgrounds, rig, truth) that tests, benchmarks and the demo use.
+
+- :mod:`vhcap.synth.body`     the person: skeleton, capsules and ellipsoids, true occupancy
+- :mod:`vhcap.synth.motions`  init pose, built-in motions, BVH clips retargeted onto the body
+- :mod:`vhcap.synth.render`   the ray-cast renderer (numba)
+- :mod:`vhcap.synth.studio`   room, cameras, lamp, take writer
+- :mod:`vhcap.synth.sheet`    contact sheets
+"""
+
+from __future__ import annotations
+
+from vhcap.synth.studio import TakeSettings, make_take, studio_rig
+
+__all__ = ["TakeSettings", "make_take", "studio_rig"]

@@ -1,0 +1,225 @@
+"""The synthetic person: an articulated skeleton of realistic human size dressed in capsules and ellipsoids.
+
+A pose is the world position of every point of the *extended* skeleton, ``ndarray of shape (X, 3)`` in metres, z up.
+The first 15 points are vhcap's joints (:data:`vhcap.JOINT_NAMES`, in that order); the rest only shape the hands and
+feet. Bone lengths belong to the body, not to the motion: motions are retargeted by bone *directions*
+(:func:`pose_from_directions`), so every take shows a person of the same, realistic size.
+
+The body is drawn with two primitive kinds, stored per frame in ``truth.npz`` so that the true occupancy of any voxel
+grid can be computed (:func:`inside_body`):
+
+- capsules, ``ndarray of shape (Nc, 7)``: segment end a (3), end b (3), radius;
+- ellipsoids, ``ndarray of shape (Ne, 15)``: centre (3), ``world_from_local`` rotation row-major (9), semi-axes (3)
+  along the local x (the person's left), y (forward) and z (up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import JOINT_NAMES, PART_NAMES
+
+EXTRA_NAMES: tuple[str, ...] = ("l_hand_end", "r_hand_end", "l_toe", "r_toe")
+POINT_NAMES: tuple[str, ...] = JOINT_NAMES + EXTRA_NAMES
+P = {name: i for i, name in enumerate(POINT_NAMES)}
+
+#: (child, parent) bones of the extended skeleton, in an order where every parent precedes its children.
+BONES: tuple[tuple[str, str], ...] = (
+    ("neck", "pelvis"), ("head", "neck"),
+    ("l_shoulder", "neck"), ("l_elbow", "l_shoulder"), ("l_wrist", "l_elbow"), ("l_hand_end", "l_wrist"),
+    ("r_shoulder", "neck"), ("r_elbow", "r_shoulder"), ("r_wrist", "r_elbow"), ("r_hand_end", "r_wrist"),
+    ("l_hip", "pelvis"), ("l_knee", "l_hip"), ("l_ankle", "l_knee"), ("l_toe", "l_ankle"),
+    ("r_hip", "pelvis"), ("r_knee", "r_hip"), ("r_ankle", "r_knee"), ("r_toe", "r_ankle"),
+)
+BONE_CHILD = np.array([P[c] for c, _ in BONES])
+BONE_PARENT = np.array([P[p] for _, p in BONES])
+
+#: Skin parts in :data:`vhcap.PART_NAMES` order; primitives carry label -1 for clothes.
+PART_INDEX = {name: i for i, name in enumerate(PART_NAMES)}
+
+
+@dataclass(frozen=True)
+class BodyShape:
+    """Bone lengths and limb radii in metres (an adult of about 1.73 m)."""
+
+    torso: float = 0.52  # pelvis (mid-hips) to neck base
+    neck_to_head: float = 0.15  # neck base to head centre
+    shoulder_half_width: float = 0.185
+    upper_arm: float = 0.29
+    forearm: float = 0.255
+    hand: float = 0.17
+    hip_half_width: float = 0.095
+    thigh: float = 0.43
+    shin: float = 0.42
+    foot: float = 0.15
+    ankle_height: float = 0.08
+    head_radii: tuple[float, float, float] = (0.08, 0.095, 0.112)
+    chest_radii: tuple[float, float, float] = (0.17, 0.11, 0.21)
+    abdomen_radii: tuple[float, float, float] = (0.16, 0.105, 0.21)
+    neck_radius: float = 0.05
+    upper_arm_radius: float = 0.05
+    forearm_radius: float = 0.04
+    hand_radius: float = 0.035
+    thigh_radius: float = 0.072
+    shin_radius: float = 0.052
+    foot_radius: float = 0.035
+
+    def bone_lengths(self) -> npt.NDArray[np.float64]:
+        """Lengths of :data:`BONES`, ``ndarray of shape (len(BONES),)``."""
+        by_child = {
+            "neck": self.torso, "head": self.neck_to_head,
+            "l_shoulder": self.shoulder_half_width, "r_shoulder": self.shoulder_half_width,
+            "l_elbow": self.upper_arm, "r_elbow": self.upper_arm,
+            "l_wrist": self.forearm, "r_wrist": self.forearm,
+            "l_hand_end": self.hand, "r_hand_end": self.hand,
+            "l_hip": self.hip_half_width, "r_hip": self.hip_half_width,
+            "l_knee": self.thigh, "r_knee": self.thigh,
+            "l_ankle": self.shin, "r_ankle": self.shin,
+            "l_toe": self.foot, "r_toe": self.foot,
+        }
+        return np.array([by_child[c] for c, _ in BONES])
+
+
+#: Albedo (B, G, R), 0..1: skin, and two clothes colours far from skin in hue.
+SKIN_BGR = (0.50, 0.63, 0.86)
+SHIRT_BGR = (0.70, 0.36, 0.16)
+TROUSERS_BGR = (0.22, 0.38, 0.20)
+
+
+def directions_of(points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Unit bone directions of poses, ``(..., X, 3) -> (..., len(BONES), 3)``."""
+    vec = points_in_world[..., BONE_CHILD, :] - points_in_world[..., BONE_PARENT, :]
+    return vec / np.maximum(np.linalg.norm(vec, axis=-1, keepdims=True), 1e-12)
+
+
+def pose_from_directions(
+    pelvis_in_world: npt.NDArray[np.float64], directions: npt.NDArray[np.float64], shape: BodyShape
+) -> npt.NDArray[np.float64]:
+    """Chain bones of ``shape``'s lengths along ``directions``.
+
+    pelvis_in_world: ``(..., 3)``; directions: ``(..., len(BONES), 3)`` (normalised here). Returns ``(..., X, 3)``.
+    """
+    directions = directions / np.maximum(np.linalg.norm(directions, axis=-1, keepdims=True), 1e-12)
+    lengths = shape.bone_lengths()
+    points = np.zeros(pelvis_in_world.shape[:-1] + (len(POINT_NAMES), 3))
+    points[..., P["pelvis"], :] = pelvis_in_world
+    for b, (child, parent) in enumerate(BONES):
+        points[..., P[child], :] = points[..., P[parent], :] + lengths[b] * directions[..., b, :]
+    return points
+
+
+def torso_frame(points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """``world_from_torso`` rotations ``(..., 3, 3)``: columns = the person's left, forward, up."""
+    up = points_in_world[..., P["neck"], :] - points_in_world[..., P["pelvis"], :]
+    up = up / np.linalg.norm(up, axis=-1, keepdims=True)
+    left = (points_in_world[..., P["l_shoulder"], :] - points_in_world[..., P["r_shoulder"], :]
+            + points_in_world[..., P["l_hip"], :] - points_in_world[..., P["r_hip"], :])
+    left = left - np.sum(left * up, axis=-1, keepdims=True) * up
+    left = left / np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-12)
+    forward = np.cross(left, up)  # left = up x forward for a right-handed (left, forward, up)
+    return np.stack([left, forward, up], axis=-1)
+
+
+def _frame_with_up(up: npt.NDArray[np.float64], left_hint: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    up = up / np.linalg.norm(up)
+    left = left_hint - np.dot(left_hint, up) * up
+    left = left / max(np.linalg.norm(left), 1e-12)
+    return np.stack([left, np.cross(left, up), up], axis=-1)
+
+
+@dataclass(frozen=True)
+class BodyPrimitives:
+    """The body's geometry in one frame (see the module docstring for the layouts)."""
+
+    capsules: npt.NDArray[np.float64]  # (Nc, 7)
+    capsule_albedo: npt.NDArray[np.float64]  # (Nc, 3) BGR
+    capsule_part: npt.NDArray[np.int8]  # (Nc,) index into PART_NAMES, -1 = clothes
+    ellipsoids: npt.NDArray[np.float64]  # (Ne, 15)
+    ellipsoid_albedo: npt.NDArray[np.float64]
+    ellipsoid_part: npt.NDArray[np.int8]
+    part_centres: npt.NDArray[np.float64]  # (5, 3) in PART_NAMES order
+
+
+def dress(points_in_world: npt.NDArray[np.float64], shape: BodyShape) -> BodyPrimitives:
+    """Primitives of one pose ``(X, 3)``."""
+    p = {name: points_in_world[i] for name, i in P.items()}
+    world_from_torso = torso_frame(points_in_world)
+    left = world_from_torso[:, 0]
+    caps: list[tuple[np.ndarray, np.ndarray, float, tuple, int]] = []
+    caps.append((p["neck"], p["neck"] + 0.55 * (p["head"] - p["neck"]), shape.neck_radius, SHIRT_BGR, -1))
+    part_centres = np.zeros((len(PART_NAMES), 3))
+    for side in "lr":
+        caps.append((p[f"{side}_shoulder"], p[f"{side}_elbow"], shape.upper_arm_radius, SHIRT_BGR, -1))
+        caps.append((p[f"{side}_elbow"], p[f"{side}_wrist"], shape.forearm_radius, SHIRT_BGR, -1))
+        hand_dir = p[f"{side}_hand_end"] - p[f"{side}_wrist"]
+        hand_dir /= np.linalg.norm(hand_dir)
+        a = p[f"{side}_wrist"] + 0.2 * shape.hand_radius * hand_dir
+        b = p[f"{side}_hand_end"] - shape.hand_radius * hand_dir
+        caps.append((a, b, shape.hand_radius, SKIN_BGR, PART_INDEX[f"{side}_hand"]))
+        part_centres[PART_INDEX[f"{side}_hand"]] = 0.5 * (a + b)
+        caps.append((p[f"{side}_hip"], p[f"{side}_knee"], shape.thigh_radius, TROUSERS_BGR, -1))
+        caps.append((p[f"{side}_knee"], p[f"{side}_ankle"], shape.shin_radius, TROUSERS_BGR, -1))
+        # Bare foot: heel below and behind the ankle, to the toes.
+        shin_dir = p[f"{side}_ankle"] - p[f"{side}_knee"]
+        shin_dir /= np.linalg.norm(shin_dir)
+        toe_dir = p[f"{side}_toe"] - p[f"{side}_ankle"]
+        toe_dir /= np.linalg.norm(toe_dir)
+        heel = p[f"{side}_ankle"] + 0.045 * shin_dir - 0.04 * toe_dir
+        toe = p[f"{side}_toe"]
+        caps.append((heel, toe, shape.foot_radius, SKIN_BGR, PART_INDEX[f"{side}_foot"]))
+        part_centres[PART_INDEX[f"{side}_foot"]] = 0.5 * (heel + toe)
+    capsules = np.array([np.concatenate([a, b, [r]]) for a, b, r, _, _ in caps])
+    cap_albedo = np.array([c for *_, c, _ in caps])
+    cap_part = np.array([k for *_, k in caps], np.int8)
+
+    torso_axis = p["neck"] - p["pelvis"]
+    world_from_head = _frame_with_up(p["head"] - p["neck"], left)
+    ells = [
+        (p["pelvis"] + 0.68 * torso_axis, world_from_torso, shape.chest_radii, SHIRT_BGR, -1),
+        (p["pelvis"] + 0.20 * torso_axis, world_from_torso, shape.abdomen_radii, TROUSERS_BGR, -1),
+        (p["head"], world_from_head, shape.head_radii, SKIN_BGR, PART_INDEX["head"]),
+    ]
+    part_centres[PART_INDEX["head"]] = p["head"]
+    ellipsoids = np.array([np.concatenate([c, R.ravel(), r]) for c, R, r, _, _ in ells])
+    return BodyPrimitives(
+        capsules=capsules, capsule_albedo=cap_albedo, capsule_part=cap_part,
+        ellipsoids=ellipsoids, ellipsoid_albedo=np.array([e[3] for e in ells]),
+        ellipsoid_part=np.array([e[4] for e in ells], np.int8), part_centres=part_centres,
+    )
+
+
+def sole_height(points_in_world: npt.NDArray[np.float64], shape: BodyShape) -> npt.NDArray[np.float64]:
+    """Lowest z of the feet (and hands/head, which can touch the floor too) per pose, ``(..., X, 3) -> (...)``."""
+    flat = points_in_world.reshape(-1, len(POINT_NAMES), 3)
+    lows = np.empty(len(flat))
+    for i, pose in enumerate(flat):
+        prims = dress(pose, shape)
+        cap_low = np.minimum(prims.capsules[:, 2], prims.capsules[:, 5]) - prims.capsules[:, 6]
+        ell_low = prims.ellipsoids[:, 2] - prims.ellipsoids[:, 12:15].max(axis=1)
+        lows[i] = min(cap_low.min(), ell_low.min())
+    return lows.reshape(points_in_world.shape[:-2])
+
+
+def inside_body(
+    capsules: npt.NDArray[np.float64], ellipsoids: npt.NDArray[np.float64], points_in_world: npt.NDArray[np.float64]
+) -> npt.NDArray[np.bool_]:
+    """True where a point lies inside the body of one frame: ``points (..., 3) -> (...)`` bool.
+
+    This is the exact occupancy the renderer draws; score a voxel hull with it at the voxel centres.
+    """
+    pts = np.asarray(points_in_world, np.float64)
+    flat = pts.reshape(-1, 3)
+    inside = np.zeros(len(flat), bool)
+    for a, b, r in zip(capsules[:, 0:3], capsules[:, 3:6], capsules[:, 6]):
+        ab = b - a
+        t = np.clip((flat - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+        closest = a + t[:, None] * ab
+        inside |= np.sum((flat - closest) ** 2, axis=1) <= r * r
+    for e in ellipsoids:
+        centre, world_from_local, radii = e[0:3], e[3:12].reshape(3, 3), e[12:15]
+        local = (flat - centre) @ world_from_local  # = (world_from_local^T (p - c))^T
+        inside |= np.sum((local / radii) ** 2, axis=1) <= 1.0
+    return inside.reshape(pts.shape[:-1])

@@ -1,0 +1,304 @@
+"""Rig files: exact write-then-read, the files aniposelib / Pose2Sim / FreeMoCap write, and every bad case."""
+
+from __future__ import annotations
+
+import logging
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vhcap.calib import Camera, Rig, RigError, load_rig, save_rig
+
+
+def make_rig() -> Rig:
+    cameras = tuple(
+        Camera.look_at(
+            f"cam{number}",
+            (1280, 1024),
+            fov_deg=55.0 + number * 1.1,
+            eye=(3.0 * np.cos(angle), 3.0 * np.sin(angle), 1.7 + 0.1 / 3),
+            target=(0.1, 0.2, 1.0 / 3),
+            distortions=(-0.1 / 3, 0.02 + 1e-17, 1e-3 / 7, -2e-4 / 3, 1e-5 / 9),
+            principal_offset=(0.1 + 0.2, -1.0 / 7),
+        )
+        for number, angle in enumerate(np.linspace(0.0, 2 * np.pi, 4, endpoint=False) + 0.3)
+    )
+    return Rig(cameras=cameras, metadata={"adjusted": False, "error": 0.37})
+
+
+def assert_same_cameras(actual: Rig, expected: Rig) -> None:
+    assert actual.names == expected.names
+    for camera, reference in zip(actual, expected, strict=True):
+        assert camera.size == reference.size
+        for key in ("matrix", "distortions", "rotation", "translation"):
+            np.testing.assert_array_equal(getattr(camera, key), getattr(reference, key), err_msg=f"{camera.name} {key}")
+    assert actual.cameras == expected.cameras
+
+
+# aniposelib's CameraGroup.dump goes through toml.dump, which writes arrays like this.
+ANIPOSE_TEXT = """\
+[cam_0]
+name = "A"
+size = [ 1280, 1024,]
+matrix = [ [ 1000.5, 0.0, 639.5,], [ 0.0, 1001.25, 511.5,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.05, 0.01, 0.0, 0.0, 0.0,]
+rotation = [ 0.1, -0.2, 0.3,]
+translation = [ 120.0, -250.0, 3000.0,]
+
+[cam_1]
+name = "B"
+size = [ 1280, 1024,]
+matrix = [ [ 990.0, 0.0, 640.0,], [ 0.0, 990.0, 512.0,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.04, 0.0, 0.001, -0.001, 0.0,]
+rotation = [ -1.5, 0.5, 0.25,]
+translation = [ -400.0, 100.0, 2500.0,]
+
+[metadata]
+adjusted = false
+error = 0.5
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "rig.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+# -- round trip ------------------------------------------------------------------------------------
+
+
+def test_save_then_load_is_exact(tmp_path: Path) -> None:
+    rig = make_rig()
+    metadata = {
+        "note": 'quotes " and \\ backslash, tab\t, newline\n, and ünïcode',
+        "count": 7,
+        "weights": [1, 2.5, True, "x"],
+        "board": {"rows": 5, "square_m": 0.04, "size": {"w": 7, "h": 5}},
+        "spaced key": 1e-17,
+    }
+    path = tmp_path / "studio.toml"
+    save_rig(rig, path, metadata=metadata)
+    loaded = load_rig(path)
+    assert_same_cameras(loaded, rig)
+    assert loaded.metadata == {**rig.metadata, **metadata}
+    assert loaded == Rig(cameras=rig.cameras, metadata={**rig.metadata, **metadata})
+    # The file is plain TOML in the aniposelib layout, and states its unit.
+    document = tomllib.loads(path.read_text(encoding="utf-8"))
+    assert sorted(document) == ["cam_0", "cam_1", "cam_2", "cam_3", "metadata"]
+    assert document["metadata"]["units"] == "m"
+    assert document["cam_0"]["size"] == [1280, 1024]
+    # Saving what was loaded gives the same file again.
+    save_rig(loaded, tmp_path / "again.toml")
+    save_rig(load_rig(tmp_path / "again.toml"), tmp_path / "again2.toml")
+    assert (tmp_path / "again.toml").read_text() == (tmp_path / "again2.toml").read_text()
+
+
+def test_save_overwrites_atomically_and_leaves_no_temporary_files(tmp_path: Path) -> None:
+    path = tmp_path / "rig.toml"
+    path.write_text("old contents")
+    save_rig(make_rig(), path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rig.toml"]
+    assert len(load_rig(path)) == 4
+
+
+def test_save_refuses_metadata_toml_cannot_hold_and_keeps_the_old_file(tmp_path: Path) -> None:
+    path = tmp_path / "rig.toml"
+    save_rig(make_rig(), path)
+    before = path.read_bytes()
+    for bad in ({"when": None}, {"nested": {"obj": object()}}, {"list": [1, {2, 3}]}, {3: "int key"}):
+        with pytest.raises(ValueError, match="metadata"):
+            save_rig(make_rig(), path, metadata=bad)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rig.toml"]
+
+
+def test_saved_unit_keys_are_replaced_by_metres(tmp_path: Path) -> None:
+    rig = Rig(cameras=make_rig().cameras, metadata={"unit": "mm", "length_unit": "cm"})
+    save_rig(rig, tmp_path / "rig.toml")
+    loaded = load_rig(tmp_path / "rig.toml")  # would raise if the stale keys disagreed with "m"
+    assert_same_cameras(loaded, rig)
+    assert loaded.metadata == {}
+
+
+# -- files other tools write ------------------------------------------------------------------------
+
+
+def test_loads_an_aniposelib_file(tmp_path: Path) -> None:
+    rig = load_rig(write(tmp_path, ANIPOSE_TEXT))
+    assert rig.names == ("A", "B")
+    assert rig.metadata == {"adjusted": False, "error": 0.5}
+    camera = rig["A"]
+    assert camera.size == (1280, 1024)
+    np.testing.assert_array_equal(camera.matrix, [[1000.5, 0.0, 639.5], [0.0, 1001.25, 511.5], [0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(camera.distortions, [-0.05, 0.01, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(camera.rotation, [0.1, -0.2, 0.3])
+    np.testing.assert_array_equal(camera.translation, [120.0, -250.0, 3000.0])  # no unit stated: metres
+
+
+def test_loads_a_pose2sim_file(tmp_path: Path) -> None:
+    # Pose2Sim's Calib.toml: zero-padded table names, float sizes, four distortions, extra keys.
+    text = """\
+[cam_01]
+name = "cam_01"
+size = [ 1088.0, 1920.0]
+matrix = [ [ 1681.2, 0.0, 532.9], [ 0.0, 1681.0, 948.1], [ 0.0, 0.0, 1.0]]
+distortions = [ -0.0007, 0.0021, 9.5e-06, 1.07e-05]
+rotation = [ 1.68, 1.04, -0.41]
+translation = [ 0.32, 0.95, 2.89]
+fisheye = false
+
+[cam_02]
+name = "cam_02"
+size = [ 1088.0, 1920.0]
+matrix = [ [ 1673.7, 0.0, 534.4], [ 0.0, 1673.7, 963.2], [ 0.0, 0.0, 1.0]]
+distortions = [ -0.0007, 0.0021, 1.5e-05, 4.5e-06]
+rotation = [ 1.34, 1.59, -1.19]
+translation = [ -0.11, 0.77, 3.06]
+fisheye = false
+
+[metadata]
+adjusted = false
+error = 0.0
+"""
+    rig = load_rig(write(tmp_path, text, "Calib.toml"))
+    assert rig.names == ("cam_01", "cam_02")
+    assert rig["cam_02"].size == (1088, 1920)
+    np.testing.assert_array_equal(rig[0].distortions, [-0.0007, 0.0021, 9.5e-06, 1.07e-05, 0.0])
+    np.testing.assert_array_equal(rig[1].translation, [-0.11, 0.77, 3.06])
+
+
+@pytest.mark.parametrize(
+    ("metadata_line", "unit", "scale"),
+    [
+        ('units = "mm"', None, 1e-3),
+        ('unit = "MM"', None, 1e-3),
+        ('length_unit = "Millimetres"', None, 1e-3),
+        ('units = "cm"', None, 1e-2),
+        ('units = "meters"', None, 1.0),
+        ("", "mm", 1e-3),  # FreeMoCap states no unit: the caller must
+        ('units = "mm"', "m", 1.0),  # an explicit unit wins over the file
+        ('units = "m"', "cm", 1e-2),
+    ],
+)
+def test_translation_units_are_converted_to_metres(tmp_path: Path, metadata_line: str, unit: str | None, scale: float) -> None:
+    text = ANIPOSE_TEXT.replace("[metadata]\n", f"[metadata]\n{metadata_line}\n")
+    rig = load_rig(write(tmp_path, text), unit=unit)
+    np.testing.assert_allclose(rig["A"].translation, np.array([120.0, -250.0, 3000.0]) * scale, rtol=1e-15)
+    np.testing.assert_array_equal(rig["A"].rotation, [0.1, -0.2, 0.3])  # rotations have no unit
+    assert rig.metadata == {"adjusted": False, "error": 0.5}  # the rig is in metres now
+
+
+def test_freemocap_file_without_a_unit_warns(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    text = ANIPOSE_TEXT.replace("[metadata]\n", "[metadata]\ncharuco_square_size = 39\n")
+    with caplog.at_level(logging.WARNING, logger="vhcap.calib.rig"):
+        rig = load_rig(write(tmp_path, text))
+    assert "unit='mm'" in caplog.text
+    np.testing.assert_array_equal(rig["A"].translation, [120.0, -250.0, 3000.0])
+
+
+def test_cameras_are_ordered_by_table_number(tmp_path: Path) -> None:
+    camera_text = ANIPOSE_TEXT.split("\n\n")[0].split("\n", 1)[1]  # the body of [cam_0]
+    text = "\n".join(
+        f"[cam_{number}]\n" + camera_text.replace('name = "A"', f'name = "camera{number}"') + "\n"
+        for number in (0, 2, 10, 9)
+    )
+    rig = load_rig(write(tmp_path, text))
+    assert rig.names == ("camera0", "camera2", "camera9", "camera10")
+    assert rig.metadata == {}
+
+
+def test_unrelated_tables_are_ignored_with_a_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    text = 'format = "anipose"\n' + ANIPOSE_TEXT + "\n[board]\nrows = 5\n"
+    with caplog.at_level(logging.WARNING, logger="vhcap.calib.rig"):
+        rig = load_rig(write(tmp_path, text))
+    assert rig.names == ("A", "B")
+    assert "[board]" in caplog.text and "[format]" in caplog.text
+
+
+# -- bad files ----------------------------------------------------------------------------------------
+
+BAD_CASES = {
+    # case: (edit of ANIPOSE_TEXT as (old, new), substrings the message must contain)
+    "unparsable": (("size = [ 1280, 1024,]\nmatrix", "size = [ 1280, 1024,\nmatrix"), ["line"]),
+    "no cameras": ((ANIPOSE_TEXT.split("[metadata]")[0], ""), ["no camera tables"]),
+    "missing key": (("matrix = [ [ 990.0", "matrices = [ [ 990.0"), ["[cam_1]", "matrix", "missing"]),
+    "matrix 3x2": (
+        ("[ [ 1000.5, 0.0, 639.5,], [ 0.0, 1001.25, 511.5,], [ 0.0, 0.0, 1.0,],]", "[ [ 1000.5, 0.0,], [ 0.0, 1001.25,], [ 0.0, 0.0,],]"),
+        ["[cam_0]", "matrix", "3x3", "3x2"],
+    ),
+    "ragged matrix": (("[ 0.0, 1001.25, 511.5,]", "[ 0.0, 1001.25,]"), ["[cam_0]", "matrix", "ragged"]),
+    "matrix last row": (("[ 0.0, 0.0, 1.0,],]\ndistortions = [ -0.05", "[ 0.0, 0.0, 2.0,],]\ndistortions = [ -0.05"), ["[cam_0]", "matrix", "[0, 0, 1]"]),
+    "three distortions": (("[ -0.04, 0.0, 0.001, -0.001, 0.0,]", "[ -0.04, 0.0, 0.001,]"), ["[cam_1]", "distortions", "got 3"]),
+    "scalar rotation": (("rotation = [ -1.5, 0.5, 0.25,]", "rotation = 1.5"), ["[cam_1]", "rotation", "single number"]),
+    "string number": (("[ 120.0, -250.0, 3000.0,]", '[ 120.0, "-250.0", 3000.0,]'), ["[cam_0]", "translation", "'-250.0'"]),
+    "bool number": (("rotation = [ 0.1, -0.2, 0.3,]", "rotation = [ 0.1, true, 0.3,]"), ["[cam_0]", "rotation", "True"]),
+    "string size": (('size = [ 1280, 1024,]\nmatrix = [ [ 990', 'size = "1280x1024"\nmatrix = [ [ 990'), ["[cam_1]", "size", "1280x1024"]),
+    "nan": (("[ -400.0, 100.0, 2500.0,]", "[ -400.0, nan, 2500.0,]"), ["[cam_1]", "translation", "finite"]),
+    "inf": (("[ -0.05, 0.01, 0.0, 0.0, 0.0,]", "[ -0.05, inf, 0.0, 0.0, 0.0,]"), ["[cam_0]", "distortions", "finite"]),
+    "zero size": (("size = [ 1280, 1024,]\nmatrix = [ [ 1000", "size = [ 0, 1024,]\nmatrix = [ [ 1000"), ["[cam_0]", "size", "positive"]),
+    "fractional size": (("size = [ 1280, 1024,]\nmatrix = [ [ 1000", "size = [ 1280.5, 1024,]\nmatrix = [ [ 1000"), ["[cam_0]", "size", "integers"]),
+    "name not string": (('name = "B"', "name = 2"), ["[cam_1]", "name", "string"]),
+    "duplicate name": (('name = "B"', 'name = "A"'), ["[cam_1]", "name", "'A'", "[cam_0]"]),
+    "duplicate number": (("[cam_1]", "[cam_00]"), ["[cam_00]", "[cam_0]", "same camera number 0"]),
+    "bad table name": (("[cam_1]", "[cam_x]"), ["[cam_x]", "cam_<number>"]),
+    "camera not a table": ((ANIPOSE_TEXT, "cam_5 = 3\n" + ANIPOSE_TEXT), ["cam_5", "table"]),
+    "camera-like table name": (("[cam_1]", "[camera_b]"), ["[camera_b]", "cam_<number>"]),
+    "unknown unit": (("[metadata]\n", '[metadata]\nunits = "furlong"\n'), ["[metadata]", "units", "'furlong'", "mm"]),
+    "non-string unit": (("[metadata]\n", "[metadata]\nunit = 1000\n"), ["[metadata]", "unit", "1000"]),
+    "conflicting units": (("[metadata]\n", '[metadata]\nunits = "mm"\nunit = "m"\n'), ["[metadata]", "units", "disagree"]),
+    "metadata not a table": (("[metadata]\nadjusted = false\nerror = 0.5\n", ""), ["metadata", "table"]),
+}
+# A top-level key has to come before the first table, so this case rewrites the whole file.
+BAD_CASES["metadata not a table"] = ((ANIPOSE_TEXT, 'metadata = "none"\n' + ANIPOSE_TEXT.split("[metadata]")[0]), ["metadata", "table"])
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_rig_files_raise_rig_error_naming_file_table_and_key(tmp_path: Path, case: str) -> None:
+    (old, new), expected_parts = BAD_CASES[case]
+    assert old in ANIPOSE_TEXT, "the edit must apply, or the test would pass for the wrong reason"
+    path = write(tmp_path, ANIPOSE_TEXT.replace(old, new, 1), "broken_rig.toml")
+    with pytest.raises(RigError) as caught:
+        load_rig(path)
+    message = str(caught.value)
+    assert isinstance(caught.value, ValueError)
+    for part in ["broken_rig.toml", *expected_parts]:
+        assert part in message, f"{part!r} not in {message!r}"
+
+
+def test_unknown_explicit_unit_is_a_value_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"unit='inch'.*accepted.*mm"):
+        load_rig(write(tmp_path, ANIPOSE_TEXT), unit="inch")
+
+
+def test_a_missing_file_is_file_not_found(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError):
+        load_rig(tmp_path / "nowhere.toml")
+
+
+# -- the Rig object -------------------------------------------------------------------------------------
+
+
+def test_rig_lookup_by_name_and_index() -> None:
+    rig = make_rig()
+    assert len(rig) == 4 and rig.names == ("cam0", "cam1", "cam2", "cam3")
+    assert rig["cam2"] is rig[2] is rig.cameras[2]
+    assert rig[-1].name == "cam3" and rig[np.int64(1)].name == "cam1"
+    assert rig.index("cam3") == 3
+    assert [camera.name for camera in rig] == list(rig.names)
+    with pytest.raises(KeyError, match="cam0.*cam3"):
+        rig["nope"]
+    with pytest.raises(KeyError, match="nope"):
+        rig.index("nope")
+    with pytest.raises(IndexError):
+        rig[4]
+
+
+def test_rig_refuses_duplicate_names_and_non_cameras() -> None:
+    camera = make_rig()[0]
+    with pytest.raises(ValueError, match="cam0"):
+        Rig(cameras=(camera, camera.with_name("x"), camera))
+    with pytest.raises(TypeError):
+        Rig(cameras=(camera, "cam1"))  # type: ignore[arg-type]
