@@ -22,11 +22,12 @@ import logging
 import math
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+
+from vhcap.files import write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -675,13 +676,4 @@ def write_bvh(path: str | os.PathLike[str], bvh: Bvh) -> None:
     """Write ``bvh`` to ``path`` atomically (a temporary file beside it, then ``os.replace``)."""
     path = Path(path)
     text = format_bvh(bvh)
-    fd, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, text)

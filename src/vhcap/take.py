@@ -22,8 +22,6 @@ Layout::
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -32,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_NAMES
+from vhcap.files import atomic_path
 
 TRUTH_FORMAT_VERSION = 1
 _REQUIRED = ("joints", "joint_names", "fps", "init_frames", "camera_names", "image_size", "silhouettes",
@@ -45,14 +44,8 @@ class TakeError(ValueError):
 def write_truth(path: str | Path, **arrays: npt.ArrayLike) -> None:
     """Write ``truth.npz`` atomically (a crash leaves either the old file or none)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".npz") as tmp:
         np.savez_compressed(tmp, format_version=np.int64(TRUTH_FORMAT_VERSION), **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 @dataclass(frozen=True)

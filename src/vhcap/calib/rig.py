@@ -20,7 +20,6 @@ import logging
 import math
 import os
 import re
-import tempfile
 import tomllib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from vhcap.calib.camera import Camera
+from vhcap.files import write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -267,16 +267,7 @@ def save_rig(rig: Rig, path: str | os.PathLike[str], *, metadata: Mapping[str, A
     _write_table(lines, "metadata", merged)
     text = "\n".join(lines).rstrip("\n") + "\n"
 
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8", newline="\n") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, text)
     logger.info("wrote rig with %d cameras to %s", len(rig.cameras), path)
 
 

@@ -1,0 +1,68 @@
+"""Shared fixtures: the committed tiny take, and bigger synthetic takes rendered once, lazily, and cached.
+
+Rendered takes live in tests/.cache/<key>, the key hashing the settings and the synthetic studio's source code, so a
+change to the renderer never serves a stale take. Set VHCAP_TEST_CACHE to put the cache elsewhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_TAKE = REPO / "fixtures" / "tiny_take"
+SHARED_BVH = REPO.parent / "shared" / "data" / "bvh"
+CACHE = Path(os.environ.get("VHCAP_TEST_CACHE", REPO / "tests" / ".cache"))
+
+
+def shared_clip(name: str) -> Path:
+    """A shared BVH clip, or skip the test saying why."""
+    path = SHARED_BVH / name
+    if not path.is_file():
+        pytest.skip(f"shared motion clip {path} is not present (../shared/data/bvh beside the checkout)")
+    return path
+
+
+def _studio_source_hash() -> str:
+    import vhcap.synth
+
+    h = hashlib.sha256()
+    for f in sorted(Path(vhcap.synth.__file__).parent.glob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def render_cached(**settings) -> Path:
+    """Render (or reuse) a synthetic take with these TakeSettings fields."""
+    from vhcap.synth.studio import TakeSettings, make_take
+
+    s = TakeSettings(**settings)
+    key = hashlib.sha256(json.dumps(asdict(s), sort_keys=True, default=str).encode()).hexdigest()[:12]
+    out = CACHE / f"take-{_studio_source_hash()}-{key}"
+    if (out / "truth.npz").is_file():
+        return out
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    make_take(tmp, s)
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_take() -> Path:
+    """The committed tiny take: 160x120, 4 cameras, 10 fps, 10 init frames + 6 frames of waving."""
+    if not (TINY_TAKE / "truth.npz").is_file():
+        pytest.fail(f"{TINY_TAKE} is missing: regenerate it with `python -m vhcap.synth.fixtures`")
+    return TINY_TAKE
+
+
+@pytest.fixture(scope="session")
+def take_factory():
+    return render_cached
