@@ -58,13 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exposure-drift", type=float, default=0.0,
                    help="relative gain change over the take, like auto-exposure creeping (default: 0)")
     p.add_argument("--light", type=_point, default=None, metavar="X,Y,Z", help="lamp position in metres")
-    p.add_argument("--light-intensity", type=float, default=None, help="direct light (default: 0.62)")
-    p.add_argument("--ambient", type=float, default=None, help="ambient light, i.e. how light shadows are (0.34)")
+    p.add_argument("--light-intensity", type=float, default=None, help="direct light (default: 0.7)")
+    p.add_argument("--ambient", type=float, default=None, help="ambient light, i.e. how light shadows are (default: 0.28)")
     p.add_argument("--background-frames", type=int, default=40, help="frames of the empty studio (default: 40)")
     p.add_argument("--init-seconds", type=float, default=1.0, help="length of the init pose (default: 1 s)")
     p.add_argument("--bvh-unit", default=None, help="override the BVH file's detected unit (m, cm, mm, inch, cmu)")
     p.add_argument("--sheet", nargs="?", const=True, default=None, metavar="PNG",
                    help="also write a contact sheet (default path: OUT/sheet.png)")
+    p.add_argument("--sheet-scale", type=float, default=None,
+                   help="enlarge each frame on the sheet (default: 2 below 400 px wide, else 1)")
     p.add_argument("--sheet-only", type=Path, default=None, metavar="TAKE",
                    help="only write the contact sheet of an existing take (to --sheet PNG or TAKE/sheet.png)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -83,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.sheet_only is not None:
             png = args.sheet if isinstance(args.sheet, str) else args.sheet_only / "sheet.png"
-            console.say(f"contact sheet: {contact_sheet(args.sheet_only, png)}")
+            console.say(f"contact sheet: {contact_sheet(args.sheet_only, png, scale=args.sheet_scale)}")
             return 0
         if args.frames is not None and args.frames < 1:
             return console.fail(f"--frames must be at least 1, got {args.frames}")
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         console.say(f"take written to {out} in {time.perf_counter() - t0:.1f} s")
         if args.sheet is not None:
             png = args.sheet if isinstance(args.sheet, str) else out / "sheet.png"
-            console.say(f"contact sheet: {contact_sheet(out, png)}")
+            console.say(f"contact sheet: {contact_sheet(out, png, scale=args.sheet_scale)}")
     except (ValueError, OSError, RuntimeError) as exc:
         return console.fail(str(exc))
     return 0

@@ -130,7 +130,7 @@ _PROCEDURAL = {"wave": _wave, "squat": _squat, "step": _step}
 def procedural_motion(name: str, fps: float, n_frames: int, shape: BodyShape) -> npt.NDArray[np.float64]:
     """A built-in motion (one of :data:`BUILTIN_MOTIONS`), ``n_frames`` poses at ``fps``, feet on the floor.
 
-    "mix" plays wave, squat and step for 3 s each, cross-fading over 0.6 s.
+    "mix" plays wave, squat and step for 3 s each, cross-fading over 0.9 s.
     """
     if name not in BUILTIN_MOTIONS:
         raise ValueError(f"unknown built-in motion {name!r}; choose one of {', '.join(BUILTIN_MOTIONS)} or a .bvh file")
@@ -143,9 +143,9 @@ def procedural_motion(name: str, fps: float, n_frames: int, shape: BodyShape) ->
         seq = ("wave", "squat", "step")
         seg, local = divmod(t, 3.0)
         cur = _PROCEDURAL[seq[int(seg) % 3]](local)
-        w = _smooth01((local - 2.4) / 0.6)
+        w = float(_smooth01((local - 2.1) / 0.9))
         nxt = _PROCEDURAL[seq[(int(seg) + 1) % 3]](local - 3.0) if w > 0 else cur
-        dirs[f] = (1 - w) * cur + w * nxt
+        dirs[f] = _slerp(cur, nxt, w)
     sway = 0.04 * np.sin(2 * np.pi * np.arange(n_frames) / fps / 4.0)
     pelvis = np.stack([sway, np.zeros(n_frames), np.ones(n_frames)], axis=1)
     return _stand_on_floor(pose_from_directions(pelvis, dirs, shape), shape)
@@ -258,14 +258,25 @@ def motion_from_bvh(
     return poses
 
 
+def _slerp(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], w: float) -> npt.NDArray[np.float64]:
+    """Spherical interpolation of unit vectors ``(..., 3)`` (falls back to lerp where they are nearly equal)."""
+    cos = np.clip(np.sum(a * b, axis=-1, keepdims=True), -1.0, 1.0)
+    angle = np.arccos(cos)
+    sin = np.sin(angle)
+    safe = sin > 1e-6
+    wa = np.where(safe, np.sin((1 - w) * angle) / np.where(safe, sin, 1.0), 1 - w)
+    wb = np.where(safe, np.sin(w * angle) / np.where(safe, sin, 1.0), w)
+    return wa * a + wb * b
+
+
 def with_init(
     motion: npt.NDArray[np.float64], fps: float, shape: BodyShape, *, init_seconds: float = 1.0,
-    blend_seconds: float = 0.6,
+    blend_seconds: float = 1.0,
 ) -> tuple[npt.NDArray[np.float64], int]:
     """Prepend ``init_seconds`` of the init pose and blend smoothly into ``motion``.
 
-    The blend turns each bone's direction (normalised lerp with a smoothstep weight) and moves the pelvis while the
-    motion already plays, so nothing jumps. Returns the poses and the number of frames that are exactly the init pose.
+    The blend turns each bone's direction (slerp with a smoothstep weight, so at an even angular speed) and moves the
+    pelvis while the motion already plays, so nothing jumps. Returns the poses and the number of frames that are exactly the init pose.
     """
     n_init = max(1, int(np.ceil(init_seconds * fps)))
     n_blend = max(1, int(round(blend_seconds * fps)))
@@ -274,7 +285,7 @@ def with_init(
     blended = motion.copy()
     for f in range(min(n_blend, len(motion))):
         w = float(_smooth01((f + 1) / (n_blend + 1)))
-        dirs = (1 - w) * init_dirs + w * directions_of(motion[f])
+        dirs = _slerp(init_dirs, directions_of(motion[f]), w)
         pelvis = (1 - w) * start[P["pelvis"]] + w * motion[f, P["pelvis"]]
         blended[f] = pose_from_directions(pelvis, dirs, shape)
     # Never push the feet through the floor where the blend lowered them.

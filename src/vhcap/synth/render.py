@@ -25,13 +25,23 @@ _FAR = 1e30  # fastmath assumes no infinities
 
 @dataclass(frozen=True)
 class Light:
-    """A lamp: a small sphere (soft shadows) plus ambient light, radiance factors in 0..1 of full scale."""
+    """A lamp: a small sphere (soft shadows) plus ambient light, radiance factors in 0..1 of full scale.
 
-    position: tuple[float, float, float] = (1.3, -2.2, 2.9)
+    Direct light falls off as (reference_distance / d) ** falloff: a studio lamp with a diffuser is far gentler than
+    the inverse square of a bare bulb, and a gentle falloff keeps the person unsaturated while the floor where the
+    shadow falls is still lit well above ambient (so the shadow is much darker than its surroundings).
+    """
+
+    position: tuple[float, float, float] = (0.8, -1.8, 3.1)
     radius: float = 0.12
-    intensity: float = 0.62  # direct light at normal incidence, at ``reference_distance``
-    ambient: float = 0.34
+    intensity: float = 0.70  # direct light at normal incidence, at ``reference_distance``
+    ambient: float = 0.28
     reference_distance: float = 3.5
+    falloff: float = 0.5
+
+    def direct(self, cos: npt.NDArray[np.float64], distance: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Direct irradiance for incidence cosines and distances (same formula as the kernel's)."""
+        return self.intensity * np.maximum(cos, 0.0) * (self.reference_distance / np.maximum(distance, 1.0)) ** self.falloff
 
     def sample_positions(self, n: int) -> npt.NDArray[np.float64]:
         """Points on the lamp, one per sub-pixel ray (the first at its centre), ``ndarray of shape (n, 3)``."""
@@ -100,9 +110,8 @@ def trace_room(
     n_sub = rays.shape[2]
     lamp = np.tile(light.sample_positions(n_sub), (rays.shape[0] * rays.shape[1], 1))
     to_lamp = lamp - points
-    dist2 = np.sum(to_lamp**2, axis=1)
-    cos = np.maximum(0.0, np.sum(normals * to_lamp, axis=1) / np.sqrt(dist2))
-    direct = light.intensity * cos * light.reference_distance**2 / dist2
+    dist = np.sqrt(np.sum(to_lamp**2, axis=1))
+    direct = light.direct(np.sum(normals * to_lamp, axis=1) / dist, dist)
     lit = albedo * (light.ambient + direct)[:, None]
     dark = albedo * light.ambient
     shape = rays.shape
@@ -153,7 +162,7 @@ def render_body(
         np.ascontiguousarray(capsule_label, np.int64), cap_bs,
         np.ascontiguousarray(ellipsoids, np.float64), np.ascontiguousarray(ellipsoid_albedo, np.float64),
         np.ascontiguousarray(ellipsoid_label, np.int64), ell_bs, body_bs,
-        light.sample_positions(n_sub), light.intensity, light.ambient, light.reference_distance**2,
+        light.sample_positions(n_sub), light.intensity, light.ambient, light.reference_distance, light.falloff,
         out_image, out_label,
     )
 
@@ -263,7 +272,7 @@ def _lamp_hidden(px, py, pz, lx, ly, lz, caps, cap_bs, ells, ell_bs, body_bs):
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _render_kernel(rays, origin, room_points, room_lit, room_dark, caps, cap_alb, cap_lab, cap_bs,
-                   ells, ell_alb, ell_lab, ell_bs, body_bs, lamp, intensity, ambient, d0sq, out_img, out_label):
+                   ells, ell_alb, ell_lab, ell_bs, body_bs, lamp, intensity, ambient, d0, falloff, out_img, out_label):
     h, w, n_sub = rays.shape[0], rays.shape[1], rays.shape[2]
     ox, oy, oz = origin[0], origin[1], origin[2]
     inv = 1.0 / n_sub
@@ -334,7 +343,7 @@ def _render_kernel(rays, origin, room_points, room_lit, room_dark, caps, cap_alb
                 if cosl > 0.0:
                     qx2, qy2, qz2 = px + 2e-3 * nx, py + 2e-3 * ny, pz + 2e-3 * nz
                     if not _lamp_hidden(qx2, qy2, qz2, lx, ly, lz, caps, cap_bs, ells, ell_bs, body_bs):
-                        shade += intensity * cosl * d0sq / d2
+                        shade += intensity * cosl * (d0 / max(np.sqrt(d2), 1.0)) ** falloff
                 acc0 += a0 * shade
                 acc1 += a1 * shade
                 acc2 += a2 * shade

@@ -37,8 +37,13 @@ def draw_skeleton(image: npt.NDArray[np.uint8], joints_uv: npt.NDArray[np.float6
             cv2.circle(image, tuple(np.round(p).astype(int)), thickness + 1, (0, 0, 255), -1, cv2.LINE_AA)
 
 
-def contact_sheet(take_dir: str | Path, out_png: str | Path, *, n_columns: int = 6, joints: bool = True) -> Path:
-    """Write a PNG: one row per camera, ``n_columns`` frames from the first (init pose) to the last."""
+def contact_sheet(
+    take_dir: str | Path, out_png: str | Path, *, n_columns: int = 6, joints: bool = True, scale: float | None = None
+) -> Path:
+    """Write a PNG (or .jpg): one row per camera, ``n_columns`` frames from the first (init pose) to the last.
+
+    ``scale`` enlarges each frame (default: 2 for images narrower than 400 px, else 1).
+    """
     take = Take(Path(take_dir))
     rig = take.rig
     truth = take.truth if take.has_truth else None
@@ -49,7 +54,8 @@ def contact_sheet(take_dir: str | Path, out_png: str | Path, *, n_columns: int =
         cap.release()
     columns = sorted(set(np.linspace(0, n_frames - 1, n_columns).round().astype(int).tolist()))
     w, h = rig.cameras[0].size
-    scale = 2.0 if w < 400 else 1.0
+    if scale is None:
+        scale = 2.0 if w < 400 else 1.0
     cw, ch = int(w * scale), int(h * scale)
     header = 22
     sheet = np.full((header + len(rig.cameras) * ch, len(columns) * cw, 3), 24, np.uint8)
@@ -70,5 +76,5 @@ def contact_sheet(take_dir: str | Path, out_png: str | Path, *, n_columns: int =
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out_png), sheet):
-        raise OSError(f"{out_png}: could not write the PNG")
+        raise OSError(f"{out_png}: could not write the picture (use a .png or .jpg name)")
     return out_png
