@@ -3,6 +3,6 @@
 from __future__ import annotations
 
 from vhcap.calib.camera import Camera
-from vhcap.calib.rig import Rig, RigError, load_rig, save_rig
+from vhcap.calib.rig import Rig, RigError, dumps_rig, load_rig, loads_rig, save_rig
 
-__all__ = ["Camera", "Rig", "RigError", "load_rig", "save_rig"]
+__all__ = ["Camera", "Rig", "RigError", "dumps_rig", "load_rig", "loads_rig", "save_rig"]

@@ -102,12 +102,22 @@ def load_rig(path: str | os.PathLike[str], *, unit: str | None = None) -> Rig:
     rig is then in metres whatever the file said.
     """
     path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RigError(f"{path}: not a valid TOML file: {exc}") from None
+    return loads_rig(text, source=path, unit=unit)
+
+
+def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: str | None = None) -> Rig:
+    """Parse rig TOML text (as :func:`load_rig` does a file); ``source`` names it in error messages."""
+    path = source
     explicit_scale = None
     if unit is not None:
         explicit_scale = _unit_scale(unit, lambda message: ValueError(f"unit={unit!r}: {message}"))
     try:
-        document = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        document = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise RigError(f"{path}: not a valid TOML file: {exc}") from None
 
     metadata = document.get("metadata", {})
@@ -151,7 +161,7 @@ def load_rig(path: str | os.PathLike[str], *, unit: str | None = None) -> Rig:
     return Rig(cameras=tuple(cameras), metadata=rig_metadata)
 
 
-def _read_camera(path: Path, table_name: str, table: dict[str, Any]) -> Camera:
+def _read_camera(path: str | os.PathLike[str], table_name: str, table: dict[str, Any]) -> Camera:
     def error(key: str, message: str) -> RigError:
         return RigError(f"{path}: [{table_name}] {key}: {message}")
 
@@ -209,7 +219,7 @@ def _shape_text(shape: tuple[int, ...]) -> str:
     return "x".join(str(length) for length in shape) if shape else "a single number"
 
 
-def _metadata_scale(path: Path, metadata: dict[str, Any]) -> float:
+def _metadata_scale(path: str | os.PathLike[str], metadata: dict[str, Any]) -> float:
     stated = {key: metadata[key] for key in UNIT_KEYS if key in metadata}
     scales = {
         key: _unit_scale(value, lambda message, key=key: RigError(f"{path}: [metadata] {key}: {message}"))
@@ -248,7 +258,12 @@ def save_rig(rig: Rig, path: str | os.PathLike[str], *, metadata: Mapping[str, A
     ``units = "m"`` is always recorded. Floats are
     written with repr(), so the file reads back to exactly the same cameras.
     """
-    path = Path(path)
+    write_text_atomic(Path(path), dumps_rig(rig, metadata=metadata))
+    logger.info("wrote rig with %d cameras to %s", len(rig.cameras), path)
+
+
+def dumps_rig(rig: Rig, *, metadata: Mapping[str, Any] | None = None) -> str:
+    """The rig file's text (see :func:`save_rig`)."""
     merged = {**rig.metadata, **(metadata or {})}
     merged = {"units": "m", **{key: value for key, value in merged.items() if key not in UNIT_KEYS}}
 
@@ -265,10 +280,7 @@ def save_rig(rig: Rig, path: str | os.PathLike[str], *, metadata: Mapping[str, A
             "",
         ]
     _write_table(lines, "metadata", merged)
-    text = "\n".join(lines).rstrip("\n") + "\n"
-
-    write_text_atomic(path, text)
-    logger.info("wrote rig with %d cameras to %s", len(rig.cameras), path)
+    return "\n".join(lines).rstrip("\n") + "\n"
 
 
 def _write_table(lines: list[str], dotted_name: str, table: Mapping[str, Any]) -> None:

@@ -1,0 +1,290 @@
+"""``recording.npz``: what the capture server records, written crash-safely. Writer, recovery and reader.
+
+While capturing, frames are appended to a journal directory beside the target (``recording.npz.journal/``):
+``meta.json`` (written once, atomically) and ``frames.log``, a sequence of records, each::
+
+    b"VHJ1" | u32 n_parts | (u32 length | bytes) * n_parts | u32 crc32 of everything after the magic
+
+where the parts are one :mod:`vhcap.wire` message (JSON header + buffers). Every record is flushed to the OS as it is
+written, so a server killed with SIGKILL loses at most the record it was writing; :func:`recover` packs every complete
+record into a valid ``recording.npz``. A clean stop packs the journal the same way and removes it.
+
+``recording.npz`` (``format_version`` 1) holds ``rig_toml``, ``grid_lo``/``grid_hi``/``grid_shape``, ``views``,
+``part_names``, and per frame F: ``frame_index``, ``status`` (0 complete, 1 incomplete: some client's data missing),
+``trigger_time``, ``hull_data``/``hull_offsets`` (the merged hull's RLE bytes of frame f are
+``hull_data[hull_offsets[f]:hull_offsets[f + 1]]``, empty where no hull was made), ``features3d`` (F, 5, 3) with NaN
+where lost, ``confidence3d`` (F, 5), ``features2d`` (F, V, 5, 2) pixels (u, v) with NaN where not tracked,
+``confidence2d`` (F, V, 5), ``capture_times`` (F, V) seconds (NaN where the view is missing), and ``settings`` (JSON).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import shutil
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO, Iterator
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import PART_NAMES, wire
+from vhcap.files import atomic_path, write_text_atomic
+
+log = logging.getLogger(__name__)
+
+RECORDING_FORMAT_VERSION = 1
+STATUS_COMPLETE, STATUS_INCOMPLETE = 0, 1
+_MAGIC = b"VHJ1"
+_MAX_RECORD = 256 * 1024 * 1024
+
+
+class RecordingError(ValueError):
+    """A recording or its journal is malformed (the text names the file and what is wrong)."""
+
+
+def journal_dir(path: str | Path) -> Path:
+    return Path(str(path) + ".journal")
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One recorded frame, as the server assembled it."""
+
+    frame: int
+    status: int
+    trigger_time: float
+    hull_rle: bytes
+    features3d: npt.NDArray[np.float64]  # (5, 3), NaN where lost
+    confidence3d: npt.NDArray[np.float64]  # (5,)
+    features2d: npt.NDArray[np.float32]  # (V, 5, 2)
+    confidence2d: npt.NDArray[np.float32]  # (V, 5)
+    capture_times: npt.NDArray[np.float64]  # (V,)
+
+    def to_wire(self) -> list[bytes | memoryview]:
+        return wire.pack("result", {"frame": self.frame, "status": self.status, "trigger_time": self.trigger_time},
+                         {"hull": np.frombuffer(self.hull_rle, np.uint8), "features3d": self.features3d,
+                          "confidence3d": self.confidence3d, "features2d": self.features2d,
+                          "confidence2d": self.confidence2d, "capture_times": self.capture_times})
+
+    @staticmethod
+    def from_wire(parts: list[bytes]) -> FrameRecord:
+        msg = wire.unpack(parts, max_buffer_bytes=_MAX_RECORD, expect={"result"})
+        a = msg.arrays
+        return FrameRecord(
+            frame=int(wire.field_of(msg, "frame", int)), status=int(wire.field_of(msg, "status", int)),
+            trigger_time=float(wire.field_of(msg, "trigger_time", (int, float))), hull_rle=a["hull"].tobytes(),
+            features3d=a["features3d"], confidence3d=a["confidence3d"], features2d=a["features2d"],
+            confidence2d=a["confidence2d"], capture_times=a["capture_times"],
+        )
+
+
+class RecordingWriter:
+    """Append frames to the journal as they arrive; :meth:`close` packs ``recording.npz``.
+
+    meta: ``rig_toml`` (str), ``grid_lo``/``grid_hi`` (3 floats), ``grid_shape`` (3 ints), ``views`` (names),
+    ``settings`` (dict).
+    """
+
+    def __init__(self, path: str | Path, meta: dict[str, Any]) -> None:
+        self.path = Path(path)
+        self.journal = journal_dir(self.path)
+        if self.journal.exists():
+            raise RecordingError(
+                f"{self.journal} exists: an earlier capture did not finish; run `vhcap-server --recover "
+                f"{self.path}` to keep it, or delete the folder"
+            )
+        self.journal.mkdir(parents=True)
+        write_text_atomic(self.journal / "meta.json", json.dumps({"format_version": RECORDING_FORMAT_VERSION, **meta}))
+        self._log: BinaryIO = open(self.journal / "frames.log", "ab")
+        self.n_frames = 0
+
+    def append(self, record: FrameRecord) -> None:
+        parts = [bytes(p) for p in record.to_wire()]
+        body = struct.pack("<I", len(parts)) + b"".join(struct.pack("<I", len(p)) + p for p in parts)
+        self._log.write(_MAGIC + body + struct.pack("<I", zlib.crc32(body)))
+        self._log.flush()  # to the OS: survives SIGKILL of this process
+        self.n_frames += 1
+
+    def close(self) -> Path:
+        """Pack the journal into the recording and remove the journal."""
+        if self._log.closed:
+            return self.path
+        self._log.close()
+        pack_journal(self.journal, self.path)
+        shutil.rmtree(self.journal)
+        return self.path
+
+
+def read_journal(journal: str | Path) -> tuple[dict[str, Any], Iterator[FrameRecord]]:
+    """The meta and the complete records of a journal (a torn last record is dropped with a warning)."""
+    journal = Path(journal)
+    try:
+        meta = json.loads((journal / "meta.json").read_text())
+    except FileNotFoundError:
+        raise RecordingError(f"{journal}: no meta.json (not a vhcap recording journal)") from None
+    except json.JSONDecodeError as exc:
+        raise RecordingError(f"{journal}/meta.json: not JSON ({exc})") from None
+    if meta.get("format_version") != RECORDING_FORMAT_VERSION:
+        raise RecordingError(f"{journal}/meta.json: format_version {meta.get('format_version')!r}, "
+                             f"this vhcap reads {RECORDING_FORMAT_VERSION}")
+    data = (journal / "frames.log").read_bytes() if (journal / "frames.log").is_file() else b""
+    return meta, _records(data, journal / "frames.log")
+
+
+def _records(data: bytes, where: Path) -> Iterator[FrameRecord]:
+    stream = io.BytesIO(data)
+    n = 0
+    while True:
+        start = stream.tell()
+        magic = stream.read(4)
+        if not magic:
+            return
+        try:
+            if magic != _MAGIC:
+                raise ValueError("bad magic")
+            (n_parts,) = struct.unpack("<I", _read(stream, 4))
+            if n_parts > wire.MAX_BUFFERS + 1:
+                raise ValueError(f"{n_parts} parts")
+            parts = []
+            for _ in range(n_parts):
+                (length,) = struct.unpack("<I", _read(stream, 4))
+                if length > _MAX_RECORD:
+                    raise ValueError(f"part of {length} bytes")
+                parts.append(_read(stream, length))
+            (crc,) = struct.unpack("<I", _read(stream, 4))
+            body = data[start + 4: stream.tell() - 4]
+            if zlib.crc32(body) != crc:
+                raise ValueError("checksum mismatch")
+            record = FrameRecord.from_wire(parts)
+        except (ValueError, struct.error) as exc:
+            log.warning("%s: record %d at byte %d is torn or corrupt (%s); keeping the %d frames before it",
+                        where, n, start, exc, n)
+            return
+        n += 1
+        yield record
+
+
+def _read(stream: io.BytesIO, n: int) -> bytes:
+    got = stream.read(n)
+    if len(got) != n:
+        raise ValueError("truncated")
+    return got
+
+
+def pack_journal(journal: str | Path, path: str | Path) -> Path:
+    """Write ``recording.npz`` from a journal's complete records (atomically)."""
+    meta, records = read_journal(journal)
+    frames = list(records)
+    n_views = len(meta.get("views", []))
+    n_parts = len(PART_NAMES)
+    count = len(frames)
+    out: dict[str, np.ndarray] = {
+        "format_version": np.int64(RECORDING_FORMAT_VERSION),
+        "rig_toml": np.array(meta.get("rig_toml", "")),
+        "grid_lo": np.asarray(meta.get("grid_lo", [0, 0, 0]), np.float64),
+        "grid_hi": np.asarray(meta.get("grid_hi", [0, 0, 0]), np.float64),
+        "grid_shape": np.asarray(meta.get("grid_shape", [0, 0, 0]), np.int64),
+        "views": np.array(meta.get("views", []), dtype=str),
+        "part_names": np.array(PART_NAMES),
+        "settings": np.array(json.dumps(meta.get("settings", {}))),
+        "frame_index": np.array([r.frame for r in frames], np.int64),
+        "status": np.array([r.status for r in frames], np.uint8),
+        "trigger_time": np.array([r.trigger_time for r in frames], np.float64),
+        "hull_offsets": np.cumsum([0] + [len(r.hull_rle) for r in frames]).astype(np.int64),
+        "hull_data": np.frombuffer(b"".join(r.hull_rle for r in frames), np.uint8),
+        "features3d": _stack([r.features3d for r in frames], (count, n_parts, 3), np.float64),
+        "confidence3d": _stack([r.confidence3d for r in frames], (count, n_parts), np.float64),
+        "features2d": _stack([r.features2d for r in frames], (count, n_views, n_parts, 2), np.float32),
+        "confidence2d": _stack([r.confidence2d for r in frames], (count, n_views, n_parts), np.float32),
+        "capture_times": _stack([r.capture_times for r in frames], (count, n_views), np.float64),
+    }
+    path = Path(path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **out)
+    log.info("packed %d frames into %s", count, path)
+    return path
+
+
+def _stack(items: list[np.ndarray], shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    if not items:
+        return np.zeros(shape, dtype)
+    try:
+        return np.stack(items).astype(dtype).reshape(shape)
+    except ValueError as exc:
+        raise RecordingError(f"frame arrays do not agree in shape (expected {shape[1:]} per frame): {exc}") from None
+
+
+def recover(path: str | Path) -> Path:
+    """Turn the journal a killed server left beside ``path`` into a valid recording, then remove the journal."""
+    journal = journal_dir(path)
+    if not journal.is_dir():
+        raise RecordingError(f"{journal}: no journal to recover (was the recording finished cleanly?)")
+    pack_journal(journal, path)
+    shutil.rmtree(journal)
+    return Path(path)
+
+
+_REQUIRED = ("rig_toml", "grid_lo", "grid_hi", "grid_shape", "views", "frame_index", "status", "trigger_time",
+             "hull_offsets", "hull_data", "features3d", "confidence3d", "features2d", "confidence2d", "capture_times")
+
+
+@dataclass(frozen=True)
+class Recording:
+    path: Path
+    arrays: dict[str, np.ndarray]
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.arrays[key]
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.arrays["frame_index"])
+
+    @property
+    def views(self) -> tuple[str, ...]:
+        return tuple(str(v) for v in self.arrays["views"])
+
+    def hull_rle(self, f: int) -> bytes:
+        o = self.arrays["hull_offsets"]
+        return self.arrays["hull_data"][o[f]: o[f + 1]].tobytes()
+
+    def rig(self):  # -> vhcap.calib.Rig
+        from vhcap.calib import loads_rig
+
+        return loads_rig(str(self.arrays["rig_toml"]), source=f"{self.path}:rig_toml")
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read and check ``recording.npz``; raise :class:`RecordingError` naming the file and the field."""
+    path = Path(path)
+    if not path.is_file() and journal_dir(path).is_dir():
+        raise RecordingError(f"{path}: not finished; a journal is beside it: run `vhcap-server --recover {path}`")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such recording") from None
+    except (OSError, ValueError) as exc:
+        raise RecordingError(f"{path}: not a readable .npz file ({exc})") from None
+    if int(arrays.get("format_version", -1)) != RECORDING_FORMAT_VERSION:
+        raise RecordingError(f"{path}: format_version {arrays.get('format_version')}, this vhcap reads "
+                             f"{RECORDING_FORMAT_VERSION}")
+    missing = [k for k in _REQUIRED if k not in arrays]
+    if missing:
+        raise RecordingError(f"{path}: missing {', '.join(missing)}")
+    f, v = len(arrays["frame_index"]), len(arrays["views"])
+    expect = {"status": (f,), "trigger_time": (f,), "hull_offsets": (f + 1,), "features3d": (f, len(PART_NAMES), 3),
+              "confidence3d": (f, len(PART_NAMES)), "features2d": (f, v, len(PART_NAMES), 2),
+              "confidence2d": (f, v, len(PART_NAMES)), "capture_times": (f, v), "grid_shape": (3,)}
+    for key, shape in expect.items():
+        if arrays[key].shape != shape:
+            raise RecordingError(f"{path}: {key} has shape {arrays[key].shape}, expected {shape}")
+    offsets = arrays["hull_offsets"]
+    if f and (offsets[0] != 0 or np.any(np.diff(offsets) < 0) or offsets[-1] != len(arrays["hull_data"])):
+        raise RecordingError(f"{path}: hull_offsets do not index hull_data")
+    return Recording(path=path, arrays=arrays)
