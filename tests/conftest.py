@@ -33,8 +33,8 @@ def _studio_source_hash() -> str:
     import vhcap.synth
 
     h = hashlib.sha256()
-    for f in sorted(Path(vhcap.synth.__file__).parent.glob("*.py")):
-        h.update(f.read_bytes())
+    for name in ("body.py", "motions.py", "render.py", "studio.py"):  # what a motion take is made of
+        h.update((Path(vhcap.synth.__file__).parent / name).read_bytes())
     return h.hexdigest()[:12]
 
 

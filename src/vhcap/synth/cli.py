@@ -69,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="enlarge each frame on the sheet (default: 2 below 400 px wide, else 1)")
     p.add_argument("--sheet-only", type=Path, default=None, metavar="TAKE",
                    help="only write the contact sheet of an existing take (to --sheet PNG or TAKE/sheet.png)")
+    p.add_argument("--calibration", action="store_true",
+                   help="render a calibration take instead (see vhcap.synth.calibration): OUT/intrinsics/*.avi, "
+                        "OUT/floor/*.avi, OUT/boards.toml, OUT/true_rig.toml; --frames is then the number of "
+                        "intrinsics frames per camera (default 36)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     return p
 
@@ -89,6 +93,15 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.frames is not None and args.frames < 1:
             return console.fail(f"--frames must be at least 1, got {args.frames}")
+        if args.calibration:
+            from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_take
+
+            settings = CalibrationTakeSettings(size=args.size, n_cameras=args.cameras, seed=args.seed,
+                                               noise=args.noise, intrinsic_frames=args.frames or 36)
+            t0 = time.perf_counter()
+            out = make_calibration_take(args.out, settings, progress=console.Progress(f"rendering {args.out}"))
+            console.say(f"calibration take written to {out} in {time.perf_counter() - t0:.1f} s")
+            return 0
         if args.background_frames < 30:
             return console.fail(f"--background-frames must be at least 30 (a background model needs them), "
                                 f"got {args.background_frames}")
