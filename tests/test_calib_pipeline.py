@@ -67,12 +67,12 @@ def _room_frames(take: Path, camera: str, n: int) -> list[np.ndarray]:
     """Frames of the empty studio (no board) as ``camera`` sees it, with sensor noise."""
     from vhcap.synth.calibration import BoardView
     from vhcap.synth.render import Light
-    from vhcap.synth.studio import _sensor
+    from vhcap.synth.studio import sensor_image
 
     rig = load_rig(take / "true_rig.toml")
     view = BoardView.of(rig[camera], Light(), 1)
     rng = np.random.default_rng(0)
-    return [_sensor(view.room, 1.0, 1.0, rng) for _ in range(n)]
+    return [sensor_image(view.room, 1.0, 1.0, rng) for _ in range(n)]
 
 
 # -- the figures ---------------------------------------------------------------------------------------------------

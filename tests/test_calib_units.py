@@ -12,7 +12,7 @@ from vhcap.calib.bundle import Observations, adjust, project, rotation_matrices
 from vhcap.calib.importers import ImportError_, import_rig, load_easymocap, save_easymocap, save_pose2sim
 from vhcap.synth.calibration import BoardView, floor_poses, intrinsics_poses, render_board
 from vhcap.synth.render import Light
-from vhcap.synth.studio import _sensor, studio_rig
+from vhcap.synth.studio import sensor_image, studio_rig
 
 
 def test_board_frame_is_right_handed_with_z_out_of_the_face():
@@ -60,7 +60,7 @@ def test_detection_numbers_corners_as_the_board_does(front_view, kind):
     poses.append(poses[0] @ spin)
     found = 0
     for pose in poses:
-        image = _sensor(render_board(view, board, texture, pose, Light()), 1.0, 0.5, rng)
+        image = sensor_image(render_board(view, board, texture, pose, Light()), 1.0, 0.5, rng)
         detection = detect(image, board)
         if detection is None:
             continue
@@ -80,7 +80,7 @@ def test_floor_board_far_away_is_found_and_numbered_at_320x240():
     rng = np.random.default_rng(4)
     for camera in rig.cameras:
         view = BoardView.of(camera, Light(), 2)
-        image = _sensor(render_board(view, board, board.image(32), pose, Light()), 1.0, 1.0, rng)
+        image = sensor_image(render_board(view, board, board.image(32), pose, Light()), 1.0, 1.0, rng)
         detection = detect(image, board)
         assert detection is not None, camera.name
         truth = camera.project(board.points_in_board @ pose[:3, :3].T + pose[:3, 3])
@@ -89,7 +89,7 @@ def test_floor_board_far_away_is_found_and_numbered_at_320x240():
 
 def test_no_board_no_detection(front_view):
     _, view = front_view
-    image = _sensor(view.room, 1.0, 1.0, np.random.default_rng(0))
+    image = sensor_image(view.room, 1.0, 1.0, np.random.default_rng(0))
     assert detect(image, Board("checkerboard", (9, 6), 0.06), scales=(1, 2)) is None
 
 

@@ -17,7 +17,7 @@ import numpy.typing as npt
 import scipy.sparse
 from scipy.optimize import least_squares
 
-from vhcap.calib.camera import _distort
+from vhcap.calib.camera import distort_normalised
 
 logger = logging.getLogger(__name__)
 
@@ -84,9 +84,9 @@ def project(lenses, camera_from_world, view_poses, obs: Observations, cameras=No
     with np.errstate(divide="ignore", invalid="ignore"):
         normalised = points_in_camera[:, :2] / points_in_camera[:, 2:3]
     distorted = np.empty_like(normalised)
-    for k in np.unique(cameras):  # _distort takes one camera's coefficients
+    for k in np.unique(cameras):  # distort_normalised takes one camera's coefficients
         chosen = cameras == k
-        distorted[chosen] = _distort(normalised[chosen], lenses[k, 4:9])
+        distorted[chosen] = distort_normalised(normalised[chosen], lenses[k, 4:9])
     u = lens[:, 0] * distorted[:, 0] + lens[:, 2]
     v = lens[:, 1] * distorted[:, 1] + lens[:, 3]
     return np.stack([u, v], axis=-1)

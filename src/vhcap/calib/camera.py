@@ -168,7 +168,7 @@ class Camera:
         points_in_camera = self.camera_from_world(points_in_world)
         with np.errstate(divide="ignore", invalid="ignore"):
             normalised = points_in_camera[..., :2] / points_in_camera[..., 2:3]
-        return self._pixels_from_distorted(_distort(normalised, self.distortions))
+        return self._pixels_from_distorted(distort_normalised(normalised, self.distortions))
 
     def undistort(self, pixels_uv: npt.ArrayLike) -> FloatArray:
         """pixels_uv, ndarray of shape (..., 2), (u, v) -> ndarray of shape (..., 2): (x/z, y/z) undistorted.
@@ -226,7 +226,7 @@ class Camera:
 # -- distortion model (OpenCV's, on normalised coordinates) -------------------------------------
 
 
-def _distort(normalised: FloatArray, distortions: FloatArray) -> FloatArray:
+def distort_normalised(normalised: FloatArray, distortions: FloatArray) -> FloatArray:
     """ndarray of shape (..., 2), (x, y) undistorted -> ndarray of shape (..., 2) distorted."""
     k1, k2, p1, p2, k3 = distortions
     x, y = normalised[..., 0], normalised[..., 1]
@@ -239,7 +239,7 @@ def _distort(normalised: FloatArray, distortions: FloatArray) -> FloatArray:
 
 
 def _undistort(distorted: FloatArray, distortions: FloatArray) -> FloatArray:
-    """Solve _distort(x) = distorted by Newton's method with the analytic 2x2 Jacobian."""
+    """Solve distort_normalised(x) = distorted by Newton's method with the analytic 2x2 Jacobian."""
     k1, k2, p1, p2, k3 = distortions
     target_x, target_y = distorted[..., 0], distorted[..., 1]
     x, y = target_x.copy(), target_y.copy()

@@ -40,7 +40,7 @@ from vhcap.calib import Camera, Rig, save_rig
 from vhcap.calib.board import Board
 from vhcap.files import write_text_atomic
 from vhcap.synth.render import Light, trace_room
-from vhcap.synth.studio import BOARD, ROOM_HALF_SIZE, ROOM_HEIGHT, _sensor, _writer, studio_albedo, studio_rig
+from vhcap.synth.studio import BOARD, ROOM_HALF_SIZE, ROOM_HEIGHT, sensor_image, video_writer, studio_albedo, studio_rig
 
 logger = logging.getLogger(__name__)
 
@@ -317,24 +317,24 @@ def make_calibration_take(
         view = BoardView.of(camera, settings.light, ss)
         poses = intrinsics_poses(camera, settings.intrinsics_board, settings.intrinsic_frames, rng)
         intrinsic_poses[camera.name] = [pose.tolist() for pose in poses]
-        writer = _writer(out / "intrinsics" / f"{camera.name}.avi", settings.fps, settings.size)
+        writer = video_writer(out / "intrinsics" / f"{camera.name}.avi", settings.fps, settings.size)
         try:
             for pose in poses:
                 image = render_board(view, settings.intrinsics_board, textures["intrinsics"], pose, settings.light)
-                writer.write(_sensor(image, 1.0, settings.noise, rng))
+                writer.write(sensor_image(image, 1.0, settings.noise, rng))
                 done += 1
                 if progress is not None:
                     progress(done, total)
         finally:
             writer.release()
-        writer = _writer(out / "floor" / f"{camera.name}.avi", settings.fps, settings.size)
+        writer = video_writer(out / "floor" / f"{camera.name}.avi", settings.fps, settings.size)
         try:
             for k, pose in enumerate(floor):
                 if k in shown[camera.name]:
                     image = render_board(view, settings.floor_board, textures["floor"], pose, settings.light)
                 else:
                     image = view.room
-                writer.write(_sensor(image, 1.0, settings.noise, rng))
+                writer.write(sensor_image(image, 1.0, settings.noise, rng))
                 done += 1
                 if progress is not None:
                     progress(done, total)

@@ -155,7 +155,7 @@ def take_poses(settings: TakeSettings, shape: BodyShape) -> tuple[npt.NDArray[np
     return motions.with_init(motion, settings.fps, shape, init_seconds=settings.init_seconds)
 
 
-def _sensor(radiance: npt.NDArray[np.float32], gain: float, noise: float, rng: np.random.Generator) -> np.ndarray:
+def sensor_image(radiance: npt.NDArray[np.float32], gain: float, noise: float, rng: np.random.Generator) -> np.ndarray:
     """Linear sensor: radiance 0..1 to 8-bit with shot and read noise."""
     dn = radiance * (255.0 * gain)
     if noise > 0:
@@ -164,7 +164,7 @@ def _sensor(radiance: npt.NDArray[np.float32], gain: float, noise: float, rng: n
     return np.clip(dn + 0.5, 0, 255).astype(np.uint8)
 
 
-def _writer(path: Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
+def video_writer(path: Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), float(fps), size)
     if not writer.isOpened():
         raise RuntimeError(f"{path}: OpenCV cannot open an MJPG video writer here")
@@ -197,9 +197,9 @@ def make_take(
 
     for cam, view in zip(rig.cameras, views):
         empty = view.empty_image()
-        writer = _writer(out / "background" / f"{cam.name}.avi", settings.fps, settings.size)
+        writer = video_writer(out / "background" / f"{cam.name}.avi", settings.fps, settings.size)
         for _ in range(settings.background_frames):
-            writer.write(_sensor(empty, 1.0, settings.noise, rng))
+            writer.write(sensor_image(empty, 1.0, settings.noise, rng))
         writer.release()
 
     silhouettes = np.zeros((n_frames, n_cams, h, w // 8), np.uint8)
@@ -211,7 +211,7 @@ def make_take(
     part_centres = np.zeros((n_frames, len(PART_NAMES), 3))
     image = np.zeros((h, w, 3), np.float32)
     label = np.zeros((h, w), np.uint8)
-    writers = [_writer(out / "videos" / f"{cam.name}.avi", settings.fps, settings.size) for cam in rig.cameras]
+    writers = [video_writer(out / "videos" / f"{cam.name}.avi", settings.fps, settings.size) for cam in rig.cameras]
     try:
         for f in range(n_frames):
             prims = dress(poses[f], shape)
@@ -222,7 +222,7 @@ def make_take(
                     view, prims.capsules, prims.capsule_albedo, prims.capsule_part, prims.ellipsoids,
                     prims.ellipsoid_albedo, prims.ellipsoid_part, settings.light, out_image=image, out_label=label,
                 )
-                writers[c].write(_sensor(image, gain, settings.noise, rng))
+                writers[c].write(sensor_image(image, gain, settings.noise, rng))
                 silhouettes[f, c] = np.packbits(label >= LABEL_CLOTHES, axis=-1)
                 shadows[f, c] = np.packbits(label == LABEL_SHADOW, axis=-1)
                 for k in range(len(PART_NAMES)):
