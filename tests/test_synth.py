@@ -9,7 +9,7 @@ from conftest import shared_clip
 from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.calib import Camera
 from vhcap.synth import motions
-from vhcap.synth.body import BONES, P, BodyShape, directions_of, dress, inside_body, sole_height
+from vhcap.synth.body import BONES, P, BodyShape, directions_of, dress, inside_body, sole_height, torso_frame
 from vhcap.synth.render import LABEL_CLOTHES, LABEL_SKIN0, Light, render_body, trace_room
 from vhcap.synth.studio import TakeSettings, make_take, studio_albedo
 from vhcap.take import Take
@@ -188,6 +188,12 @@ def test_bvh_clips_retarget_facing_the_cameras_on_the_floor():
         assert np.all(np.abs(pelvis[:, :2]) <= 0.71), clip  # inside the capture volume
         lengths = np.linalg.norm(poses[:, [c for c, _ in _bones()]] - poses[:, [p for _, p in _bones()]], axis=-1)
         np.testing.assert_allclose(lengths, np.broadcast_to(SHAPE.bone_lengths(), lengths.shape), atol=1e-9)
+        # the torso is rigid through the init blend and the clip: shoulders and hips fixed in the torso's frame
+        blended, _ = motions.with_init(poses, 30.0, SHAPE)
+        world_from_torso = torso_frame(blended)
+        for joint, base in (("l_shoulder", "neck"), ("r_hip", "pelvis")):
+            offset = np.einsum("fij,fi->fj", world_from_torso, blended[:, P[joint]] - blended[:, P[base]])
+            np.testing.assert_allclose(offset, np.broadcast_to(offset[0], offset.shape), atol=1e-6, err_msg=clip)
 
 
 def test_bvh_without_the_needed_joints_is_refused(tmp_path):

@@ -52,9 +52,9 @@ def _directions(
     torso_up = _bend(UP, FORWARD, np.radians(lean))
     d[BONE_INDEX["neck"]] = torso_up
     d[BONE_INDEX["head"]] = torso_up
-    for side, outward in (("l", LEFT), ("r", -LEFT)):
-        d[BONE_INDEX[f"{side}_shoulder"]] = _unit(outward - 0.12 * torso_up)
-        d[BONE_INDEX[f"{side}_hip"]] = _unit(outward - 0.2 * UP)
+    for side, outward in (("l", LEFT), ("r", -LEFT)):  # shoulders and hips: set by rigid_torso below
+        d[BONE_INDEX[f"{side}_shoulder"]] = outward
+        d[BONE_INDEX[f"{side}_hip"]] = outward
         elev, azim, elbow = np.radians(arms[side][:3])
         bend_to = arms[side][3]
         upper = np.cos(elev) * (np.cos(azim) * outward + np.sin(azim) * FORWARD) + np.sin(elev) * UP
@@ -68,6 +68,32 @@ def _directions(
         d[BONE_INDEX[f"{side}_knee"]] = thigh
         d[BONE_INDEX[f"{side}_ankle"]] = shin
         d[BONE_INDEX[f"{side}_toe"]] = _unit(np.cross(shin, LEFT) + 0.3 * shin)
+    return rigid_torso(d)
+
+
+#: Directions of the torso's own bones in the torso frame (the person's left, forward, up): the shoulders a little
+#: below the neck base, the hip joints below the pelvis centre.
+_TORSO_BONES = {"l_shoulder": (1.0, 0.0, -0.12), "r_shoulder": (-1.0, 0.0, -0.12),
+                "l_hip": (1.0, 0.0, -0.2), "r_hip": (-1.0, 0.0, -0.2)}
+
+
+def rigid_torso(directions: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Make the shoulders and hips hang rigidly on the torso, ``(..., len(BONES), 3)`` bone directions.
+
+    A real pelvis and shoulder girdle barely change shape; BVH clips retargeted by direction would otherwise carry
+    the source skeleton's proportions (and the init blend would reshape the torso). The torso frame is the neck bone
+    (up) and the mean left-right direction of the clip's shoulders and hips, made orthogonal to it.
+    """
+    d = directions.copy()
+    up = d[..., BONE_INDEX["neck"], :]
+    left = (d[..., BONE_INDEX["l_shoulder"], :] - d[..., BONE_INDEX["r_shoulder"], :]
+            + d[..., BONE_INDEX["l_hip"], :] - d[..., BONE_INDEX["r_hip"], :])
+    left = left - np.sum(left * up, axis=-1, keepdims=True) * up
+    left /= np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-12)
+    forward = np.cross(left, up)  # (left, forward, up) right-handed: left = up x forward
+    for bone, (a, b, c) in _TORSO_BONES.items():
+        v = a * left + b * forward + c * up
+        d[..., BONE_INDEX[bone], :] = v / np.linalg.norm(v, axis=-1, keepdims=True)
     return d
 
 
@@ -253,7 +279,7 @@ def motion_from_bvh(
     if travel > max_travel:
         log.warning("%s: the clip travels %.2f m; shrinking its horizontal path to %.2f m", path, travel, max_travel)
         pelvis[:, :2] *= max_travel / travel
-    poses = pose_from_directions(pelvis, directions_of(pos), shape)
+    poses = pose_from_directions(pelvis, rigid_torso(directions_of(pos)), shape)
     poses[..., 2] -= sole_height(poses, shape).min() - FLOOR_CLEARANCE
     return poses
 
@@ -285,7 +311,7 @@ def with_init(
     blended = motion.copy()
     for f in range(min(n_blend, len(motion))):
         w = float(_smooth01((f + 1) / (n_blend + 1)))
-        dirs = _slerp(init_dirs, directions_of(motion[f]), w)
+        dirs = rigid_torso(_slerp(init_dirs, directions_of(motion[f]), w))
         pelvis = (1 - w) * start[P["pelvis"]] + w * motion[f, P["pelvis"]]
         blended[f] = pose_from_directions(pelvis, dirs, shape)
     # Never push the feet through the floor where the blend lowered them.
