@@ -1,0 +1,742 @@
+"""Silhouettes with cast shadows removed (METHOD.md step 2), from a per-camera background model (step 1).
+
+Classification, for pixel colour I and the background's mean mu and sigma (per channel, sigma floored at
+``sigma_floor``), as the paper describes:
+
+- **foreground** if in at least one channel |I_c - mu_c| > tau_upper * sigma_c;
+- **background** if in every channel |I_c - mu_c| < tau_lower * sigma_c;
+- otherwise the pixel changed, but maybe only in brightness: a **shadow** (so background) unless the hue
+  difference, the angle between the colour vectors I and mu, exceeds tau_hue, in which case it is foreground.
+  A zero colour vector has no hue; its angle counts as 0.
+
+vhcap adds two conditions to the in-between case, both switchable: the hue test also needs the colour to have moved
+``hue_min_levels`` 8-bit levels off the background's colour line (0: off), and a shadow only darkens, so a candidate
+whose brightness along the background colour, alpha = (I . mu) / |mu|^2, lies outside ``shadow_brightness`` (lo, hi)
+is foreground (None: off). Shadows in the studio are ~0.3 of the lit brightness, more than 100 sigma away on a
+bright floor, so tau_upper must be large for them to reach the hue test at all: the default (128 sigma, with the
+2-level floor beyond any 8-bit change) leaves foreground to the hue and brightness tests. A camera with more noise,
+or a studio with lighter shadows, can use a smaller tau_upper.
+
+The kernel does not compare floats per pixel: since I is an 8-bit integer, "|I_c - mu_c| < t" is exactly
+"lo_c <= I_c <= lo_c + width_c" for integers computed once per model (and again where the model drifts) with that
+very float comparison, so the kernel agrees exactly with the float test, and the test is a branch-free range check
+that the compiler vectorises. Only the few in-between pixels take the hue test.
+
+Cleanup of the 0/1 silhouette, each step switchable and of bounded cost (a pass over the image, or over the box
+around the foreground):
+
+1. a 3x3 majority vote (speckle and one-pixel holes);
+2. outline refinement: pixels on the outline are partly body, partly background; their coverage is estimated from
+   the colours a little inside and outside (:func:`_outline_kernel`), smoothed over 3x3, and thresholded at
+   ``edge_alpha``, which puts the outline where a pixel is half covered instead of where a few percent of body first
+   shows above the noise (the classification alone makes the silhouette a third of a pixel too fat all round, which
+   at 320x240 costs ~10 % IoU);
+3. dropping 8-connected foreground blobs below ``min_blob_px`` (union-find over runs, :func:`_drop_small_components`);
+4. filling 4-connected background holes below ``max_hole_px`` that do not touch the border.
+
+A slow lighting drift (auto-exposure, daylight) is followed by moving the mean towards the frame where the pixel is
+background (pure background, not shadow), on every ``drift_every``-th row per frame so the cost stays small.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterator, Sequence
+
+import cv2
+import numba
+import numpy as np
+import numpy.typing as npt
+
+from vhcap.background import BackgroundError, BackgroundModel, background_from_video
+
+if TYPE_CHECKING:
+    from vhcap.take import Take
+
+log = logging.getLogger(__name__)
+
+#: Codes of the three-way labels (:meth:`Segmenter.segment` with ``labels=``).
+LABEL_BACKGROUND, LABEL_SHADOW, LABEL_FOREGROUND = 0, 1, 2
+LABEL_NAMES = ("background", "shadow", "foreground")
+
+
+class SegmentError(ValueError):
+    """Bad segmentation parameters or inputs."""
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Thresholds and cleanup switches. The defaults work on the synthetic studio and on ordinary webcams.
+
+    ``tau_lower`` and ``tau_upper`` are in units of the background's sigma (per pixel and channel), ``tau_hue_deg``
+    in degrees, ``shadow_brightness`` in fractions of the background's brightness, ``sigma_floor`` and
+    ``hue_min_levels`` in 8-bit levels.
+    """
+
+    tau_lower: float = 5.0
+    tau_upper: float = 128.0
+    tau_hue_deg: float = 6.0
+    #: The hue test also needs |I| sin(angle) > hue_min_levels (in the dark a few levels of noise are a large angle).
+    hue_min_levels: float = 0.0
+    #: Floor on sigma: MJPG and sensor noise of a static pixel is rarely below 2 levels.
+    sigma_floor: float = 2.0
+    #: A shadow darkens by a factor in this range (the studio's umbra is ~0.3 of lit); None: no such condition.
+    shadow_brightness: tuple[float, float] | None = (0.15, 1.05)
+    #: 3x3 majority vote after classification.
+    majority: bool = True
+    #: Put the outline where pixels are half covered (see the module docstring).
+    refine_edges: bool = True
+    #: Coverage above which a pixel is foreground after refinement: half covered, the rule a camera's truth follows
+    #: (its pixel centre is inside the body).
+    edge_alpha: float = 0.5
+    #: Sigma (px) of the 3x3 Gaussian that smooths the coverage before the threshold (0: none).
+    edge_smoothing: float = 1.2
+    #: Drop 8-connected foreground blobs with fewer pixels than this (0: off).
+    min_blob_px: int = 8
+    #: Fill 4-connected holes with fewer pixels than this that do not touch the border (0: off). Small: the gap
+    #: between an arm and the body is a real hole.
+    max_hole_px: int = 8
+    #: Per-frame rate at which the mean follows the frame where the pixel is background (0: no drift update).
+    drift_rate: float = 0.01
+    #: The drift update visits every ``drift_every``-th row per frame (its rate scaled to match).
+    drift_every: int = 32
+
+    def __post_init__(self) -> None:
+        def bad(field: str, why: str) -> SegmentError:
+            return SegmentError(f"segment parameter {field} = {getattr(self, field)!r}: {why}")
+
+        if not 0 < self.tau_lower <= self.tau_upper:
+            raise bad("tau_lower", f"need 0 < tau_lower <= tau_upper ({self.tau_upper})")
+        if not 0 <= self.tau_hue_deg <= 90:
+            raise bad("tau_hue_deg", "need 0 <= tau_hue_deg <= 90")
+        if not self.hue_min_levels >= 0:
+            raise bad("hue_min_levels", "must be >= 0")
+        if not self.sigma_floor > 0:
+            raise bad("sigma_floor", "must be positive (it keeps a noiseless pixel from making every change "
+                                     "foreground)")
+        if not self.tau_lower * self.sigma_floor > 0.5:
+            # then every pixel's background range holds at least its rounded mean
+            raise bad("tau_lower", f"tau_lower * sigma_floor must exceed 0.5 level (sigma_floor {self.sigma_floor})")
+        if self.shadow_brightness is not None:
+            lo, hi = self.shadow_brightness
+            if not 0 <= lo <= hi:
+                raise bad("shadow_brightness", "need 0 <= lo <= hi")
+        if not 0 < self.edge_alpha < 1:
+            raise bad("edge_alpha", "need 0 < edge_alpha < 1")
+        if not self.edge_smoothing >= 0:
+            raise bad("edge_smoothing", "must be >= 0")
+        if self.min_blob_px < 0:
+            raise bad("min_blob_px", "must be >= 0")
+        if self.max_hole_px < 0:
+            raise bad("max_hole_px", "must be >= 0")
+        if not 0 <= self.drift_rate < 1:
+            raise bad("drift_rate", "need 0 <= drift_rate < 1")
+        if self.drift_every < 1:
+            raise bad("drift_every", "must be >= 1")
+
+    @classmethod
+    def from_dict(cls, table: dict, *, where: str = "segment parameters") -> SegmentParams:
+        """Parameters from a TOML table (keys as the field names; missing keys keep their defaults)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise SegmentError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        values = dict(table)
+        sb = values.get("shadow_brightness")
+        if sb is not None:
+            if isinstance(sb, str) and sb.lower() == "none":
+                values["shadow_brightness"] = None
+            elif isinstance(sb, (list, tuple)) and len(sb) == 2:
+                values["shadow_brightness"] = (float(sb[0]), float(sb[1]))
+            else:
+                raise SegmentError(f"{where}: shadow_brightness must be [lo, hi] or \"none\", got {sb!r}")
+        try:
+            return replace(cls(), **values)
+        except TypeError as exc:
+            raise SegmentError(f"{where}: {exc}") from None
+
+
+def load_params(path: str | Path, *, table: str = "segment") -> SegmentParams:
+    """Read :class:`SegmentParams` from the ``[segment]`` table of a TOML file."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SegmentError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SegmentError(f"{path}: not valid TOML ({exc})") from None
+    return SegmentParams.from_dict(data.get(table, {}), where=f"{path} [{table}]")
+
+
+# --- the per-camera segmenter ----------------------------------------------------------------------------------------
+
+class Segmenter:
+    """One camera's segmenter: a drifting copy of the background mean, its range table, and cleanup buffers.
+
+    ``segment(frame, out=mask)`` allocates nothing per frame when ``out`` (and ``labels``) are given.
+    """
+
+    def __init__(self, model: BackgroundModel, params: SegmentParams | None = None) -> None:
+        self.model = model
+        self.params = params if params is not None else SegmentParams()
+        p = self.params
+        h, w = model.mean.shape[:2]
+        self.camera = model.camera
+        self.sigma = np.ascontiguousarray(np.maximum(model.sigma, np.float32(p.sigma_floor)), np.float32)
+        #: (12, H W) uint8 planes, per channel c: [2c], [2c + 1] (lo, width) of the background range, [6 + 2c],
+        #: [7 + 2c] of the not-foreground range of 8-bit values. Planes, not per-pixel records: they vectorise.
+        #: When tau_upper * sigma_floor >= 255 no pixel can be foreground by the upper test, and only the first
+        #: six planes are kept (half the memory the kernel reads).
+        self._upper = p.tau_upper * p.sigma_floor < 255.0
+        self.ranges = np.empty((12 if self._upper else 6, h * w), np.uint8)
+        self.reset()
+        self._cos2_hue = math.cos(math.radians(p.tau_hue_deg)) ** 2
+        self._hue_min2 = float(p.hue_min_levels) ** 2
+        if p.shadow_brightness is None:
+            self._alpha_lo, self._alpha_hi = 0.0, math.inf
+        else:
+            self._alpha_lo, self._alpha_hi = (float(v) for v in p.shadow_brightness)
+        self._drift = (1.0 - (1.0 - p.drift_rate) ** p.drift_every) if p.drift_rate > 0 else 0.0
+        self._scratch = np.empty((h, w), np.uint8)
+        self._row_flags = np.empty(h, np.uint8)
+        self._row_span = np.empty((h, 2), np.int32)
+        self._codes = np.empty((h, w), np.uint8)
+        self._col_flags = np.empty(w, np.uint8)
+        n_runs = h * ((w + 1) // 2) + 1  # the most runs an image can hold (every other pixel)
+        self._cc_runs = np.empty((n_runs, 3), np.int32)
+        self._cc_parent = np.empty(n_runs, np.int32)
+        self._cc_area = np.empty(n_runs, np.int32)
+        self._cc_edge = np.empty(n_runs, np.uint8)
+        self._coverage = np.empty((h, w), np.float32)
+        if p.edge_smoothing > 0:  # the 3-tap Gaussian (centre, side), normalised
+            side = math.exp(-1.0 / (2.0 * p.edge_smoothing**2))
+            self._edge_weights = (1.0 / (1.0 + 2.0 * side), side / (1.0 + 2.0 * side))
+        else:
+            self._edge_weights = (1.0, 0.0)
+        self._smoothed = np.empty((h, w), np.float32)
+        self.frames_seen = 0
+
+    def reset(self) -> None:
+        """Forget the drift: back to the model's mean."""
+        self.mean = np.array(self.model.mean, np.float32, order="C")
+        _ranges_kernel(self.mean, self.sigma, float(self.params.tau_lower), float(self.params.tau_upper),
+                       self.ranges)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of this camera's images."""
+        return self.mean.shape[0], self.mean.shape[1]
+
+    def classify(self, frame: npt.NDArray[np.uint8], *, out: npt.NDArray[np.uint8] | None = None,
+                 labels: npt.NDArray[np.uint8] | None = None, update: bool = True) -> npt.NDArray[np.uint8]:
+        """The raw 0/1 silhouette ``(H, W)`` uint8 of a BGR uint8 frame (no cleanup); the three-way labels (see
+        ``LABEL_*``) into ``labels`` if given. ``update`` applies the drift update (if switched on)."""
+        return self._classify(self._frame_in(frame), out, labels, update)
+
+    def segment(self, frame: npt.NDArray[np.uint8], *, out: npt.NDArray[np.uint8] | None = None,
+                labels: npt.NDArray[np.uint8] | None = None, update: bool = True) -> npt.NDArray[np.uint8]:
+        """The cleaned 0/1 silhouette ``(H, W)`` uint8 of a BGR uint8 frame ``(H, W, 3)``; optionally the
+        three-way labels of the classification (before cleanup) into ``labels``."""
+        frame = self._frame_in(frame)
+        out = self._classify(frame, out, labels, update)
+        self._clean(out, frame)
+        return out
+
+    def clean(self, mask: npt.NDArray[np.uint8], frame: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+        """Apply the switched-on cleanup steps to the 0/1 ``mask`` of ``frame``, in place."""
+        return self._clean(self._out(mask, "mask"), self._frame_in(frame))
+
+    def _clean(self, mask: np.ndarray, frame: np.ndarray) -> np.ndarray:
+        # Every step after the majority vote works in the box around the foreground (the rest is 0 and stays 0):
+        # the cost follows the person's size, not the image's.
+        p = self.params
+        h, w = self.shape
+        if p.majority:
+            cv2.medianBlur(mask, 3, dst=self._scratch)  # on 0/1 pixels the 3x3 median is the majority vote
+            np.copyto(mask, self._scratch)
+        r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
+        if r1 <= r0:
+            return mask
+        if p.refine_edges:
+            # the outline lies within 1 px of the box, its blur within 2
+            y0, y1, x0, x1 = max(r0 - 2, 0), min(r1 + 2, h), max(c0 - 2, 0), min(c1 + 2, w)
+            _outline_kernel(frame, self.mean, mask, self._coverage, y0, y1, x0, x1, _EDGE_REACH, _EDGE_MIN_SIN2,
+                            _EDGE_MIN_CONTRAST2)
+            _smooth_threshold_kernel(self._coverage, self._smoothed, self._edge_weights[0], self._edge_weights[1],
+                                     float(p.edge_alpha), mask, y0, y1, x0, x1)
+            r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
+            if r1 <= r0:
+                return mask
+        if p.min_blob_px > 1:
+            _drop_small_components(mask, 1, True, p.min_blob_px, False, r0, r1, c0, c1, self._cc_runs,
+                                   self._cc_parent, self._cc_area, self._cc_edge)
+            r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
+            if r1 <= r0:
+                return mask
+        if p.max_hole_px > 1:
+            # background pixels on the box's border are connected to the outside: those components are no holes
+            _drop_small_components(mask, 0, False, p.max_hole_px, True, r0, r1, c0, c1, self._cc_runs,
+                                   self._cc_parent, self._cc_area, self._cc_edge)
+        return mask
+
+    def _frame_in(self, frame: np.ndarray) -> np.ndarray:
+        self.model.check_frame(frame)
+        if not frame.flags.c_contiguous:
+            frame = np.ascontiguousarray(frame)
+        return frame
+
+    def _classify(self, frame: np.ndarray, out: np.ndarray | None, labels: np.ndarray | None,
+                  update: bool) -> np.ndarray:
+        out = self._out(out, "out")
+        codes = self._out(labels, "labels") if labels is not None else self._codes
+        if self._upper:
+            _range_codes_kernel(frame, self.ranges, codes)
+        else:
+            _lower_codes_kernel(frame, self.ranges, codes)
+        _rows_between_kernel(codes, self._row_span)
+        _hue_kernel(frame, self.mean, self._cos2_hue, self._hue_min2, self._alpha_lo, self._alpha_hi, codes,
+                    self._row_span)
+        if update and self._drift > 0:
+            p = self.params
+            first = self.frames_seen % p.drift_every
+            _drift_kernel(frame, codes, self.mean, self._drift, first, p.drift_every)
+            _stripe_ranges_kernel(self.mean, self.sigma, float(p.tau_lower), float(p.tau_upper), self.ranges, first,
+                                  p.drift_every)
+        _codes_to_mask(codes, out)
+        self.frames_seen += 1
+        return out
+
+    def _out(self, array: np.ndarray | None, name: str) -> np.ndarray:
+        h, w = self.shape
+        if array is None:
+            return np.empty((h, w), np.uint8)
+        if not isinstance(array, np.ndarray) or array.shape != (h, w) or array.dtype != np.uint8 \
+                or not array.flags.c_contiguous:
+            raise SegmentError(f"camera {self.camera!r}: {name} must be a C-contiguous ({h}, {w}) uint8 array, got "
+                               f"{getattr(array, 'shape', None)} {getattr(array, 'dtype', type(array).__name__)}")
+        return array
+
+
+def segment_frame(frame: npt.NDArray[np.uint8], model: BackgroundModel, *, params: SegmentParams | None = None,
+                  labels: npt.NDArray[np.uint8] | None = None) -> npt.NDArray[np.uint8]:
+    """One frame against a model, no drift: the cleaned 0/1 silhouette ``(H, W)`` uint8 (a convenience; a video
+    wants one :class:`Segmenter` per camera)."""
+    return Segmenter(model, params).segment(frame, labels=labels, update=False)
+
+
+def segment_take(take: "Take", *, params: SegmentParams | None = None,
+                 cameras: list[str] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Build each camera's background model from take.background_path(cam) and yield (frame_index, masks) with masks
+    of shape (C, H, W) uint8 0/1, cameras in rig order, for every frame of the take's videos.
+
+    ``cameras`` picks a subset (still yielded in rig order). Every yielded ``masks`` is a new array. If the videos
+    differ in length, iteration stops at the shortest and logs a warning naming the cameras.
+    """
+    from vhcap.video import iter_frames
+
+    names = _camera_order(take, cameras)
+    segmenters = [Segmenter(background_from_video(take.background_path(n), camera=n), params) for n in names]
+    h, w = segmenters[0].shape
+    for n, s in zip(names, segmenters):
+        if s.shape != (h, w):
+            raise BackgroundError(f"camera {n!r}: background is {s.shape[1]}x{s.shape[0]}, camera {names[0]!r}'s is "
+                                  f"{w}x{h}; the take's cameras must share one image size")
+    streams = [iter_frames(take.video_path(n)) for n in names]
+    index = 0
+    try:
+        while True:
+            frames = [next(s, None) for s in streams]
+            if any(f is None for f in frames):
+                ended = [n for n, f in zip(names, frames) if f is None]
+                if len(ended) < len(names):
+                    log.warning("%s: the videos of camera(s) %s end after %d frames, the others go on; stopping there",
+                                take.root, ", ".join(ended), index)
+                elif index == 0:
+                    raise BackgroundError(f"{take.root}: the take's videos have no frames")
+                return
+            masks = np.empty((len(names), h, w), np.uint8)
+            for c, (s, frame) in enumerate(zip(segmenters, frames)):
+                s.segment(frame, out=masks[c])
+            yield index, masks
+            index += 1
+    finally:
+        for s in streams:
+            s.close()
+
+
+def _camera_order(take: "Take", cameras: Sequence[str] | None) -> list[str]:
+    rig_names = list(take.rig.names)
+    if cameras is None:
+        return rig_names
+    if not cameras:
+        raise SegmentError(f"{take.root}: empty camera list")
+    unknown = [c for c in cameras if c not in rig_names]
+    if unknown:
+        raise SegmentError(f"{take.root}: no camera {unknown[0]!r} in the rig (cameras: {', '.join(rig_names)})")
+    return [n for n in rig_names if n in set(cameras)]
+
+
+# --- kernels ---------------------------------------------------------------------------------------------------------
+
+@numba.njit(cache=True, inline="always")
+def _inside(i, mu, t, strict):
+    d = abs(i - mu)
+    return np.float64(d < t) if strict else np.float64(d <= t)
+
+
+@numba.njit(cache=True, inline="always")
+def _range(mu, t, strict):
+    """(lo, width) of the 8-bit values I with |I - mu| < t (``strict``) or <= t; the float test is the definition.
+
+    SegmentParams guarantees t > 0.5, so the range is never empty, holding round(mu). The true bounds are within one
+    of ceil(mu - t) and floor(mu + t) as rounded, and the range is contiguous, so counting which of the two nearest
+    candidates pass the test gives each bound exactly, and branch-free.
+    """
+    c = np.ceil(mu - t)
+    lo = c + 1.0 - _inside(c, mu, t, strict) - _inside(c - 1.0, mu, t, strict)
+    c = np.floor(mu + t)
+    hi = c - 1.0 + _inside(c, mu, t, strict) + _inside(c + 1.0, mu, t, strict)
+    lo = min(max(lo, 0.0), 255.0)
+    hi = min(max(hi, lo), 255.0)
+    return np.uint8(np.int32(lo)), np.uint8(np.int32(hi - lo))
+
+
+@numba.njit(cache=True, inline="always")
+def _row_ranges(mean, sigma, tau_lower, tau_upper, ranges, base, n):
+    """Ranges of the flat pixels base .. base + n - 1 from the flat (3 N) mean and floored sigma (the upper ones only
+    if ``ranges`` has 12 planes). Channel by channel (not pixel by pixel): that loop order runs twice as fast."""
+    for c in range(3):
+        for k in range(ranges.shape[0] // 6):
+            tau = tau_lower if k == 0 else tau_upper
+            at = 2 * c + 6 * k
+            strict = k == 0  # background: strictly within tau_lower sigma; not foreground: within tau_upper sigma
+            for q in range(n):
+                p = base + q
+                lo, width = _range(float(mean[3 * p + c]), tau * float(sigma[3 * p + c]), strict)
+                ranges[at, p] = lo
+                ranges[at + 1, p] = width
+
+
+@numba.njit(cache=True)
+def _ranges_kernel(mean, sigma, tau_lower, tau_upper, ranges):
+    """ranges (12 or 6, N) from mean and sigma (H, W, 3), N = H W."""
+    _row_ranges(mean.reshape(-1), sigma.reshape(-1), tau_lower, tau_upper, ranges, 0, ranges.shape[1])
+
+
+# The kernels are serial on purpose: written branch-free over flat arrays, LLVM vectorises them and they run at
+# memory speed (~0.1 ms for a 320x240 frame); numba's prange loses that vectorisation (measured 20x slower per
+# thread), and threads do not pay at these sizes. Cameras run in parallel one level up (a client per PC).
+
+# Each loop is its own kernel, called in turn from Python: fused into one function, LLVM stopped vectorising all
+# but the first loop (measured: 4x slower).
+
+@numba.njit(cache=True)
+def _range_codes_kernel(frame, ranges, codes):
+    """Codes from the range tests alone, branch-free: 0 background, 1 in between, 2 foreground (beyond tau_upper)."""
+    f = frame.reshape(-1)
+    code = codes.reshape(-1)
+    for p in range(code.size):
+        b, g, r = f[3 * p], f[3 * p + 1], f[3 * p + 2]
+        # lo <= v <= lo + width as one unsigned comparison: values below lo wrap around to large numbers
+        bg = ((((b - ranges[0, p]) & 255) <= ranges[1, p]) & (((g - ranges[2, p]) & 255) <= ranges[3, p])
+              & (((r - ranges[4, p]) & 255) <= ranges[5, p]))
+        near = ((((b - ranges[6, p]) & 255) <= ranges[7, p]) & (((g - ranges[8, p]) & 255) <= ranges[9, p])
+                & (((r - ranges[10, p]) & 255) <= ranges[11, p]))
+        code[p] = 2 - np.uint8(bg) - np.uint8(near)  # bg implies near
+
+
+@numba.njit(cache=True)
+def _lower_codes_kernel(frame, ranges, codes):
+    """Like :func:`_range_codes_kernel` when no pixel can fail the upper test: 0 background, 1 in between."""
+    f = frame.reshape(-1)
+    code = codes.reshape(-1)
+    for p in range(code.size):
+        b, g, r = f[3 * p], f[3 * p + 1], f[3 * p + 2]
+        bg = ((((b - ranges[0, p]) & 255) <= ranges[1, p]) & (((g - ranges[2, p]) & 255) <= ranges[3, p])
+              & (((r - ranges[4, p]) & 255) <= ranges[5, p]))
+        code[p] = 1 - np.uint8(bg)
+
+
+@numba.njit(cache=True)
+def _rows_between_kernel(codes, row_span):
+    """row_span[row] = (first, last + 1) columns of the row's in-between (code 1) pixels; (0, 0) if none."""
+    h, w = codes.shape
+    for row in range(h):
+        seen = np.uint8(0)
+        for col in range(w):  # vectorised OR first: most rows have none
+            seen |= codes[row, col]
+        row_span[row, 0] = 0
+        row_span[row, 1] = 0
+        if seen & 1 == 0:
+            continue
+        first = 0
+        while codes[row, first] != 1:
+            first += 1
+        last = w - 1
+        while codes[row, last] != 1:
+            last -= 1
+        row_span[row, 0] = first
+        row_span[row, 1] = last + 1
+
+
+@numba.njit(cache=True)
+def _hue_kernel(frame, mean, cos2_hue, hue_min2, alpha_lo, alpha_hi, codes, row_span):
+    """The in-between pixels (code 1) become shadow (1) or foreground (2) by the hue and brightness tests; computed
+    branch-free on every pixel of each row's span of in-between pixels (vectorised), kept where the code is 1."""
+    h, w = codes.shape
+    f = frame.reshape(-1)
+    m = mean.reshape(-1)
+    code = codes.reshape(-1)
+    for row in range(h):
+        first, stop = row_span[row, 0], row_span[row, 1]
+        base = row * w + first
+        for q in range(stop - first):  # not range(base, ...): LLVM does not vectorise that form
+            p = base + q
+            m0, m1, m2 = float(m[3 * p]), float(m[3 * p + 1]), float(m[3 * p + 2])
+            i0, i1, i2 = float(f[3 * p]), float(f[3 * p + 1]), float(f[3 * p + 2])
+            dot = i0 * m0 + i1 * m1 + i2 * m2
+            nb2 = m0 * m0 + m1 * m1 + m2 * m2
+            ni2 = i0 * i0 + i1 * i1 + i2 * i2
+            dot2 = dot * dot
+            # angle > tau_hue (dot >= 0 for colours) and |I|^2 sin^2(angle) = (ni2 nb2 - dot^2) / nb2 > hue_min^2
+            hue = (dot2 < cos2_hue * ni2 * nb2) & (ni2 * nb2 - dot2 > hue_min2 * nb2)
+            brightness = (nb2 > 0.0) & ((dot < alpha_lo * nb2) | (dot > alpha_hi * nb2))
+            k = code[p]
+            code[p] = k + np.uint8((k == 1) & (hue | brightness))
+
+
+@numba.njit(cache=True)
+def _drift_kernel(frame, codes, mean, drift, first_row, row_step):
+    """On rows first_row, first_row + row_step, ...: background pixels (code 0) pull the mean towards the frame by
+    the fraction ``drift`` (float32 arithmetic). The caller then recomputes those rows' ranges."""
+    h, w = codes.shape
+    f = frame.reshape(-1)
+    m = mean.reshape(-1)
+    code = codes.reshape(-1)
+    d = np.float32(drift)
+    for row in range(first_row, h, row_step):
+        base = row * w
+        for q in range(w):
+            p = base + q
+            keep = code[p] != 0
+            for c in range(3):
+                old = m[3 * p + c]
+                new = old + d * (np.float32(f[3 * p + c]) - old)
+                m[3 * p + c] = old if keep else new
+
+
+@numba.njit(cache=True)
+def _stripe_ranges_kernel(mean, sigma, tau_lower, tau_upper, ranges, first_row, row_step):
+    """Recompute the ranges of rows first_row, first_row + row_step, ... (all their pixels: unchanged means give
+    the same ranges back)."""
+    h, w = mean.shape[0], mean.shape[1]
+    m = mean.reshape(-1)
+    s = sigma.reshape(-1)
+    for row in range(first_row, h, row_step):
+        _row_ranges(m, s, tau_lower, tau_upper, ranges, row * w, w)
+
+
+@numba.njit(cache=True)
+def _codes_to_mask(codes, mask):
+    c = codes.reshape(-1)
+    out = mask.reshape(-1)
+    for p in range(c.size):
+        out[p] = c[p] >> 1
+
+
+#: Outline refinement: colours sampled ``_EDGE_REACH`` px inside and outside; the two-colour fit needs the two
+#: colours ~8 degrees apart (sin^2 > 0.02), the one-colour fallback a contrast of 10 levels.
+_EDGE_REACH = 2
+_EDGE_MIN_SIN2 = 0.02
+_EDGE_MIN_CONTRAST2 = 100.0
+
+
+@numba.njit(cache=True)
+def _outline_kernel(frame, mean, mask, coverage, y0, y1, x0, x1, reach, min_sin2, min_contrast2):
+    """Foreground coverage in rows y0..y1-1, cols x0..x1-1 of ``coverage`` (H, W) float32: the mask's 0/1, except
+    on its outline, where it is estimated.
+
+    An outline pixel (one with a 4-neighbour of the other value) mixes the foreground colour F, sampled ``reach`` px
+    further inside, with the background B: the model's mean at the pixel scaled by the brightness ratio seen
+    ``reach`` px outside (so a background in shadow is a darker B). Shading darkens a limb towards its outline, so
+    I is fitted as u F + v B (least squares over the channels), and the coverage is 1 - v; where F and B have
+    nearly the same hue, it is the projection of I - B on F - B. Clipped to 0..1. Pixels whose samples fall off the
+    image or on the wrong side, or whose F and B are too alike, keep their 0/1.
+    """
+    h, w = mask.shape
+    for r in range(y0, y1):
+        m = mask[r]
+        cov = coverage[r]
+        above = mask[r - 1] if r > 0 else m
+        below = mask[r + 1] if r < h - 1 else m
+        for c in range(x0, x1):
+            cov[c] = m[c]
+        for c in range(x0, x1):
+            v = m[c]
+            dr = np.int64(below[c] != v) - np.int64(above[c] != v)
+            dc = (np.int64(c < w - 1 and m[c + 1] != v)) - np.int64(c > 0 and m[c - 1] != v)
+            if dr == 0 and dc == 0:
+                continue  # inside, outside, or a one-pixel line (no direction)
+            if v == 1:  # (dr, dc) points to the other side; make it point inwards
+                dr, dc = -dr, -dc
+            fr, fc = r + reach * dr, c + reach * dc
+            br, bc = r - reach * dr, c - reach * dc
+            if fr < 0 or fr >= h or fc < 0 or fc >= w or br < 0 or br >= h or bc < 0 or bc >= w:
+                continue
+            if mask[fr, fc] != 1 or mask[br, bc] != 0:
+                continue
+            m0, m1, m2 = float(mean[br, bc, 0]), float(mean[br, bc, 1]), float(mean[br, bc, 2])
+            nb = m0 * m0 + m1 * m1 + m2 * m2
+            ratio = (frame[br, bc, 0] * m0 + frame[br, bc, 1] * m1 + frame[br, bc, 2] * m2) / nb if nb > 0.0 else 1.0
+            b0, b1, b2 = ratio * mean[r, c, 0], ratio * mean[r, c, 1], ratio * mean[r, c, 2]
+            f0, f1, f2 = float(frame[fr, fc, 0]), float(frame[fr, fc, 1]), float(frame[fr, fc, 2])
+            i0, i1, i2 = float(frame[r, c, 0]), float(frame[r, c, 1]), float(frame[r, c, 2])
+            ff = f0 * f0 + f1 * f1 + f2 * f2
+            bb = b0 * b0 + b1 * b1 + b2 * b2
+            fb = f0 * b0 + f1 * b1 + f2 * b2
+            det = ff * bb - fb * fb
+            if det > min_sin2 * ff * bb:
+                fi = f0 * i0 + f1 * i1 + f2 * i2
+                bi = b0 * i0 + b1 * i1 + b2 * i2
+                alpha = 1.0 - (ff * bi - fb * fi) / det
+            else:
+                d0, d1, d2 = f0 - b0, f1 - b1, f2 - b2
+                den = d0 * d0 + d1 * d1 + d2 * d2
+                if den < min_contrast2:
+                    continue
+                alpha = ((i0 - b0) * d0 + (i1 - b1) * d1 + (i2 - b2) * d2) / den
+            cov[c] = min(1.0, max(0.0, alpha))
+
+
+@numba.njit(cache=True)
+def _smooth_threshold_kernel(coverage, scratch, centre, side, edge_alpha, mask, y0, y1, x0, x1):
+    """mask = (3x3 separable Gaussian of coverage) > edge_alpha in rows y0..y1-1, cols x0..x1-1, the region's edge
+    replicated (outside it the coverage is 0 and so is the mask)."""
+    for r in range(y0, y1):
+        for c in range(x0, x1):
+            left = coverage[r, max(c - 1, x0)]
+            right = coverage[r, min(c + 1, x1 - 1)]
+            scratch[r, c] = side * left + centre * coverage[r, c] + side * right
+    for r in range(y0, y1):
+        up = max(r - 1, y0)
+        down = min(r + 1, y1 - 1)
+        for c in range(x0, x1):
+            value = side * scratch[up, c] + centre * scratch[r, c] + side * scratch[down, c]
+            mask[r, c] = 1 if value > edge_alpha else 0
+
+
+@numba.njit(cache=True)
+def _foreground_box(mask, row_flags, col_flags):
+    """(r0, r1, c0, c1): rows r0..r1-1 and cols c0..c1-1 hold every 1 of the mask; r1 = r0 = 0 if it has none."""
+    h, w = mask.shape
+    for c in range(w):
+        col_flags[c] = 0
+    for r in range(h):
+        seen = np.uint8(0)
+        for c in range(w):  # vectorised ORs
+            seen |= mask[r, c]
+            col_flags[c] |= mask[r, c]
+        row_flags[r] = seen
+    r0, r1, c0, c1 = 0, 0, 0, 0
+    for r in range(h):
+        if row_flags[r]:
+            r0 = r
+            break
+    else:
+        return 0, 0, 0, 0
+    for r in range(h - 1, -1, -1):
+        if row_flags[r]:
+            r1 = r + 1
+            break
+    for c in range(w):
+        if col_flags[c]:
+            c0 = c
+            break
+    for c in range(w - 1, -1, -1):
+        if col_flags[c]:
+            c1 = c + 1
+            break
+    return r0, r1, c0, c1
+
+
+@numba.njit(cache=True, inline="always")
+def _find(parent, x):
+    root = x
+    while parent[root] != root:
+        root = parent[root]
+    while parent[x] != root:  # path compression
+        nxt = parent[x]
+        parent[x] = root
+        x = nxt
+    return root
+
+
+@numba.njit(cache=True, inline="always")
+def _join(parent, a, b):
+    """Union of the sets of labels a and b (a may be -1: none yet); returns the root."""
+    rb = _find(parent, b)
+    if a < 0:
+        return rb
+    ra = _find(parent, a)
+    if ra == rb:
+        return ra
+    if ra < rb:
+        parent[rb] = ra
+        return ra
+    parent[ra] = rb
+    return rb
+
+
+@numba.njit(cache=True)
+def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1, runs, parent, area, edge):
+    """Flip the pixels of every connected component of ``value`` pixels inside the box (rows r0..r1-1, cols
+    c0..c1-1) that has fewer than ``below`` pixels; 8- or 4-connected. With ``holes_only``, components touching the
+    box's border are kept.
+
+    Labels runs, not pixels (union-find over the runs of each row joined to the overlapping runs of the row above),
+    so the cost is one pass over the box plus a little per run. ``runs`` (K, 3) int32 (row, start, end),
+    ``parent``, ``area`` (K,) int32 and ``edge`` (K,) uint8 are scratch; K >= (box pixels + 1) // 2 + 1.
+    """
+    n = 0
+    prev_first, prev_end = 0, 0  # runs of the previous row: prev_first .. prev_end - 1
+    reach = 1 if eight else 0  # 8-connected runs also touch diagonally
+    for r in range(r0, r1):
+        first = n
+        c = c0
+        while c < c1:
+            if mask[r, c] != value:
+                c += 1
+                continue
+            start = c
+            while c < c1 and mask[r, c] == value:
+                c += 1
+            runs[n, 0], runs[n, 1], runs[n, 2] = r, start, c
+            parent[n] = n
+            root = n
+            for k in range(prev_first, prev_end):  # the previous row's runs overlapping this one
+                if runs[k, 2] + reach > start and runs[k, 1] < c + reach:
+                    root = _join(parent, root, k)
+            n += 1
+        prev_first, prev_end = first, n
+    if n == 0:
+        return
+    for k in range(n):
+        area[k] = 0
+        edge[k] = 0
+    for k in range(n):
+        root = _find(parent, k)
+        parent[k] = root
+        area[root] += runs[k, 2] - runs[k, 1]
+        if runs[k, 0] == r0 or runs[k, 0] == r1 - 1 or runs[k, 1] == c0 or runs[k, 2] == c1:
+            edge[root] = 1
+    flip = 1 - value
+    for k in range(n):
+        root = parent[k]
+        if area[root] < below and not (holes_only and edge[root]):
+            for c in range(runs[k, 1], runs[k, 2]):
+                mask[runs[k, 0], c] = flip

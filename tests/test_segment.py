@@ -1,0 +1,413 @@
+"""Segmentation: the kernel against a plain NumPy reference, cleanup steps against known answers, the drift update,
+the take iterator, and the errors."""
+
+from __future__ import annotations
+
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from vhcap.background import BackgroundError, BackgroundModel, background_from_frames, background_from_video
+from vhcap.evaluate import SilhouetteTally
+from vhcap.segment import (
+    LABEL_BACKGROUND, LABEL_FOREGROUND, LABEL_SHADOW, SegmentError, SegmentParams, Segmenter, _drop_small_components,
+    _ranges_kernel, load_params, segment_frame, segment_take,
+)
+from vhcap.take import Take
+from vhcap.video import read_video
+
+# --- the reference -----------------------------------------------------------------------------------------------------
+
+
+def reference_labels(frame, mean, sigma, p: SegmentParams):
+    """METHOD.md step 2 written out on whole arrays, float64, as plainly as possible (0 bg, 1 shadow, 2 fg)."""
+    image = frame.astype(np.float64)
+    mu = mean.astype(np.float64)
+    s = np.maximum(sigma, np.float32(p.sigma_floor)).astype(np.float64)
+    diff = np.abs(image - mu)
+    background = np.all(diff < p.tau_lower * s, axis=-1)
+    beyond_upper = np.any(diff > p.tau_upper * s, axis=-1)
+    dot = image[..., 0] * mu[..., 0] + image[..., 1] * mu[..., 1] + image[..., 2] * mu[..., 2]
+    nb2 = mu[..., 0] ** 2 + mu[..., 1] ** 2 + mu[..., 2] ** 2
+    norm_i = np.sqrt(image[..., 0] ** 2 + image[..., 1] ** 2 + image[..., 2] ** 2)
+    norm_b = np.sqrt(nb2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cosine = dot / (norm_i * norm_b)
+        angle = np.where((norm_i > 0) & (norm_b > 0), np.arccos(np.clip(cosine, -1.0, 1.0)), 0.0)  # no hue: 0
+        hue_changed = (angle > math.radians(p.tau_hue_deg)) & (norm_i * np.sin(angle) > p.hue_min_levels)
+        if p.shadow_brightness is None:
+            not_a_shadow = np.zeros_like(background)
+        else:
+            lo, hi = p.shadow_brightness
+            brightness = dot / nb2
+            not_a_shadow = (nb2 > 0) & ((brightness < lo) | (brightness > hi))
+    return np.where(background, 0, np.where(beyond_upper | hue_changed | not_a_shadow, 2, 1)).astype(np.uint8)
+
+
+def reference_ranges(mean, sigma, tau, strict):
+    """(lo, width) of {I in 0..255 : |I - mu| < t (or <=)} by trying every value."""
+    values = np.arange(256, dtype=np.float64)
+    t = tau * float(sigma)
+    inside = (np.abs(values - float(mean)) < t) if strict else (np.abs(values - float(mean)) <= t)
+    idx = np.nonzero(inside)[0]
+    return int(idx[0]), int(idx[-1] - idx[0])
+
+
+def random_scene(seed, h=37, w=53):
+    """A model and a frame whose pixels fall in every class: noise, shadows, hue changes, anything."""
+    rng = np.random.default_rng(seed)
+    mean = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    mean[0, :5] = np.round(mean[0, :5])  # integer means (ties on the range ends)
+    mean[1, :3] = (0, 0, 0)
+    mean[1, 3:6] = (255, 255, 255)
+    sigma = rng.uniform(0, 6, (h, w, 3)).astype(np.float32)
+    sigma[2, :7] = 0
+    kind = rng.integers(0, 4, (h, w))
+    noise = rng.normal(0, 1, (h, w, 3)) * sigma * rng.uniform(0, 8, (h, w, 1))
+    gain = rng.uniform(0.05, 1.3, (h, w, 1))
+    tint = rng.normal(0, 1, (h, w, 3)) * rng.uniform(0, 0.15, (h, w, 1)) * mean
+    candidates = np.stack([mean + noise, mean * gain + noise * 0.3, mean * gain + tint,
+                           rng.uniform(0, 255, (h, w, 3))])
+    frame = np.take_along_axis(candidates, kind[None, ..., None], axis=0)[0]
+    frame = np.clip(np.round(frame), 0, 255).astype(np.uint8)
+    frame[3, :4] = 0  # black pixels: no hue
+    return BackgroundModel("cam_t", mean, sigma, 30), frame
+
+
+PARAM_SETS = [
+    SegmentParams(),
+    SegmentParams(tau_upper=20.0),  # the upper test active (12 range planes)
+    SegmentParams(tau_lower=2.5, tau_upper=8.0, tau_hue_deg=15.0, sigma_floor=1.0, hue_min_levels=6.0),
+    SegmentParams(shadow_brightness=None, tau_hue_deg=3.0),
+]
+
+
+# --- the kernel against the reference -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("params", PARAM_SETS, ids=["defaults", "upper", "tight", "no-brightness"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_labels_agree_exactly_with_the_reference(params, seed):
+    model, frame = random_scene(seed)
+    seg = Segmenter(model, params)
+    labels = np.empty(frame.shape[:2], np.uint8)
+    mask = seg.classify(frame, labels=labels, update=False)
+    expected = reference_labels(frame, model.mean, model.sigma, params)
+    counts = np.bincount(expected.ravel(), minlength=3)
+    assert np.all(counts > 0.05 * expected.size), f"the scene must exercise every class, got {counts}"
+    np.testing.assert_array_equal(labels, expected)
+    np.testing.assert_array_equal(mask, (expected == LABEL_FOREGROUND).astype(np.uint8))
+    # without labels the kernel takes another path to the mask
+    np.testing.assert_array_equal(seg.classify(frame, update=False), mask)
+
+
+def test_label_codes():
+    assert (LABEL_BACKGROUND, LABEL_SHADOW, LABEL_FOREGROUND) == (0, 1, 2)
+
+
+def test_range_ends_are_exact_on_ties():
+    # mu = 100, sigma = 2, tau = 5: t = 10 exactly. Background is strict (91..109), not-foreground is not (90..110).
+    mean = np.full((1, 1, 3), 100.0, np.float32)
+    sigma = np.full((1, 1, 3), 2.0, np.float32)
+    ranges = np.empty((12, 1), np.uint8)
+    _ranges_kernel(mean, sigma, 5.0, 5.0, ranges)
+    assert (ranges[0, 0], ranges[1, 0]) == (91, 18)
+    assert (ranges[6, 0], ranges[7, 0]) == (90, 20)
+    frame = np.array([[[90, 91, 109]]], np.uint8)
+    labels = np.empty((1, 1), np.uint8)
+    params = SegmentParams(tau_lower=5.0, tau_upper=5.0, shadow_brightness=None, tau_hue_deg=90)
+    Segmenter(BackgroundModel("c", mean, sigma, 30), params).classify(frame, labels=labels)
+    assert labels[0, 0] == LABEL_SHADOW  # 90 is exactly tau sigma away: not background, not beyond tau_upper
+
+
+@settings(max_examples=300, deadline=None)
+@given(mu=st.floats(0, 255, width=32), sigma=st.floats(0.0, 60.0, width=32), tau=st.floats(0.26, 12.0))
+def test_ranges_match_trying_every_value(mu, sigma, tau):
+    floor = 2.0
+    s = max(np.float32(sigma), np.float32(floor))
+    mean = np.full((1, 1, 3), mu, np.float32)
+    sig = np.full((1, 1, 3), s, np.float32)
+    ranges = np.empty((12, 1), np.uint8)
+    _ranges_kernel(mean, sig, tau, tau * 3, ranges)
+    assert (ranges[0, 0], ranges[1, 0]) == reference_ranges(mean[0, 0, 0], s, tau, True)
+    assert (ranges[6, 0], ranges[7, 0]) == reference_ranges(mean[0, 0, 0], s, tau * 3, False)
+
+
+def test_drift_update_agrees_with_the_reference():
+    model, frame = random_scene(5)
+    params = SegmentParams(drift_rate=0.05, drift_every=3, tau_upper=20.0)
+    seg = Segmenter(model, params)
+    seg.frames_seen = 1  # rows 1, 4, 7, ... this frame
+    labels0 = reference_labels(frame, model.mean, model.sigma, params)
+    seg.classify(frame)
+    d = np.float32(1.0 - (1.0 - 0.05) ** 3)
+    expected = model.mean.copy()
+    rows = np.zeros(frame.shape[:2], bool)
+    rows[1::3] = True
+    update = rows & (labels0 == LABEL_BACKGROUND)
+    moved = model.mean + d * (frame.astype(np.float32) - model.mean)
+    expected[update] = moved[update]
+    np.testing.assert_array_equal(seg.mean, expected)
+    assert np.count_nonzero(seg.mean != model.mean) > 100
+    # the next frame is classified against the moved mean: the kernel's recomputed ranges must agree
+    _, frame2 = random_scene(6)
+    labels = np.empty(frame.shape[:2], np.uint8)
+    seg.classify(frame2, labels=labels, update=False)
+    np.testing.assert_array_equal(labels, reference_labels(frame2, expected, model.sigma, params))
+    seg.reset()
+    np.testing.assert_array_equal(seg.mean, model.mean)
+
+
+def test_no_drift_when_switched_off():
+    model, frame = random_scene(7)
+    seg = Segmenter(model, SegmentParams(drift_rate=0.0))
+    for _ in range(40):
+        seg.classify(frame)
+    np.testing.assert_array_equal(seg.mean, model.mean)
+
+
+def test_a_slow_exposure_drift_does_not_turn_the_frame_foreground(tiny_take):
+    # The empty studio, brightening by 12 % over 400 frames (auto-exposure creeping up): should stay empty.
+    background = read_video(Take(tiny_take).background_path("cam_0"))
+    model = background_from_frames(background, camera="cam_0")
+
+    def last_fraction(params):
+        seg = Segmenter(model, params)
+        out = np.empty(background.shape[1:3], np.uint8)
+        for i in range(400):
+            gain = 1.0 + 0.12 * i / 399
+            frame = np.clip(background[i % len(background)] * gain + 0.5, 0, 255).astype(np.uint8)
+            seg.segment(frame, out=out)
+        return out.mean()
+
+    assert last_fraction(SegmentParams()) < 0.01
+    assert last_fraction(SegmentParams(drift_rate=0.0)) > 0.3  # what the update is for
+
+
+# --- cleanup ---------------------------------------------------------------------------------------------------------
+
+def _flat_model(h, w, colour=(120, 130, 140), sigma=1.0):
+    return BackgroundModel("cam_c", np.full((h, w, 3), colour, np.float32), np.full((h, w, 3), sigma, np.float32),
+                           30)
+
+
+def _paint(h, w, where, colour=(40, 60, 200), background=(120, 130, 140)):
+    frame = np.empty((h, w, 3), np.uint8)
+    frame[...] = background
+    frame[where] = colour
+    return frame
+
+
+def test_majority_vote_removes_speckle_and_pinholes_and_can_be_switched_off():
+    h, w = 40, 50
+    body = np.zeros((h, w), bool)
+    body[10:30, 10:30] = True
+    body[20, 20] = False  # a pinhole
+    body[5, 40] = True  # a speck
+    frame = _paint(h, w, body)
+    off = dict(refine_edges=False, min_blob_px=0, max_hole_px=0)
+    cleaned = segment_frame(frame, _flat_model(h, w), params=SegmentParams(**off))
+    expected = np.zeros((h, w), np.uint8)
+    expected[10:30, 10:30] = 1
+    expected[[10, 10, 29, 29], [10, 29, 10, 29]] = 0  # a square corner has only 4 of 9 votes: the vote rounds it
+    np.testing.assert_array_equal(cleaned, expected)
+    raw = segment_frame(frame, _flat_model(h, w), params=SegmentParams(majority=False, **off))
+    np.testing.assert_array_equal(raw, body.astype(np.uint8))
+
+
+def reference_drop(mask, value, eight, below, holes_only):
+    """Flip components of ``value`` with fewer than ``below`` pixels (scipy's labelling); keep border-touching
+    ones with ``holes_only``."""
+    structure = np.ones((3, 3)) if eight else None
+    labels, n = ndimage.label(mask == value, structure=structure)
+    out = mask.copy()
+    border = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))) - {0}
+    for k in range(1, n + 1):
+        component = labels == k
+        if component.sum() < below and not (holes_only and k in border):
+            out[component] = 1 - value
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("value, eight, holes_only", [(1, True, False), (1, False, False), (0, False, True),
+                                                      (0, True, True)])
+def test_component_filter_agrees_with_scipy(seed, value, eight, holes_only):
+    rng = np.random.default_rng(seed)
+    density = rng.uniform(0.2, 0.45) if value == 1 else rng.uniform(0.55, 0.8)  # many small components of value
+    mask = (rng.uniform(size=(31, 45)) < density).astype(np.uint8)
+    below = int(rng.integers(2, 12))
+    expected = reference_drop(mask, value, eight, below, holes_only)
+    assert not np.array_equal(expected, mask), "the case must change something"
+    h, w = mask.shape
+    n = h * ((w + 1) // 2) + 1
+    got = mask.copy()
+    _drop_small_components(got, value, eight, below, holes_only, 0, h, 0, w, np.empty((n, 3), np.int32),
+                           np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.uint8))
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_blobs_and_holes_by_size_with_the_border_rule():
+    h, w = 60, 80
+    body = np.zeros((h, w), bool)
+    body[10:50, 10:40] = True
+    body[20:22, 20:23] = False  # a 6 px hole: filled
+    body[30:34, 20:24] = False  # a 16 px hole: kept (bigger than the limit)
+    body[40:50, 10:12] = False  # a notch at the body's edge, open to the outside: kept
+    body[5:7, 60:63] = True  # a 6 px blob: dropped
+    body[30:34, 60:64] = True  # a 16 px blob: kept
+    frame = _paint(h, w, body)
+    params = SegmentParams(majority=False, refine_edges=False, min_blob_px=10, max_hole_px=10)
+    got = segment_frame(frame, _flat_model(h, w), params=params).astype(bool)
+    expected = body.copy()
+    expected[20:22, 20:23] = True
+    expected[5:7, 60:63] = False
+    np.testing.assert_array_equal(got, expected)
+    kept = segment_frame(frame, _flat_model(h, w), params=SegmentParams(majority=False, refine_edges=False,
+                                                                        min_blob_px=0, max_hole_px=0))
+    np.testing.assert_array_equal(kept.astype(bool), body)
+
+
+def _disc_scene(h=80, w=96, centre=(40.4, 47.7), radius=17.3, supersample=16, seed=0):
+    """A disc of colour F over background B, pixels blended by their exact coverage (supersampled): the
+    partial-coverage outline a camera shows. Truth: pixel centres inside the disc."""
+    f, b = np.array([40.0, 60.0, 200.0]), np.array([120.0, 130.0, 140.0])
+    offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
+    cover = np.zeros((h, w))
+    for dy in offsets:
+        for dx in offsets:
+            cover += (rows + dy - centre[0]) ** 2 + (cols + dx - centre[1]) ** 2 < radius**2
+    cover /= supersample**2
+    rng = np.random.default_rng(seed)
+    frame = cover[..., None] * f + (1 - cover[..., None]) * b + rng.normal(0, 1.0, (h, w, 3))
+    truth = (rows - centre[0]) ** 2 + (cols - centre[1]) ** 2 < radius**2
+    backgrounds = [np.clip(np.round(b + rng.normal(0, 1.0, (h, w, 3))), 0, 255).astype(np.uint8) for _ in range(30)]
+    return np.clip(np.round(frame), 0, 255).astype(np.uint8), truth, backgrounds, math.pi * radius**2
+
+
+def test_outline_refinement_puts_the_edge_where_pixels_are_half_covered():
+    frame, truth, backgrounds, area = _disc_scene()
+    model = background_from_frames(backgrounds, camera="cam_d")
+    raw = segment_frame(frame, model, params=SegmentParams(refine_edges=False)).astype(bool)
+    refined = segment_frame(frame, model, params=SegmentParams()).astype(bool)
+    perimeter = 2 * math.pi * 17.3
+    # the classification sees any visible coverage, so its disc is too big, by a third of a pixel all round
+    assert raw.sum() - area > 0.2 * perimeter
+    # half covered is the truth's rule (a pixel centre inside the disc): the area comes out right
+    assert abs(int(refined.sum()) - area) < 0.05 * perimeter
+
+    def iou(m):
+        return (m & truth).sum() / (m | truth).sum()
+
+    assert iou(refined) > 0.99 > 0.97 > iou(raw)
+
+
+def test_segment_allocates_nothing_per_frame_with_an_output(tiny_take):
+    take = Take(tiny_take)
+    seg = Segmenter(background_from_video(take.background_path("cam_0"), camera="cam_0"))
+    frames = read_video(take.video_path("cam_0"))
+    out = np.empty(frames.shape[1:3], np.uint8)
+    labels = np.empty_like(out)
+    seg.segment(frames[0], out=out, labels=labels)  # warm up
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        for frame in frames:
+            seg.segment(frame, out=out, labels=labels)
+        peak = tracemalloc.get_traced_memory()[1] - before
+    finally:
+        tracemalloc.stop()
+    assert peak < out.size // 2, f"{peak} bytes allocated while segmenting (a mask is {out.size})"
+
+
+# --- takes, figures, errors --------------------------------------------------------------------------------------------
+
+def test_segment_take_on_the_tiny_take(tiny_take):
+    take = Take(tiny_take)
+    truth = take.truth
+    tally = SilhouetteTally.empty()
+    indices = []
+    for index, masks in segment_take(take):
+        assert masks.shape == (4, 120, 160) and masks.dtype == np.uint8
+        assert set(np.unique(masks)) <= {0, 1}
+        indices.append(index)
+        tally.add(masks, truth.silhouettes(index), truth.shadows(index))
+    assert indices == list(range(truth.n_frames))
+    rows = {r.name: r.value for r in tally.rows()}
+    # 160x120: a person ~50 px tall, so plain IoU is dominated by the outline; the band figures are not
+    assert rows["silhouette_band_iou_median"] > 0.98
+    assert rows["silhouette_band_iou_p5"] > 0.95
+    assert rows["shadow_as_background"] > 0.98
+    assert rows["silhouette_iou_median"] > 0.8
+
+
+def test_segment_take_picks_cameras_in_rig_order(tiny_take):
+    take = Take(tiny_take)
+    full = next(iter(segment_take(take)))[1]
+    index, some = next(iter(segment_take(take, cameras=["cam_3", "cam_1"])))
+    assert index == 0
+    np.testing.assert_array_equal(some, full[[1, 3]])
+    with pytest.raises(SegmentError, match="no camera 'cam_9' in the rig"):
+        next(iter(segment_take(take, cameras=["cam_9"])))
+
+
+def test_tally_one_pixel_shift_costs_plain_iou_but_not_band_iou():
+    true = np.zeros((1, 20, 20), bool)
+    true[0, 5:15, 5:15] = True
+    shifted = np.roll(true, 1, axis=2).astype(np.uint8)
+    shadow = np.zeros_like(true)
+    shadow[0, 15:18, 5:15] = True  # rows 15..17: 15 is in the band, 16 and 17 are not
+    tally = SilhouetteTally.empty()
+    tally.add(shifted, true, shadow)
+    rows = {r.name: r.value for r in tally.rows()}
+    assert rows["silhouette_iou_median"] == pytest.approx(90 / 110)
+    assert rows["silhouette_band_iou_median"] == 1.0
+    assert rows["shadow_as_background"] == 1.0
+    tally.add(np.ones((1, 20, 20), np.uint8), true, shadow)  # everything foreground: the shadow is lost
+    assert {r.name: r.value for r in tally.rows()}["shadow_as_background"] == 0.5
+
+
+def test_frames_that_do_not_fit_the_model():
+    model, frame = random_scene(0)
+    seg = Segmenter(model)
+    with pytest.raises(BackgroundError, match=r"camera 'cam_t': frame is 52x37, the background model is 53x37"):
+        seg.segment(frame[:, :52])
+    with pytest.raises(BackgroundError, match=r"camera 'cam_t'.*1 channels"):
+        seg.segment(frame[..., 0])
+    with pytest.raises(BackgroundError, match=r"camera 'cam_t': frame dtype is float64"):
+        seg.segment(frame.astype(np.float64))
+    with pytest.raises(SegmentError, match=r"camera 'cam_t': out must be a C-contiguous \(37, 53\) uint8"):
+        seg.segment(frame, out=np.empty((37, 53), np.int32))
+    # a strided view of the right size is fine (copied), and gives the same answer
+    wide = np.zeros((37, 106, 3), np.uint8)
+    wide[:, ::2] = frame
+    np.testing.assert_array_equal(seg.classify(wide[:, ::2], update=False), seg.classify(frame, update=False))
+
+
+def test_parameter_checks_name_the_field(tmp_path):
+    with pytest.raises(SegmentError, match="tau_lower = 0"):
+        SegmentParams(tau_lower=0)
+    with pytest.raises(SegmentError, match="tau_hue_deg = 95"):
+        SegmentParams(tau_hue_deg=95)
+    with pytest.raises(SegmentError, match="sigma_floor"):
+        SegmentParams(sigma_floor=0.0)
+    with pytest.raises(SegmentError, match="tau_lower \\* sigma_floor must exceed 0.5"):
+        SegmentParams(tau_lower=0.2, sigma_floor=2.0)
+    with pytest.raises(SegmentError, match="unknown key\\(s\\) tau_middle"):
+        SegmentParams.from_dict({"tau_middle": 3})
+    toml = tmp_path / "studio.toml"
+    toml.write_text('[segment]\ntau_lower = 4.5\nshadow_brightness = [0.2, 1.0]\nmajority = false\n')
+    params = load_params(toml)
+    assert (params.tau_lower, params.shadow_brightness, params.majority) == (4.5, (0.2, 1.0), False)
+    assert params.tau_upper == SegmentParams().tau_upper
+    toml.write_text('[segment]\nshadow_brightness = "none"\n')
+    assert load_params(toml).shadow_brightness is None
+    toml.write_text('[segment]\ntau_lower = [1\n')
+    with pytest.raises(SegmentError, match="studio.toml: not valid TOML"):
+        load_params(toml)
