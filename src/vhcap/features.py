@@ -1,0 +1,884 @@
+"""The feature pipeline: head, hands and feet from the init pose to 3D tracks and joints (METHOD.md steps 3 to 5).
+
+:class:`FeatureTracker` is the per-frame object a live client or the offline tools drive:
+
+1. :meth:`FeatureTracker.initialise` on init-pose frames: GVD decomposition of the two front views' silhouettes
+   (:mod:`vhcap.gvd`), a skin model per front view from the five terminal regions (:mod:`vhcap.skin`), the parts'
+   init 3D positions by triangulation (the two views must agree on every label), and -- with ``use_side_views`` -- a
+   skin model and trackers for every other view, taken at the projections of those 3D positions;
+2. :meth:`FeatureTracker.update` per frame: CamShift per part per view (:mod:`vhcap.track`; the front views predict
+   from their own last positions, the other views from the projection of the 3D prediction), triangulation from the
+   largest set of agreeing views (:func:`vhcap.triangulate.triangulate_consistent`), the constant-velocity filter
+   (:mod:`vhcap.motion_filter`, switchable), and the joints: head = root, wrists and ankles estimated from the parts.
+
+The masks come in from outside (``vhcap.segment`` or a take's truth), so any silhouette source plugs in.
+
+**Depth from the other views.** Two front cameras 0.7 m apart at 4 m turn one pixel of disparity into about 8 cm of
+depth. The other views track too, but they only follow the 3D prediction (they know no labels): a part found there
+further than ``side_max_jump_fraction`` of the person's height from its predicted projection is lost in that view;
+every triangulation holds at least one front view (two side views can agree on a wrong blob); and a part both front
+views see may not move outside the front pair's own uncertainty (``front_agreement_chi2``): the other views sharpen
+the depth, they do not carry the point off. A view whose observation disagreed restarts that tracker at the 3D point.
+
+**Centres and joints from parts.** The trackers see a part's visible skin; the limb it joins hides its base (the
+cuff the wrist, the shin the heel, the collar the chin), so that centroid lies towards the part's tip: ``visible_offset``
+moves it back to the part's centre along the part's axis. The paper equates the hand centroid with the wrist and the
+foot centroid with the ankle; vhcap moves on along the axis: the hand's axis is triangulated from the blob's major
+axis in every agreeing view where the hand looks elongated (the plane through the camera centre and the 2D axis,
+intersected over the views), pointing to the finger tips (away from the shoulder, taken 0.25 m below the head); the
+wrist lies ``hand_centre_to_wrist`` back from the centre. A foot's axis lies in the sagittal plane, from the views
+other than the front ones (which see it end-on), pointing forward (the person faces the front cameras); the ankle lies
+``foot_centre_to_ankle`` back along it and up. Without an axis from the images, the last frame's is kept (or a
+standing foot's slope). These offsets are body dimensions (METHOD.md step 7): the defaults fit the synthetic studio's
+adult.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from typing import Iterator, Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import JOINT_NAMES, PART_NAMES
+from vhcap.calib import Camera
+from vhcap.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
+from vhcap.motion_filter import BRIDGED, FRESH, LOST, FilterParams, TrackFilters
+from vhcap.skin import SkinError, SkinModel, SkinParams, fit_skin_model
+from vhcap.track import LOST as LOST_2D
+from vhcap.track import TrackParams, ViewObservation, ViewTracker
+from vhcap.triangulate import Triangulation, triangulate, triangulate_consistent
+
+log = logging.getLogger(__name__)
+
+#: The joint each part stands for (the paper's choice: head = the model's root).
+PART_JOINTS: tuple[str, ...] = ("head", "l_wrist", "r_wrist", "l_ankle", "r_ankle")
+_HEAD, _L_HAND, _R_HAND, _L_FOOT, _R_FOOT = range(len(PART_NAMES))
+_HANDS, _FEET = (_L_HAND, _R_HAND), (_L_FOOT, _R_FOOT)
+
+
+class FeatureError(ValueError):
+    """The feature pipeline cannot start or run on this input."""
+
+
+@dataclass(frozen=True)
+class FeatureParams:
+    gvd: GvdParams = field(default_factory=GvdParams)
+    skin: SkinParams = field(default_factory=SkinParams)
+    track: TrackParams = field(default_factory=TrackParams)
+    filter: FilterParams = field(default_factory=FilterParams)
+    #: Track in the views other than the two front ones too, and triangulate from every view that agrees.
+    use_side_views: bool = True
+    #: The constant-velocity Kalman filter on each 3D track.
+    use_filter: bool = True
+    #: Views whose reprojection error exceeds this are left out of a part's triangulation.
+    gate_px: float = 3.0
+    #: Triangulated points outside this box (world metres, min and max corner) are no measurements.
+    capture_box: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-3.0, -3.0, -0.3), (3.0, 3.0, 2.8))
+    #: A part both front views see keeps the front pair's point unless the other views' point lies within this
+    #: chi-square (3 dof) of it, on the front pair's covariance.
+    front_agreement_chi2: float = 11.34
+    #: In the views other than the front ones, a part found further than this fraction of the person's height from
+    #: the projection of its 3D prediction is lost there (it is hidden, and the tracker found something else).
+    side_max_jump_fraction: float = 0.06
+    #: The two labelled front views agree on the init pose when every part reprojects within this.
+    init_agreement_px: float = 4.0
+    #: Radius of each part (PART_NAMES order), metres: the windows and skin samples of the other views.
+    part_radius_m: tuple[float, float, float, float, float] = (0.09, 0.06, 0.06, 0.1, 0.1)
+    #: Body dimensions for the joints (metres): hand centre to wrist along the hand; foot centre to ankle, back along
+    #: the foot and up.
+    hand_centre_to_wrist: float = 0.071
+    foot_centre_to_ankle: tuple[float, float] = (0.055, 0.0225)
+    #: Where the centroid of a part's *visible* skin lies from the part's centre (metres, PART_NAMES order): along the
+    #: part towards its tip, and up. The limb it joins hides the part's base from the cameras (the forearm's cuff the
+    #: wrist, the shin the heel, the collar the chin), so the skin the trackers see is the tip's end of the part.
+    #: Measured on the synthetic studio's body; ``(0, 0)`` for all reports the visible centroids themselves.
+    visible_offset: tuple[tuple[float, float], ...] = ((0.0, 0.013), (0.025, 0.0), (0.025, 0.0), (0.05, -0.017),
+                                                       (0.05, -0.017))
+    #: A foot's slope (drop per unit forward) from ankle to toes, for feet whose axis the images do not give.
+    foot_slope: float = 0.35
+    #: A blob is elongated enough to give an axis when the ratio of its standard deviations exceeds this.
+    min_elongation: float = 1.35
+
+
+@dataclass(frozen=True)
+class FrameFeatures:
+    """The features of one frame. Views in rig order; PART_NAMES order."""
+
+    frame: int
+    observations: tuple[ViewObservation | None, ...]  # per view (None: the view is not tracked)
+    points_measured: npt.NDArray[np.float64]  # (5, 3) triangulated this frame, nan where no agreeing views
+    views_used: npt.NDArray[np.bool_]  # (V, 5)
+    reprojection_px: npt.NDArray[np.float64]  # (5,)
+    points_visible: npt.NDArray[np.float64]  # (5, 3) filtered (or measured) visible-skin points, nan where lost
+    points: npt.NDArray[np.float64]  # (5, 3) the output: the parts' centres (visible_offset applied)
+    status: npt.NDArray[np.int8]  # (5,) FRESH / BRIDGED / LOST (vhcap.motion_filter)
+    confidence: npt.NDArray[np.float64]  # (5,) 0..1
+    joints: npt.NDArray[np.float64]  # (5, 3) PART_JOINTS, nan where lost
+
+
+@dataclass(frozen=True)
+class InitResult:
+    decompositions: tuple[Decomposition, Decomposition]  # the two front views, on the first usable init frame
+    init_frame: int  # index into the frames handed to initialise()
+    skins: tuple[SkinModel | None, ...]  # per view (None: not tracked)
+    points: npt.NDArray[np.float64]  # (5, 3) the parts' init positions
+    reprojection_px: npt.NDArray[np.float64]  # (5,)
+
+
+class FeatureTracker:
+    """Head, hands and feet in 2D and 3D for a rig whose first two cameras (or ``front``) face the person."""
+
+    def __init__(self, cameras: Sequence[Camera], *, fps: float, params: FeatureParams | None = None,
+                 front: tuple[int, int] = (0, 1)) -> None:
+        self.cameras = tuple(cameras)
+        if len(self.cameras) < 2:
+            raise FeatureError(f"the feature pipeline needs at least the two front cameras, got {len(self.cameras)}")
+        self.params = params if params is not None else FeatureParams()
+        self.front = tuple(int(i) for i in front)
+        if len(set(self.front)) != 2 or not all(0 <= i < len(self.cameras) for i in self.front):
+            raise FeatureError(f"front views {front} are not two different cameras of the {len(self.cameras)}")
+        self.fps = float(fps)
+        self.trackers: list[ViewTracker | None] = [None] * len(self.cameras)
+        self.filters = TrackFilters(len(PART_NAMES), self.fps, self.params.filter)
+        self.init: InitResult | None = None
+        self._frame = 0
+        self._axes = np.full((len(PART_NAMES), 3), np.nan)  # last 3D axis per part (towards wrist / toes)
+        self._last_points = np.full((len(PART_NAMES), 3), np.nan)
+        self._forward = self._forward_direction()
+
+    # -- init -------------------------------------------------------------------------------------------------------
+
+    def initialise(self, frames: Sequence[Sequence[npt.NDArray[np.uint8]]],
+                   masks: Sequence[Sequence[npt.NDArray]]) -> InitResult:
+        """Start from init-pose frames: ``frames[i][c]`` is frame i of camera c (BGR), ``masks[i][c]`` its silhouette.
+
+        The first frame whose two front views both decompose into the five parts is used for the positions; all the
+        given frames feed the skin colour. Raises :class:`~vhcap.gvd.GvdError`, :class:`~vhcap.skin.SkinError` or
+        :class:`FeatureError` with what was found and what was expected.
+        """
+        p = self.params
+        if not frames or len(frames) != len(masks):
+            raise FeatureError(f"initialise: need as many mask sets as frame sets (>= 1), got {len(frames)} and "
+                               f"{len(masks)}")
+        a, b = self.front
+        names = [cam.name for cam in self.cameras]
+        first_error: GvdError | None = None
+        chosen = None
+        per_frame: list[tuple[Decomposition, Decomposition] | None] = []
+        for i in range(len(frames)):
+            try:
+                pair = (decompose(masks[i][a], camera=names[a], params=p.gvd),
+                        decompose(masks[i][b], camera=names[b], params=p.gvd))
+            except GvdError as exc:
+                if first_error is None:
+                    first_error = exc
+                log.info("init frame %d: %s", i, exc)
+                per_frame.append(None)
+                continue
+            per_frame.append(pair)
+            if chosen is None:
+                chosen = i
+        if chosen is None:
+            raise first_error if first_error is not None else FeatureError("initialise: no init frames")
+        dec_a, dec_b = per_frame[chosen]
+        centres = np.stack([dec_a.part_centroids_uv, dec_b.part_centroids_uv])
+        tri = triangulate(centres, [self.cameras[a], self.cameras[b]])
+        self._check_agreement(centres, tri.reprojection_px, names[a], names[b])
+
+        skins: list[SkinModel | None] = [None] * len(self.cameras)
+        for c, dec_index in ((a, 0), (b, 1)):
+            use = [i for i, pair in enumerate(per_frame) if pair is not None]
+            part_masks = [np.stack([per_frame[i][dec_index].labels == k for k in range(len(PART_NAMES))]) for i in use]
+            clothes = [per_frame[i][dec_index].labels == LABEL_BODY for i in use]
+            skins[c] = fit_skin_model([frames[i][c] for i in use], part_masks, clothes, camera=names[c],
+                                      params=p.skin)
+        for c, dec in ((a, dec_a), (b, dec_b)):
+            self.trackers[c] = ViewTracker(names[c], skins[c], dec.part_boxes, person_height_px=dec.height_px,
+                                           image_size=self.cameras[c].size, params=p.track)
+        if p.use_side_views:
+            for c in range(len(self.cameras)):
+                if c in self.front:
+                    continue
+                try:
+                    skins[c], self.trackers[c] = self._side_view(c, tri.points_in_world, frames, masks, skins[a])
+                except (SkinError, FeatureError) as exc:
+                    log.warning("camera %r is not tracked: %s", names[c], exc)
+                    skins[c], self.trackers[c] = None, None
+        self.init = InitResult(decompositions=(dec_a, dec_b), init_frame=chosen, skins=tuple(skins),
+                               points=tri.points_in_world, reprojection_px=tri.reprojection_px)
+        self._last_points = tri.points_in_world.copy()
+        self._frame = 0
+        return self.init
+
+    def _check_agreement(self, centres: np.ndarray, reprojection: np.ndarray, name_a: str, name_b: str) -> None:
+        """The two front views must label the same parts: every part triangulates within ``init_agreement_px``.
+
+        (Left and right swapped in one view cannot be told from reprojection alone when the two parts lie on one
+        epipolar line, as feet do for a horizontal pair; the labels come from the same rule in both views, so a failure
+        here means the views disagree on what they see.)
+        """
+        p = self.params
+        a, b = self.front
+        bad = [k for k in range(len(PART_NAMES)) if not reprojection[k] <= p.init_agreement_px]
+        if not bad:
+            return
+        hint = ""
+        for pair in (_HANDS, _FEET):
+            if not set(pair) & set(bad):
+                continue
+            swapped = centres.copy()
+            swapped[1, list(pair)] = centres[1, list(pair[::-1])]
+            alt = triangulate(swapped[:, list(pair)], [self.cameras[a], self.cameras[b]]).reprojection_px
+            if np.nanmax(alt) <= p.init_agreement_px:
+                hint = (f"; with {PART_NAMES[pair[0]]} and {PART_NAMES[pair[1]]} swapped in {name_b} they would: the "
+                        f"person must face the front cameras in the init pose")
+        text = ", ".join(f"{PART_NAMES[k]} ({reprojection[k]:.1f} px)" for k in bad)
+        raise GvdError(f"{name_a} and {name_b} disagree on the init pose: {text} do not triangulate within "
+                       f"{p.init_agreement_px} px{hint or '; are both views of the same moment and is the rig right?'}")
+
+    def _side_view(self, c: int, points: np.ndarray, frames, masks, prior: SkinModel):
+        p = self.params
+        cam = self.cameras[c]
+        w, h = cam.size
+        uv = cam.project(points)
+        depth = cam.depth(points)
+        radius_px = np.asarray(p.part_radius_m) * cam.matrix[0, 0] / np.maximum(depth, 1e-6)
+        if not ((uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (depth > 0)).all():
+            raise FeatureError(f"camera {cam.name!r}: the init parts do not all project into the image")
+        rows, cols = np.mgrid[0:h, 0:w]
+        part_masks, clothes = [], []
+        for i in range(len(frames)):
+            sil = np.asarray(masks[i][c]) != 0
+            discs = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= radius_px[k] ** 2) & sil
+                              for k in range(len(PART_NAMES))])
+            part_masks.append(discs)
+            grown = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= (2 * radius_px[k]) ** 2)
+                              for k in range(len(PART_NAMES))]).any(axis=0)
+            clothes.append(sil & ~grown)
+        skin = fit_skin_model([frames[i][c] for i in range(len(frames))], part_masks, clothes, camera=cam.name,
+                              params=p.skin, prior=prior)
+        size = np.maximum(np.round(2 * radius_px), p.track.min_window_px).astype(np.int64)
+        windows = np.column_stack([np.round(uv[:, 0] - size / 2), np.round(uv[:, 1] - size / 2), size, size])
+        windows[:, 0] = np.clip(windows[:, 0], 0, w - 1)
+        windows[:, 1] = np.clip(windows[:, 1], 0, h - 1)
+        sil0 = np.asarray(masks[0][c]) != 0
+        ys = np.flatnonzero(sil0.any(axis=1))
+        height_px = float(ys[-1] - ys[0] + 1) if len(ys) else float(h) / 2
+        left_right = self._person_left_is_image_right(cam)
+        # Seen from the side, feet are one behind the other, not side by side: no blob splitting, no left/right order.
+        # And these views follow the 3D prediction: a blob far from it is another part or the occluder, not this one.
+        side_params = replace(p.track, split_pairs=(), ordered_feet=False, max_jump_fraction=p.side_max_jump_fraction)
+        tracker = ViewTracker(cam.name, skin, windows.astype(np.int64), person_height_px=height_px,
+                              image_size=cam.size, person_left_is_image_right=left_right, params=side_params)
+        return skin, tracker
+
+    def _forward_direction(self) -> np.ndarray:
+        """The person's forward direction: horizontal, towards the front cameras (from the capture volume's centre)."""
+        a, b = self.front
+        mid = 0.5 * (self.cameras[a].centre_in_world + self.cameras[b].centre_in_world)
+        forward = np.array([mid[0], mid[1], 0.0])
+        n = np.linalg.norm(forward)
+        return forward / n if n > 0 else np.array([0.0, -1.0, 0.0])
+
+    def _person_left_is_image_right(self, cam: Camera) -> bool:
+        """Whether the person's left (forward x up) appears on the image's right in ``cam``, for views the person
+        roughly faces; for side views it only decides re-acquisition preferences."""
+        left = np.cross(np.array([0.0, 0.0, 1.0]), self._forward)
+        image_right_in_world = cam.R[0]
+        return bool(left @ image_right_in_world >= 0)
+
+    # -- per frame --------------------------------------------------------------------------------------------------
+
+    def update(self, frames: Sequence[npt.NDArray[np.uint8]], masks: Sequence[npt.NDArray]) -> FrameFeatures:
+        """Track one frame: ``frames[c]`` BGR and ``masks[c]`` silhouette of camera c (rig order)."""
+        if self.init is None:
+            raise FeatureError("update before initialise")
+        p = self.params
+        n_views, n_parts = len(self.cameras), len(PART_NAMES)
+        predicted = self.filters.predicted() if p.use_filter else self._last_points
+        observations: list[ViewObservation | None] = []
+        for c, tracker in enumerate(self.trackers):
+            if tracker is None:
+                observations.append(None)
+                continue
+            pred_uv = None
+            have = np.isfinite(predicted).all(axis=1)
+            if have.any():
+                uv = np.full((n_parts, 2), np.nan)
+                uv[have] = self.cameras[c].project(predicted[have])
+                if c in self.front:
+                    # The front views keep their own 2D prediction while they hold a part.
+                    uv[tracker.frames_since_seen == 0] = np.nan
+                pred_uv = uv
+            observations.append(tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv))
+        pixels = np.full((n_views, n_parts, 2), np.nan)
+        for c, ob in enumerate(observations):
+            if ob is not None:
+                pixels[c] = ob.centres_uv
+        a, b = self.front
+        front_tri = _expand(triangulate(pixels[[a, b]], [self.cameras[a], self.cameras[b]]), (a, b), n_views)
+        if p.use_side_views:
+            tri = triangulate_consistent(pixels, self.cameras, gate_px=p.gate_px, anchors=self.front)
+            tri = self._agree_with_front(tri, front_tri)
+        else:
+            tri = front_tri
+        measured = tri.points_in_world.copy()
+        lo, hi = np.asarray(p.capture_box[0]), np.asarray(p.capture_box[1])
+        outside = np.isfinite(measured).all(axis=1) & ((measured < lo) | (measured > hi)).any(axis=1)
+        measured[outside] = np.nan  # rays paired wrongly meet far away: that is no measurement
+        if p.use_filter:
+            points, status, accepted = self.filters.step(measured, tri.covariance)
+        else:
+            points = measured.copy()
+            status = np.where(np.isfinite(measured).all(axis=1), FRESH, LOST).astype(np.int8)
+        self._feedback(observations, tri.used, points, status)
+        self._last_points = np.where(np.isfinite(points), points, self._last_points)
+        confidence = self._confidence(tri, status)
+        centres, joints = self._centres_and_joints(points, observations, tri.used)
+        frame = self._frame
+        self._frame += 1
+        return FrameFeatures(frame=frame, observations=tuple(observations), points_measured=measured,
+                             views_used=tri.used, reprojection_px=tri.reprojection_px, points_visible=points,
+                             points=centres, status=status, confidence=confidence, joints=joints)
+
+    def _agree_with_front(self, tri, front_tri):
+        """Where both front views see a part, the other views may sharpen its depth but not move it outside the front
+        pair's own uncertainty (``front_agreement_chi2`` on the front-pair covariance): a side view's tracker between
+        two feet agrees with the front rays (it only shifts the depth) and would otherwise carry the point off."""
+        p = self.params
+        points = tri.points_in_world.copy()
+        used, residuals = tri.used.copy(), tri.residuals_px.copy()
+        reprojection, covariance = tri.reprojection_px.copy(), tri.covariance.copy()
+        for k in range(len(PART_NAMES)):
+            front_point = front_tri.points_in_world[k]
+            if not np.isfinite(front_point).all() or not np.isfinite(front_tri.covariance[k]).all():
+                continue
+            if not np.isfinite(points[k]).all():
+                continue
+            cov = (p.filter.pixel_sigma ** 2) * front_tri.covariance[k] + (p.filter.min_sigma_m ** 2) * np.eye(3)
+            delta = points[k] - front_point
+            if delta @ np.linalg.solve(cov, delta) > p.front_agreement_chi2:
+                points[k], used[:, k], residuals[:, k] = front_point, front_tri.used[:, k], front_tri.residuals_px[:, k]
+                reprojection[k], covariance[k] = front_tri.reprojection_px[k], front_tri.covariance[k]
+        return Triangulation(points_in_world=points, reprojection_px=reprojection, residuals_px=residuals, used=used,
+                             covariance=covariance)
+
+    def _feedback(self, observations, used, points, status) -> None:
+        """A view whose observation of a part disagreed with the views that triangulated it restarts that part's
+        tracker at the projection of the 3D point next frame (it holds another part or clutter)."""
+        for c, (tracker, ob) in enumerate(zip(self.trackers, observations)):
+            if tracker is None or ob is None:
+                continue
+            for k in range(len(PART_NAMES)):
+                if status[k] != FRESH or used[c, k] or ob.status[k] == LOST_2D:
+                    continue
+                uv = self.cameras[c].project(points[k])
+                tracker.centres[k] = uv
+                tracker.velocity[k] = 0.0
+                tracker.frames_since_seen[k] = 1  # next frame predicts from 3D and may re-acquire
+                tracker.was_found[k] = False
+
+    def _confidence(self, tri, status) -> np.ndarray:
+        n_views = np.sum([t is not None for t in self.trackers])
+        used = tri.used.sum(axis=0)
+        err = np.nan_to_num(tri.reprojection_px, nan=np.inf)
+        conf = (used / max(n_views, 1)) * np.exp(-((err / max(self.params.gate_px, 1e-6)) ** 2))
+        conf = np.where(status == FRESH, conf, np.where(status == BRIDGED, 0.25 * conf.clip(0, 1), 0.0))
+        return np.clip(np.nan_to_num(conf), 0.0, 1.0)
+
+    # -- joints -----------------------------------------------------------------------------------------------------
+
+    def _centres_and_joints(self, visible: np.ndarray, observations, used: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Part centres and joints (both (5, 3)) from the visible-skin points, along each part's axis."""
+        p = self.params
+        up = np.array([0.0, 0.0, 1.0])
+        centres = np.full_like(visible, np.nan)
+        joints = np.full_like(visible, np.nan)
+        head = visible[_HEAD]
+        shoulder_guess = head - 0.25 * up if np.isfinite(head).all() else None
+        for k in range(len(PART_NAMES)):
+            if not np.isfinite(visible[k]).all():
+                continue
+            along, lift = p.visible_offset[k]
+            if k == _HEAD:
+                centres[k] = visible[k] - lift * up
+                joints[k] = centres[k]
+                continue
+            axis = self._part_axis(k, observations, used[:, k])
+            if axis is None and np.isfinite(self._axes[k]).all():
+                axis = self._axes[k]
+            if k in _HANDS:
+                # Towards the finger tips: away from the shoulder where that is clear (the axis within 60 degrees of
+                # the line from the shoulder), else the side the last frame's axis was on.
+                away = visible[k] - shoulder_guess if shoulder_guess is not None else -up
+                away = away / max(np.linalg.norm(away), 1e-9)
+                if axis is None:
+                    axis = away
+                else:
+                    last = self._axes[k]
+                    if abs(axis @ away) >= 0.5 or not np.isfinite(last).all():
+                        axis = axis if axis @ away >= 0 else -axis
+                    else:
+                        axis = axis if axis @ last >= 0 else -axis
+                self._axes[k] = axis
+                centres[k] = visible[k] - along * axis - lift * up
+                joints[k] = centres[k] - p.hand_centre_to_wrist * axis
+            else:
+                # Towards the toes: forward (and down, as a standing foot slopes from ankle to toes).
+                if axis is None:
+                    axis = self._forward - p.foot_slope * up
+                    axis /= np.linalg.norm(axis)
+                elif axis @ self._forward < 0:
+                    axis = -axis
+                self._axes[k] = axis
+                back, rise = p.foot_centre_to_ankle
+                centres[k] = visible[k] - along * axis - lift * up
+                joints[k] = centres[k] - back * axis + rise * up
+        return centres, joints
+
+    def _part_axis(self, k: int, observations, used: np.ndarray) -> np.ndarray | None:
+        """The part's 3D axis from the blob axes of the views where it looks elongated and that agreed on its position
+        (``used``, per view); sign arbitrary."""
+        normals, weights = [], []
+        if k in _FEET:
+            # A foot points forward: its axis lies in the person's sagittal plane (normal: the person's left), and the
+            # front views, which see it end-on, say nothing more about it.
+            normals.append(np.cross(np.array([0.0, 0.0, 1.0]), self._forward))
+            weights.append(2.0)
+        for c, ob in enumerate(observations):
+            if ob is None or ob.status[k] == LOST_2D or ob.elongation[k] < self.params.min_elongation:
+                continue
+            if not used[c] or (k in _FEET and c in self.front):
+                continue
+            cam = self.cameras[c]
+            centre = ob.centres_uv[k]
+            ends = np.stack([centre - 2.0 * ob.axis_uv[k], centre + 2.0 * ob.axis_uv[k]])
+            rays = cam.rays(ends)
+            normal = np.cross(rays[0], rays[1])
+            n = np.linalg.norm(normal)
+            if n < 1e-12:
+                continue
+            normals.append(normal / n)
+            weights.append(ob.elongation[k] - 1.0)
+        if len(normals) < 2:
+            return None
+        a = np.array(normals) * np.array(weights)[:, None]
+        _, s, vt = np.linalg.svd(a)
+        if s[1] < 0.05 * s[0]:  # the planes are (nearly) the same one: no intersection line
+            return None
+        axis = vt[-1]
+        return axis / np.linalg.norm(axis)
+
+
+def _expand(tri, views: tuple[int, int], n_views: int):
+    """A two-view Triangulation padded to all views (views not used are empty)."""
+    residuals = np.full((n_views,) + tri.residuals_px.shape[1:], np.nan)
+    used = np.zeros((n_views,) + tri.used.shape[1:], bool)
+    for i, c in enumerate(views):
+        residuals[c], used[c] = tri.residuals_px[i], tri.used[i]
+    return Triangulation(points_in_world=tri.points_in_world, reprojection_px=tri.reprojection_px,
+                         residuals_px=residuals, used=used, covariance=tri.covariance)
+
+
+# --- a whole take ----------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TakeFeatures:
+    """The features of every frame of a take (F frames, V views)."""
+
+    camera_names: tuple[str, ...]
+    init: InitResult
+    centres_uv: npt.NDArray[np.float64]  # (F, V, 5, 2), nan where lost or the view is not tracked
+    status_2d: npt.NDArray[np.int8]  # (F, V, 5) vhcap.track codes, -1 for views not tracked
+    points_measured: npt.NDArray[np.float64]  # (F, 5, 3)
+    views_used: npt.NDArray[np.bool_]  # (F, V, 5)
+    points_visible: npt.NDArray[np.float64]  # (F, 5, 3)
+    points: npt.NDArray[np.float64]  # (F, 5, 3) part centres
+    status: npt.NDArray[np.int8]  # (F, 5)
+    confidence: npt.NDArray[np.float64]  # (F, 5)
+    joints: npt.NDArray[np.float64]  # (F, 5, 3) PART_JOINTS
+
+
+def track_take(take, masks: Iterator[tuple[int, np.ndarray]], *, params: FeatureParams | None = None,
+               init_frames: int = 5, frames: Iterator | None = None) -> TakeFeatures:
+    """Run the feature pipeline over a take. ``masks`` yields (frame_index, masks (C, H, W)) in rig order, like
+    :func:`vhcap.segment.segment_take`; the first ``init_frames`` frames are the init pose."""
+    from vhcap.video import iter_frames
+
+    rig = take.rig
+    cameras = list(rig.cameras)
+    names = [cam.name for cam in cameras]
+    streams = [iter_frames(take.video_path(n)) for n in names] if frames is None else None
+    fps = _take_fps(take)
+    tracker = FeatureTracker(cameras, fps=fps, params=params)
+
+    def frame_sets():
+        if frames is not None:
+            yield from frames
+            return
+        while True:
+            got = [next(s, None) for s in streams]
+            if any(g is None for g in got):
+                return
+            yield got
+
+    buffered_frames, buffered_masks = [], []
+    results: list[FrameFeatures] = []
+    frame_iter = frame_sets()
+    try:
+        for (index, mask_set), frame_set in zip(masks, frame_iter):
+            if len(buffered_frames) < init_frames and tracker.init is None:
+                buffered_frames.append(frame_set)
+                buffered_masks.append(mask_set)
+                if len(buffered_frames) < init_frames:
+                    continue
+                tracker.initialise(buffered_frames, buffered_masks)
+                for fs, ms in zip(buffered_frames, buffered_masks):
+                    results.append(tracker.update(fs, ms))
+                continue
+            results.append(tracker.update(frame_set, mask_set))
+        if tracker.init is None and buffered_frames:
+            tracker.initialise(buffered_frames, buffered_masks)
+            for fs, ms in zip(buffered_frames, buffered_masks):
+                results.append(tracker.update(fs, ms))
+    finally:
+        if streams is not None:
+            for s in streams:
+                s.close()
+    if not results:
+        raise FeatureError(f"{take.root}: no frames to track")
+    n_views = len(cameras)
+    centres = np.full((len(results), n_views, len(PART_NAMES), 2), np.nan)
+    status_2d = np.full((len(results), n_views, len(PART_NAMES)), -1, np.int8)
+    for i, r in enumerate(results):
+        for c, ob in enumerate(r.observations):
+            if ob is not None:
+                centres[i, c], status_2d[i, c] = ob.centres_uv, ob.status
+    return TakeFeatures(
+        camera_names=tuple(names), init=tracker.init, centres_uv=centres, status_2d=status_2d,
+        points_measured=np.stack([r.points_measured for r in results]),
+        views_used=np.stack([r.views_used for r in results]),
+        points_visible=np.stack([r.points_visible for r in results]), points=np.stack([r.points for r in results]),
+        status=np.stack([r.status for r in results]), confidence=np.stack([r.confidence for r in results]),
+        joints=np.stack([r.joints for r in results]),
+    )
+
+
+def _take_fps(take) -> float:
+    import cv2
+
+    cap = cv2.VideoCapture(str(take.video_path(take.rig.cameras[0].name)))
+    try:
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+    finally:
+        cap.release()
+    if not fps > 0 and take.has_truth:
+        fps = take.truth.fps
+    return fps if fps > 0 else 30.0
+
+
+def joint_indices() -> list[int]:
+    """Indices of :data:`PART_JOINTS` in :data:`vhcap.JOINT_NAMES`."""
+    return [JOINT_NAMES.index(n) for n in PART_JOINTS]
+
+
+# --- scoring against a synthetic take's truth (vhcap eval) -----------------------------------------------------------
+
+def part_labelled_correctly(dec: Decomposition, true_masks: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """Per part (5,): the decomposition's region for the part is at the true part: its centroid lies within
+    max(3 px, 0.75 x the true part's larger extent) of the true centroid, and no other true part's centroid is nearer.
+
+    true_masks: ndarray of shape (5, H, W), the truth's visible skin per part. A part with no visible pixels counts as
+    wrong (the init pose shows all five in both front views).
+    """
+    true_centres = np.full((len(PART_NAMES), 2), np.nan)
+    extent = np.zeros(len(PART_NAMES))
+    for k in range(len(PART_NAMES)):
+        rows, cols = np.nonzero(true_masks[k])
+        if len(rows):
+            true_centres[k] = cols.mean(), rows.mean()
+            extent[k] = max(np.ptp(rows), np.ptp(cols)) + 1
+    found = dec.part_centroids_uv
+    ok = np.zeros(len(PART_NAMES), bool)
+    for k in range(len(PART_NAMES)):
+        if not np.isfinite(true_centres[k]).all():
+            continue
+        d = np.hypot(*(true_centres - found[k]).T)
+        ok[k] = d[k] <= max(3.0, 0.75 * extent[k]) and np.nanargmin(d) == k
+    return ok
+
+
+def score_take(take, *, masks: str = "segmentation", params: FeatureParams | None = None) -> list:
+    """The feature rows of ``vhcap eval`` for a synthetic take (see :mod:`vhcap.evaluate`).
+
+    ``masks``: ``"segmentation"`` (vhcap.segment, the default and what the figures are for) or ``"truth"``.
+    """
+    from vhcap.console import Row
+
+    truth = take.truth
+    names = take.rig.names
+    n_frames = truth.n_frames
+    p = params if params is not None else FeatureParams()
+    a, b = 0, 1
+    if masks == "segmentation":
+        try:
+            from vhcap.segment import segment_take
+        except ImportError:
+            segment_take = None
+        if segment_take is None:
+            log.warning("vhcap.segment is not available: scoring features on the TRUE silhouettes")
+            masks = "truth"
+    if masks == "segmentation":
+        packed = [np.packbits(m.astype(bool), axis=-1) for _, m in segment_take(take)]
+        width = truth.image_size[0]
+
+        def mask_set(f):
+            return np.unpackbits(packed[f], axis=-1, count=width)
+
+        source = "masks: vhcap.segment"
+        n_frames = min(n_frames, len(packed))
+    elif masks == "truth":
+        true_sil = truth.silhouettes()
+
+        def mask_set(f):
+            return true_sil[f].astype(np.uint8)
+
+        source = "masks: TRUTH silhouettes, not vhcap.segment"
+    else:
+        raise FeatureError(f"score_take: masks must be 'segmentation' or 'truth', got {masks!r}")
+
+    # GVD labelling on every init frame of both front views.
+    n_init = min(truth.init_frames, n_frames)
+    part_masks_init = truth.part_masks(slice(0, n_init))
+    right = 0
+    gvd_ms = []
+    import time
+
+    for f in range(n_init):
+        ms = mask_set(f)
+        for c in (a, b):
+            try:
+                t0 = time.perf_counter()
+                dec = decompose(ms[c], camera=names[c], params=p.gvd)
+                gvd_ms.append((time.perf_counter() - t0) * 1e3)
+            except GvdError as exc:
+                log.info("init frame %d: %s", f, exc)
+                continue
+            right += bool(part_labelled_correctly(dec, part_masks_init[f, c]).all())
+    rows = [Row("gvd_parts_labelled", right / max(2 * n_init, 1), "fraction",
+                f"front-view init frames with all five parts found and labelled; {source}")]
+
+    def run(params: FeatureParams) -> TakeFeatures:
+        return track_take(take, ((f, mask_set(f)) for f in range(n_frames)), params=params,
+                          init_frames=min(5, n_init))
+
+    try:
+        shipped = run(p)
+    except ValueError as exc:
+        # The pipeline refuses this take (it says why): the other scorers' rows still count.
+        log.warning("%s: no feature tracks: %s", take.root, exc)
+        failed = ("track2d_err_px_median", "feature_err_cm_median", "feature_err_cm_p95",
+                  "feature_joint_err_cm_median", "feature_lost_fraction")
+        return rows + [Row(name, float("nan"), "", f"failed: {exc}") for name in failed]
+    n = len(shipped.points)
+    centres_true = truth["part_centres"][:n]
+    joints_true = truth.joints[:n][:, joint_indices()]
+
+    # 2D: front views, where the true part shows at least 30% of its init-pose area (and 4 px); a sliver's centroid
+    # is not the part's centroid, so hidden parts are left out of the error and counted apart.
+    part_masks = truth.part_masks(slice(0, n))
+    errors_2d, lost_visible, visible_total = [], 0, 0
+    for c in (a, b):
+        area = part_masks[:, c].sum(axis=(2, 3))  # (n, 5)
+        reference = np.median(area[:n_init], axis=0)
+        for f in range(n):
+            for k in range(len(PART_NAMES)):
+                if area[f, k] < max(4.0, 0.3 * reference[k]):
+                    continue
+                visible_total += 1
+                if shipped.status_2d[f, c, k] == LOST_2D:
+                    lost_visible += 1
+                    continue
+                rr, cc = np.nonzero(part_masks[f, c, k])
+                errors_2d.append(np.hypot(cc.mean() - shipped.centres_uv[f, c, k, 0],
+                                          rr.mean() - shipped.centres_uv[f, c, k, 1]))
+    errors_2d = np.asarray(errors_2d)
+    w, h = truth.image_size
+    rows += [
+        Row("track2d_err_px_median", float(np.median(errors_2d)) if len(errors_2d) else float("nan"), "px",
+            f"front views at {w}x{h}, tracked centroid vs true visible part centroid"),
+        Row("track2d_err_px_p95", float(np.percentile(errors_2d, 95)) if len(errors_2d) else float("nan"), "px"),
+        Row("track2d_lost_fraction", lost_visible / max(visible_total, 1), "fraction",
+            "front-view parts visible in the truth but lost by the tracker"),
+    ]
+
+    def errors(points: np.ndarray, target: np.ndarray) -> np.ndarray:
+        e = np.linalg.norm(points - target, axis=-1) * 100.0
+        return e[np.isfinite(e)]
+
+    def stats(prefix: str, result: TakeFeatures, suffix: str, note: str) -> list:
+        e = errors(result.points, centres_true)
+        lost = result.status == LOST
+        out = [Row(f"{prefix}_err_cm_median{suffix}", float(np.median(e)), "cm", note),
+               Row(f"{prefix}_err_cm_p95{suffix}", float(np.percentile(e, 95)), "cm"),
+               Row(f"{prefix}_lost_fraction{suffix}", float(lost.mean()), "fraction", "frames x parts with no 3D")]
+        return out
+
+    rows += stats("feature", shipped, "", f"vs true part_centres; all views, Kalman filter; {source}")
+    lost = shipped.status == LOST
+    rows.append(Row("feature_lost_frames", float(lost.any(axis=1).sum()), "frames",
+                    f"frames with at least one part lost, of {n}"))
+    rows.append(Row("feature_bridged_fraction", float((shipped.status == BRIDGED).mean()), "fraction",
+                    "frames x parts bridged by the filter's prediction"))
+    je = errors(shipped.joints, joints_true)
+    rows.append(Row("feature_joint_err_cm_median", float(np.median(je)), "cm",
+                    "head, wrists, ankles estimated from the parts, vs true joints"))
+    rows.append(Row("feature_joint_err_cm_p95", float(np.percentile(je, 95)), "cm"))
+    paper_joint = errors(shipped.points_visible, joints_true)
+    rows.append(Row("feature_joint_err_cm_median_centroid", float(np.median(paper_joint)), "cm",
+                    "the paper's choice: visible part centroid = joint"))
+
+    variants = (
+        ("_front_only", replace(p, use_side_views=False), "front pair only, Kalman filter"),
+        ("_no_filter", replace(p, use_filter=False), "all views, no filter"),
+        ("_paper", replace(p, use_side_views=False, use_filter=False, visible_offset=((0.0, 0.0),) * len(PART_NAMES)),
+         "the paper: front pair only, no filter, visible centroids as the parts' centres"),
+    )
+    for suffix, params_v, note in variants:
+        rows += stats("feature", run(params_v), suffix, note)
+    return rows
+
+
+# --- speed (vhcap bench track) ---------------------------------------------------------------------------------------
+
+def benchmark(best_ms, *, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list:
+    """Rows of ``vhcap bench track``: 2D tracking of the five parts in both front views per frame, and the GVD
+    decomposition, on frames of the synthetic studio rendered here (waving after the init pose)."""
+    from vhcap.console import Row
+    from vhcap.synth.body import BodyShape, dress
+    from vhcap.synth.motions import procedural_motion, with_init
+    from vhcap.synth.render import LABEL_CLOTHES, Light, render_body
+    from vhcap.synth.studio import studio_rig, trace_studio
+
+    shape, light = BodyShape(), Light()
+    fps = 30.0
+    poses, n_init = with_init(procedural_motion("wave", fps, 60, shape), fps, shape, init_seconds=0.1,
+                              blend_seconds=0.5)
+    picked = [0] + list(range(n_init + 15, n_init + 15 + n_frames))
+    rng = np.random.default_rng(0)
+    rows = []
+    for w, h in sizes:
+        rig = studio_rig((w, h), 2)
+        views = trace_studio(rig, light)
+        frames = np.zeros((len(picked), 2, h, w, 3), np.uint8)
+        masks = np.zeros((len(picked), 2, h, w), np.uint8)
+        image, label = np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.uint8)
+        for i, f in enumerate(picked):
+            prims = dress(poses[f], shape)
+            for c, view in enumerate(views):
+                render_body(view, prims.capsules, prims.capsule_albedo, prims.capsule_part, prims.ellipsoids,
+                            prims.ellipsoid_albedo, prims.ellipsoid_part, light, out_image=image, out_label=label)
+                noisy = image * 255.0 + rng.normal(0.0, 1.5, image.shape)
+                frames[i, c] = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+                masks[i, c] = label >= LABEL_CLOTHES
+        rows.append(Row(f"gvd_ms_{w}x{h}" if (w, h) != (320, 240) else "gvd_ms",
+                        best_ms(lambda: decompose(masks[0, 0], camera=rig.names[0]), repeat=3, min_time=0.1), "ms",
+                        f"one front view's init silhouette at {w}x{h}"))
+        tracker = FeatureTracker(list(rig.cameras), fps=fps, params=FeatureParams(use_side_views=False))
+        tracker.initialise([list(frames[0])], [list(masks[0])])
+        view_trackers = [t for t in tracker.trackers if t is not None]
+        # Forth and back through the frames, so that the motion stays continuous between rounds.
+        order = list(range(1, len(picked))) + list(range(len(picked) - 2, 0, -1))
+        state = {"i": 0}
+
+        def one_frame() -> None:
+            f = order[state["i"] % len(order)]
+            state["i"] += 1
+            for c, vt in enumerate(view_trackers):
+                vt.update(frames[f, c], masks[f, c])
+
+        rows.append(Row(f"track_ms_{w}x{h}", best_ms(one_frame, repeat=5, min_time=0.2), "ms",
+                        "five parts in both front views: probability image + CamShift + loss checks"))
+        pixels = np.stack([tracker.init.decompositions[0].part_centroids_uv,
+                           tracker.init.decompositions[1].part_centroids_uv])
+        cams = [rig.cameras[0], rig.cameras[1]]
+        rows.append(Row(f"triangulate_ms_{w}x{h}", best_ms(lambda: triangulate(pixels, cams), repeat=3, min_time=0.1),
+                        "ms", "five parts from two views, DLT + Gauss-Newton"))
+    return rows
+
+
+# --- the live clients' 2D trackers (vhcap.pipeline's TrackerFactory) -------------------------------------------------
+
+class ClientFeatureTracker:
+    """2D tracking in one capture client's views (METHOD.md step 4), for :class:`vhcap.pipeline.ClientPipeline`.
+
+    A client has no 3D: each view that decomposes into the five parts on one of the first ``init_attempts`` frames
+    (the init pose; the front views) gets its skin model and trackers; the others report nothing. ``update`` returns
+    ``features2d`` (V, 5, 2) float32 (u, v), NaN where lost, and ``confidence2d`` (V, 5): 1 tracked, 0.7
+    re-acquired, 0 lost or not tracked.
+    """
+
+    def __init__(self, cameras: Sequence[Camera], *, params: FeatureParams | None = None,
+                 init_attempts: int = 5) -> None:
+        self.cameras = tuple(cameras)
+        self.params = params if params is not None else FeatureParams()
+        self.init_attempts = int(init_attempts)
+        self.trackers: list[ViewTracker | None] = [None] * len(self.cameras)
+        self._tries = 0
+
+    def update(self, frame_index: int, frames: Sequence[npt.NDArray[np.uint8]],
+               masks: Sequence[npt.NDArray]) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        p = self.params
+        n_views = len(self.cameras)
+        features = np.full((n_views, len(PART_NAMES), 2), np.nan, np.float32)
+        confidence = np.zeros((n_views, len(PART_NAMES)), np.float32)
+        if self._tries < self.init_attempts:
+            self._tries += 1
+            for c, cam in enumerate(self.cameras):
+                if self.trackers[c] is not None:
+                    continue
+                try:
+                    dec = decompose(masks[c], camera=cam.name, params=p.gvd)
+                    skin = fit_skin_model([frames[c]], [np.stack([dec.labels == k for k in range(len(PART_NAMES))])],
+                                          [dec.labels == LABEL_BODY], camera=cam.name, params=p.skin)
+                except (GvdError, SkinError) as exc:
+                    log.info("frame %d: camera %r is not tracked yet: %s", frame_index, cam.name, exc)
+                    continue
+                self.trackers[c] = ViewTracker(cam.name, skin, dec.part_boxes, person_height_px=dec.height_px,
+                                               image_size=cam.size, params=p.track)
+        for c, tracker in enumerate(self.trackers):
+            if tracker is None:
+                continue
+            ob = tracker.update(frames[c], np.asarray(masks[c]))
+            features[c] = ob.centres_uv
+            confidence[c] = np.where(ob.status == LOST_2D, 0.0, np.where(ob.status == 2, 0.7, 1.0))
+        return features, confidence
+
+
+def tracker_factory(params: FeatureParams | None = None):
+    """The ``tracker_factory`` of :class:`vhcap.pipeline.ClientPipeline`: cameras -> :class:`ClientFeatureTracker`."""
+    def make(cameras: Sequence[Camera]) -> ClientFeatureTracker:
+        return ClientFeatureTracker(cameras, params=params)
+
+    return make
+
+
+def triangulate_features(cameras: Sequence[Camera], features2d: npt.ArrayLike, confidence2d: npt.ArrayLike, *,
+                         gate_px: float = 3.0, anchors: Sequence[int] = (0, 1)
+                         ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The server's ``Triangulator`` (:data:`vhcap.pipeline.Triangulator`): features2d (V, 5, 2) and confidence2d
+    (V, 5) of the rig's views -> features3d (5, 3) (NaN where fewer than two agreeing views, one of them an anchor
+    view) and confidence3d (5,) 0..1."""
+    pixels = np.array(features2d, np.float64)
+    conf = np.asarray(confidence2d, np.float64)
+    pixels[conf <= 0] = np.nan
+    tri = triangulate_consistent(pixels, list(cameras), gate_px=gate_px,
+                                 anchors=[a for a in anchors if a < len(cameras)])
+    used_conf = np.where(tri.used, conf, 0.0).sum(axis=0) / max(len(cameras), 1)
+    err = np.nan_to_num(tri.reprojection_px, nan=np.inf)
+    confidence = np.clip(used_conf * np.exp(-(err / gate_px) ** 2), 0.0, 1.0)
+    return tri.points_in_world, confidence

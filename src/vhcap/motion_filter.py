@@ -1,0 +1,146 @@
+"""A constant-velocity Kalman filter per 3D feature track: bridges short losses and rejects outliers.
+
+The paper names a dynamic motion model as future work; vhcap ships this one, switchable (``FeatureParams.use_filter``).
+State per part: position and velocity in world metres (6), white-noise acceleration of standard deviation
+``acceleration_sigma`` (m/s^2) as the process noise. Measurements are triangulated points with their covariance
+(:attr:`vhcap.triangulate.Triangulation.covariance`, for one pixel of noise, scaled by ``pixel_sigma`` squared): a
+front-pair point is trusted laterally and much less in depth.
+
+Each frame and part the filter reports one status:
+
+- :data:`FRESH`: a measurement arrived and passed the gate; the position is the filtered estimate;
+- :data:`BRIDGED`: no measurement (or one rejected by the gate) for at most ``max_bridge_frames`` frames; the position
+  is the prediction, flagged so that nobody takes it for a measurement;
+- :data:`LOST`: longer than that, or never seen; the position is NaN.
+
+A measurement is an outlier when its squared Mahalanobis distance from the prediction exceeds ``gate_chi2`` (3 degrees
+of freedom). After ``max_rejections`` rejections in a row the track restarts at the measurement: the part really moved
+(or the filter had drifted), and keeping it locked out would lose it for good.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FRESH, BRIDGED, LOST = 1, 2, 0
+STATUS_NAMES = {FRESH: "fresh", BRIDGED: "bridged", LOST: "lost"}
+
+
+class FilterError(ValueError):
+    """Bad filter parameters or inputs."""
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    acceleration_sigma: float = 25.0  # m/s^2: hands and feet of a person jumping or waving
+    pixel_sigma: float = 0.8  # tracking noise, pixels, scaling the triangulation covariance
+    min_sigma_m: float = 0.004  # floor on the measurement's standard deviation per axis
+    initial_speed_sigma: float = 2.0  # m/s, velocity uncertainty of a new track
+    gate_chi2: float = 16.27  # chi-square, 3 dof, p = 0.001
+    max_bridge_frames: int = 5
+    max_rejections: int = 2
+    #: While bridging, the velocity shrinks by this factor per frame: a part that vanished is more likely to have
+    #: stopped (behind the body, against another part) than to fly on.
+    bridge_velocity_decay: float = 0.6
+    #: Report the filtered position for accepted measurements (True), or the measurement itself (False): the filter
+    #: then only gates outliers and bridges gaps, and adds no lag.
+    smooth: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("acceleration_sigma", "pixel_sigma", "min_sigma_m", "initial_speed_sigma", "gate_chi2"):
+            if not getattr(self, name) > 0:
+                raise FilterError(f"filter parameter {name} = {getattr(self, name)!r}: must be positive")
+        if self.max_bridge_frames < 0 or self.max_rejections < 0:
+            raise FilterError("filter parameters max_bridge_frames and max_rejections must be >= 0")
+
+
+class TrackFilters:
+    """Constant-velocity Kalman filters for ``n_tracks`` independent 3D tracks at ``fps`` frames per second."""
+
+    def __init__(self, n_tracks: int, fps: float, params: FilterParams | None = None) -> None:
+        if not fps > 0:
+            raise FilterError(f"fps must be positive, got {fps!r}")
+        self.params = params if params is not None else FilterParams()
+        self.n = int(n_tracks)
+        dt = 1.0 / float(fps)
+        self.dt = dt
+        self.transition = np.eye(6)
+        self.transition[:3, 3:] = dt * np.eye(3)
+        q = self.params.acceleration_sigma ** 2
+        # Discrete white-noise acceleration: [dt^4/4, dt^3/2; dt^3/2, dt^2] per axis.
+        self.process = q * np.block([[dt ** 4 / 4 * np.eye(3), dt ** 3 / 2 * np.eye(3)],
+                                     [dt ** 3 / 2 * np.eye(3), dt ** 2 * np.eye(3)]])
+        self.state = np.full((self.n, 6), np.nan)
+        self.cov = np.tile(np.eye(6), (self.n, 1, 1))
+        self.since_measured = np.full(self.n, 10 ** 9, np.int64)
+        self.rejections = np.zeros(self.n, np.int64)
+
+    def predicted(self) -> npt.NDArray[np.float64]:
+        """Where each track will be next frame, ndarray of shape (n, 3); NaN for tracks lost or never started."""
+        out = (self.state @ self.transition.T)[:, :3]
+        out[self.since_measured >= self.params.max_bridge_frames + 1] = np.nan
+        return out
+
+    def step(self, measurements: npt.ArrayLike, covariances: npt.ArrayLike | None = None
+             ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int8], npt.NDArray[np.bool_]]:
+        """Advance one frame. measurements (n, 3) metres, NaN where there is none; covariances (n, 3, 3) for one pixel
+        of noise (NaN or None: isotropic ``min_sigma_m``).
+
+        Returns (positions (n, 3), status (n,) FRESH/BRIDGED/LOST, accepted (n,) whether the measurement was used).
+        """
+        p = self.params
+        z = np.asarray(measurements, np.float64).reshape(self.n, 3)
+        if covariances is None:
+            r_unit = np.full((self.n, 3, 3), np.nan)
+        else:
+            r_unit = np.asarray(covariances, np.float64).reshape(self.n, 3, 3)
+        positions = np.full((self.n, 3), np.nan)
+        status = np.full(self.n, LOST, np.int8)
+        accepted = np.zeros(self.n, bool)
+        floor = p.min_sigma_m ** 2 * np.eye(3)
+        for k in range(self.n):
+            has_z = bool(np.isfinite(z[k]).all())
+            r = (p.pixel_sigma ** 2 * r_unit[k] if np.isfinite(r_unit[k]).all() else np.zeros((3, 3))) + floor
+            started = bool(np.isfinite(self.state[k]).all())
+            if started:
+                x = self.transition @ self.state[k]
+                cov = self.transition @ self.cov[k] @ self.transition.T + self.process
+            if has_z and (not started or self.since_measured[k] > p.max_bridge_frames):
+                self._restart(k, z[k], r)
+                positions[k], status[k], accepted[k] = z[k], FRESH, True
+                continue
+            if not started:
+                continue
+            if has_z:
+                innovation = z[k] - x[:3]
+                s = cov[:3, :3] + r
+                d2 = float(innovation @ np.linalg.solve(s, innovation))
+                if d2 <= p.gate_chi2:
+                    gain = cov[:, :3] @ np.linalg.inv(s)
+                    x = x + gain @ innovation
+                    cov = (np.eye(6) - gain[:, :3] @ np.eye(3, 6)) @ cov
+                    self.state[k], self.cov[k] = x, 0.5 * (cov + cov.T)
+                    self.since_measured[k], self.rejections[k] = 0, 0
+                    positions[k], status[k], accepted[k] = (x[:3] if p.smooth else z[k]), FRESH, True
+                    continue
+                self.rejections[k] += 1
+                if self.rejections[k] > p.max_rejections:
+                    self._restart(k, z[k], r)
+                    positions[k], status[k], accepted[k] = z[k], FRESH, True
+                    continue
+            x[3:] *= p.bridge_velocity_decay
+            self.state[k], self.cov[k] = x, cov
+            self.since_measured[k] += 1
+            if self.since_measured[k] <= p.max_bridge_frames:
+                positions[k], status[k] = x[:3], BRIDGED
+        return positions, status, accepted
+
+    def _restart(self, k: int, z: np.ndarray, r: np.ndarray) -> None:
+        self.state[k] = np.concatenate([z, np.zeros(3)])
+        self.cov[k] = np.block([[r, np.zeros((3, 3))],
+                                [np.zeros((3, 3)), self.params.initial_speed_sigma ** 2 * np.eye(3)]])
+        self.since_measured[k] = 0
+        self.rejections[k] = 0

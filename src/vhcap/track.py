@@ -1,0 +1,422 @@
+"""Tracking head, hands and feet in one camera view: one CamShift tracker per part (METHOD.md step 4; paper 3.3).
+
+Each frame, :class:`ViewTracker` computes the skin probability image of the background-subtracted frame
+(:meth:`vhcap.skin.SkinModel.probability`, only inside the silhouette's bounding box) and runs OpenCV's continuously
+adaptive mean shift (Bradski's CamShift) for each part, started from the part's predicted position: the last position
+plus the last velocity, or a position handed in (the projection of the 3D prediction, for views without a GVD
+initialisation). The part's position is the centroid of the probability inside the converged window.
+
+A part is **lost** for the frame, and reported as NaN, never as its last position, when
+
+- the converged window holds less than ``min_mass_px`` pixels' worth of skin probability (empty or tiny window: the
+  part is hidden, or out of the search window);
+- its position jumped more than ``max_jump_fraction`` of the person's height from the prediction;
+- two trackers collapsed on one blob (centres closer than ``collapse_fraction`` of their mean size): the one further
+  from its own prediction is lost.
+
+Lost parts are re-acquired each frame from the skin blobs that no tracker holds, preferring blobs at the silhouette's
+extremities in the part's place: the head's blob in the silhouette's top part, the feet's in the bottom part, hands
+left or right of the head by the person's side; a part with a recent position takes the nearest such blob. Such a
+position is fresh (measured in this frame) and flagged :data:`REACQUIRED`.
+
+Coordinates are (u, v) = (col, row) pixels; windows are OpenCV's (x, y, w, h).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import PART_NAMES
+from vhcap.skin import SkinModel
+
+log = logging.getLogger(__name__)
+
+#: Per-part status codes in :attr:`ViewObservation.status`.
+LOST, TRACKED, REACQUIRED = 0, 1, 2
+STATUS_NAMES = ("lost", "tracked", "reacquired")
+
+_HEAD, _L_HAND, _R_HAND, _L_FOOT, _R_FOOT = range(len(PART_NAMES))
+
+
+class TrackError(ValueError):
+    """Bad tracker input (shapes, windows, parameters)."""
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """CamShift and loss-detection settings; lengths relative to the person's height in the view unless ``_px``."""
+
+    mode: str = "histogram"  # the probability image: "histogram" back-projection or "interval" test
+    max_iterations: int = 10
+    epsilon_px: float = 0.5
+    #: The search window: the part's last window grown by this factor, about the predicted position.
+    search_scale: float = 1.5
+    min_window_px: int = 5
+    #: Windows are clipped to this fraction of the person's height (CamShift grows over a large skin area) ...
+    max_window_fraction: float = 0.3
+    #: ... and to this many times the part's reference size (the larger side of its initial window).
+    max_window_scale: float = 1.6
+    #: CamShift sees the search window plus this fraction of its size on each side.
+    context_fraction: float = 0.25
+    #: Fewer skin pixels (probability sum / 255) than this in the converged window: lost.
+    min_mass_px: float = 2.5
+    #: Further than this from the prediction (fraction of the person's height): lost.
+    max_jump_fraction: float = 0.15
+    #: Two parts whose centres are closer than this fraction of their mean window size have collapsed.
+    collapse_fraction: float = 0.5
+    #: Re-acquisition: skin blobs of probability >= this and at least this many pixels.
+    blob_threshold: int = 64
+    blob_min_px: int = 4
+    #: A part seen in the last ``memory_frames`` frames re-acquires only blobs it could have reached since (the jump
+    #: limit per frame it has been gone); after that, any free blob in its place.
+    memory_frames: int = 15
+    #: The head's blob must lie in this top fraction of the silhouette, the feet's in this bottom fraction.
+    head_zone: float = 0.3
+    foot_zone: float = 0.3
+    #: The person's left foot stays on the person's left of the right foot (no crossed legs): restore that order.
+    ordered_feet: bool = True
+    #: Parts that may share one blob side by side (feet together): split it when it holds this many times the
+    #: skin of one of them, instead of losing one.
+    split_pairs: tuple[tuple[int, int], ...] = ((3, 4),)
+    split_mass_ratio: float = 1.15
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("histogram", "interval"):
+            raise TrackError(f"track parameter mode = {self.mode!r}: expected 'histogram' or 'interval'")
+        if self.search_scale < 1 or self.min_window_px < 1 or self.max_iterations < 1:
+            raise TrackError("track parameters: need search_scale >= 1, min_window_px >= 1, max_iterations >= 1")
+
+
+@dataclass(frozen=True)
+class ViewObservation:
+    """One view's tracked parts in one frame, PART_NAMES order."""
+
+    camera: str
+    centres_uv: npt.NDArray[np.float64]  # (5, 2), nan where lost
+    status: npt.NDArray[np.int8]  # (5,) LOST / TRACKED / REACQUIRED
+    windows: npt.NDArray[np.int64]  # (5, 4) x, y, w, h of the converged window (the last one where lost)
+    mass_px: npt.NDArray[np.float64]  # (5,) skin pixels in the window
+    axis_uv: npt.NDArray[np.float64]  # (5, 2) unit direction of the blob's major axis (sign arbitrary)
+    elongation: npt.NDArray[np.float64]  # (5,) sqrt of the ratio of the blob's second moments (1 = round)
+    length_px: npt.NDArray[np.float64]  # (5,) blob extent along the major axis (4 standard deviations)
+
+    @property
+    def found(self) -> npt.NDArray[np.bool_]:
+        return self.status != LOST
+
+
+class ViewTracker:
+    """Five CamShift trackers on one camera's frames.
+
+    ``windows`` (5, 4) are the parts' initial windows, ``person_height_px`` the person's height in this view (for the
+    jump and size limits), ``person_left_is_image_right`` whether the person's left appears on the image's right (true
+    for a camera the person faces).
+    """
+
+    def __init__(self, camera: str, skin: SkinModel, windows: npt.ArrayLike, *, person_height_px: float,
+                 image_size: tuple[int, int], person_left_is_image_right: bool = True,
+                 params: TrackParams | None = None) -> None:
+        self.camera = camera
+        self.skin = skin
+        self.params = params if params is not None else TrackParams()
+        w = np.array(windows, np.int64)
+        if w.shape != (len(PART_NAMES), 4) or (w[:, 2:] <= 0).any():
+            raise TrackError(f"camera {camera!r}: initial windows must be (5, 4) x, y, w, h with w, h > 0, got "
+                             f"{w.tolist()}")
+        if not person_height_px > 0:
+            raise TrackError(f"camera {camera!r}: person_height_px must be positive, got {person_height_px!r}")
+        self.width, self.height = image_size
+        self.person_height_px = float(person_height_px)
+        self.left_is_right = bool(person_left_is_image_right)
+        self.windows = w
+        self.reference_size = w[:, 2:].max(axis=1).astype(np.float64)
+        # Skin pixels a part shows when alone: a running mean from its first frame (before: a filled ellipse).
+        self.reference_mass = 0.6 * w[:, 2] * w[:, 3]
+        self._mass_seen = np.zeros(len(PART_NAMES), bool)
+        self.centres = np.column_stack([w[:, 0] + (w[:, 2] - 1) / 2.0, w[:, 1] + (w[:, 3] - 1) / 2.0])
+        self.velocity = np.zeros((len(PART_NAMES), 2))
+        self.frames_since_seen = np.zeros(len(PART_NAMES), np.int64)
+        self.was_found = np.ones(len(PART_NAMES), bool)
+        self.prob = np.zeros((self.height, self.width), np.uint8)
+        self._last_roi = (0, 0, self.width, self.height)
+        p = self.params
+        self._criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, p.max_iterations, p.epsilon_px)
+
+    # -- one frame ------------------------------------------------------------------------------------------------
+
+    def update(self, frame_bgr: npt.NDArray[np.uint8], silhouette: npt.NDArray, *,
+               predicted_uv: npt.ArrayLike | None = None) -> ViewObservation:
+        """Track the five parts in one frame (BGR (H, W, 3) uint8, silhouette (H, W) 0/1).
+
+        ``predicted_uv`` (5, 2), NaN where unknown, replaces the tracker's own constant-velocity prediction.
+        """
+        p = self.params
+        if frame_bgr.shape[:2] != (self.height, self.width) or silhouette.shape != (self.height, self.width):
+            raise TrackError(f"camera {self.camera!r}: frame {frame_bgr.shape[:2]} / silhouette {silhouette.shape} "
+                             f"differ from the tracker's {self.height}x{self.width}")
+        sil8 = silhouette if silhouette.dtype == np.uint8 else silhouette.astype(np.uint8)
+        roi = cv2.boundingRect(sil8)
+        x0, y0, rw, rh = self._last_roi
+        self.prob[y0: y0 + rh, x0: x0 + rw] = 0
+        self._last_roi = roi
+        prob = self.skin.probability(frame_bgr, sil8, mode=p.mode, roi=roi, out=self.prob)
+
+        guess = self.centres + self.velocity
+        known = self.frames_since_seen <= p.memory_frames
+        if predicted_uv is not None:
+            pred = np.asarray(predicted_uv, np.float64).reshape(len(PART_NAMES), 2)
+            have = np.isfinite(pred).all(axis=1)
+            guess[have] = pred[have]
+            known = known | have
+
+        n = len(PART_NAMES)
+        centres = np.full((n, 2), np.nan)
+        status = np.zeros(n, np.int8)
+        windows = self.windows.copy()
+        mass = np.zeros(n)
+        axis = np.tile([1.0, 0.0], (n, 1))
+        elong = np.ones(n)
+        length = np.zeros(n)
+        max_win = max(p.min_window_px, int(round(p.max_window_fraction * self.person_height_px)))
+        max_jump = p.max_jump_fraction * self.person_height_px
+        for k in range(n):
+            if not known[k]:
+                continue
+            limit = min(max_win, int(np.ceil(p.max_window_scale * self.reference_size[k])))
+            window = self._search_window(guess[k], self.windows[k, 2:], limit)
+            if window is None:
+                continue
+            # CamShift measures the blob in its window grown by 10 px (OpenCV's fixed tolerance), which at 320x240
+            # reaches the other foot or the head: give it only the search window and a margin to look at.
+            x, y, w, h = window
+            margin = max(2, int(round(p.context_fraction * max(w, h))))
+            xa, ya = max(x - margin, 0), max(y - margin, 0)
+            xb, yb = min(x + w + margin, self.width), min(y + h + margin, self.height)
+            try:
+                _, win = cv2.CamShift(prob[ya:yb, xa:xb], (x - xa, y - ya, w, h), self._criteria)
+            except cv2.error:
+                continue
+            win = self._clip_window((win[0] + xa, win[1] + ya, win[2], win[3]), limit)
+            if win is None:
+                continue
+            m = _moments(prob, win)
+            if m is None or m[0] < p.min_mass_px:
+                continue
+            c = m[1:3]
+            if np.hypot(*(c - guess[k])) > max_jump:
+                continue
+            centres[k], status[k], windows[k], mass[k] = c, TRACKED, win, m[0]
+            axis[k], elong[k], length[k] = m[3:5], m[5], m[6]
+
+        self._split_now = np.zeros(n, bool)
+        self._resolve_collapses(prob, centres, status, windows, mass, guess)
+        if (status == LOST).any():
+            self._reacquire(prob, roi, centres, status, windows, mass, axis, elong, length, guess, known)
+        if p.ordered_feet and status[_L_FOOT] != LOST and status[_R_FOOT] != LOST:
+            # Feet do not cross: after they touch, two trackers may have swapped blobs. Swap them back.
+            left_u, right_u = centres[_L_FOOT, 0], centres[_R_FOOT, 0]
+            if (left_u < right_u) == self.left_is_right:
+                for array in (centres, status, windows, mass, axis, elong, length):
+                    array[[_L_FOOT, _R_FOOT]] = array[[_R_FOOT, _L_FOOT]]
+
+        # Bookkeeping for the next frame's prediction.
+        found = status != LOST
+        new_velocity = np.where((found & self.was_found)[:, None], centres - self.centres, 0.0)
+        self.velocity = np.where(found[:, None], np.nan_to_num(new_velocity), 0.0)
+        self.centres = np.where(found[:, None], centres, self.centres)
+        self.windows = np.where(found[:, None], windows, self.windows)
+        self.frames_since_seen = np.where(found, 0, self.frames_since_seen + 1)
+        self.was_found = found
+        alone = (status == TRACKED) & (mass > 0) & ~self._split_now
+        first = alone & ~self._mass_seen
+        self.reference_mass = np.where(first, mass, np.where(alone, 0.9 * self.reference_mass + 0.1 * mass,
+                                                             self.reference_mass))
+        self._mass_seen |= alone
+        return ViewObservation(camera=self.camera, centres_uv=centres, status=status, windows=windows, mass_px=mass,
+                               axis_uv=axis, elongation=elong, length_px=length)
+
+    # -- helpers --------------------------------------------------------------------------------------------------
+
+    def _search_window(self, centre: np.ndarray, size: np.ndarray, max_win: int) -> tuple[int, int, int, int] | None:
+        p = self.params
+        if not np.isfinite(centre).all():
+            return None
+        w, h = (np.clip(size * p.search_scale, p.min_window_px, max_win)).astype(int)
+        x = int(round(centre[0] - (w - 1) / 2))
+        y = int(round(centre[1] - (h - 1) / 2))
+        x0, y0 = max(x, 0), max(y, 0)
+        x1, y1 = min(x + w, self.width), min(y + h, self.height)
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            return None
+        return x0, y0, x1 - x0, y1 - y0
+
+    def _clip_window(self, win, max_win: int) -> tuple[int, int, int, int] | None:
+        x, y, w, h = (int(v) for v in win)
+        if w <= 0 or h <= 0:
+            return None
+        if w > max_win or h > max_win:  # shrink about the centre
+            cx, cy = x + w / 2, y + h / 2
+            w, h = min(w, max_win), min(h, max_win)
+            x, y = int(round(cx - w / 2)), int(round(cy - h / 2))
+        x0, y0 = max(x, 0), max(y, 0)
+        x1, y1 = min(x + w, self.width), min(y + h, self.height)
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            return None
+        return x0, y0, x1 - x0, y1 - y0
+
+    def _resolve_collapses(self, prob, centres, status, windows, mass, guess) -> None:
+        p = self.params
+        tracked = np.flatnonzero(status != LOST)
+        for a_i, a in enumerate(tracked):
+            for b in tracked[a_i + 1:]:
+                if status[a] == LOST or status[b] == LOST:
+                    continue
+                size = 0.25 * (windows[a, 2] + windows[a, 3] + windows[b, 2] + windows[b, 3])
+                if np.hypot(*(centres[a] - centres[b])) >= p.collapse_fraction * size:
+                    continue
+                if (a, b) in p.split_pairs and self._split(prob, a, b, centres, windows, mass, guess):
+                    continue
+                # Both on one blob: the one that had to move further from its own prediction lost it.
+                da = np.hypot(*(centres[a] - guess[a])) if np.isfinite(guess[a]).all() else np.inf
+                db = np.hypot(*(centres[b] - guess[b])) if np.isfinite(guess[b]).all() else np.inf
+                loser = a if da > db else b
+                status[loser] = LOST
+                centres[loser] = np.nan
+
+    def _split(self, prob, a, b, centres, windows, mass, guess) -> bool:
+        """Two parts side by side on one blob (feet together): if the blob holds skin for both, cut it across the line
+        between their predictions at its centroid and give each part its half. Returns whether it did."""
+        p = self.params
+        if not (np.isfinite(guess[a]).all() and np.isfinite(guess[b]).all()):
+            return False
+        apart = guess[a] - guess[b]
+        gap = np.hypot(*apart)
+        if gap < 1.0:
+            return False
+        apart /= gap
+        x0 = int(min(windows[a, 0], windows[b, 0]))
+        y0 = int(min(windows[a, 1], windows[b, 1]))
+        x1 = int(max(windows[a, 0] + windows[a, 2], windows[b, 0] + windows[b, 2]))
+        y1 = int(max(windows[a, 1] + windows[a, 3], windows[b, 1] + windows[b, 3]))
+        patch = prob[y0:y1, x0:x1].astype(np.float64)
+        total = patch.sum() / 255.0
+        if total < p.split_mass_ratio * max(self.reference_mass[a], self.reference_mass[b]):
+            return False
+        rows, cols = np.mgrid[y0:y1, x0:x1]
+        weight = patch.ravel()
+        u, v = cols.ravel().astype(np.float64), rows.ravel().astype(np.float64)
+        centre = np.array([np.sum(weight * u), np.sum(weight * v)]) / max(weight.sum(), 1e-9)
+        side = (u - centre[0]) * apart[0] + (v - centre[1]) * apart[1] >= 0  # a's side
+        halves = []
+        for mine in (side, ~side):
+            w = weight * mine
+            if w.sum() <= 0:
+                return False
+            halves.append((np.array([np.sum(w * u), np.sum(w * v)]) / w.sum(), w.sum() / 255.0))
+        for k, (c, m) in zip((a, b), halves):
+            centres[k], mass[k] = c, m
+            self._split_now[k] = True
+        return True
+
+    def _reacquire(self, prob, roi, centres, status, windows, mass, axis, elong, length, guess, known) -> None:
+        p = self.params
+        x0, y0, rw, rh = roi
+        if rw <= 0 or rh <= 0:
+            return
+        blobs = (prob[y0: y0 + rh, x0: x0 + rw] >= p.blob_threshold).astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(blobs, connectivity=8)
+        if n <= 1:
+            return
+        candidates = []
+        for b in range(1, n):
+            bx, by, bw, bh, area = stats[b]
+            if area < p.blob_min_px:
+                continue
+            win = (int(bx + x0), int(by + y0), int(bw), int(bh))
+            m = _moments(prob, win, labels=labels, label=b, offset=(x0, y0))
+            if m is None:
+                continue
+            # Blobs a tracker holds are not free.
+            held = any(status[k] != LOST and _inside_window(centres[k], win, grow=1) for k in range(len(status)))
+            if not held:
+                candidates.append((win, m))
+        if not candidates:
+            return
+        top, bottom = y0, y0 + rh
+        head_line = top + p.head_zone * rh
+        foot_line = bottom - p.foot_zone * rh
+        head_u = centres[_HEAD, 0] if status[_HEAD] != LOST else x0 + rw / 2
+        max_jump = p.max_jump_fraction * self.person_height_px
+        taken: set[int] = set()
+        # Parts with a recent position first, then by role: head, feet, hands.
+        order = sorted(np.flatnonzero(status == LOST), key=lambda k: (not known[k], (0, 3, 4, 1, 2).index(k)))
+        for k in order:
+            best, best_cost = None, np.inf
+            for i, (win, m) in enumerate(candidates):
+                if i in taken:
+                    continue
+                u, v = m[1], m[2]
+                if k == _HEAD and v > head_line:
+                    continue
+                if k in (_L_FOOT, _R_FOOT) and v < foot_line:
+                    continue
+                if k in (_L_FOOT, _R_FOOT) and p.ordered_feet and status[_L_FOOT + _R_FOOT - k] != LOST:
+                    other_u = centres[_L_FOOT + _R_FOOT - k, 0]
+                    if ((u > other_u) == self.left_is_right) != (k == _L_FOOT):
+                        continue
+                if k in (_L_HAND, _R_HAND, _L_FOOT, _R_FOOT) and status[_HEAD] != LOST:
+                    # The person's left is on the image's right in a view the person faces.
+                    on_left = (u > head_u) == self.left_is_right
+                    if k in (_L_HAND, _R_HAND) and on_left != (k == _L_HAND) and abs(u - head_u) > 0.05 * rw:
+                        continue
+                if known[k] and np.isfinite(guess[k]).all():
+                    cost = np.hypot(u - guess[k, 0], v - guess[k, 1])
+                    # As far as the part may jump in a frame, for each frame it has been gone.
+                    if cost > max_jump * (1 + self.frames_since_seen[k]):
+                        continue
+                else:
+                    # No recent position: the blob furthest out from the silhouette's middle (an extremity).
+                    cost = -np.hypot(u - (x0 + rw / 2), v - (y0 + rh / 2))
+                if cost < best_cost:
+                    best, best_cost = i, cost
+            if best is None:
+                continue
+            taken.add(best)
+            win, m = candidates[best]
+            centres[k], status[k], windows[k], mass[k] = m[1:3], REACQUIRED, win, m[0]
+            axis[k], elong[k], length[k] = m[3:5], m[5], m[6]
+
+
+def _moments(prob: np.ndarray, win, *, labels=None, label: int = 0, offset=(0, 0)):
+    """(mass_px, u, v, axis_u, axis_v, elongation, length_px) of the probability in window ``win`` (x, y, w, h), or
+    None if it is empty. With ``labels`` only the pixels of one connected component count."""
+    x, y, w, h = win
+    patch = prob[y: y + h, x: x + w]
+    if labels is not None:
+        ox, oy = offset
+        patch = np.where(labels[y - oy: y - oy + h, x - ox: x - ox + w] == label, patch, 0).astype(np.uint8)
+    m = cv2.moments(patch, binaryImage=False)
+    if m["m00"] <= 0:
+        return None
+    mass = m["m00"] / 255.0
+    u = m["m10"] / m["m00"] + x
+    v = m["m01"] / m["m00"] + y
+    mu20, mu02, mu11 = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
+    half_trace, det_term = 0.5 * (mu20 + mu02), np.hypot(0.5 * (mu20 - mu02), mu11)
+    major, minor = half_trace + det_term, max(half_trace - det_term, 1e-6)
+    angle = 0.5 * np.arctan2(2 * mu11, mu20 - mu02)
+    # A pixel's own extent (variance 1/12 per axis) keeps one-pixel-wide blobs from counting as infinitely long.
+    elongation = float(np.sqrt((major + 1 / 12) / (minor + 1 / 12)))
+    return np.array([mass, u, v, np.cos(angle), np.sin(angle), elongation, 4.0 * np.sqrt(major)])
+
+
+def _inside_window(centre: np.ndarray, win, *, grow: int = 0) -> bool:
+    if not np.isfinite(centre).all():
+        return False
+    x, y, w, h = win
+    return x - grow <= centre[0] <= x + w - 1 + grow and y - grow <= centre[1] <= y + h - 1 + grow

@@ -1,0 +1,108 @@
+"""Skin colour: learned from drawn parts of known colour, its probability image, hue wrapping, and refusals."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from vhcap.gvd import LABEL_BODY, decompose
+from vhcap.skin import SkinError, SkinParams, fit_skin_model
+from vhcap.take import Take
+from vhcap.video import read_video
+
+H, W = 120, 160
+
+
+def hsv_to_bgr(h: int, s: int, v: int) -> tuple[int, int, int]:
+    return tuple(int(x) for x in cv2.cvtColor(np.uint8([[[h, s, v]]]), cv2.COLOR_HSV2BGR)[0, 0])
+
+
+def scene(skin_hsv=(12, 110, 170), clothes_hsv=(110, 150, 120), noise=4.0, seed=0):
+    """Five skin discs on a clothes rectangle, on a grey background; returns frame, parts (5, H, W), clothes, sil."""
+    rng = np.random.default_rng(seed)
+    frame = np.full((H, W, 3), 128, np.uint8)
+    clothes = np.zeros((H, W), np.uint8)
+    cv2.rectangle(clothes, (50, 20), (110, 110), 1, -1)
+    frame[clothes != 0] = hsv_to_bgr(*clothes_hsv)
+    parts = np.zeros((5, H, W), bool)
+    for k, (u, v) in enumerate(((80, 15), (115, 40), (45, 40), (95, 112), (65, 112))):
+        disc = np.zeros((H, W), np.uint8)
+        cv2.circle(disc, (u, v), 5, 1, -1)
+        parts[k] = disc != 0
+        frame[parts[k]] = hsv_to_bgr(*skin_hsv)
+    noisy = np.clip(frame + rng.normal(0.0, noise, frame.shape), 0, 255).astype(np.uint8)
+    body = (clothes != 0) & ~parts.any(axis=0)
+    return noisy, parts, body, parts.any(axis=0) | body
+
+
+def test_model_covers_the_skin_and_not_the_clothes():
+    frame, parts, body, sil = scene()
+    model = fit_skin_model([frame], [parts], [body], camera="cam_0")
+    assert abs(model.mean_hsv[0] - 12) < 2 and model.lower[0] <= 12 <= model.upper[0]
+    assert model.part_fraction > 0.9 and model.clothes_fraction < 0.01
+    for mode in ("histogram", "interval"):
+        prob = model.probability(frame, sil, mode=mode)
+        skin = parts.any(axis=0)
+        assert prob[skin].mean() > 100, mode
+        assert prob[body].max() == 0 and prob[~sil].max() == 0, mode
+    # Outside the silhouette nothing counts, even skin colour (a poster behind the person).
+    assert model.probability(frame, np.zeros((H, W), np.uint8)).max() == 0
+
+
+def test_probability_in_a_box_equals_the_full_image_there():
+    frame, parts, body, sil = scene(seed=1)
+    model = fit_skin_model([frame], [parts], [body])
+    full = model.probability(frame, sil)
+    roi = (40, 10, 60, 70)
+    boxed = model.probability(frame, sil, roi=roi)
+    x, y, w, h = roi
+    np.testing.assert_array_equal(boxed[y:y + h, x:x + w], full[y:y + h, x:x + w])
+    assert boxed.sum() == boxed[y:y + h, x:x + w].sum()
+
+
+def test_hue_intervals_wrap_through_red():
+    frame, parts, body, sil = scene(skin_hsv=(178, 150, 180), noise=6.0, seed=2)
+    model = fit_skin_model([frame], [parts], [body])
+    assert model.lower[0] > model.upper[0]  # e.g. 172..4
+    prob = model.probability(frame, sil, mode="interval")
+    assert (prob[parts.any(axis=0)] == 255).mean() > 0.9
+    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+    skin_hues = hsv[parts.any(axis=0)][:, 0]
+    assert (skin_hues < 10).any() and (skin_hues > 170).any()  # the noise really crossed 0
+
+
+def test_skin_coloured_clothes_are_refused():
+    frame, parts, body, sil = scene(clothes_hsv=(13, 105, 160))
+    with pytest.raises(SkinError, match=r"cam_1.*clothes pixels.*skin colour"):
+        fit_skin_model([frame], [parts], [body], camera="cam_1")
+
+
+def test_no_usable_skin_is_refused():
+    frame, parts, body, _ = scene(skin_hsv=(12, 5, 10))  # black, greyish: no hue
+    with pytest.raises(SkinError, match="bright and coloured"):
+        fit_skin_model([frame], [parts], [body], camera="cam_0")
+    frame, parts, body, _ = scene()
+    with pytest.raises(SkinError, match="same number"):
+        fit_skin_model([frame], [parts, parts], [body])
+
+
+def test_parameters_are_checked():
+    with pytest.raises(SkinError, match="hue_bins"):
+        SkinParams(hue_bins=1)
+
+
+def test_tiny_take_skin_from_the_gvd_regions(tiny_take):
+    take = Take(tiny_take)
+    truth = take.truth
+    frame = read_video(take.video_path("cam_0"), frames=[0])[0]
+    sil = truth.silhouettes(0)[0]
+    dec = decompose(sil, camera="cam_0")
+    model = fit_skin_model([frame], [np.stack([dec.labels == k for k in range(5)])], [dec.labels == LABEL_BODY],
+                           camera="cam_0")
+    later = truth.init_frames + 4
+    frame = read_video(take.video_path("cam_0"), frames=[later])[0]
+    sil = truth.silhouettes(later)[0]
+    true_skin = truth.part_masks(later)[0].any(axis=0)
+    prob = model.probability(frame, sil)
+    assert prob[true_skin].mean() > 8 * max(prob[sil & ~true_skin].mean(), 1.0)
