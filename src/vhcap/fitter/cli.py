@@ -4,28 +4,108 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
+from pathlib import Path
 
 from vhcap import console
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from vhcap.fitter.fit import FitParams
+
+    d = FitParams()
     p = argparse.ArgumentParser(
         prog="vhcap-fit",
         description=(
-            "Offline fitter: fits the two-layer kinematic skeleton (layer 1 aimed at the tracked head, wrists and "
-            "ankles; layer 2's elbow and knee twist searched in the voxel hull) to every frame of a recording, and "
-            "writes pose.bvh, joints.npz, body.toml and a rerun recording."
+            "Offline fitter: fits the two-layer kinematic skeleton (layer 1 hung from the tracked head with the torso's "
+            "orientation searched in the hull, aimed at the wrists and ankles estimated from the hands and feet; layer "
+            "2's elbow and knee twist searched in the voxel hull) to every frame of a recording, and writes "
+            "OUT/pose.bvh (Y up, facing +Z, centimetres, root offset zero), OUT/joints.npz (world metres, "
+            "vhcap's 15 joint names, a validity mask), OUT/body.toml and OUT/fit.rrd (rerun)."
         ),
+        epilog="examples:\n  vhcap-fit take1.npz --out fit1\n  vhcap-fit take1.npz --out fit1 --body fit0/body.toml\n"
+               "  vhcap-fit --from-take synthetic_take --out fit2     (hulls from the true silhouettes, truth "
+               "features)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("recording", help="recording.npz written by vhcap-server")
-    p.add_argument("--out", default="fit", help="output folder (default: fit)")
-    p.add_argument("--body", help="body.toml with the body dimensions (default: estimated from the init pose)")
+    p.add_argument("recording", nargs="?", type=Path, help="recording.npz written by vhcap-server")
+    p.add_argument("--out", type=Path, default=Path("fit"), help="output folder (default: fit)")
+    p.add_argument("--body", type=Path, help="body.toml with the body dimensions (default: estimated from the init "
+                                             "pose)")
+    p.add_argument("--init-frames", type=int, default=None,
+                   help="frames of the init pose at the start (default: from the recording, else detected)")
+    p.add_argument("--samples", type=int, default=d.layer2.samples, help=f"layer-2 volume samples per limb "
+                                                                         f"(default: {d.layer2.samples})")
+    p.add_argument("--steps", type=int, default=d.layer2.steps, help=f"layer-2 angles per search "
+                                                                     f"(default: {d.layer2.steps})")
+    p.add_argument("--interval", type=float, default=d.layer2.interval_deg,
+                   help=f"layer-2 search half-interval, degrees (default: {d.layer2.interval_deg:g})")
+    p.add_argument("--exponent", type=float, default=d.layer2.exponent,
+                   help=f"layer-2 score exponent p (default: {d.layer2.exponent:g})")
+    p.add_argument("--bent-ratio", type=float, default=d.layer2.bent_ratio,
+                   help=f"search a limb when its layer-1 length is below this fraction of its full length "
+                        f"(default: {d.layer2.bent_ratio:g})")
+    p.add_argument("--no-twist", action="store_true", help="no layer-2 search (elbows and knees from the cosine law "
+                                                           "with the rest bend direction)")
+    p.add_argument("--upright", action="store_true",
+                   help="keep the torso upright and facing the front cameras (the paper's layer 1) instead of "
+                        "searching its orientation in the hull")
+    p.add_argument("--bvh-unit", choices=("cm", "m"), default="cm", help="length unit of pose.bvh (default: cm)")
+    p.add_argument("--from-take", type=Path, default=None, metavar="TAKE",
+                   help="make the recording from a synthetic take first (hulls carved from its true silhouettes, "
+                        "features from its truth) and fit that; RECORDING is then where to write it "
+                        "(default: OUT/recording.npz)")
+    p.add_argument("--noise", type=float, default=0.0, help="with --from-take: feature noise, metres per axis")
+    p.add_argument("--no-rrd", action="store_true", help="do not write fit.rrd")
+    p.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    build_parser().parse_args(argv)
-    return console.not_yet("vhcap-fit", "the skeleton fitter", issue=8)
+    args = build_parser().parse_args(argv)
+    console.setup_logging(args.verbose)
+    from vhcap.fitter.body import read_body
+    from vhcap.fitter.fit import FitParams
+    from vhcap.fitter.run import fit_recording, write_outputs
+    from vhcap.recording import read_recording
+
+    try:
+        d = FitParams()
+        params = replace(
+            d, twist_search=not args.no_twist, torso=replace(d.torso, fit=not args.upright),
+            layer2=replace(d.layer2, samples=args.samples, steps=args.steps, interval_deg=args.interval,
+                           exponent=args.exponent, bent_ratio=args.bent_ratio))
+    except ValueError as exc:
+        return console.fail(str(exc))
+    if args.init_frames is not None and args.init_frames < 1:
+        return console.fail(f"--init-frames must be at least 1, got {args.init_frames}")
+    path = args.recording
+    try:
+        if args.from_take is not None:
+            from vhcap.fitter.synthetic import recording_from_take
+            from vhcap.take import Take
+
+            path = path or args.out / "recording.npz"
+            args.out.mkdir(parents=True, exist_ok=True)
+            recording_from_take(Take(args.from_take), path, noise_m=args.noise,
+                                progress=console.Progress("carving hulls"))
+        if path is None:
+            return console.fail("give a recording.npz (or --from-take TAKE)")
+        recording = read_recording(path)
+        if recording.n_frames == 0:
+            return console.fail(f"{path}: the recording has no frames")
+        body = read_body(args.body) if args.body is not None else None
+        fit = fit_recording(recording, body=body, params=params, init_frames=args.init_frames,
+                            progress=console.Progress("fitting"))
+        paths = write_outputs(args.out, fit, recording, bvh_unit=0.01 if args.bvh_unit == "cm" else 1.0,
+                              rerun=not args.no_rrd)
+    except ValueError as exc:
+        return console.fail(str(exc))
+    valid = fit.valid.mean() if fit.valid.size else 0.0
+    console.say(f"fitted {len(fit.joints)} frames ({100 * valid:.1f} % of joints valid; body {fit.body_source})")
+    for name, p in paths.items():
+        console.say(f"  {name:6s} {p}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,285 @@
+"""The per-frame fit of the two-layer skeleton (METHOD.md steps 8 to 10) and the whole-recording driver.
+
+:class:`Fitter` keeps the state that carries from frame to frame (the feature filter, the torso's angles, each limb's
+twist theta and whether it was bent), so :meth:`Fitter.fit_frame` runs live, frame by frame, as well as offline.
+Each frame:
+
+1. the features go through the causal filter (:mod:`vhcap.fitter.filter`): lost parts are predicted for a few frames,
+   then held;
+2. layer 1: the root is put at the head; the torso's yaw, pitch and roll are searched in the hull about their last
+   values (:mod:`vhcap.fitter.torso`; ``TorsoParams(fit=False)`` keeps it upright, the paper's assumption), which
+   places neck, pelvis, shoulders and hips as a rigid body hanging from the head; each shoulder-to-wrist and
+   hip-to-ankle segment takes the measured length and the shortest rotation onto its target;
+3. layer 2 (:mod:`vhcap.fitter.layer2`): elbows and knees by the law of cosines, the twist searched in the hull for
+   bent limbs; wrists and ankles come from the hand and foot centres and the chain's own lower bones;
+4. the global bone rotations of the output skeleton (:mod:`vhcap.fitter.skeleton`) and, by forward kinematics from
+   them, the 15 joints: ``joints.npz`` and ``pose.bvh`` therefore agree exactly.
+
+A joint is *valid* when every feature it depends on was measured in this frame (the head for all joints; the hand or
+foot for its limb's middle and end joints). A limb whose part is lost beyond the filter's prediction holds its last
+pose relative to the torso.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import JOINT_NAMES, PART_NAMES
+from vhcap.fitter.body import BodyDims
+from vhcap.fitter.filter import FRESH, LOST, FeatureFilter, FilterParams
+from vhcap.fitter.layer2 import (
+    LIMB_NAMES, SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, LimbResult, fit_limbs, sample_cylinders,
+)
+from vhcap.fitter.skeleton import BONE, BONE_NAMES, JOINT_BONES, bone_frame, forward_kinematics, local_from_global
+from vhcap.fitter.skeleton import rest_skeleton
+from vhcap.fitter.torso import TorsoParams, fit_torso, torso_rotations, torso_samples
+from vhcap.grid import VoxelGrid
+
+log = logging.getLogger(__name__)
+
+J = {name: i for i, name in enumerate(JOINT_NAMES)}
+_PART = {name: i for i, name in enumerate(PART_NAMES)}
+#: Per limb (LIMB_NAMES order): the tracked part, the root / middle / end joints and bones, rest direction and
+#: rest bend direction (world axes, the T-pose facing -y).
+_LIMBS = (
+    ("l_hand", "l_shoulder", "l_elbow", "l_wrist", "LeftArm", "LeftForeArm", "LeftHand", (1, 0, 0), (0, 1, 0)),
+    ("r_hand", "r_shoulder", "r_elbow", "r_wrist", "RightArm", "RightForeArm", "RightHand", (-1, 0, 0), (0, 1, 0)),
+    ("l_foot", "l_hip", "l_knee", "l_ankle", "LeftUpLeg", "LeftLeg", "LeftFoot", (0, 0, -1), (0, -1, 0)),
+    ("r_foot", "r_hip", "r_knee", "r_ankle", "RightUpLeg", "RightLeg", "RightFoot", (0, 0, -1), (0, -1, 0)),
+)
+_REST_DIR = np.array([limb[7] for limb in _LIMBS], np.float64)
+_REST_BEND = np.array([limb[8] for limb in _LIMBS], np.float64)
+_REST_HINGE = np.cross(_REST_DIR, _REST_BEND)
+_TORSO_JOINTS = [J[n] for n in ("head", "neck", "pelvis", "l_shoulder", "r_shoulder", "l_hip", "r_hip")]
+
+
+@dataclass(frozen=True)
+class FitParams:
+    layer2: Layer2Params = field(default_factory=Layer2Params)
+    torso: TorsoParams = field(default_factory=TorsoParams)
+    filter: FilterParams = field(default_factory=FilterParams)
+    #: False: no twist search (theta stays at its rest-bend prior): "without layer 2" in ``vhcap eval``.
+    twist_search: bool = True
+    #: Layer-2 samples inside a capsule along the torso of this fraction of its half-width count for nothing.
+    torso_exclusion: float = 0.8
+    fps: float = 30.0
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """One fitted frame. Joints in :data:`vhcap.JOINT_NAMES` order, world metres."""
+
+    joints: npt.NDArray[np.float64]  # (15, 3)
+    valid: npt.NDArray[np.bool_]  # (15,)
+    global_rotations: npt.NDArray[np.float64]  # (B, 3, 3) world_from_bone relative to the rest pose, BONE_NAMES
+    pelvis: npt.NDArray[np.float64]  # (3,) the BVH root
+    theta: npt.NDArray[np.float64]  # (4,) layer-2 twist per limb (LIMB_NAMES), radians
+    bent: npt.NDArray[np.bool_]  # (4,) limbs noticeably bent (searched)
+    torso_angles: npt.NDArray[np.float64]  # (3,) yaw, pitch, roll, radians
+    filled: npt.NDArray[np.float64]  # (4,) fraction of each limb's samples in the hull
+    features: npt.NDArray[np.float64]  # (5, 3) the filtered features used
+    feature_status: npt.NDArray[np.int8]  # (5,) FRESH / PREDICTED / LOST (vhcap.fitter.filter)
+
+    @property
+    def local_rotations(self) -> npt.NDArray[np.float64]:
+        return local_from_global(self.global_rotations)
+
+
+class Fitter:
+    """The per-frame fit, with its state. ``Fitter(body, grid, params).fit_frame(occupancy, features3d,
+    confidence3d)`` -> :class:`FitResult`; see the module docstring."""
+
+    def __init__(self, body: BodyDims, grid: VoxelGrid, params: FitParams | None = None) -> None:
+        self.body = body
+        self.grid = grid
+        self.params = params or FitParams()
+        self.rest = rest_skeleton(body)
+        b = body
+        lp = self.params.layer2
+        radii = ((b.upper_arm_radius, b.forearm_radius),) * 2 + ((b.thigh_radius, b.shin_radius),) * 2
+        self.samples = np.ascontiguousarray(np.stack([
+            sample_cylinders(lp.samples, r, radius_fraction=lp.radius_fraction, span=lp.bone_span) for r in radii]))
+        self.torso_samples = np.ascontiguousarray(torso_samples(body, self.params.torso))
+        self.lengths = np.array([[b.upper_arm, b.forearm]] * 2 + [[b.thigh, b.shin]] * 2)
+        self.part_offsets = np.array([[b.hand_offset, 0.0]] * 2 + [[b.foot_offset_down, b.foot_offset_forward]] * 2)
+        self.filter = FeatureFilter(len(PART_NAMES), self.params.fps, self.params.filter)
+        mode = SEARCH_NONE
+        if self.params.twist_search:
+            mode = SEARCH_GLOBAL if lp.global_steps > 0 else SEARCH_LOCAL
+        self.search = np.full(4, mode, np.int8)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the motion so far (the next frame starts from the init pose)."""
+        self.filter = FeatureFilter(len(PART_NAMES), self.params.fps, self.params.filter)
+        self.torso_angles = np.zeros(3)
+        self.theta = np.zeros(4)
+        self.was_bent = np.zeros(4, bool)
+        self.previous: FitResult | None = None
+        self.frames = 0
+
+    # -- the steps ------------------------------------------------------------------------------------------------
+
+    def layer1(self, head: npt.NDArray[np.float64], torso_angles: npt.NDArray[np.float64]
+               ) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray[np.float64]]]:
+        """The torso's rotation and its joints hanging from the root at ``head``: a chain of 4x4 transforms, root
+        (head) -> neck -> pelvis -> hips, neck -> shoulders. Returns (world_from_torso (3, 3), joints by name)."""
+        b = self.body
+        r = torso_rotations(*torso_angles)
+        root = np.eye(4)
+        root[:3, :3], root[:3, 3] = r, head  # world_from_head: the root's rotation is the torso's
+        neck = root @ _translation((0.0, 0.0, -b.neck_to_head))
+        pelvis = neck @ _translation((0.0, 0.0, -b.torso))
+        joints = {
+            "head": root[:3, 3], "neck": neck[:3, 3], "pelvis": pelvis[:3, 3],
+            "l_shoulder": (neck @ _translation((b.shoulder_half_width, 0.0, -b.shoulder_drop)))[:3, 3],
+            "r_shoulder": (neck @ _translation((-b.shoulder_half_width, 0.0, -b.shoulder_drop)))[:3, 3],
+            "l_hip": (pelvis @ _translation((b.hip_half_width, 0.0, -b.hip_drop)))[:3, 3],
+            "r_hip": (pelvis @ _translation((-b.hip_half_width, 0.0, -b.hip_drop)))[:3, 3],
+        }
+        return r, joints
+
+    def fit_frame(self, occupancy: npt.NDArray[np.bool_] | None, features3d: npt.ArrayLike,
+                  confidence3d: npt.ArrayLike | None = None) -> FitResult:
+        """Fit one frame: ``occupancy`` the hull (bool of ``grid.shape``, or None when no hull was made),
+        ``features3d`` (5, 3) PART_NAMES order with NaN where lost, ``confidence3d`` (5,)."""
+        features = np.asarray(features3d, np.float64)
+        if features.shape != (len(PART_NAMES), 3):
+            raise ValueError(f"fit_frame: features3d must have shape (5, 3), got {features.shape}")
+        have_hull = occupancy is not None
+        if have_hull:
+            occupancy = self.grid.check_occupancy(occupancy, "fit_frame: occupancy")
+            have_hull = bool(occupancy.any())
+        parts, status = self.filter.update(features, confidence3d)
+        self.frames += 1
+        prev = self.previous
+        if status[_PART["head"]] == LOST:
+            if prev is None:
+                return self._empty(parts, status)
+            held = FitResult(**{**prev.__dict__, "valid": np.zeros(len(JOINT_NAMES), bool), "features": parts,
+                                "feature_status": status})
+            self.previous = held
+            return held
+        head = parts[_PART["head"]]
+        p = self.params
+        if have_hull and p.torso.fit:
+            angles, _ = fit_torso(occupancy, self.grid, head, self.torso_samples, self.torso_angles, p.torso,
+                                  self.body)
+        else:
+            angles = self.torso_angles.copy() if p.torso.fit else np.zeros(3)
+        r_torso, layer1 = self.layer1(head, angles)
+        roots = np.stack([layer1[limb[1]] for limb in _LIMBS])
+        limb_parts = np.stack([parts[_PART[limb[0]]] for limb in _LIMBS])
+        search = self.search.copy() if have_hull else np.zeros(4, np.int8)
+        lost = np.array([status[_PART[limb[0]]] == LOST or not np.isfinite(limb_parts[k]).all()
+                         for k, limb in enumerate(_LIMBS)])
+        if prev is not None and lost.any():
+            r_prev = torso_rotations(*prev.torso_angles)
+            for k in np.flatnonzero(lost):
+                prev_root = prev.joints[J[_LIMBS[k][1]]]
+                prev_part = prev.features[_PART[_LIMBS[k][0]]]
+                if np.isfinite(prev_part).all():
+                    limb_parts[k] = roots[k] + r_torso @ r_prev.T @ (prev_part - prev_root)
+                search[k] = SEARCH_NONE
+        for k in np.flatnonzero(~np.isfinite(limb_parts).all(axis=1)):  # never seen: hang the limb straight
+            limb_parts[k] = roots[k] + r_torso @ _REST_DIR[k] * (self.lengths[k].sum() + self.part_offsets[k, 0])
+            search[k] = SEARCH_NONE
+        left = r_torso[:, 0]
+        side_ref = np.stack([left] * 4)
+        radius = p.torso_exclusion * min(self.body.chest_half_width, self.body.chest_half_depth * 1.5)
+        torso_capsule = (layer1["pelvis"] + r_torso @ np.array([0.0, 0.0, 0.1 * self.body.torso]),
+                         layer1["neck"] - r_torso @ np.array([0.0, 0.0, 0.05 * self.body.torso]), radius)
+        limbs = fit_limbs(occupancy if have_hull else np.zeros(self.grid.shape, bool), self.grid, roots=roots,
+                          parts=limb_parts, side_ref=side_ref, part_offsets=self.part_offsets, lengths=self.lengths,
+                          rest_dir=_REST_DIR, rest_bend=_REST_BEND, theta_prev=self.theta, search=search,
+                          was_bent=self.was_bent, samples=self.samples, params=p.layer2, torso=torso_capsule)
+        self.theta = limbs.theta
+        if p.torso.fit and p.torso.knee_yaw_gain > 0 and have_hull:
+            angles = angles.copy()
+            angles[0] += p.torso.knee_yaw_gain * self._knee_yaw_error(limbs, angles[0])
+        self.was_bent = limbs.bent & (search != SEARCH_NONE) | (self.was_bent & (search == SEARCH_NONE))
+        self.torso_angles = angles
+        rotations = self._global_rotations(r_torso, roots, limbs, left)
+        world_from_bone = forward_kinematics(self.rest, local_from_global(rotations)[None], layer1["pelvis"][None])[0]
+        joints = world_from_bone[JOINT_BONES, :3, 3]
+        valid = np.ones(len(JOINT_NAMES), bool)
+        if status[_PART["head"]] != FRESH:
+            valid[:] = False
+        for k, limb in enumerate(_LIMBS):
+            if status[_PART[limb[0]]] != FRESH:
+                valid[[J[limb[2]], J[limb[3]]]] = False
+        features_used = parts.copy()
+        for k, limb in enumerate(_LIMBS):
+            features_used[_PART[limb[0]]] = limb_parts[k]
+        result = FitResult(joints=joints, valid=valid, global_rotations=rotations, pelvis=layer1["pelvis"].copy(),
+                           theta=limbs.theta.copy(), bent=limbs.bent.copy(), torso_angles=angles.copy(),
+                           filled=limbs.filled.copy(), features=features_used, feature_status=status)
+        self.previous = result
+        return result
+
+    def _knee_yaw_error(self, limbs: LimbResult, yaw: float) -> float:
+        """The wrapped angle from the torso's front to the mean horizontal direction of the clearly bent knees."""
+        ratio = self.params.torso.knee_ratio
+        s = c = 0.0
+        for k in (2, 3):
+            if not limbs.bent[k] or limbs.length[k] > ratio * self.lengths[k].sum():
+                continue
+            bend = limbs.bend[k]
+            weight = math.hypot(bend[0], bend[1])
+            if weight < 0.5:
+                continue
+            knee_yaw = math.atan2(bend[0], -bend[1])  # the front at yaw psi is (sin psi, -cos psi, 0)
+            if math.cos(knee_yaw - yaw) < math.cos(math.radians(self.params.torso.knee_gate_deg)):
+                continue  # a knee found pointing sideways or back is a failed twist search, not a turn
+            s += weight * math.sin(knee_yaw - yaw)
+            c += weight * math.cos(knee_yaw - yaw)
+        if s == 0.0 and c == 0.0:
+            return 0.0
+        return math.atan2(s, c)
+
+    def _global_rotations(self, r_torso: np.ndarray, roots: np.ndarray, limbs: LimbResult, left: np.ndarray
+                          ) -> np.ndarray:
+        rotations = np.broadcast_to(np.eye(3), (len(BONE_NAMES), 3, 3)).copy()
+        for name in ("Hips", "Spine", "Neck", "Head"):
+            rotations[BONE[name]] = r_torso
+        rest_frames = bone_frame(_REST_DIR, _REST_HINGE)
+        for k, limb in enumerate(_LIMBS):
+            upper = _unit(limbs.middle[k] - roots[k])
+            lower = _unit(limbs.end[k] - limbs.middle[k])
+            hinge = limbs.hinge[k]
+            rotations[BONE[limb[4]]] = bone_frame(upper, hinge) @ rest_frames[k].T
+            lower_rot = bone_frame(lower, hinge) @ rest_frames[k].T
+            rotations[BONE[limb[5]]] = lower_rot
+            if k < 2:
+                rotations[BONE[limb[6]]] = lower_rot  # the hand continues the forearm
+            else:
+                forward = _unit(np.cross(lower, left))
+                world = np.stack([forward, lower, np.cross(forward, lower)], axis=-1)
+                rest = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]).T  # forward, down, cross
+                rotations[BONE[limb[6]]] = world @ rest.T
+        return rotations
+
+    def _empty(self, parts, status) -> FitResult:
+        nan = np.full((len(JOINT_NAMES), 3), np.nan)
+        return FitResult(joints=nan, valid=np.zeros(len(JOINT_NAMES), bool),
+                         global_rotations=np.broadcast_to(np.eye(3), (len(BONE_NAMES), 3, 3)).copy(),
+                         pelvis=np.full(3, np.nan), theta=self.theta.copy(), bent=np.zeros(4, bool),
+                         torso_angles=self.torso_angles.copy(), filled=np.zeros(4), features=parts,
+                         feature_status=status)
+
+
+def _translation(t) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = t
+    return m
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-12 else v

@@ -1,0 +1,193 @@
+"""Fit a whole recording offline and write the fitter's files (``vhcap-fit``'s work, without the command line).
+
+Outputs in the folder given (METHOD.md step 11):
+
+- ``pose.bvh``: the skeleton and per-frame rotations (convention: :mod:`vhcap.fitter.skeleton`);
+- ``joints.npz``: ``joints`` (F, 15, 3) world metres, ``joint_names`` (:data:`vhcap.JOINT_NAMES`), ``valid``
+  (F, 15) bool, ``frame_index`` (F,), ``fps``, ``theta`` (F, 4) the layer-2 twists (``limb_names``), ``bent`` (F, 4),
+  ``torso_angles`` (F, 3) yaw/pitch/roll radians, ``features`` (F, 5, 3) the filtered features, ``init_frames``,
+  ``format_version`` 1;
+- ``body.toml``: the body dimensions used (:mod:`vhcap.fitter.body`);
+- ``fit.rrd``: a rerun recording of the hull, the features and the skeleton over time (:mod:`vhcap.fitter.view`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import JOINT_NAMES, PART_NAMES, rle
+from vhcap.files import atomic_path
+from vhcap.fitter.body import BodyDims, detect_init_frames, estimate_body, write_body
+from vhcap.fitter.fit import FitParams, FitResult, Fitter
+from vhcap.fitter.layer2 import LIMB_NAMES
+from vhcap.fitter.skeleton import rest_skeleton, to_bvh
+from vhcap.grid import VoxelGrid
+from vhcap.recording import Recording
+
+log = logging.getLogger(__name__)
+
+JOINTS_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FitOutput:
+    """A fitted recording (F frames)."""
+
+    body: BodyDims
+    body_source: str
+    init_frames: int
+    fps: float
+    frame_index: npt.NDArray[np.int64]  # (F,)
+    joints: npt.NDArray[np.float64]  # (F, 15, 3)
+    valid: npt.NDArray[np.bool_]  # (F, 15)
+    global_rotations: npt.NDArray[np.float64]  # (F, B, 3, 3)
+    pelvis: npt.NDArray[np.float64]  # (F, 3)
+    theta: npt.NDArray[np.float64]  # (F, 4)
+    bent: npt.NDArray[np.bool_]  # (F, 4)
+    torso_angles: npt.NDArray[np.float64]  # (F, 3)
+    features: npt.NDArray[np.float64]  # (F, 5, 3)
+
+
+def recording_grid(recording: Recording) -> VoxelGrid:
+    try:
+        return VoxelGrid(lower=recording["grid_lo"], upper=recording["grid_hi"],
+                         shape=tuple(int(v) for v in recording["grid_shape"]))
+    except ValueError as exc:
+        raise ValueError(f"{recording.path}: grid_lo/grid_hi/grid_shape: {exc}") from None
+
+
+def recording_settings(recording: Recording) -> dict:
+    try:
+        settings = json.loads(str(recording["settings"])) if "settings" in recording.arrays else {}
+    except json.JSONDecodeError:
+        settings = {}
+    return settings if isinstance(settings, dict) else {}
+
+
+def recording_fps(recording: Recording) -> float:
+    fps = recording_settings(recording).get("fps")
+    if isinstance(fps, (int, float)) and fps > 0:
+        return float(fps)
+    t = recording["trigger_time"]
+    steps = np.diff(t[np.isfinite(t)])
+    steps = steps[steps > 0]
+    return float(1.0 / np.median(steps)) if steps.size else 30.0
+
+
+def hull_of(recording: Recording, grid: VoxelGrid, f: int, out: np.ndarray) -> np.ndarray | None:
+    data = recording.hull_rle(f)
+    if not data:
+        return None
+    return rle.decode(data, grid, out=out)
+
+
+def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int | None = None
+                        ) -> tuple[BodyDims, int]:
+    """The body estimated from the recording's init-pose frames, and their count (from the recording's settings,
+    else detected: :func:`vhcap.fitter.body.detect_init_frames`)."""
+    feats = recording["features3d"]
+    if init_frames is None:
+        given = recording_settings(recording).get("init_frames")
+        init_frames = int(given) if isinstance(given, int) and given > 0 else detect_init_frames(feats)
+    init_frames = max(1, min(init_frames, recording.n_frames))
+    scratch = np.empty(grid.shape, bool)
+    hulls = []
+    for f in range(init_frames):
+        h = hull_of(recording, grid, f, scratch)
+        if h is not None:
+            hulls.append(h.copy())
+    return estimate_body(feats[:init_frames], hulls, grid), init_frames
+
+
+def fit_recording(recording: Recording, *, body: BodyDims | None = None, params: FitParams | None = None,
+                  init_frames: int | None = None, progress: Callable[[int, int], None] | None = None,
+                  frames: slice | None = None) -> FitOutput:
+    """Fit every frame of ``recording`` (or ``frames``); the body is estimated from the init pose unless given."""
+    grid = recording_grid(recording)
+    fps = recording_fps(recording)
+    if body is None:
+        body, init_frames = body_from_recording(recording, grid, init_frames)
+        source = f"estimated from init frames 0..{init_frames - 1} of {recording.path}"
+    else:
+        source = "given"
+        init_frames = init_frames or 0
+    params = params or FitParams()
+    if params.fps != fps:
+        from dataclasses import replace
+
+        params = replace(params, fps=fps)
+    fitter = Fitter(body, grid, params)
+    indices = range(recording.n_frames)[frames] if frames is not None else range(recording.n_frames)
+    results: list[FitResult] = []
+    scratch = np.empty(grid.shape, bool)
+    feats, conf = recording["features3d"], recording["confidence3d"]
+    for i, f in enumerate(indices):
+        occ = hull_of(recording, grid, f, scratch)
+        results.append(fitter.fit_frame(occ, feats[f], conf[f]))
+        if progress is not None:
+            progress(i + 1, len(indices))
+    return FitOutput(
+        body=body, body_source=source, init_frames=int(init_frames), fps=fps,
+        frame_index=np.asarray(recording["frame_index"])[list(indices)],
+        joints=np.stack([r.joints for r in results]), valid=np.stack([r.valid for r in results]),
+        global_rotations=np.stack([r.global_rotations for r in results]),
+        pelvis=np.stack([r.pelvis for r in results]), theta=np.stack([r.theta for r in results]),
+        bent=np.stack([r.bent for r in results]), torso_angles=np.stack([r.torso_angles for r in results]),
+        features=np.stack([r.features for r in results]),
+    )
+
+
+def write_joints(path: str | Path, fit: FitOutput) -> None:
+    path = Path(path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(
+            tmp, format_version=np.int64(JOINTS_FORMAT_VERSION), joints=fit.joints,
+            joint_names=np.array(JOINT_NAMES), valid=fit.valid, frame_index=fit.frame_index,
+            fps=np.float64(fit.fps), theta=fit.theta, bent=fit.bent, limb_names=np.array(LIMB_NAMES),
+            torso_angles=fit.torso_angles, features=fit.features, part_names=np.array(PART_NAMES),
+            init_frames=np.int64(fit.init_frames))
+
+
+def read_joints(path: str | Path) -> dict[str, np.ndarray]:
+    """Read ``joints.npz``; ValueError naming the file and field."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable joints.npz ({exc})") from None
+    if int(arrays.get("format_version", -1)) != JOINTS_FORMAT_VERSION:
+        raise ValueError(f"{path}: format_version {arrays.get('format_version')}, expected {JOINTS_FORMAT_VERSION}")
+    for key in ("joints", "joint_names", "valid"):
+        if key not in arrays:
+            raise ValueError(f"{path}: missing {key}")
+    if tuple(str(n) for n in arrays["joint_names"]) != JOINT_NAMES:
+        raise ValueError(f"{path}: joint_names are not vhcap's vocabulary")
+    return arrays
+
+
+def write_outputs(out_dir: str | Path, fit: FitOutput, recording: Recording | None = None, *,
+                  bvh_unit: float = 0.01, rerun: bool = True) -> dict[str, Path]:
+    """Write pose.bvh, joints.npz, body.toml (and fit.rrd) into ``out_dir``; returns their paths."""
+    from vhcap.bvh import write_bvh
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"bvh": out / "pose.bvh", "joints": out / "joints.npz", "body": out / "body.toml"}
+    bvh = to_bvh(rest_skeleton(fit.body), fit.global_rotations, fit.pelvis, frame_time=1.0 / fit.fps, unit=bvh_unit)
+    write_bvh(paths["bvh"], bvh)
+    write_joints(paths["joints"], fit)
+    write_body(paths["body"], fit.body, comment=fit.body_source)
+    if rerun and recording is not None:
+        from vhcap.fitter.view import write_rrd
+
+        paths["rrd"] = out / "fit.rrd"
+        write_rrd(paths["rrd"], recording, fit)
+    return paths

@@ -1,0 +1,182 @@
+"""The fitter's figures: ``vhcap eval`` rows on a synthetic take, ``vhcap bench fit`` rows.
+
+Eval inputs (until the real feature tracks are scored here): hulls carved from the take's true silhouettes and the
+truth's features (head centre, hand and foot skin centroids) with :data:`EVAL_NOISE_M` of noise per axis and
+:data:`EVAL_LOSS_RATE` of each part's frames lost in bursts (:mod:`vhcap.fitter.synthetic`). To score the real
+pipeline's features instead, pass them to :func:`score_take` (``features=``, ``confidence=``), e.g. from
+:func:`vhcap.features.track_take` (``.points``, ``.confidence``).
+
+Errors are over the frames after the init pose and the joints the fit marks valid.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from vhcap import JOINT_NAMES
+from vhcap.console import Row
+
+EVAL_NOISE_M = 0.01
+EVAL_LOSS_RATE = 0.02
+ELBOWS_KNEES = ("l_elbow", "r_elbow", "l_knee", "r_knee")
+
+
+def _errors(fit, truth) -> tuple[np.ndarray, np.ndarray]:
+    """(F', 15) errors in metres over the frames after the init pose, and their validity."""
+    start = truth.init_frames
+    err = np.linalg.norm(fit.joints[start:] - truth.joints[start: len(fit.joints)], axis=-1)
+    valid = fit.valid[start:] & np.isfinite(err)
+    return err, valid
+
+
+def _mean(err: np.ndarray, valid: np.ndarray, joints=None) -> float:
+    if joints is not None:
+        idx = [JOINT_NAMES.index(n) for n in joints]
+        err, valid = err[:, idx], valid[:, idx]
+    return float(err[valid].mean() * 100) if valid.any() else float("nan")
+
+
+def score_take(take, *, features=None, confidence=None, noise_m: float = EVAL_NOISE_M,
+               loss_rate: float = EVAL_LOSS_RATE) -> list[Row]:
+    from vhcap.fitter.fit import FitParams
+    from vhcap.fitter.run import fit_recording
+    from vhcap.fitter.synthetic import recording_from_take
+    from vhcap.recording import read_recording
+
+    truth = take.truth
+    d = FitParams()
+    what = (f"hulls from the true silhouettes; truth features, {noise_m * 100:g} cm noise per axis, "
+            f"{loss_rate * 100:g} % lost" if features is None else "hulls from the true silhouettes; given features")
+    with tempfile.TemporaryDirectory(prefix="vhcap-fit-eval-") as tmp:
+        path = recording_from_take(take, Path(tmp) / "recording.npz", features=features, confidence=confidence,
+                                   noise_m=noise_m, loss_rate=loss_rate)
+        rec = read_recording(path)
+        t0 = time.perf_counter()
+        fit = fit_recording(rec, params=d)
+        seconds = time.perf_counter() - t0
+        variants = {
+            "no_layer2": fit_recording(rec, params=replace(d, twist_search=False)),
+            "upright": fit_recording(rec, params=replace(d, torso=replace(d.torso, fit=False))),
+        }
+        clean = None
+        if features is None and (noise_m > 0 or loss_rate > 0):
+            clean_path = recording_from_take(take, Path(tmp) / "clean.npz")
+            clean = fit_recording(read_recording(clean_path), params=d)
+    err, valid = _errors(fit, truth)
+    rows = [
+        Row("mpjpe_cm", _mean(err, valid), "cm", f"all 15 joints; {what}"),
+        Row("elbow_knee_err_cm", _mean(err, valid, ELBOWS_KNEES), "cm", "elbows and knees, with the layer-2 twist"),
+    ]
+    e2, v2 = _errors(variants["no_layer2"], truth)
+    rows += [
+        Row("mpjpe_cm_no_layer2", _mean(e2, v2), "cm", "no twist search: elbows/knees bent the rest way"),
+        Row("elbow_knee_err_cm_no_layer2", _mean(e2, v2, ELBOWS_KNEES), "cm", "the same, elbows and knees"),
+    ]
+    e3, v3 = _errors(variants["upright"], truth)
+    rows.append(Row("mpjpe_cm_upright_torso", _mean(e3, v3), "cm", "the paper's layer 1: torso upright, facing front"))
+    if clean is not None:
+        ec, vc = _errors(clean, truth)
+        rows.append(Row("mpjpe_cm_clean_features", _mean(ec, vc), "cm", "truth features without noise or losses"))
+        rows.append(Row("elbow_knee_err_cm_clean_features", _mean(ec, vc, ELBOWS_KNEES), "cm"))
+    for j, name in enumerate(JOINT_NAMES):
+        rows.append(Row(f"fit_err_cm_{name}", _mean(err[:, j:j + 1], valid[:, j:j + 1]), "cm"))
+    rows.append(Row("fit_valid_fraction", float(valid.mean()) if valid.size else 0.0, "fraction",
+                    "joints marked valid after the init pose"))
+    rows.append(Row("fit_offline_fps", len(fit.joints) / seconds, "fps", "whole recording, this machine"))
+    rows += _body_rows(fit.body, truth)
+    return rows
+
+
+def _body_rows(body, truth) -> list[Row]:
+    """The estimated body against the synthetic body's true dimensions."""
+    try:
+        shape = json.loads(str(truth["body_shape"]))
+    except (KeyError, json.JSONDecodeError):
+        return []
+    pairs = {
+        "upper_arm": (body.upper_arm, shape["upper_arm"]), "forearm": (body.forearm, shape["forearm"]),
+        "thigh": (body.thigh, shape["thigh"]), "shin": (body.shin, shape["shin"]),
+        "shoulder_half_width": (body.shoulder_half_width, shape["shoulder_half_width"]),
+        "torso_plus_neck": (body.torso + body.neck_to_head, shape["torso"] + shape["neck_to_head"]),
+    }
+    return [Row(f"body_err_cm_{k}", (ours - true) * 100, "cm", f"estimated {ours:.3f} m, true {true:.3f} m")
+            for k, (ours, true) in pairs.items()]
+
+
+# -- bench ------------------------------------------------------------------------------------------------------------
+
+
+def bench_rows() -> list[Row]:
+    """Per-frame fitting times on the true occupancy of a waving body (64^3 over the server's box)."""
+    from vhcap.bench import best_ms
+    from vhcap.fitter.body import BodyDims
+    from vhcap.fitter.fit import FitParams, Fitter
+    from vhcap.fitter.layer2 import SEARCH_LOCAL, Layer2Params, fit_limbs
+    from vhcap.fitter.torso import fit_torso
+    from vhcap.grid import VoxelGrid
+    from vhcap.grid import floor_box
+    from vhcap.synth.body import BodyShape, dress, inside_body
+    from vhcap.synth.motions import procedural_motion
+    from vhcap.synth.studio import studio_rig
+
+    lo, hi = floor_box(studio_rig())
+    grid = VoxelGrid(np.array(lo), np.array(hi), 64)
+    shape = BodyShape()
+    poses = procedural_motion("wave", 30.0, 40, shape)[::4]
+    centres = grid.centres()
+    occupancies, features = [], []
+    for pose in poses:
+        prims = dress(pose, shape)
+        occupancies.append(inside_body(prims.capsules, prims.ellipsoids, centres).reshape(grid.shape))
+        f = prims.part_centres.copy()
+        f[0] = pose[0]
+        features.append(f)
+    body = BodyDims()
+    d = FitParams()
+    counter = [0]
+
+    def frame_fn(fitter):
+        def run():
+            k = counter[0] % len(poses)
+            counter[0] += 1
+            fitter.fit_frame(occupancies[k], features[k])
+        return run
+
+    layer1 = Fitter(body, grid, replace(d, twist_search=False, torso=replace(d.torso, fit=False)))
+    layer1_ms = best_ms(frame_fn(layer1))
+    full = Fitter(body, grid, d)
+    frame_ms = best_ms(frame_fn(full))
+    # Layer 2 alone: all four limbs searched (bent_ratio 1), 256 samples, 15 steps, local search as in the paper.
+    p2 = Layer2Params(samples=256, steps=15, bent_ratio=1.0, global_steps=0)
+    fitter = Fitter(body, grid, replace(d, layer2=p2))
+    fitter.fit_frame(occupancies[0], features[0])
+    r_torso, l1 = fitter.layer1(features[0][0], np.zeros(3))
+    roots = np.stack([l1[n] for n in ("l_shoulder", "r_shoulder", "l_hip", "r_hip")])
+    parts = np.stack([features[0][k] for k in (1, 2, 3, 4)])
+    from vhcap.fitter.fit import _REST_BEND, _REST_DIR
+
+    kwargs = dict(roots=roots, parts=parts, side_ref=np.tile(r_torso[:, 0], (4, 1)), part_offsets=fitter.part_offsets,
+                  lengths=fitter.lengths, rest_dir=_REST_DIR, rest_bend=_REST_BEND, theta_prev=np.zeros(4),
+                  search=np.full(4, SEARCH_LOCAL, np.int8), was_bent=np.ones(4, bool), samples=fitter.samples,
+                  params=p2, torso=(l1["pelvis"], l1["neck"], 0.1))
+    layer2_ms = best_ms(lambda: fit_limbs(occupancies[0], grid, **kwargs))
+    torso_ms = best_ms(lambda: fit_torso(occupancies[0], grid, features[0][0], fitter.torso_samples, np.zeros(3),
+                                         d.torso))
+    n_evals = 4 * 15 * 256
+    return [
+        Row("fit_layer1_ms", layer1_ms, "ms", "layer 1 per frame (upright torso, cosine-law limbs, no search): "
+            "filter, rotations, forward kinematics; the paper: ~1 ms"),
+        Row("fit_layer2_ms", layer2_ms, "ms", f"layer 2 per frame, 4 limbs x 15 steps x 256 samples "
+            f"({n_evals} sample tests); the paper: 800 ms"),
+        Row("fit_layer2_fps", 1e3 / layer2_ms, "fps", "target >= 500 on one core"),
+        Row("fit_torso_ms", torso_ms, "ms", f"torso orientation search, {d.torso.sweeps} sweeps x 3 angles x "
+            f"{d.torso.steps} candidates x {d.torso.samples} samples"),
+        Row("fit_frame_ms", frame_ms, "ms", "the whole default per-frame fit (what vhcap-server --fit runs)"),
+        Row("fit_frame_fps", 1e3 / frame_ms, "fps"),
+    ]

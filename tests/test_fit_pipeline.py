@@ -1,0 +1,164 @@
+"""The fit end to end: the feature filter, the live per-frame API, accuracy on the true body's occupancy (with and
+without the layer-2 twist), and vhcap-fit on the committed tiny take."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from vhcap import JOINT_NAMES
+from vhcap.fitter.body import BodyDims, estimate_body, read_body
+from vhcap.fitter.filter import FRESH, LOST, PREDICTED, FeatureFilter, FilterParams
+from vhcap.fitter.fit import FitParams, Fitter
+from vhcap.grid import VoxelGrid
+
+ELBOWS_KNEES = [JOINT_NAMES.index(n) for n in ("l_elbow", "r_elbow", "l_knee", "r_knee")]
+
+
+def test_filter_tracks_predicts_then_holds():
+    f = FeatureFilter(1, 30.0, FilterParams(max_predict=3))
+    for t in range(30):
+        out, status = f.update(np.array([[0.5 * t / 30, 0.0, 1.0]]), np.ones(1))
+    assert status[0] == FRESH and abs(out[0, 0] - 0.5 * 29 / 30) < 0.01  # constant velocity: hardly any lag
+    seen = []
+    for t in range(30, 36):
+        out, status = f.update(np.full((1, 3), np.nan))
+        seen.append((int(status[0]), float(out[0, 0])))
+    assert [s for s, _ in seen] == [PREDICTED] * 3 + [LOST] * 3
+    assert abs(seen[2][1] - 0.5 * 32 / 30) < 0.02  # predicted along the track
+    assert seen[3][1] == seen[4][1] == seen[5][1]  # then held
+    out, status = f.update(np.array([[2.0, 0.0, 1.0]]), np.array([0.01]))  # below min_confidence: not a measurement
+    assert status[0] == LOST
+
+
+@pytest.fixture(scope="module")
+def true_body_motion():
+    """Init pose then squatting, of the synthetic body; occupancy = the true body at the voxel centres (no cameras),
+    features = head centre and skin centroids, as tracking would report them."""
+    from vhcap.grid import floor_box
+    from vhcap.synth.body import BodyShape, dress, inside_body
+    from vhcap.synth.motions import procedural_motion, with_init
+    from vhcap.synth.studio import studio_rig
+
+    lo, hi = floor_box(studio_rig())
+    grid = VoxelGrid(np.array(lo), np.array(hi), 64)
+    shape = BodyShape()
+    poses, n_init = with_init(procedural_motion("squat", 15.0, 30, shape), 15.0, shape, init_seconds=0.2,
+                              blend_seconds=0.4)
+    centres = grid.centres()
+    occupancies, features = [], []
+    for pose in poses:
+        prims = dress(pose, shape)
+        occupancies.append(inside_body(prims.capsules, prims.ellipsoids, centres).reshape(grid.shape))
+        feats = prims.part_centres.copy()
+        feats[0] = pose[0]
+        features.append(feats)
+    return grid, occupancies, np.array(features), poses[:, : len(JOINT_NAMES)], n_init, shape
+
+
+def _fit(grid, body, occupancies, features, params):
+    fitter = Fitter(body, grid, params)
+    return [fitter.fit_frame(o, f, np.ones(5)) for o, f in zip(occupancies, features)]
+
+
+def test_body_estimate_from_the_init_pose_is_close_to_the_true_body(true_body_motion):
+    grid, occupancies, features, joints, n_init, shape = true_body_motion
+    body = estimate_body(features[:n_init], occupancies[:n_init], grid)
+    assert abs(body.arm - (shape.upper_arm + shape.forearm)) < 0.03
+    assert abs(body.leg - (shape.thigh + shape.shin)) < 0.03
+    assert abs(body.torso + body.neck_to_head - shape.torso - shape.neck_to_head) < 0.03
+    assert abs(body.shoulder_half_width - shape.shoulder_half_width) < 0.04
+
+
+def test_fit_on_the_true_body_is_accurate_and_the_twist_matters(true_body_motion):
+    grid, occupancies, features, joints, n_init, shape = true_body_motion
+    body = estimate_body(features[:n_init], occupancies[:n_init], grid)
+    with_twist = _fit(grid, body, occupancies, features, FitParams(fps=15.0))
+    without = _fit(grid, body, occupancies, features, FitParams(fps=15.0, twist_search=False))
+    err = np.linalg.norm(np.stack([r.joints for r in with_twist]) - joints, axis=-1)[n_init:]
+    err_without = np.linalg.norm(np.stack([r.joints for r in without]) - joints, axis=-1)[n_init:]
+    assert err.mean() < 0.04, f"mean per-joint error {err.mean() * 100:.1f} cm"
+    assert err[:, ELBOWS_KNEES].mean() < 0.06
+    # squatting with the arms held forward: the elbows bend up and the knees forward, away from the rest prior
+    assert err[:, ELBOWS_KNEES].mean() < 0.6 * err_without[:, ELBOWS_KNEES].mean()
+    assert all(r.valid.all() for r in with_twist)
+
+
+def test_live_fitter_marks_lost_parts_invalid_and_holds_the_pose(true_body_motion):
+    grid, occupancies, features, joints, n_init, shape = true_body_motion
+    fitter = Fitter(BodyDims(), grid, FitParams(fps=15.0, filter=FilterParams(max_predict=2)))
+    for o, f in zip(occupancies[:n_init + 3], features[:n_init + 3]):
+        last = fitter.fit_frame(o, f)
+    lost_hand = features[n_init + 3].copy()
+    lost_hand[1] = np.nan
+    r = fitter.fit_frame(occupancies[n_init + 3], lost_hand, np.array([1, 0, 1, 1, 1.0]))
+    invalid = {JOINT_NAMES[j] for j in np.flatnonzero(~r.valid)}
+    assert invalid == {"l_elbow", "l_wrist"}
+    assert np.isfinite(r.joints).all()
+    no_head = features[n_init + 4].copy()
+    no_head[0] = np.nan
+    for _ in range(3):  # predicted twice, then lost: the whole pose is held and invalid
+        r = fitter.fit_frame(None, no_head)
+    assert not r.valid.any() and np.isfinite(r.joints).all()
+    # a new Fitter that never saw a head has nothing to hold
+    empty = Fitter(BodyDims(), grid).fit_frame(None, np.full((5, 3), np.nan))
+    assert not empty.valid.any() and np.isnan(empty.joints).all()
+    with pytest.raises(ValueError, match="features3d"):
+        fitter.fit_frame(None, np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="occupancy"):
+        fitter.fit_frame(np.zeros((3, 3, 3), bool), features[0])
+    del last
+
+
+def test_vhcap_fit_end_to_end_on_the_tiny_take(tiny_take, tmp_path):
+    import bvhio
+
+    from vhcap.fitter import cli
+    from vhcap.fitter.run import read_joints
+    from vhcap.fitter.skeleton import BONE_NAMES, FILE_FROM_WORLD, JOINT_BONES
+    from vhcap.take import Take
+
+    out = tmp_path / "fit"
+    assert cli.main(["--from-take", str(tiny_take), "--out", str(out)]) == 0
+    for name in ("pose.bvh", "joints.npz", "body.toml", "fit.rrd", "recording.npz"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    arrays = read_joints(out / "joints.npz")
+    truth = Take(tiny_take).truth
+    assert arrays["joints"].shape == (truth.n_frames, 15, 3) and arrays["valid"].shape == (truth.n_frames, 15)
+    assert arrays["valid"].all()  # truth features: nothing lost
+    err = np.linalg.norm(arrays["joints"] - truth.joints, axis=-1)
+    assert err.mean() < 0.06, f"mean per-joint error {err.mean() * 100:.1f} cm on the tiny take"
+    root = bvhio.readAsHierarchy(str(out / "pose.bvh"))
+    by_name = {joint.Name: joint for joint, _, _ in root.layout()}
+    root.loadPose(truth.n_frames - 1)
+    positions = 0.01 * np.array([list(by_name[BONE_NAMES[b]].PositionWorld) for b in JOINT_BONES]) @ FILE_FROM_WORLD
+    np.testing.assert_allclose(positions, arrays["joints"][-1], atol=1e-5)
+    body = read_body(out / "body.toml")
+    # the given body is used as is, and a broken one is refused with the file named
+    again = tmp_path / "again"
+    assert cli.main([str(out / "recording.npz"), "--out", str(again), "--body", str(out / "body.toml"),
+                     "--no-rrd", "--upright", "--no-twist"]) == 0
+    assert read_body(again / "body.toml") == body
+    (tmp_path / "bad.toml").write_text("format_version = 1\n[body]\nthigh = 1\n")
+    assert cli.main([str(out / "recording.npz"), "--out", str(again), "--body", str(tmp_path / "bad.toml")]) == 2
+    assert cli.main([str(tmp_path / "missing.npz"), "--out", str(again)]) == 2
+
+
+def test_fitted_pose_bvh_drives_a_synthetic_take(tmp_path):
+    """The BVH's joint names are the usual ones: vhcap's own retargeting (as any engine's) maps them."""
+    from vhcap.bvh import write_bvh
+    from vhcap.fitter.skeleton import rest_skeleton, to_bvh
+    from vhcap.synth.body import BodyShape
+    from vhcap.synth.motions import motion_from_bvh
+
+    body = BodyDims()
+    n = 10
+    rotations = np.broadcast_to(np.eye(3), (n, 21, 3, 3)).copy()
+    pelvis = np.tile([0.0, 0.0, 0.95], (n, 1))
+    write_bvh(tmp_path / "pose.bvh", to_bvh(rest_skeleton(body), rotations, pelvis, frame_time=1 / 30))
+    poses = motion_from_bvh(tmp_path / "pose.bvh", 30.0, BodyShape())
+    assert poses.shape[0] == n
+    arm = poses[0, JOINT_NAMES.index("l_wrist")] - poses[0, JOINT_NAMES.index("l_shoulder")]
+    assert arm[0] > 0.5 and abs(arm[2]) < 0.01  # the T-pose: left arm straight out along +x
