@@ -29,16 +29,18 @@ def test_console_scripts_are_installed_with_help(script):
     assert "usage:" in out.stdout and len(out.stdout) > 300  # a real description, not just the usage line
 
 
-@pytest.mark.parametrize("main, argv, what", [
-    (client_cli.main, ["--cams", "0,1"], "live capture"),
-    (server_cli.main, [], "live capture"),
-    (fit_cli.main, ["recording.npz"], "skeleton fitter"),
-    (vhcap_cli.main, ["demo"], "live capture"),
+@pytest.mark.parametrize("main, argv, message", [
+    (client_cli.main, [], "give --cams and --calib"),
+    (client_cli.main, ["--cams", "0", "--calib", "missing.toml", "--views", "cam_0,cam_1"], "2 names in --views"),
+    (server_cli.main, ["--headless"], "--calib rig.toml is required"),
+    (server_cli.main, ["--recover", "nowhere.npz"], "no journal to recover"),
+    (fit_cli.main, ["nowhere.npz", "--no-rrd"], "nowhere.npz"),
+    (calib_cli.main, ["nowhere"], "nowhere"),
 ])
-def test_stages_not_built_yet_say_so_and_fail(main, argv, what, capsys):
-    assert main(argv) == 3
-    err = capsys.readouterr().err
-    assert "not implemented yet" in err and what in err and "issue" in err
+def test_tools_refuse_bad_input_with_the_reason(main, argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
 
 
 def test_bad_flags_are_refused_with_the_reason(capsys):

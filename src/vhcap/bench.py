@@ -77,4 +77,275 @@ def bench_calib() -> list[Row]:
     ]
 
 
-STAGES: dict[str, Callable[[], list[Row]]] = {"synth": bench_synth, "calib": bench_calib}
+HULL_GRIDS = (32, 48, 64, 96, 128, 256)
+HULL_SIZES = ((320, 240), (640, 480))
+
+
+def bench_hull() -> list[Row]:
+    """Carving, dense and hierarchical, at several grids, view counts and image sizes on one set of masks and
+    cameras; the run-length wire format; and, on the same grid, masks and cameras, a vectorised NumPy carve and
+    Open3D's ``VoxelGrid.carve_silhouette``."""
+    from vhcap import rle
+    from vhcap.carve import HIERARCHICAL_VOXELS_PER_PIXEL, Carver, build_projection_tables, choose_method
+    from vhcap.carve import projection_table
+    from vhcap.grid import VoxelGrid
+    from vhcap.synth.studio import studio_rig
+
+    rows: list[Row] = []
+    keep: dict[str, object] = {}
+    for size in HULL_SIZES:
+        width, height = size
+        rig = studio_rig(size, 4)
+        masks = _hull_bench_masks(rig)
+        times: dict[tuple[int, int, str], float] = {}
+        for n in HULL_GRIDS:
+            grid = VoxelGrid.studio(n)
+            projection_table.cache_clear()  # measure the build, and keep memory bounded at 256^3
+            t0 = time.perf_counter()
+            tables = {4: build_projection_tables(rig.cameras, grid)}
+            build_ms = (time.perf_counter() - t0) * 1e3
+            t0 = time.perf_counter()
+            tables[4].hierarchy  # noqa: B018 - built on first use; timed here
+            hierarchy_ms = (time.perf_counter() - t0) * 1e3
+            tables[2] = build_projection_tables(rig.cameras[:2], grid)  # the front pair: a client's partial hull
+            tag = f"{n}_4views_{width}x{height}"
+            rows.append(Row(f"projection_build_ms_{tag}", build_ms, "ms",
+                            f"tables + hierarchy ({hierarchy_ms:.0f} ms more), once per static rig"))
+            rows.append(Row(f"projection_mbytes_{tag}", (tables[4].nbytes + tables[4].hierarchy_nbytes) / 1e6, "MB",
+                            "int32 sample index per voxel and view, plus block rectangles"))
+            out = np.empty(grid.shape, bool)
+            for views in (2, 4):
+                view_masks = np.ascontiguousarray(masks[:views])
+                for method in ("dense", "hierarchical"):
+                    carver = Carver(tables[views], method=method)
+                    times[n, views, method] = best_ms(lambda: carver(view_masks, out=out), min_time=0.1)
+                auto = choose_method(grid, size)
+                tag = f"{n}_{views}views_{width}x{height}"
+                rows.append(Row(f"carve_ms_{tag}", times[n, views, auto], "ms", f"auto = {auto}"))
+                rows.append(Row(f"carve_dense_ms_{tag}", times[n, views, "dense"], "ms"))
+                rows.append(Row(f"carve_hierarchical_ms_{tag}", times[n, views, "hierarchical"], "ms"))
+            if n == 128 and size == (640, 480):
+                keep.update(grid=grid, masks=masks, rig=rig, tables=tables,
+                            carve_ms=times[n, 4, choose_method(grid, size)])
+        faster = [n for n in HULL_GRIDS if times[n, 4, "hierarchical"] < times[n, 4, "dense"]]
+        rows.append(Row(f"carve_crossover_n_4views_{width}x{height}", float(faster[0]) if faster else float("nan"),
+                        "voxels per axis", f"smallest grid measured where hierarchical beats dense; auto switches "
+                        f"at {HIERARCHICAL_VOXELS_PER_PIXEL} voxels per pixel = "
+                        f"{(HIERARCHICAL_VOXELS_PER_PIXEL * width * height) ** (1 / 3):.0f}^3"))
+
+    grid, masks, rig, tables = keep["grid"], keep["masks"], keep["rig"], keep["tables"]
+    carve_ms = float(keep["carve_ms"])
+    hull = Carver(tables[4])(masks)
+    front = Carver(tables[2])(masks[:2])
+    sides = Carver(build_projection_tables(rig.cameras[2:], grid))(masks[2:])
+    encoded = rle.encode(hull, grid)
+    partials = [rle.encode(front, grid), rle.encode(sides, grid)]
+    merged_ok = np.array_equal(rle.merge(partials, grid), hull)
+    encode_ms = best_ms(lambda: rle.encode(hull, grid))
+    decode_ms = best_ms(lambda: rle.decode(encoded, grid))
+    rows += [
+        Row("rle_encode_ms_128", encode_ms, "ms", "the 4-view hull at 640x480"),
+        Row("rle_decode_ms_128", decode_ms, "ms"),
+        Row("rle_roundtrip_ms_128", encode_ms + decode_ms, "ms", "encode + decode"),
+        Row("rle_bytes_128", float(len(encoded)), "bytes", f"{int(hull.sum())} occupied voxels"),
+        Row("rle_bytes_ratio_128", len(encoded) / (grid.n_voxels / 8), "ratio", "encoded / bit-packed size"),
+        Row("rle_merge_ms_128_2partials", best_ms(lambda: rle.merge(partials, grid)), "ms",
+            f"check and AND two clients' 2-view partial hulls ({len(partials[0])} + {len(partials[1])} bytes); "
+            f"equal to the 4-view hull: {'yes' if merged_ok else 'NO'}"),
+    ]
+
+    numpy_hull = _hull_numpy_carve(masks, tables[4])
+    numpy_ms = best_ms(lambda: _hull_numpy_carve(masks, tables[4]), repeat=3)
+    rows += [
+        Row("numpy_ms_128_4views_640x480", numpy_ms, "ms", "the same rule and tables, vectorised NumPy; equal to "
+            f"ours: {'yes' if np.array_equal(numpy_hull, hull) else 'NO'}"),
+        Row("speedup_vs_numpy_128", numpy_ms / carve_ms, "x"),
+    ]
+    rows += _hull_open3d_rows(masks, rig, carve_ms)
+    return rows
+
+
+def _hull_bench_masks(rig) -> np.ndarray:
+    """True silhouettes (C, H, W) bool of one mid-motion pose, by casting each pixel centre's ray (no room shading)."""
+    from vhcap.synth.body import BodyShape, dress
+    from vhcap.synth.motions import procedural_motion
+    from vhcap.synth.render import LABEL_CLOTHES, Light, render_body, trace_room
+    from vhcap.synth.studio import ROOM_HALF_SIZE, ROOM_HEIGHT, studio_albedo
+
+    shape, light = BodyShape(), Light()
+    prims = dress(procedural_motion("wave", 30.0, 20, shape)[10], shape)
+    masks = []
+    for camera in rig.cameras:
+        view = trace_room(camera, ROOM_HALF_SIZE, ROOM_HEIGHT, studio_albedo, light, offsets=np.zeros((1, 2)))
+        width, height = camera.size
+        image, label = np.zeros((height, width, 3), np.float32), np.zeros((height, width), np.uint8)
+        render_body(view, prims.capsules, prims.capsule_albedo, prims.capsule_part, prims.ellipsoids,
+                    prims.ellipsoid_albedo, prims.ellipsoid_part, light, out_image=image, out_label=label)
+        masks.append(label >= LABEL_CLOTHES)
+    return np.stack(masks)
+
+
+def _hull_numpy_carve(masks: np.ndarray, tables) -> np.ndarray:
+    """vhcap.carve's rule (bilinear samples, then one gather per view) in plain vectorised NumPy: the baseline."""
+    occupancy = np.ones(tables.grid.n_voxels, bool)
+    for view in range(len(masks)):
+        padded = np.pad(masks[view], 1)
+        samples = padded[:-1, :-1] | padded[1:, :-1] | padded[:-1, 1:] | padded[1:, 1:]
+        occupancy &= np.append(samples.ravel(), False)[tables.sample_index[view]]  # OUTSIDE (-1) reads False
+    return occupancy.reshape(tables.grid.shape)
+
+
+def _hull_open3d_rows(masks: np.ndarray, rig, carve_ms: float) -> list[Row]:
+    """Open3D's VoxelGrid.carve_silhouette on the same masks and cameras, 128 voxels along x (cubic voxels)."""
+    what = ("Open3D VoxelGrid.carve_silhouette, 4 views at 640x480: any-corner rule (a voxel stays when one of its "
+            "8 corners falls in the mask), pinhole without distortion, float32 masks")
+    try:
+        import open3d as o3d
+    except Exception as exc:  # ImportError, or a missing system library (libusb) raising OSError
+        missing = (f"not measured: open3d cannot be imported here ({type(exc).__name__}: {exc}); "
+                   "pip install vhcap[bench]")
+        return [Row("open3d_ms_128_4views_640x480", float("nan"), "ms", missing),
+                Row("speedup_vs_open3d_128", float("nan"), "x", missing)]
+    lower, upper = np.array([-1.2, -1.2, 0.0]), np.array([1.2, 1.2, 2.2])
+    voxel = 2.4 / 128
+    images, parameters = [], []
+    for view, camera in enumerate(rig.cameras):
+        width, height = camera.size
+        (fx, _, cx), (_, fy, cy) = camera.matrix[0], camera.matrix[1]
+        parameter = o3d.camera.PinholeCameraParameters()
+        parameter.intrinsic = o3d.camera.PinholeCameraIntrinsic(width, height, fx, fy, cx, cy)
+        camera_from_world = np.eye(4)
+        camera_from_world[:3, :3], camera_from_world[:3, 3] = camera.R, camera.translation
+        parameter.extrinsic = camera_from_world
+        parameters.append(parameter)
+        images.append(o3d.geometry.Image(np.ascontiguousarray(masks[view], dtype=np.float32)))
+
+    def dense():
+        return o3d.geometry.VoxelGrid.create_dense(lower, np.zeros(3), voxel, *(upper - lower))
+
+    best, kept = float("inf"), 0
+    for _ in range(3):  # seconds per run: a fresh dense grid each time, its creation not timed
+        voxel_grid = dense()
+        t0 = time.perf_counter()
+        for image, parameter in zip(images, parameters):
+            voxel_grid.carve_silhouette(image, parameter, keep_voxels_outside_image=False)
+        best = min(best, (time.perf_counter() - t0) * 1e3)
+        kept = len(voxel_grid.get_voxels())
+    dims = np.round((upper - lower) / voxel).astype(int)
+    note = f"{what}; {dims[0]}x{dims[1]}x{dims[2]} voxels of {voxel * 1e3:.2f} mm, {kept} kept; best of 3"
+    return [Row("open3d_ms_128_4views_640x480", best, "ms", note),
+            Row("speedup_vs_open3d_128", best / carve_ms, "x", "Open3D time / ours (carve_ms_128_4views_640x480)")]
+
+
+def bench_fit() -> list[Row]:
+    """The skeleton fitter per frame: layer 1, layer 2 (256 samples, 15 steps), the torso search, the whole fit."""
+    from vhcap.fitter.score import bench_rows
+
+    return bench_rows()
+
+
+def bench_segment() -> list[Row]:
+    """Silhouettes: ours (vhcap.segment, defaults) against OpenCV's MOG2 with shadow detection, on the same frames.
+
+    The frames are a small synthetic take rendered here (two cameras, 12 poses of the built-in mix, MJPG like every
+    take), at 320x240 and 640x480. MOG2 first learns from the same 30 empty-studio frames our model is built from.
+    Times are per frame per camera on one thread (numba's kernels are serial; cv2 and MOG2 are set to one thread),
+    plus MOG2 and our full pipeline on all threads; quality is scored as ``vhcap eval`` does.
+    """
+    import tempfile
+    from pathlib import Path
+
+    import cv2
+
+    from vhcap.background import background_from_video
+    from vhcap.evaluate import SilhouetteTally
+    from vhcap.segment import Segmenter
+    from vhcap.synth.studio import TakeSettings, make_take
+    from vhcap.take import Take
+    from vhcap.video import read_video
+
+    rows: list[Row] = []
+    threads = cv2.getNumThreads()
+    try:
+        for w, h in ((320, 240), (640, 480)):
+            size = f"{w}x{h}"
+            with tempfile.TemporaryDirectory(prefix="vhcap-bench-segment-") as tmp:
+                settings = TakeSettings(motion="mix", size=(w, h), fps=2.0, frames=12, n_cameras=2,
+                                        init_seconds=0.1, background_frames=30)
+                take = Take(make_take(Path(tmp) / "take", settings))
+                names = list(take.rig.names)
+                backgrounds = [read_video(take.background_path(n)) for n in names]
+                videos = [read_video(take.video_path(n)) for n in names]
+                models = [background_from_video(take.background_path(n), camera=n) for n in names]
+                truth = take.truth  # read while the folder exists
+            n_frames = min(len(v) for v in videos)
+
+            def mog2(c: int):
+                sub = cv2.createBackgroundSubtractorMOG2(detectShadows=True)
+                for frame in backgrounds[c]:
+                    sub.apply(frame)
+                return sub
+
+            ours_tally, mog_tally = SilhouetteTally.empty(), SilhouetteTally.empty()
+            segmenters = [Segmenter(m) for m in models]
+            subtractors = [mog2(c) for c in range(len(names))]
+            mog_out = np.empty((h, w), np.uint8)
+            for f in range(n_frames):
+                ours = np.stack([s.segment(v[f]) for s, v in zip(segmenters, videos)])
+                theirs = np.stack([sub.apply(v[f], mog_out) == 255 for sub, v in zip(subtractors, videos)])
+                true_masks, true_shadows = truth.silhouettes(f), truth.shadows(f)
+                ours_tally.add(ours, true_masks, true_shadows)
+                mog_tally.add(theirs, true_masks, true_shadows)
+
+            frames = list(videos[0][:n_frames])  # one camera's frames through that camera's model
+            seg = Segmenter(models[0])
+            out = np.empty((h, w), np.uint8)
+            sub = mog2(0)
+            step = [0]
+
+            def next_frame() -> np.ndarray:
+                step[0] += 1
+                return frames[step[0] % len(frames)]
+
+            cv2.setNumThreads(1)
+            ours_ms = best_ms(lambda: seg.segment(next_frame(), out=out))
+            classify_ms = best_ms(lambda: seg.classify(next_frame(), out=out))
+            mog_ms = best_ms(lambda: sub.apply(next_frame(), mog_out))
+            cv2.setNumThreads(threads)
+            ours_all_ms = best_ms(lambda: seg.segment(next_frame(), out=out))
+            mog_all_ms = best_ms(lambda: sub.apply(next_frame(), mog_out))
+
+            rows += [
+                Row(f"segment_ms_{size}", ours_ms, "ms", "per frame per camera, one thread, whole pipeline"),
+                Row(f"segment_classify_ms_{size}", classify_ms, "ms", "classification only (no cleanup), one thread"),
+                Row(f"mog2_ms_{size}", mog_ms, "ms", "cv2 MOG2 with shadow detection, one thread"),
+                Row(f"speedup_vs_mog2_{size}", mog_ms / ours_ms, "x", "one thread each"),
+                Row(f"segment_ms_{size}_all_threads", ours_all_ms, "ms", f"cv2 on {threads} threads"),
+                Row(f"mog2_ms_{size}_all_threads", mog_all_ms, "ms", f"cv2 on {threads} threads"),
+            ]
+            rows += ours_tally.rows(prefix="segment_", suffix=f"_{size}",
+                                    note=f"{n_frames} frames x {len(names)} cameras")
+            rows += mog_tally.rows(prefix="mog2_", suffix=f"_{size}", note="the same frames")
+    finally:
+        cv2.setNumThreads(threads)
+    return rows
+
+
+def bench_track() -> list[Row]:
+    """Tracking head, hands and feet in both front views, per frame, and the init-pose GVD decomposition (see
+    :func:`vhcap.features.benchmark`), on frames rendered here at 320x240 and 640x480."""
+    from vhcap.features import benchmark
+
+    return benchmark(best_ms)
+
+
+def bench_capture() -> list[Row]:
+    """The whole live system as processes on this machine (see :func:`vhcap.live.bench_capture`)."""
+    from vhcap.live import bench_capture as run
+
+    return run()
+
+
+STAGES: dict[str, Callable[[], list[Row]]] = {"synth": bench_synth, "calib": bench_calib, "segment": bench_segment,
+                                              "hull": bench_hull, "track": bench_track, "fit": bench_fit,
+                                              "capture": bench_capture}

@@ -21,9 +21,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="version", version=f"vhcap {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    sub.add_parser("demo", help="the whole live pipeline on the built-in synthetic take",
-                   description="Make (or reuse) the default synthetic take, run the server and two clients on "
-                               "127.0.0.1, record, fit, and report fps and accuracy.")
+    de = sub.add_parser("demo", help="the whole live pipeline on the built-in synthetic take",
+                        description="Make (or reuse) the default synthetic take, run vhcap-server and two "
+                                    "vhcap-client processes on 127.0.0.1 (ZeroMQ over TCP), record, fit the skeleton "
+                                    "with vhcap-fit, save rerun recordings, and report the fps and the accuracy "
+                                    "against the take's truth.")
+    de.add_argument("--out", type=Path, default=Path("demo"), help="output folder (default: demo)")
+    de.add_argument("--motion", default="mix", help="built-in motion or BVH file for the take (default: mix)")
+    de.add_argument("--size", default="320x240", help="image size of the take (default: 320x240)")
+    de.add_argument("--grid", type=int, default=64, help="voxels per axis (default: 64)")
+    de.add_argument("--frames", type=int, default=None, help="motion frames (default: the whole motion)")
+    de.add_argument("--json", action="store_true", help="print the figures as JSON rows")
     ev = sub.add_parser("eval", help="score a take against its truth",
                         description="Score what the pipeline produces on a synthetic take against truth.npz.")
     ev.add_argument("take", type=Path, help="take folder (from vhcap-synth)")
@@ -39,7 +47,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging()
     if args.command == "demo":
-        return console.not_yet("vhcap demo", "live capture (server and clients)", issue=7)
+        from vhcap.demo import run_demo
+
+        try:
+            w, h = (int(v) for v in args.size.lower().split("x"))
+            rows = run_demo(args.out, motion=args.motion, size=(w, h), grid=args.grid, frames=args.frames)
+        except (ValueError, RuntimeError, OSError) as exc:
+            return console.fail(str(exc))
+        console.print_rows(rows, as_json=args.json, title=f"vhcap demo: figures against the truth ({args.out})")
+        return 0
     if args.command == "eval":
         from vhcap.evaluate import evaluate
         from vhcap.take import Take

@@ -207,3 +207,21 @@ def _grid_shape(value: Any) -> tuple[int, int, int]:
     if shape[0] * shape[1] * shape[2] > MAX_VOXELS:
         raise GridError(f"voxel grid: shape {tuple(shape)} has more than {MAX_VOXELS} voxels")
     return shape[0], shape[1], shape[2]
+
+
+def floor_box(rig, *, height: float = 2.2, margin: float = 0.1) -> tuple[list[float], list[float]]:
+    """The capture box a rig covers: over the floor area every camera sees, at the floor and at ``height``
+    (found on a 5 cm lattice, shrunk by ``margin``); ``(lower, upper)`` corners in world metres."""
+    xs, ys = np.meshgrid(np.linspace(-6, 6, 241), np.linspace(-6, 6, 241))
+    pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+    seen = np.ones(len(pts), bool)
+    for cam in rig.cameras:
+        for z in (0.0, height):  # the box's top must be in view too
+            pz = pts + [0, 0, z]
+            uv = cam.project(pz)
+            w, h = cam.size
+            seen &= (cam.depth(pz) > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    if not seen.any():
+        raise ValueError("no floor area is seen by every camera of the rig; give --bounds")
+    lo, hi = pts[seen, :2].min(axis=0) + margin, pts[seen, :2].max(axis=0) - margin
+    return [float(lo[0]), float(lo[1]), 0.0], [float(hi[0]), float(hi[1]), height]

@@ -3,28 +3,143 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+from pathlib import Path
+
+import numpy as np
 
 from vhcap import console
+
+log = logging.getLogger("vhcap.server")
+
+
+def _bounds(text: str) -> tuple[list[float], list[float]]:
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6:
+        raise argparse.ArgumentTypeError(f"expected X0,Y0,Z0,X1,Y1,Z1 in metres, got {text!r}")
+    return v[:3], v[3:]
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vhcap-server",
         description=(
-            "Capture server: triggers the camera clients, ANDs their partial hulls into the full voxel hull, "
-            "triangulates head, hands and feet, shows everything live in rerun, and records recording.npz."
+            "Capture server: waits for the camera clients (vhcap-client), triggers every frame on all of them, ANDs "
+            "their partial voxel hulls into the full hull, triangulates head, hands and feet, shows everything live "
+            "in rerun and records recording.npz (crash-safe: a journal beside it is packed at the end, or by "
+            "--recover after a crash)."
         ),
+        epilog="example (two capture PCs, each running vhcap-client --server tcp://THIS_PC:5555):\n"
+               "  vhcap-server --calib rig.toml --record take1.npz --bind tcp://0.0.0.0:5555 --clients 2\n"
+               "  vhcap-server --recover take1.npz",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--calib", help="rig.toml of the studio")
-    p.add_argument("--record", help="recording.npz to write")
-    p.add_argument("--bind", default="tcp://127.0.0.1:5555", help="address to listen on (default: tcp://127.0.0.1:5555)")
+    p.add_argument("--calib", type=Path, help="rig.toml of the studio (all cameras of all clients)")
+    p.add_argument("--record", type=Path, help="recording.npz to write (default: none, view only)")
+    p.add_argument("--grid", type=int, default=64, help="voxels per axis of the capture box (default: 64)")
+    p.add_argument("--bounds", type=_bounds, default=None, metavar="X0,Y0,Z0,X1,Y1,Z1",
+                   help="capture box in metres (default: the floor area every camera sees, 2.2 m high)")
+    p.add_argument("--bind", default="tcp://127.0.0.1:5555",
+                   help="address to listen on (default: tcp://127.0.0.1:5555, this machine only; binding another "
+                        "address is an explicit choice)")
+    p.add_argument("--clients", type=int, default=2, help="clients to wait for before the first frame (default: 2)")
+    p.add_argument("--wait-clients", type=float, default=60.0, help="seconds to wait for them (default: 60)")
+    p.add_argument("--fps", type=float, default=0.0, help="trigger rate; 0 = as fast as the clients answer (default)")
+    p.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--timeout", type=float, default=1.0,
+                   help="seconds to wait for a frame's results before recording it incomplete (default: 1)")
+    p.add_argument("--recover", type=Path, default=None, metavar="RECORDING",
+                   help="pack the journal a crashed server left beside RECORDING into a valid recording, then exit")
+    p.add_argument("--summary", type=Path, default=None, help="write the capture's figures as JSON here")
+    p.add_argument("--fit", action="store_true",
+                   help="fit the skeleton to every frame as it arrives and show it (the body from --body, or "
+                        "estimated from the init pose at the start of the capture)")
+    p.add_argument("--body", type=Path, default=None, help="with --fit: body.toml (e.g. from vhcap-fit)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    from vhcap.server.view import add_rerun_args
+
+    add_rerun_args(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    build_parser().parse_args(argv)
-    return console.not_yet("vhcap-server", "live capture", issue=7)
+    args = build_parser().parse_args(argv)
+    console.setup_logging(args.verbose)
+    from vhcap.recording import RecordingError, recover
+
+    if args.recover is not None:
+        try:
+            path = recover(args.recover)
+        except RecordingError as exc:
+            return console.fail(str(exc))
+        from vhcap.recording import read_recording
+
+        console.say(f"recovered {read_recording(path).n_frames} frames into {path}")
+        return 0
+    if args.calib is None:
+        return console.fail("--calib rig.toml is required")
+    if args.grid < 4 or args.grid > 512:
+        return console.fail(f"--grid must be 4..512 voxels per axis, got {args.grid}")
+    from vhcap.calib import RigError, load_rig
+    from vhcap.features import triangulate_features
+    from vhcap.grid import VoxelGrid, floor_box
+    from vhcap.server.server import CaptureServer, ServerSettings, summary_json
+
+    try:
+        rig = load_rig(args.calib)
+        lo, hi = args.bounds if args.bounds is not None else floor_box(rig)
+        grid = VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=args.grid)
+    except (RigError, ValueError, OSError) as exc:
+        return console.fail(str(exc))
+    host = args.bind.split("://")[-1].split(":")[0]
+    if host not in ("127.0.0.1", "localhost", "[::1]"):
+        log.warning("listening on %s: any machine that reaches this port can send frames to this server", args.bind)
+    view = rr = fit = None
+    if not args.headless:
+        import rerun as rr
+
+        from vhcap.server.view import LiveView
+
+        rr.script_setup(args, "vhcap")
+        view = LiveView(rr, rig, grid)
+    if args.fit:
+        from vhcap.fitter.body import BodyError, read_body
+        from vhcap.server.livefit import LiveFit
+
+        try:
+            body = read_body(args.body) if args.body is not None else None
+        except BodyError as exc:
+            return console.fail(str(exc))
+        fit = LiveFit(grid, body=body, rr=rr, fps=args.fps or 30.0)
+    from vhcap.server.livefit import chain
+
+    on_frame = chain(view, fit)
+    settings = ServerSettings(bind=args.bind, clients=args.clients, wait_clients=args.wait_clients, fps=args.fps,
+                              frames=args.frames, timeout=args.timeout)
+    try:
+        server = CaptureServer(rig, grid, settings, record=args.record, triangulate=triangulate_features,
+                               on_frame=on_frame)
+    except (RecordingError, ValueError) as exc:
+        return console.fail(str(exc))
+    except Exception as exc:  # zmq.ZMQError on bind: say which address
+        return console.fail(f"cannot listen on {args.bind}: {exc}")
+    log.info("listening on %s; grid %s over %s .. %s", server.endpoint, grid.shape, lo, hi)
+    try:
+        stats = server.run()
+    except TimeoutError as exc:
+        return console.fail(str(exc))
+    if fit is not None:
+        stats.latency_ms["fit"] = fit.fit_ms
+    text = summary_json(stats)
+    if args.summary is not None:
+        args.summary.write_text(text)
+    console.say(f"captured {stats.frames} frames ({stats.complete} complete, {stats.incomplete} incomplete) "
+                f"at {stats.fps:.1f} fps" + (f" into {args.record}" if args.record else ""))
+    return 0
 
 
 if __name__ == "__main__":

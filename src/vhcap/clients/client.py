@@ -1,0 +1,150 @@
+"""A camera client: handshake with the server, then on every trigger grab, segment, carve, track and send.
+
+Protocol (all messages :mod:`vhcap.wire`, over a DEALER socket to the server's ROUTER):
+
+- client -> ``hello`` {client, views, sizes, track}; server -> ``welcome`` {grid_lo, grid_hi, grid_shape, ...} or
+  ``refuse`` {reason}, which the client prints before it exits; the client builds its tables, warms up its kernels,
+  then sends ``ready`` {client}: only then does the server trigger it;
+- server -> ``trigger`` {frame, time}; client -> ``result`` {client, frame, views, capture_times, timings_ms, eof}
+  with buffers ``hull`` (the RLE partial hull), ``features2d`` (V, 5, 2) and ``confidence2d`` (V, 5);
+- server -> ``bye``: the capture is over.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import zmq
+
+from vhcap import wire
+from vhcap.background import BackgroundModel
+from vhcap.calib import Rig
+from vhcap.grid import VoxelGrid
+from vhcap.pipeline import ClientPipeline, TrackerFactory
+from vhcap.segment import SegmentParams
+from vhcap.video import FrameSource, grab_all
+
+log = logging.getLogger(__name__)
+
+#: The server's messages are small; anything bigger is refused by ZeroMQ before it is read.
+CLIENT_MAX_MESSAGE = 1024 * 1024
+
+
+class Refused(RuntimeError):
+    """The server refused this client (the text is the server's reason)."""
+
+
+@dataclass(frozen=True)
+class ClientSettings:
+    name: str
+    server: str = "tcp://127.0.0.1:5555"
+    hello_timeout: float = 10.0  # seconds to wait for the welcome before giving up
+    idle_timeout: float = 30.0  # seconds without a trigger before the client assumes the server is gone
+
+
+def _hello(socket: zmq.Socket, settings: ClientSettings, views: Sequence[str], sizes: list[list[int]],
+           track: bool) -> wire.Message:
+    socket.send_multipart(wire.pack("hello", {"client": settings.name, "views": list(views), "sizes": sizes,
+                                              "track": track}), copy=False)
+    deadline = time.monotonic() + settings.hello_timeout
+    while True:
+        if not socket.poll(max(0, int((deadline - time.monotonic()) * 1000))):
+            raise TimeoutError(f"client {settings.name}: no answer from {settings.server} within "
+                               f"{settings.hello_timeout:g} s (is vhcap-server running there?)")
+        msg = wire.unpack(socket.recv_multipart(copy=False), expect={"welcome", "refuse", "trigger", "bye"})
+        if msg.kind in ("welcome", "refuse"):
+            break
+        # A client restarted under the same name can receive triggers meant for its predecessor until the server
+        # has read this hello: they are not for us yet.
+    if msg.kind == "refuse":
+        raise Refused(f"server {settings.server} refused client {settings.name}: {msg.header.get('reason')}")
+    return msg
+
+
+def _newest(socket: zmq.Socket) -> wire.Message:
+    """The next message, but if triggers queued up while this client was busy, only the newest of them: a late
+    frame is worth nothing to the server, and answering stale triggers would keep the client behind for good."""
+    msg = wire.unpack(socket.recv_multipart(copy=False), expect={"trigger", "bye", "refuse", "welcome"})
+    while msg.kind == "trigger" and socket.poll(0):
+        newer = wire.unpack(socket.recv_multipart(copy=False), expect={"trigger", "bye", "refuse", "welcome"})
+        if newer.kind != "trigger":
+            return newer
+        log.debug("skipping trigger %s: a newer one is waiting", msg.header.get("frame"))
+        msg = newer
+    return msg
+
+
+def grid_from_welcome(msg: wire.Message) -> VoxelGrid:
+    try:
+        return VoxelGrid(lower=np.asarray(msg.header["grid_lo"], float), upper=np.asarray(msg.header["grid_hi"], float),
+                         shape=tuple(int(v) for v in msg.header["grid_shape"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise wire.WireError(f"welcome: bad grid ({exc})") from None
+
+
+def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
+               backgrounds: Sequence[BackgroundModel], settings: ClientSettings, *,
+               params: SegmentParams | None = None, tracker_factory: TrackerFactory | None = None,
+               context: zmq.Context | None = None) -> int:
+    """Serve triggers until the server says bye (returns the number of frames sent)."""
+    ctx = context or zmq.Context.instance()
+    socket = ctx.socket(zmq.DEALER)
+    socket.setsockopt(zmq.IDENTITY, settings.name.encode())
+    socket.setsockopt(zmq.MAXMSGSIZE, CLIENT_MAX_MESSAGE)
+    socket.setsockopt(zmq.LINGER, 1000)
+    socket.connect(settings.server)
+    cameras = [rig[v] for v in views]
+    try:
+        welcome = _hello(socket, settings, views, [list(c.size) for c in cameras], tracker_factory is not None)
+        grid = grid_from_welcome(welcome)
+        log.info("client %s: welcomed by %s; grid %s over %s..%s", settings.name, settings.server, grid.shape,
+                 grid.lower.tolist(), grid.upper.tolist())
+        pipeline = ClientPipeline(cameras, backgrounds, grid, params=params, tracker_factory=tracker_factory)
+        log.info("client %s: kernels ready in %.2f s", settings.name, pipeline.warm_up())
+        socket.send_multipart(wire.pack("ready", {"client": settings.name}), copy=False)
+        sent = 0
+        last_trigger = time.monotonic()
+        while True:
+            if not socket.poll(1000):
+                if time.monotonic() - last_trigger > settings.idle_timeout:
+                    log.warning("client %s: no trigger for %.0f s; the server is gone, stopping", settings.name,
+                                settings.idle_timeout)
+                    return sent
+                continue
+            try:
+                msg = _newest(socket)
+            except wire.WireError as exc:
+                log.warning("client %s: dropped a bad message from the server: %s", settings.name, exc)
+                continue
+            if msg.kind == "bye":
+                log.info("client %s: the server ended the capture after %d frames", settings.name, sent)
+                return sent
+            if msg.kind == "refuse":
+                raise Refused(f"server refused client {settings.name}: {msg.header.get('reason')}")
+            if msg.kind == "welcome":  # a late duplicate of the handshake
+                continue
+            last_trigger = time.monotonic()
+            frame = int(wire.field_of(msg, "frame", int))
+            t0 = time.perf_counter()
+            frames, capture_times = grab_all(list(sources), frame)
+            decode_ms = (time.perf_counter() - t0) * 1e3
+            header = {"client": settings.name, "frame": frame, "views": list(views),
+                      "capture_times": capture_times, "eof": False}
+            if any(f is None for f in frames):
+                header["eof"] = True
+                socket.send_multipart(wire.pack("result", header), copy=False)
+                continue
+            result = pipeline.process(frame, frames)
+            header["timings_ms"] = {"decode": decode_ms, **result.timings_ms}
+            socket.send_multipart(wire.pack("result", header, {
+                "hull": np.frombuffer(result.hull_rle, np.uint8), "features2d": result.features2d,
+                "confidence2d": result.confidence2d}), copy=False)
+            sent += 1
+    finally:
+        socket.close(linger=500)
+        for s in sources:
+            s.close()

@@ -1,0 +1,173 @@
+"""The online pipeline's per-frame work, in one place for the live processes and for the single-process run.
+
+A client owns some views: :class:`ClientPipeline` segments each view's frame, carves the client's partial hull,
+run-length encodes it and (optionally) tracks head, hands and feet in 2D. The server combines what the clients sent
+with :func:`merge_frame`. :func:`process_take` runs the same code for all clients in one process, frame by frame: the
+live recording of a take must equal it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import PART_NAMES, rle
+from vhcap.background import BackgroundModel
+from vhcap.calib import Camera, Rig
+from vhcap.carve import Carver, build_projection_tables
+from vhcap.grid import VoxelGrid
+from vhcap.recording import STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRecord
+from vhcap.segment import SegmentParams, Segmenter
+
+log = logging.getLogger(__name__)
+N_PARTS = len(PART_NAMES)
+
+#: Makes a 2D feature tracker for some cameras: ``factory(cameras) -> tracker`` with
+#: ``tracker.update(frame_index, frames, masks) -> (features2d (V, 5, 2) float32, confidence2d (V, 5) float32)``.
+TrackerFactory = Callable[[Sequence[Camera]], object]
+
+
+@dataclass
+class ClientFrame:
+    """What one client sends for one frame."""
+
+    views: tuple[str, ...]
+    hull_rle: bytes
+    features2d: npt.NDArray[np.float32]  # (V, 5, 2) pixels (u, v), NaN where not tracked
+    confidence2d: npt.NDArray[np.float32]  # (V, 5)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class ClientPipeline:
+    """Segment, carve, encode (and track) one client's views, frame after frame, reusing its buffers."""
+
+    def __init__(self, cameras: Sequence[Camera], backgrounds: Sequence[BackgroundModel], grid: VoxelGrid, *,
+                 params: SegmentParams | None = None, tracker_factory: TrackerFactory | None = None,
+                 carve_method: str = "auto") -> None:
+        if len(cameras) != len(backgrounds):
+            raise ValueError(f"{len(cameras)} cameras but {len(backgrounds)} background models")
+        for cam, bg in zip(cameras, backgrounds):
+            if tuple(bg.size) != tuple(cam.size):
+                raise ValueError(f"camera {cam.name!r}: background is {bg.size[0]}x{bg.size[1]}, the rig says "
+                                 f"{cam.size[0]}x{cam.size[1]}")
+        self.cameras = tuple(cameras)
+        self.views = tuple(c.name for c in cameras)
+        self.grid = grid
+        self.segmenters = [Segmenter(bg, params) for bg in backgrounds]
+        self.carver = Carver(build_projection_tables(self.cameras, grid), method=carve_method)
+        w, h = cameras[0].size
+        self.masks = np.empty((len(cameras), h, w), np.uint8)
+        self.hull = np.empty(grid.shape, np.bool_)
+        self.tracker = tracker_factory(self.cameras) if tracker_factory is not None else None
+
+    def warm_up(self) -> float:
+        """Run every kernel once on the background images (compiling what numba has not cached), without touching
+        the background's drift or the trackers; returns the seconds it took. A client does this before it says it
+        is ready, so that its first real frame is not late."""
+        t0 = time.perf_counter()
+        for c, seg in enumerate(self.segmenters):
+            seen = seg.frames_seen  # the drift schedule counts frames: the warm-up must not shift it
+            seg.segment(np.clip(seg.mean, 0, 255).astype(np.uint8), out=self.masks[c], update=False)
+            seg.frames_seen = seen
+        self.carver(self.masks, out=self.hull)
+        rle.encode(self.hull, self.grid)
+        return time.perf_counter() - t0
+
+    def process(self, frame_index: int, frames: Sequence[np.ndarray]) -> ClientFrame:
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+        for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
+            seg.segment(frame, out=self.masks[c])
+        t = _lap(timings, "segment", t)
+        self.carver(self.masks, out=self.hull)
+        t = _lap(timings, "carve", t)
+        if self.tracker is not None:
+            features2d, confidence2d = self.tracker.update(frame_index, frames, self.masks)
+            t = _lap(timings, "track", t)
+        else:
+            features2d = np.full((len(frames), N_PARTS, 2), np.nan, np.float32)
+            confidence2d = np.zeros((len(frames), N_PARTS), np.float32)
+        hull_rle = rle.encode(self.hull, self.grid)
+        _lap(timings, "encode", t)
+        return ClientFrame(self.views, hull_rle, np.asarray(features2d, np.float32),
+                           np.asarray(confidence2d, np.float32), timings)
+
+
+def _lap(timings: dict[str, float], name: str, t0: float) -> float:
+    t1 = time.perf_counter()
+    timings[name] = timings.get(name, 0.0) + (t1 - t0) * 1e3
+    return t1
+
+
+#: Combines 2D features of all views into 3D: ``f(rig_cameras, features2d (V,5,2), confidence2d (V,5)) ->
+#: (features3d (5, 3), confidence3d (5,))``.
+Triangulator = Callable[[Sequence[Camera], np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, parts: Sequence[ClientFrame],
+                capture_times: dict[str, float], *, triangulate: Triangulator | None = None) -> FrameRecord:
+    """The server's frame from what the clients sent: AND of the partial hulls, features of all views, 3D features.
+
+    The frame is complete when every camera of the rig is present; otherwise its hull is the AND of the views that
+    are (a looser hull, since fewer views carve), and it is marked incomplete.
+    """
+    names = rig.names
+    features2d = np.full((len(names), N_PARTS, 2), np.nan, np.float32)
+    confidence2d = np.zeros((len(names), N_PARTS), np.float32)
+    times = np.full(len(names), np.nan)
+    present: set[str] = set()
+    for part in parts:
+        for k, view in enumerate(part.views):
+            i = names.index(view)
+            features2d[i], confidence2d[i] = part.features2d[k], part.confidence2d[k]
+            times[i] = capture_times.get(view, np.nan)
+            present.add(view)
+    hull_rle = rle.encode(rle.merge([p.hull_rle for p in parts], grid), grid) if parts else b""
+    if triangulate is not None and parts:
+        features3d, confidence3d = triangulate(rig.cameras, features2d, confidence2d)
+    else:
+        features3d, confidence3d = np.full((N_PARTS, 3), np.nan), np.zeros(N_PARTS)
+    status = STATUS_COMPLETE if present == set(names) else STATUS_INCOMPLETE
+    return FrameRecord(frame=frame, status=status, trigger_time=trigger_time, hull_rle=hull_rle,
+                       features3d=np.asarray(features3d, np.float64), confidence3d=np.asarray(confidence3d, np.float64),
+                       features2d=features2d, confidence2d=confidence2d, capture_times=times)
+
+
+def default_client_views(rig: Rig) -> list[list[str]]:
+    """Two cameras per client, in rig order, as in the paper's two PCs (the front pair on the first)."""
+    names = list(rig.names)
+    return [names[i: i + 2] for i in range(0, len(names), 2)]
+
+
+def process_take(take, grid: VoxelGrid, *, client_views: list[list[str]] | None = None,
+                 params: SegmentParams | None = None, tracker_factory: TrackerFactory | None = None,
+                 triangulate: Triangulator | None = None, n_frames: int | None = None) -> Iterator[FrameRecord]:
+    """The whole online pipeline on a take in one process: what a live capture of the take records."""
+    from vhcap.background import background_from_video
+    from vhcap.video import iter_frames
+
+    rig = take.rig
+    client_views = client_views or default_client_views(rig)
+    pipelines = []
+    for views in client_views:
+        cams = [rig[v] for v in views]
+        bgs = [background_from_video(take.background_path(v), camera=v) for v in views]
+        pipelines.append(ClientPipeline(cams, bgs, grid, params=params, tracker_factory=tracker_factory))
+    streams = {v: iter_frames(take.video_path(v)) for views in client_views for v in views}
+    frame = 0
+    try:
+        while n_frames is None or frame < n_frames:
+            frames = {v: next(s, None) for v, s in streams.items()}
+            if any(f is None for f in frames.values()):
+                return
+            parts = [p.process(frame, [frames[v] for v in p.views]) for p in pipelines]
+            yield merge_frame(rig, grid, frame, frame / 30.0, parts, {}, triangulate=triangulate)
+            frame += 1
+    finally:
+        for s in streams.values():
+            s.close()

@@ -1,0 +1,88 @@
+"""``vhcap-server --fit``: fit the skeleton to each frame as it arrives and show it in the live view.
+
+The body comes from ``--body`` or is estimated from the init-pose frames at the start of the capture (the first
+frames in which head, hands and feet hold still), exactly as ``vhcap-fit`` does offline; until then nothing is
+fitted. The per-frame fit (about 1-2 ms) is :meth:`vhcap.fitter.Fitter.fit_frame`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from vhcap import rle
+from vhcap.grid import VoxelGrid
+from vhcap.recording import FrameRecord
+
+log = logging.getLogger(__name__)
+
+
+class LiveFit:
+    """An ``on_frame`` hook: fits every frame and logs the skeleton (``rr`` is the rerun module, or None)."""
+
+    def __init__(self, grid: VoxelGrid, *, body=None, rr=None, init_frames: int = 30, fps: float = 30.0) -> None:
+        from vhcap.fitter import FitParams, Fitter
+
+        self.grid, self.rr = grid, rr
+        self._params = FitParams(fps=fps)
+        self._make = lambda b: Fitter(b, grid, self._params)
+        self.fitter = self._make(body) if body is not None else None
+        self.init_frames = init_frames
+        self._init_features: list[np.ndarray] = []
+        self._init_hulls: list[np.ndarray] = []
+        self.fitted = 0
+        self.fit_ms: list[float] = []
+
+    def _occupancy(self, record: FrameRecord) -> np.ndarray | None:
+        return rle.decode(record.hull_rle, self.grid) if record.hull_rle else None
+
+    def __call__(self, record: FrameRecord) -> None:
+        occupancy = self._occupancy(record)
+        if self.fitter is None:
+            self._collect(record, occupancy)
+            return
+        t0 = time.perf_counter()
+        result = self.fitter.fit_frame(occupancy, record.features3d, record.confidence3d)
+        self.fit_ms.append((time.perf_counter() - t0) * 1e3)
+        self.fitted += 1
+        if self.rr is not None:
+            from vhcap.fitter.view import log_skeleton
+
+            log_skeleton(self.rr, result.joints, result.valid)
+
+    def _collect(self, record: FrameRecord, occupancy: np.ndarray | None) -> None:
+        from vhcap.fitter.body import BodyError, estimate_body
+
+        if occupancy is None or not np.isfinite(record.features3d).all():
+            return
+        self._init_features.append(np.array(record.features3d))
+        self._init_hulls.append(occupancy)
+        if len(self._init_features) < self.init_frames:
+            return
+        try:
+            body = estimate_body(np.stack(self._init_features), self._init_hulls, self.grid)
+        except BodyError as exc:
+            log.warning("live fit: cannot estimate the body from the first %d frames (%s); trying the next ones",
+                        self.init_frames, exc)
+            self._init_features.pop(0)
+            self._init_hulls.pop(0)
+            return
+        log.info("live fit: body estimated from %d init-pose frames; fitting from frame %d on", self.init_frames,
+                 record.frame + 1)
+        self.fitter = self._make(body)
+        self._init_features, self._init_hulls = [], []
+
+
+def chain(*hooks):
+    """One ``on_frame`` hook calling several in turn (None entries skipped)."""
+    hooks = [h for h in hooks if h is not None]
+    if not hooks:
+        return None
+
+    def call(record: FrameRecord) -> None:
+        for h in hooks:
+            h(record)
+
+    return call

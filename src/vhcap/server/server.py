@@ -1,0 +1,323 @@
+"""The capture server: registers clients, triggers frames, assembles and merges them, records and shows them.
+
+One ROUTER socket serves every client (see :mod:`vhcap.clients.client` for the messages). Each frame: send the trigger
+to every active client, collect their results until all have answered or ``timeout`` passes, then merge what came
+(:func:`vhcap.pipeline.merge_frame`), record it and show it. A result for an older frame is late: it is logged and
+dropped, never mixed into another frame. A client that misses ``drop_after`` frames in a row is no longer waited for
+(its views are missing, so frames are incomplete) until it says hello again.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import zmq
+
+from vhcap import wire
+from vhcap.calib import Rig, dumps_rig
+from vhcap.grid import VoxelGrid
+from vhcap.pipeline import ClientFrame, Triangulator, merge_frame
+from vhcap.recording import STATUS_COMPLETE, FrameRecord, RecordingWriter
+
+log = logging.getLogger(__name__)
+
+#: Results carry a hull of at most the grid's voxel count in bytes (RLE never grows past one varint per voxel).
+SERVER_MAX_MESSAGE_FLOOR = 4 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class ServerSettings:
+    bind: str = "tcp://127.0.0.1:5555"
+    clients: int = 2  # wait for this many clients before the first trigger
+    wait_clients: float = 30.0  # seconds
+    fps: float = 0.0  # trigger rate; 0 = as fast as the clients answer
+    frames: int | None = None  # stop after this many frames
+    timeout: float = 1.0  # seconds to wait for a frame's results
+    drop_after: int = 3  # consecutive missed frames before a client is no longer waited for
+
+
+@dataclass
+class _Client:
+    identity: bytes
+    views: tuple[str, ...]
+    ready: bool = False
+    active: bool = True
+    missed: int = 0
+    eof: bool = False
+    frames: int = 0
+
+
+@dataclass
+class CaptureStats:
+    frames: int = 0
+    complete: int = 0
+    incomplete: int = 0
+    late_results: int = 0
+    bad_messages: int = 0
+    refused: int = 0
+    seconds: float = 0.0
+    latency_ms: dict[str, list[float]] = field(default_factory=dict)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    def summary(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if k != "latency_ms"}
+        d["fps"] = self.fps
+        d["latency_ms"] = {k: float(np.median(v)) for k, v in self.latency_ms.items() if v}
+        return d
+
+
+class CaptureServer:
+    def __init__(self, rig: Rig, grid: VoxelGrid, settings: ServerSettings, *, record: str | Path | None = None,
+                 triangulate: Triangulator | None = None, on_frame: Callable[[FrameRecord], None] | None = None,
+                 context: zmq.Context | None = None) -> None:
+        self.rig, self.grid, self.settings = rig, grid, settings
+        self.triangulate, self.on_frame = triangulate, on_frame
+        self.ctx = context or zmq.Context.instance()
+        self.socket = self.ctx.socket(zmq.ROUTER)
+        self.socket.setsockopt(zmq.MAXMSGSIZE, max(SERVER_MAX_MESSAGE_FLOOR, 2 * grid.n_voxels))
+        self.socket.setsockopt(zmq.LINGER, 500)
+        self.socket.bind(settings.bind)
+        self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.clients: dict[str, _Client] = {}
+        self.stats = CaptureStats()
+        self.writer = None
+        if record is not None:
+            self.writer = RecordingWriter(record, {
+                "rig_toml": dumps_rig(rig), "grid_lo": grid.lower.tolist(), "grid_hi": grid.upper.tolist(),
+                "grid_shape": list(grid.shape), "views": list(rig.names), "settings": asdict(settings)})
+        self._stop = False
+
+    # -- messages ---------------------------------------------------------------------------------------------------
+
+    def _send(self, identity: bytes, frames: list) -> None:
+        try:
+            self.socket.send_multipart([identity, *frames], copy=False, flags=zmq.NOBLOCK)
+        except zmq.Again:
+            log.warning("client %s is not keeping up: a message to it was dropped", identity.decode(errors="replace"))
+
+    def _receive(self, timeout_ms: int) -> tuple[bytes, wire.Message] | None:
+        if not self.socket.poll(max(0, timeout_ms)):
+            return None
+        parts = self.socket.recv_multipart(copy=False)
+        identity = parts[0].bytes
+        try:
+            return identity, wire.unpack(parts[1:], max_buffer_bytes=max(SERVER_MAX_MESSAGE_FLOOR, 2 * self.grid.n_voxels),
+                                         expect={"hello", "ready", "result", "bye"})
+        except wire.WireError as exc:
+            self.stats.bad_messages += 1
+            log.warning("dropped a bad message from %r: %s", identity[:40], exc)
+            return identity, None  # type: ignore[return-value]
+
+    def _handshake(self, identity: bytes, msg: wire.Message) -> None:
+        if msg.kind == "hello":
+            self._hello(identity, msg)
+            return
+        client = self.clients.get(msg.header.get("client"))
+        if client is None or client.identity != identity:
+            self.stats.bad_messages += 1
+            log.warning("dropped a ready from an unknown client %r", msg.header.get("client"))
+            return
+        client.ready = True
+        log.info("client %s is ready", msg.header.get("client"))
+
+    def _hello(self, identity: bytes, msg: wire.Message) -> None:
+        reason = self._check_hello(msg)
+        if reason is not None:
+            self.stats.refused += 1
+            log.warning("refused client %r: %s", msg.header.get("client"), reason)
+            self._send(identity, wire.pack("refuse", {"reason": reason}))
+            return
+        name = msg.header["client"]
+        rejoin = name in self.clients
+        self.clients[name] = _Client(identity=identity, views=tuple(msg.header["views"]))
+        log.info("client %s %s with views %s", name, "rejoined" if rejoin else "joined", ", ".join(msg.header["views"]))
+        self._send(identity, wire.pack("welcome", {
+            "grid_lo": self.grid.lower.tolist(), "grid_hi": self.grid.upper.tolist(), "grid_shape": list(self.grid.shape),
+            "fps": self.settings.fps, "views": list(self.rig.names)}))
+
+    def _check_hello(self, msg: wire.Message) -> str | None:
+        name, views, sizes = msg.header.get("client"), msg.header.get("views"), msg.header.get("sizes")
+        if not isinstance(name, str) or not name:
+            return "hello has no client name"
+        if not isinstance(views, list) or not views or not all(isinstance(v, str) for v in views):
+            return "hello lists no views"
+        if not isinstance(sizes, list) or len(sizes) != len(views):
+            return "hello gives no image size per view"
+        for view, size in zip(views, sizes):
+            if view not in self.rig.names:
+                return f"unknown view {view!r}: the server's rig has {', '.join(self.rig.names)}"
+            if list(size) != list(self.rig[view].size):
+                return (f"view {view} sends {size[0]}x{size[1]} images, the rig says "
+                        f"{self.rig[view].size[0]}x{self.rig[view].size[1]}")
+        for other, client in self.clients.items():
+            taken = set(views) & set(client.views)
+            if other != name and client.active and taken:
+                return f"view(s) {', '.join(sorted(taken))} already belong to client {other}"
+        return None
+
+    # -- the capture loop -------------------------------------------------------------------------------------------
+
+    def request_stop(self, *_args) -> None:
+        self._stop = True
+
+    def wait_for_clients(self) -> None:
+        deadline = time.monotonic() + self.settings.wait_clients
+        while sum(c.ready for c in self.clients.values()) < self.settings.clients and not self._stop:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                n_ready = sum(c.ready for c in self.clients.values())
+                if not n_ready:
+                    raise TimeoutError(f"no client got ready within {self.settings.wait_clients:g} s on {self.endpoint}")
+                log.warning("only %d of %d clients are ready; starting anyway", n_ready, self.settings.clients)
+                return
+            got = self._receive(int(min(remaining, 0.5) * 1000))
+            if got and got[1] is not None and got[1].kind in ("hello", "ready"):
+                self._handshake(*got)
+
+    def capture_frame(self, frame: int) -> FrameRecord | None:
+        """Trigger one frame, collect and merge it. None when every client has run out of frames."""
+        s = self.settings
+        trigger_time = time.time()
+        t_trigger = time.perf_counter()
+        targets = [n for n, c in self.clients.items() if c.ready and not c.eof]
+        if not targets:
+            return None
+        # Dropped clients still get triggers (a slow one can catch up), but only active ones are waited for; with
+        # none active, the whole timeout is theirs to come back in, which also paces the loop.
+        for name in targets:
+            self._send(self.clients[name].identity, wire.pack("trigger", {"frame": frame, "time": trigger_time}))
+        waiting = {n for n in targets if self.clients[n].active}
+        idle = not waiting
+        parts: list[ClientFrame] = []
+        capture_times: dict[str, float] = {}
+        deadline = time.monotonic() + s.timeout
+        while (waiting or idle) and not self._stop:
+            got = self._receive(int((deadline - time.monotonic()) * 1000))
+            if got is None:
+                break
+            identity, msg = got
+            if msg is None:
+                continue
+            if msg.kind in ("hello", "ready"):
+                self._handshake(identity, msg)
+                continue
+            name = msg.header.get("client")
+            client = self.clients.get(name) if isinstance(name, str) else None
+            if client is None or client.identity != identity:
+                self.stats.bad_messages += 1
+                log.warning("dropped a %s from an unregistered client %r", msg.kind, name)
+                continue
+            if msg.kind == "bye":
+                client.active = False
+                waiting.discard(name)
+                continue
+            part = self._result(name, client, msg, frame, t_trigger)
+            if part is None:
+                continue
+            waiting.discard(name)
+            idle = False
+            if part is not True:
+                parts.append(part)
+                capture_times.update(zip(part.views, msg.header.get("capture_times", [])))
+        for name in waiting:  # active clients that did not answer in time
+            client = self.clients[name]
+            client.missed += 1
+            if client.missed >= s.drop_after and client.active:
+                client.active = False
+                log.warning("client %s missed %d frames in a row; not waiting for it until it says hello again",
+                            name, client.missed)
+        triggered = [self.clients[n] for n in targets if n in self.clients]
+        if not parts and any(c.eof for c in triggered) and all(c.eof or not c.active for c in triggered):
+            return None  # the files have ended: no frame, rather than an empty one
+        t_merge = time.perf_counter()
+        record = merge_frame(self.rig, self.grid, frame, trigger_time, parts, capture_times,
+                             triangulate=self.triangulate)
+        self._lap("merge", t_merge)
+        return record
+
+    def _result(self, name: str, client: _Client, msg: wire.Message, frame: int, t_trigger: float):
+        """A ClientFrame for this frame, True for an end-of-file notice, None for a late or malformed result."""
+        got = msg.header.get("frame")
+        if got != frame:
+            self.stats.late_results += 1
+            log.info("late result of frame %s from %s (now at frame %d): dropped", got, name, frame)
+            return None
+        client.missed, client.active = 0, True
+        if msg.header.get("eof"):
+            client.eof = True
+            return True
+        views = msg.header.get("views")
+        a = msg.arrays
+        n = len(client.views)
+        if (views != list(client.views) or "hull" not in a or a.get("features2d", np.empty(0)).shape != (n, 5, 2)
+                or a.get("confidence2d", np.empty(0)).shape != (n, 5)):
+            self.stats.bad_messages += 1
+            log.warning("dropped a malformed result of frame %d from %s", frame, name)
+            return None
+        client.frames += 1
+        for stage, ms in (msg.header.get("timings_ms") or {}).items():
+            if isinstance(ms, (int, float)):
+                self.stats.latency_ms.setdefault(stage, []).append(float(ms))
+        self._lap("round_trip", t_trigger)
+        return ClientFrame(tuple(views), a["hull"].tobytes(), a["features2d"], a["confidence2d"])
+
+    def _lap(self, stage: str, t0: float) -> None:
+        self.stats.latency_ms.setdefault(stage, []).append((time.perf_counter() - t0) * 1e3)
+
+    def run(self) -> CaptureStats:
+        """Capture until ``frames``, the end of every client's files, or SIGINT/SIGTERM; then close the recording."""
+        previous = {sig: signal.signal(sig, self.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            self.wait_for_clients()
+            t0 = time.perf_counter()
+            frame = 0
+            period = 1.0 / self.settings.fps if self.settings.fps > 0 else 0.0
+            while not self._stop and (self.settings.frames is None or frame < self.settings.frames):
+                t_frame = time.perf_counter()
+                record = self.capture_frame(frame)
+                if record is None:
+                    log.info("every client has run out of frames")
+                    break
+                self._keep(record)
+                frame += 1
+                self.stats.seconds = time.perf_counter() - t0
+                if period:
+                    time.sleep(max(0.0, period - (time.perf_counter() - t_frame)))
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            for client in self.clients.values():
+                self._send(client.identity, wire.pack("bye", {}))
+            if self.writer is not None:
+                self.writer.close()
+            self.socket.close(linger=500)
+        return self.stats
+
+    def _keep(self, record: FrameRecord) -> None:
+        self.stats.frames += 1
+        if record.status == STATUS_COMPLETE:
+            self.stats.complete += 1
+        else:
+            self.stats.incomplete += 1
+        if self.writer is not None:
+            t = time.perf_counter()
+            self.writer.append(record)
+            self._lap("record", t)
+        if self.on_frame is not None:
+            t = time.perf_counter()
+            self.on_frame(record)
+            self._lap("view", t)
+
+
+def summary_json(stats: CaptureStats) -> str:
+    return json.dumps(stats.summary(), indent=1)

@@ -1,0 +1,166 @@
+"""Live capture with real processes on 127.0.0.1: equality with the single-process pipeline, refusals, faults."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zmq
+
+from vhcap import wire
+from vhcap.grid import VoxelGrid
+from vhcap.live import LiveRun, capture_take, free_port
+from vhcap.pipeline import process_take
+from vhcap.recording import STATUS_COMPLETE, journal_dir, read_recording
+from vhcap.grid import floor_box
+from vhcap.take import Take
+
+GRID = 32  # small grid: these tests are about processes and messages, the hull tests check carving
+
+
+def _grid(take: Take) -> VoxelGrid:
+    lo, hi = floor_box(take.rig)
+    return VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=GRID)
+
+
+def _wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def test_recording_equals_the_single_process_pipeline(tiny_take, tmp_path):
+    record = tmp_path / "rec.npz"
+    summary = capture_take(tiny_take, record, server_args=["--grid", str(GRID)], timeout=180)
+    rec = read_recording(record)
+    take = Take(tiny_take)
+    reference = list(process_take(take, _grid(take)))
+    assert summary["frames"] == rec.n_frames == len(reference) == take.truth.n_frames
+    assert summary["late_results"] == 0 and summary["bad_messages"] == 0
+    for f, ref in enumerate(reference):
+        assert rec["status"][f] == STATUS_COMPLETE == ref.status
+        assert rec.hull_rle(f) == ref.hull_rle, f"frame {f}: the live hull differs from the single-process one"
+        np.testing.assert_array_equal(rec["features2d"][f], ref.features2d)
+    assert np.all(np.isfinite(rec["capture_times"]))
+    assert np.all(np.diff(rec["frame_index"]) == 1)
+
+
+def test_a_client_with_an_unknown_view_is_refused_with_the_reason(tiny_take, tmp_path):
+    port = free_port()
+    run = LiveRun(take=tiny_take, record=tmp_path / "rec.npz", port=port, logs=tmp_path)
+    with run:
+        run.start_server("--clients", "1", "--grid", str(GRID), "--wait-clients", "60")
+        rig_file = tmp_path / "other_rig.toml"
+        text = (tiny_take / "rig.toml").read_text().replace('name = "cam_3"', 'name = "cam_9"')
+        rig_file.write_text(text)
+        bad = subprocess.run(
+            [sys.executable, "-m", "vhcap.clients.cli", "--cams", str(tiny_take / "videos" / "cam_3.avi"),
+             "--views", "cam_9", "--calib", str(rig_file), "--background", str(tiny_take / "background" / "cam_3.avi"),
+             "--server", run.address, "--name", "intruder"],
+            capture_output=True, text=True, timeout=120)
+        assert bad.returncode != 0
+        assert "refused" in bad.stderr and "unknown view 'cam_9'" in bad.stderr
+        run.start_client(["cam_0", "cam_1"])
+        assert run.wait_server(120) == 0
+    assert read_recording(tmp_path / "rec.npz").n_frames == 16
+    assert "refused client 'intruder'" in run.log_text()
+
+
+def test_garbage_truncated_oversized_and_wrong_version_messages_are_dropped(tiny_take, tmp_path):
+    run = LiveRun(take=tiny_take, record=tmp_path / "rec.npz", port=free_port(), logs=tmp_path)
+    with run:
+        run.start_server("--clients", "2", "--grid", str(GRID), "--fps", "8")
+        ctx = zmq.Context()
+        rogue = ctx.socket(zmq.DEALER)
+        rogue.setsockopt(zmq.LINGER, 0)
+        rogue.connect(run.address)
+        good = wire.pack("result", {"client": "x", "frame": 0}, {"hull": np.zeros(10, np.uint8)})
+        wrong_version = [b'{"kind": "hello", "version": 99, "buffers": []}']
+        rogue.send_multipart([b"\x00\xffnot json"])
+        rogue.send_multipart([bytes(good[0])])  # truncated: the header lists a buffer that is not there
+        rogue.send_multipart(wrong_version)
+        rogue.send_multipart([bytes(good[0]), b"\x00" * 5])  # wrong length
+        run.start_client(["cam_0", "cam_1"])
+        run.start_client(["cam_2", "cam_3"])
+        time.sleep(0.5)
+        rogue.send_multipart([b"{}", b"\x00" * (64 * 1024 * 1024)])  # oversized: ZeroMQ drops the peer
+        assert run.wait_server(180) == 0
+        rogue.close()
+        ctx.term()
+    summary = run.summary()
+    assert summary["bad_messages"] >= 4
+    rec = read_recording(tmp_path / "rec.npz")
+    assert rec.n_frames == 16 and np.all(rec["status"] == STATUS_COMPLETE)
+
+
+def test_a_killed_client_leaves_incomplete_frames_and_rejoins(tiny_take, tmp_path):
+    run = LiveRun(take=tiny_take, record=tmp_path / "rec.npz", port=free_port(), logs=tmp_path)
+    with run:
+        run.start_server("--clients", "2", "--grid", str(GRID), "--fps", "1.5", "--timeout", "0.3")
+        run.start_client(["cam_0", "cam_1"], name="front")
+        side = run.start_client(["cam_2", "cam_3"], name="side")
+        _wait_for(lambda: run.log_text().count("is ready") >= 2, 60, "clients ready")
+        time.sleep(1.0)
+        side.kill()
+        side.wait()
+        time.sleep(1.0)
+        run.start_client(["cam_2", "cam_3"], name="side")  # takes a few seconds to start and warm up
+        assert run.wait_server(180) == 0
+    rec = read_recording(tmp_path / "rec.npz")
+    status = rec["status"].tolist()
+    assert rec.n_frames == 16, status  # the server went on through the whole take
+    assert 1 in status, status  # frames without the side views are marked incomplete...
+    first_gap = status.index(1)
+    assert STATUS_COMPLETE in status[first_gap:], status  # ...and the restarted client rejoined
+    assert "rejoined" in run.log_text()
+    incomplete = [f for f, s in enumerate(status) if s != STATUS_COMPLETE]
+    assert np.all(np.isnan(rec["capture_times"][incomplete, 2:])), "a missing view must not carry a time"
+
+
+def test_sigint_finishes_the_recording_and_sigkill_leaves_a_recoverable_journal(tiny_take, tmp_path):
+    for sig in (signal.SIGINT, signal.SIGKILL):
+        record = tmp_path / f"rec-{sig.name}.npz"
+        run = LiveRun(take=tiny_take, record=record, port=free_port(), logs=tmp_path / sig.name)
+        with run:
+            run.start_server("--clients", "2", "--grid", str(GRID), "--fps", "4")
+            run.start_client(["cam_0", "cam_1"])
+            run.start_client(["cam_2", "cam_3"])
+            _wait_for(lambda: (journal_dir(record) / "frames.log").is_file()
+                      and (journal_dir(record) / "frames.log").stat().st_size > 0, 90, "recorded frames")
+            time.sleep(1.0)
+            run.server.send_signal(sig)
+            run.wait_server(30)
+        if sig == signal.SIGINT:
+            assert record.is_file() and not journal_dir(record).exists()
+        else:
+            assert not record.is_file() and journal_dir(record).is_dir()
+            out = subprocess.run([sys.executable, "-m", "vhcap.server.cli", "--recover", str(record)],
+                                 capture_output=True, text=True, timeout=60)
+            assert out.returncode == 0, out.stderr
+            assert "recovered" in out.stdout
+        rec = read_recording(record)
+        assert 2 <= rec.n_frames < 16, sig.name
+        assert np.all(np.diff(rec["frame_index"]) == 1)
+
+
+def test_demo_runs_the_whole_system_and_scores_it(tmp_path, capsys):
+    from vhcap import cli
+
+    assert cli.main(["demo", "--out", str(tmp_path / "demo"), "--frames", "12", "--json"]) == 0
+    import json
+
+    out = capsys.readouterr().out
+    rows = {r["name"]: r["value"] for r in json.loads(out[out.index("["):])}
+    assert rows["live_frames_complete"] == 1.0
+    assert rows["live_hull_body_voxels_kept"] > 0.95
+    assert rows["live_feature_lost_fraction"] < 0.1
+    assert rows["live_feature_err_cm_median"] < 6.0
+    assert rows["live_mpjpe_cm"] < 8.0
+    for rel in ("recording.npz", "capture.rrd", "fit/pose.bvh", "fit/joints.npz", "fit/body.toml"):
+        assert (tmp_path / "demo" / rel).is_file(), rel
