@@ -71,8 +71,11 @@ class ClientPipeline:
         is ready, so that its first real frame is not late."""
         t0 = time.perf_counter()
         for c, seg in enumerate(self.segmenters):
+            frame = np.clip(seg.mean, 0, 255).astype(np.uint8)
+            h, w = frame.shape[:2]
+            frame[h // 4: 3 * h // 4, w // 3: 2 * w // 3] = 255 - frame[h // 4: 3 * h // 4, w // 3: 2 * w // 3]
             seen = seg.frames_seen  # the drift schedule counts frames: the warm-up must not shift it
-            seg.segment(np.clip(seg.mean, 0, 255).astype(np.uint8), out=self.masks[c], update=False)
+            seg.segment(frame, out=self.masks[c], update=False)  # a foreground blob runs the cleanup paths too
             seg.frames_seen = seen
         self.carver(self.masks, out=self.hull)
         rle.encode(self.hull, self.grid)

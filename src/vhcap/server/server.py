@@ -40,6 +40,7 @@ class ServerSettings:
     fps: float = 0.0  # trigger rate; 0 = as fast as the clients answer
     frames: int | None = None  # stop after this many frames
     timeout: float = 1.0  # seconds to wait for a frame's results
+    first_frame_timeout: float = 20.0  # ... while a client has sent no frame yet (its first frames compile kernels)
     drop_after: int = 3  # consecutive missed frames before a client is no longer waited for
 
 
@@ -200,7 +201,8 @@ class CaptureServer:
         idle = not waiting
         parts: list[ClientFrame] = []
         capture_times: dict[str, float] = {}
-        deadline = time.monotonic() + s.timeout
+        fresh = any(self.clients[n].frames == 0 for n in waiting)
+        deadline = time.monotonic() + (max(s.timeout, s.first_frame_timeout) if fresh else s.timeout)
         while (waiting or idle) and not self._stop:
             got = self._receive(int((deadline - time.monotonic()) * 1000))
             if got is None:
