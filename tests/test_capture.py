@@ -164,3 +164,18 @@ def test_demo_runs_the_whole_system_and_scores_it(tmp_path, capsys):
     assert rows["live_mpjpe_cm"] < 8.0
     for rel in ("recording.npz", "capture.rrd", "fit/pose.bvh", "fit/joints.npz", "fit/body.toml"):
         assert (tmp_path / "demo" / rel).is_file(), rel
+
+
+def test_previews_decode_to_the_views_image_and_silhouette(tiny_take):
+    import cv2
+
+    from vhcap.clients.client import previews
+    from vhcap.video import read_video
+
+    take = Take(tiny_take)
+    frame = read_video(take.video_path("cam_0"), frames=[3])[0]
+    mask = take.truth.silhouettes(3)[0].astype(np.uint8)
+    out = previews([frame], mask[None])
+    image = cv2.imdecode(out["preview_jpeg_0"], cv2.IMREAD_COLOR)
+    assert image.shape == frame.shape and np.abs(image.astype(int) - frame).mean() < 6  # JPEG, not exact
+    np.testing.assert_array_equal(cv2.imdecode(out["silhouette_png_0"], cv2.IMREAD_GRAYSCALE), mask)  # PNG: exact

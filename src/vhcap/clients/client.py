@@ -6,7 +6,8 @@ Protocol (all messages :mod:`vhcap.wire`, over a DEALER socket to the server's R
   ``refuse`` {reason}, which the client prints before it exits; the client builds its tables, warms up its kernels,
   then sends ``ready`` {client}: only then does the server trigger it;
 - server -> ``trigger`` {frame, time}; client -> ``result`` {client, frame, views, capture_times, timings_ms, eof}
-  with buffers ``hull`` (the RLE partial hull), ``features2d`` (V, 5, 2) and ``confidence2d`` (V, 5);
+  with buffers ``hull`` (the RLE partial hull), ``features2d`` (V, 5, 2) and ``confidence2d`` (V, 5), and every
+  few frames ``preview_jpeg_<k>`` / ``silhouette_png_<k>`` for the live view;
 - server -> ``bye``: the capture is over.
 """
 
@@ -44,6 +45,7 @@ class ClientSettings:
     server: str = "tcp://127.0.0.1:5555"
     hello_timeout: float = 10.0  # seconds to wait for the welcome before giving up
     idle_timeout: float = 30.0  # seconds without a trigger before the client assumes the server is gone
+    preview_every: int = 5  # send each view's image and silhouette for the live view every N frames (0: never)
 
 
 def _hello(socket: zmq.Socket, settings: ClientSettings, views: Sequence[str], sizes: list[list[int]],
@@ -76,6 +78,21 @@ def _newest(socket: zmq.Socket) -> wire.Message:
         log.debug("skipping trigger %s: a newer one is waiting", msg.header.get("frame"))
         msg = newer
     return msg
+
+
+def previews(frames: Sequence[np.ndarray], masks: np.ndarray) -> dict[str, np.ndarray]:
+    """Each view's frame as JPEG and silhouette as PNG bytes (``preview_jpeg_<k>``, ``silhouette_png_<k>``), for
+    the server's live view: a few kB a view, sent every few frames."""
+    import cv2
+
+    out = {}
+    for k, (frame, mask) in enumerate(zip(frames, masks)):
+        ok_j, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 70])
+        ok_p, png = cv2.imencode(".png", mask)
+        if ok_j and ok_p:
+            out[f"preview_jpeg_{k}"] = jpeg.reshape(-1)
+            out[f"silhouette_png_{k}"] = png.reshape(-1)
+    return out
 
 
 def grid_from_welcome(msg: wire.Message) -> VoxelGrid:
@@ -140,9 +157,11 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
                 continue
             result = pipeline.process(frame, frames)
             header["timings_ms"] = {"decode": decode_ms, **result.timings_ms}
-            socket.send_multipart(wire.pack("result", header, {
-                "hull": np.frombuffer(result.hull_rle, np.uint8), "features2d": result.features2d,
-                "confidence2d": result.confidence2d}), copy=False)
+            buffers = {"hull": np.frombuffer(result.hull_rle, np.uint8), "features2d": result.features2d,
+                       "confidence2d": result.confidence2d}
+            if settings.preview_every and frame % settings.preview_every == 0:
+                buffers.update(previews(frames, pipeline.masks))
+            socket.send_multipart(wire.pack("result", header, buffers), copy=False)
             sent += 1
     finally:
         socket.close(linger=500)

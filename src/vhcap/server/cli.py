@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                               frames=args.frames, timeout=args.timeout)
     try:
         server = CaptureServer(rig, grid, settings, record=args.record, triangulate=triangulate_features,
-                               on_frame=on_frame)
+                               on_frame=on_frame, on_preview=view.preview if view is not None else None)
     except (RecordingError, ValueError) as exc:
         return console.fail(str(exc))
     except Exception as exc:  # zmq.ZMQError on bind: say which address

@@ -80,9 +80,10 @@ class CaptureStats:
 class CaptureServer:
     def __init__(self, rig: Rig, grid: VoxelGrid, settings: ServerSettings, *, record: str | Path | None = None,
                  triangulate: Triangulator | None = None, on_frame: Callable[[FrameRecord], None] | None = None,
+                 on_preview: Callable[[int, str, bytes, bytes], None] | None = None,
                  context: zmq.Context | None = None) -> None:
         self.rig, self.grid, self.settings = rig, grid, settings
-        self.triangulate, self.on_frame = triangulate, on_frame
+        self.triangulate, self.on_frame, self.on_preview = triangulate, on_frame, on_preview
         self.ctx = context or zmq.Context.instance()
         self.socket = self.ctx.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.MAXMSGSIZE, max(SERVER_MAX_MESSAGE_FLOOR, 2 * grid.n_voxels))
@@ -267,6 +268,11 @@ class CaptureServer:
             log.warning("dropped a malformed result of frame %d from %s", frame, name)
             return None
         client.frames += 1
+        if self.on_preview is not None:
+            for k, view in enumerate(client.views):
+                jpeg, png = a.get(f"preview_jpeg_{k}"), a.get(f"silhouette_png_{k}")
+                if jpeg is not None and png is not None and jpeg.ndim == 1 and png.ndim == 1:
+                    self.on_preview(frame, view, jpeg.tobytes(), png.tobytes())
         for stage, ms in (msg.header.get("timings_ms") or {}).items():
             if isinstance(ms, (int, float)):
                 self.stats.latency_ms.setdefault(stage, []).append(float(ms))

@@ -1,6 +1,6 @@
 """The live view in rerun: camera frusta over the floor, the merged hull as voxel points, features with trails.
 
-Entity layout: ``world/cameras/<name>`` (pinhole + pose), ``world/hull`` (points at occupied voxel centres),
+Entity layout: ``world/cameras/<name>`` (pinhole + pose, with ``image`` and ``silhouette`` every few frames), ``world/hull`` (points at occupied voxel centres),
 ``world/features/<part>`` (3D features), ``world/trails/<part>`` (their last second), ``status`` (a text log).
 """
 
@@ -43,6 +43,18 @@ class LiveView:
         self.trails = [collections.deque(maxlen=trail_frames) for _ in PART_NAMES]
         self.occupancy = np.empty(grid.shape, np.bool_)
         log_rig(rr, rig)
+
+    def preview(self, frame: int, view: str, jpeg: bytes, png: bytes) -> None:
+        """A view's current image and silhouette, shown in its camera frustum (sent every few frames)."""
+        import cv2
+
+        rr = self.rr
+        mask = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+        if mask is None or mask.shape[::-1] != tuple(self.rig[view].size):
+            return  # a client's picture that does not fit its camera is not worth an error in the viewer
+        rr.set_time("frame", sequence=frame)
+        rr.log(f"world/cameras/{view}/image", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+        rr.log(f"world/cameras/{view}/silhouette", rr.SegmentationImage(mask))
 
     def __call__(self, record: FrameRecord) -> None:
         rr = self.rr
