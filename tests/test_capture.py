@@ -162,6 +162,7 @@ def test_demo_runs_the_whole_system_and_scores_it(tmp_path, capsys):
     assert rows["live_feature_lost_fraction"] < 0.1
     assert rows["live_feature_err_cm_median"] < 6.0
     assert rows["live_mpjpe_cm"] < 8.0
+    assert rows["live_fit_ms"] > 0  # the server fitted frames live once the init pose gave it the body
     for rel in ("recording.npz", "capture.rrd", "fit/pose.bvh", "fit/joints.npz", "fit/body.toml"):
         assert (tmp_path / "demo" / rel).is_file(), rel
 

@@ -48,7 +48,8 @@ def run_demo(out: Path, *, motion: str = "mix", size: tuple[int, int] = (320, 24
     from vhcap.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
 
     # the box vhcap eval scores hulls in, so that the live and offline figures compare
-    server_args = ["--grid", str(grid), "--bounds=" + ",".join(str(v) for v in (*STUDIO_BOX_LOWER, *STUDIO_BOX_UPPER))]
+    server_args = ["--grid", str(grid), "--fit",
+                   "--bounds=" + ",".join(str(v) for v in (*STUDIO_BOX_LOWER, *STUDIO_BOX_UPPER))]
     if rerun_save:
         server_args += ["--save", str(out / "capture.rrd")]
     console.say(f"capturing {take} with vhcap-server and two vhcap-client processes on 127.0.0.1 ...")
@@ -60,6 +61,9 @@ def run_demo(out: Path, *, motion: str = "mix", size: tuple[int, int] = (320, 24
     if rerun_save:
         console.say(f"rerun recording: {out / 'capture.rrd'} (open it with `rerun {out / 'capture.rrd'}`)")
     rows = [console.Row("capture_fps", float(summary["fps"]), "fps", "server and two clients on this machine")]
+    if "fit" in summary["latency_ms"]:
+        rows.append(console.Row("live_fit_ms", float(summary["latency_ms"]["fit"]), "ms",
+                                "vhcap-server --fit: median per frame, after the body is estimated"))
     rows += score_recording(read_recording(record), Take(take))
     console.say(f"fitting the skeleton: vhcap-fit {record} --out {out / 'fit'}")
     fit = subprocess.run([sys.executable, "-m", "vhcap.fitter.cli", str(record), "--out", str(out / "fit")],
