@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.files import atomic_path
+from vhcap.files import atomic_path, load_npz
 
 log = logging.getLogger(__name__)
 
@@ -221,19 +221,8 @@ def save_background(model: BackgroundModel, path: str | Path) -> Path:
 def load_background(path: str | Path) -> BackgroundModel:
     """Read a model written by :func:`save_background`; raise :class:`BackgroundError` naming the file and field."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
-    except FileNotFoundError:
-        raise BackgroundError(f"{path}: no such background file") from None
-    except (OSError, ValueError) as exc:
-        raise BackgroundError(f"{path}: not a readable .npz file ({exc})") from None
-    version = int(arrays.get("format_version", -1))
-    if version != BACKGROUND_FORMAT_VERSION:
-        raise BackgroundError(f"{path}: format_version {version}, this vhcap reads {BACKGROUND_FORMAT_VERSION}")
-    missing = [k for k in ("camera", "mean", "sigma", "n_frames") if k not in arrays]
-    if missing:
-        raise BackgroundError(f"{path}: missing {', '.join(missing)}")
+    arrays = load_npz(path, version=BACKGROUND_FORMAT_VERSION, required=("camera", "mean", "sigma", "n_frames"),
+                      error=BackgroundError, missing_hint="no such background file")
     try:
         return BackgroundModel(camera=str(arrays["camera"]), mean=arrays["mean"], sigma=arrays["sigma"],
                                n_frames=int(arrays["n_frames"]), source=str(arrays.get("source", "")))

@@ -69,3 +69,17 @@ class Progress:
         end = "\n" if done >= total else ""
         self.stream.write(f"\r{self.label} [{bar:<30}] {done}/{total}  {elapsed:5.1f}s elapsed, {eta:5.1f}s left{end}")
         self.stream.flush()
+
+
+def pair_arg(what: str = "WIDTHxHEIGHT", example: str = "640x480"):
+    """An argparse type for ``AxB`` integer pairs (image sizes, board corners), refusing anything else clearly."""
+    import argparse
+
+    def parse(text: str) -> tuple[int, int]:
+        try:
+            a, b = (int(v) for v in text.lower().split("x"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} such as {example}, got {text!r}") from None
+        return a, b
+
+    return parse

@@ -33,7 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import PART_NAMES, wire
-from vhcap.files import atomic_path, write_text_atomic
+from vhcap.files import atomic_path, load_npz, write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -264,19 +264,8 @@ def read_recording(path: str | Path) -> Recording:
     path = Path(path)
     if not path.is_file() and journal_dir(path).is_dir():
         raise RecordingError(f"{path}: not finished; a journal is beside it: run `vhcap-server --recover {path}`")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
-    except FileNotFoundError:
-        raise RecordingError(f"{path}: no such recording") from None
-    except (OSError, ValueError) as exc:
-        raise RecordingError(f"{path}: not a readable .npz file ({exc})") from None
-    if int(arrays.get("format_version", -1)) != RECORDING_FORMAT_VERSION:
-        raise RecordingError(f"{path}: format_version {arrays.get('format_version')}, this vhcap reads "
-                             f"{RECORDING_FORMAT_VERSION}")
-    missing = [k for k in _REQUIRED if k not in arrays]
-    if missing:
-        raise RecordingError(f"{path}: missing {', '.join(missing)}")
+    arrays = load_npz(path, version=RECORDING_FORMAT_VERSION, required=_REQUIRED, error=RecordingError,
+                      missing_hint="no such recording")
     f, v = len(arrays["frame_index"]), len(arrays["views"])
     expect = {"status": (f,), "trigger_time": (f,), "hull_offsets": (f + 1,), "features3d": (f, len(PART_NAMES), 3),
               "confidence3d": (f, len(PART_NAMES)), "features2d": (f, v, len(PART_NAMES), 2),

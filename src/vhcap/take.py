@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_NAMES
-from vhcap.files import atomic_path
+from vhcap.files import atomic_path, load_npz
 
 TRUTH_FORMAT_VERSION = 1
 _REQUIRED = ("joints", "joint_names", "fps", "init_frames", "camera_names", "image_size", "silhouettes",
@@ -103,19 +103,8 @@ class Truth:
 def read_truth(path: str | Path) -> Truth:
     """Read and check ``truth.npz``; raise :class:`TakeError` naming the file and the field."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
-    except FileNotFoundError:
-        raise TakeError(f"{path}: no such file (is this a synthetic take?)") from None
-    except (OSError, ValueError) as exc:
-        raise TakeError(f"{path}: not a readable .npz file ({exc})") from None
-    version = int(arrays.get("format_version", -1))
-    if version != TRUTH_FORMAT_VERSION:
-        raise TakeError(f"{path}: format_version {version}, this vhcap reads {TRUTH_FORMAT_VERSION}")
-    missing = [k for k in _REQUIRED if k not in arrays]
-    if missing:
-        raise TakeError(f"{path}: missing {', '.join(missing)}")
+    arrays = load_npz(path, version=TRUTH_FORMAT_VERSION, required=_REQUIRED, error=TakeError,
+                      missing_hint="no such file (is this a synthetic take?)")
     f, j = arrays["joints"].shape[:2]
     if tuple(str(n) for n in arrays["joint_names"]) != JOINT_NAMES:
         raise TakeError(f"{path}: joint_names are not vhcap's vocabulary {JOINT_NAMES}")

@@ -17,20 +17,8 @@ logger = logging.getLogger(__name__)
 _BOARD_KEYS = ("kind", "corners", "square", "marker", "dictionary")
 
 
-def _grid(text: str) -> tuple[int, int]:
-    try:
-        columns, rows = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected COLUMNSxROWS of inner corners such as 7x6, got {text!r}") from None
-    return columns, rows
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
-    return w, h
+_grid = console.pair_arg("COLUMNSxROWS of inner corners", "7x6")
+_size = console.pair_arg("WIDTHxHEIGHT", "640x480")
 
 
 def build_parser() -> argparse.ArgumentParser:

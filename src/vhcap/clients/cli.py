@@ -13,14 +13,6 @@ from vhcap import console
 log = logging.getLogger("vhcap.client")
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
-    return w, h
-
-
 def _list(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
@@ -53,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--background-frames", type=int, default=30,
                    help="frames to learn the background from when --background is not given (default: 30)")
     p.add_argument("--track", action="store_true", help="track head, hands and feet in these views")
-    p.add_argument("--size", type=_size, default=None, help="ask live cameras for this mode, e.g. 640x480")
+    p.add_argument("--size", type=console.pair_arg("WIDTHxHEIGHT", "640x480"), default=None,
+                   help="ask live cameras for this mode, e.g. 640x480")
     p.add_argument("--fps", type=float, default=None, help="ask live cameras for this frame rate")
     p.add_argument("--name", default=None, help="client name (default: HOST-VIEW+VIEW)")
     p.add_argument("--segment-config", type=Path, default=None, help="TOML with a [segment] table of thresholds")

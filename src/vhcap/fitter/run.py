@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_NAMES, PART_NAMES, rle
-from vhcap.files import atomic_path
+from vhcap.files import atomic_path, load_npz
 from vhcap.fitter.body import BodyDims, detect_init_frames, estimate_body, write_body
 from vhcap.fitter.fit import FitParams, FitResult, Fitter
 from vhcap.fitter.layer2 import LIMB_NAMES
@@ -158,16 +158,7 @@ def write_joints(path: str | Path, fit: FitOutput) -> None:
 def read_joints(path: str | Path) -> dict[str, np.ndarray]:
     """Read ``joints.npz``; ValueError naming the file and field."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable joints.npz ({exc})") from None
-    if int(arrays.get("format_version", -1)) != JOINTS_FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {arrays.get('format_version')}, expected {JOINTS_FORMAT_VERSION}")
-    for key in ("joints", "joint_names", "valid"):
-        if key not in arrays:
-            raise ValueError(f"{path}: missing {key}")
+    arrays = load_npz(path, version=JOINTS_FORMAT_VERSION, required=("joints", "joint_names", "valid"))
     if tuple(str(n) for n in arrays["joint_names"]) != JOINT_NAMES:
         raise ValueError(f"{path}: joint_names are not vhcap's vocabulary")
     return arrays

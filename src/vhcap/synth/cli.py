@@ -11,10 +11,7 @@ from vhcap import console
 
 
 def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 320x240, got {text!r}") from None
+    w, h = console.pair_arg("WIDTHxHEIGHT", "320x240")(text)
     if w < 32 or h < 24 or w % 8:
         raise argparse.ArgumentTypeError(f"{text}: need width >= 32 and a multiple of 8, height >= 24")
     return w, h
