@@ -180,3 +180,28 @@ def test_previews_decode_to_the_views_image_and_silhouette(tiny_take):
     image = cv2.imdecode(out["preview_jpeg_0"], cv2.IMREAD_COLOR)
     assert image.shape == frame.shape and np.abs(image.astype(int) - frame).mean() < 6  # JPEG, not exact
     np.testing.assert_array_equal(cv2.imdecode(out["silhouette_png_0"], cv2.IMREAD_GRAYSCALE), mask)  # PNG: exact
+
+
+def test_curve_keys_let_known_clients_in_and_keep_strangers_out(tiny_take, tmp_path):
+    from vhcap.keys import make_keys
+
+    make_keys(tmp_path / "keys", 2)
+    make_keys(tmp_path / "other", 1)  # a client key the server has never seen...
+    import shutil
+
+    shutil.copy(tmp_path / "keys" / "server" / "server.key", tmp_path / "other" / "server" / "server.key")  # ...
+    # with the server's public key, which every client PC holds: the handshake reaches the server, which refuses it
+    run = LiveRun(take=tiny_take, record=tmp_path / "rec.npz", port=free_port(), logs=tmp_path)
+    with run:
+        run.start_server("--clients", "2", "--grid", str(GRID), "--keys", str(tmp_path / "keys"))
+        stranger = subprocess.run(
+            [sys.executable, "-m", "vhcap.clients.cli", "--take", str(tiny_take), "--views", "cam_0,cam_1",
+             "--server", run.address, "--name", "stranger", "--keys", str(tmp_path / "other")],
+            capture_output=True, text=True, timeout=120)
+        assert stranger.returncode != 0 and "no answer" in stranger.stderr
+        run.start_client(["cam_0", "cam_1"], "--keys", str(tmp_path / "keys"), "--key-name", "client_0")
+        run.start_client(["cam_2", "cam_3"], "--keys", str(tmp_path / "keys"), "--key-name", "client_1")
+        assert run.wait_server(180) == 0
+    rec = read_recording(tmp_path / "rec.npz")
+    assert rec.n_frames == 16 and np.all(rec["status"] == STATUS_COMPLETE)
+    assert "refused a client at the CURVE handshake" in run.log_text()

@@ -36,6 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Score what the pipeline produces on a synthetic take against truth.npz.")
     ev.add_argument("take", type=Path, help="take folder (from vhcap-synth)")
     ev.add_argument("--json", action="store_true", help="print a JSON list of {name, value, unit} rows")
+    ke = sub.add_parser("keys", help="make CURVE keys for an authenticated capture network",
+                        description="Make a server key pair and client key pairs for vhcap-server/vhcap-client "
+                                    "--keys DIR. Copy DIR/server/server.key_secret and DIR/authorized/ to the server "
+                                    "PC, and to client PC i DIR/server/server.key and DIR/clients/client_<i>.key_secret.")
+    ke.add_argument("dir", type=Path, help="folder to create the keys in")
+    ke.add_argument("--clients", type=int, default=2, help="client key pairs to make (default: 2)")
     be = sub.add_parser("bench", help="benchmark one stage",
                         description="Measure a stage's speed on this machine; baselines run in the same process.")
     be.add_argument("stage", choices=sorted(STAGES), help="the stage to benchmark")
@@ -55,6 +61,17 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, RuntimeError, OSError) as exc:
             return console.fail(str(exc))
         console.print_rows(rows, as_json=args.json, title=f"vhcap demo: figures against the truth ({args.out})")
+        return 0
+    if args.command == "keys":
+        from vhcap.keys import make_keys
+
+        try:
+            written = make_keys(args.dir, args.clients)
+        except ValueError as exc:
+            return console.fail(str(exc))
+        console.say(f"wrote {len(written)} key files under {args.dir}: server/ (server.key to every PC, "
+                    f"server.key_secret to the server only), authorized/ (to the server), clients/ (one "
+                    f"client_<i>.key_secret to each client PC)")
         return 0
     if args.command == "eval":
         from vhcap.evaluate import evaluate

@@ -98,7 +98,7 @@ class LiveRun:
 
 def capture_take(take: str | Path, record: str | Path, *, client_views: Sequence[Sequence[str]] | None = None,
                  server_args: Sequence[str] = (), client_args: Sequence[str] = (), timeout: float = 600.0,
-                 logs: str | Path | None = None) -> dict:
+                 logs: str | Path | None = None, per_client_args: Sequence[Sequence[str]] | None = None) -> dict:
     """Capture a take with a real server and clients on 127.0.0.1; returns the server's summary."""
     from vhcap.pipeline import default_client_views
     from vhcap.take import Take
@@ -109,8 +109,8 @@ def capture_take(take: str | Path, record: str | Path, *, client_views: Sequence
     run = LiveRun(take=take, record=record, port=free_port(), logs=Path(logs or str(record) + ".logs"))
     with run:
         run.start_server("--clients", str(len(views)), *server_args)
-        for v in views:
-            run.start_client(v, *client_args)
+        for i, v in enumerate(views):
+            run.start_client(v, *client_args, *(per_client_args[i] if per_client_args else ()))
         code = run.wait_server(timeout)
         if code != 0:
             raise RuntimeError(f"vhcap-server exited with {code}:\n{run.log_text()[-3000:]}")
@@ -171,4 +171,17 @@ def bench_capture(*, frames: int = 150) -> list:
         if "round_trip" in lat:
             rows.append(Row(f"latency_ms_transport{suffix}", max(0.0, lat["round_trip"] - client_ms), "ms",
                             "trigger to result, less the client's own work"))
+        if n == 64:  # the same capture authenticated and encrypted (vhcap keys): what CURVE costs
+            from vhcap.keys import make_keys
+
+            with tempfile.TemporaryDirectory() as tmp:
+                make_keys(Path(tmp) / "keys", 2)
+                keys = str(Path(tmp) / "keys")
+                curve = capture_take(take, Path(tmp) / "rec.npz", client_views=[["cam_0", "cam_1"], ["cam_2", "cam_3"]],
+                                     client_args=["--track", "--keys", keys], per_client_args=[
+                                         ["--key-name", "client_0"], ["--key-name", "client_1"]],
+                                     server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd",
+                                                  "--keys", keys])
+            rows.append(Row(f"capture_fps_{w}x{h}_{n}_curve", curve["fps"], "fps",
+                            f"the same with --keys (CURVE); {curve['complete']} of {curve['frames']} complete"))
     return rows

@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ask live cameras for this mode, e.g. 640x480")
     p.add_argument("--fps", type=float, default=None, help="ask live cameras for this frame rate")
     p.add_argument("--name", default=None, help="client name (default: HOST-VIEW+VIEW)")
+    p.add_argument("--keys", type=Path, default=None, metavar="DIR",
+                   help="CURVE keys from `vhcap keys` (server/server.key and clients/<name>.key_secret)")
+    p.add_argument("--key-name", default=None, help="this client's key in DIR/clients (default: the only one)")
     p.add_argument("--segment-config", type=Path, default=None, help="TOML with a [segment] table of thresholds")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -129,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
 
             tracker_factory = make_tracker_factory()
         name = args.name or f"{socket.gethostname()}-{'+'.join(views)}"
-        sent = run_client(rig, views, frame_sources, models, ClientSettings(name=name, server=args.server),
+        sent = run_client(rig, views, frame_sources, models, ClientSettings(name=name, server=args.server,
+                                                                              keys=args.keys, key_name=args.key_name),
                           params=params, tracker_factory=tracker_factory)
     except Refused as exc:
         return console.fail(str(exc))

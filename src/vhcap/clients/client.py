@@ -46,6 +46,8 @@ class ClientSettings:
     hello_timeout: float = 10.0  # seconds to wait for the welcome before giving up
     idle_timeout: float = 30.0  # seconds without a trigger before the client assumes the server is gone
     preview_every: int = 5  # send each view's image and silhouette for the live view every N frames (0: never)
+    keys: str | None = None  # CURVE key folder (vhcap.keys); None: plain TCP
+    key_name: str | None = None  # this client's key in keys/clients (default: the only one there)
 
 
 def _hello(socket: zmq.Socket, settings: ClientSettings, views: Sequence[str], sizes: list[list[int]],
@@ -113,6 +115,10 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
     socket.setsockopt(zmq.IDENTITY, settings.name.encode())
     socket.setsockopt(zmq.MAXMSGSIZE, CLIENT_MAX_MESSAGE)
     socket.setsockopt(zmq.LINGER, 1000)
+    if settings.keys is not None:
+        from vhcap.keys import secure_client
+
+        secure_client(socket, settings.keys, name=settings.key_name)
     socket.connect(settings.server)
     cameras = [rig[v] for v in views]
     try:

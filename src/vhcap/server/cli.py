@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit the skeleton to every frame as it arrives and show it (the body from --body, or "
                         "estimated from the init pose at the start of the capture)")
     p.add_argument("--body", type=Path, default=None, help="with --fit: body.toml (e.g. from vhcap-fit)")
+    p.add_argument("--keys", type=Path, default=None, metavar="DIR",
+                   help="authenticate and encrypt with CURVE: DIR from `vhcap keys` (server/server.key_secret and "
+                        "authorized/*.key); only those clients are accepted")
     p.add_argument("-v", "--verbose", action="store_true")
     from vhcap.server.view import add_rerun_args
 
@@ -96,8 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RigError, ValueError, OSError) as exc:
         return console.fail(str(exc))
     host = args.bind.split("://")[-1].split(":")[0]
-    if host not in ("127.0.0.1", "localhost", "[::1]"):
-        log.warning("listening on %s: any machine that reaches this port can send frames to this server", args.bind)
+    if host not in ("127.0.0.1", "localhost", "[::1]") and args.keys is None:
+        log.warning("listening on %s without --keys: any machine that reaches this port can send frames to this "
+                    "server and read what it sends; make keys with `vhcap keys DIR` and pass --keys DIR", args.bind)
     view = rr = fit = None
     if not args.headless:
         import rerun as rr
@@ -122,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
                               frames=args.frames, timeout=args.timeout)
     try:
         server = CaptureServer(rig, grid, settings, record=args.record, triangulate=triangulate_features,
-                               on_frame=on_frame, on_preview=view.preview if view is not None else None)
+                               on_frame=on_frame, on_preview=view.preview if view is not None else None,
+                               keys=args.keys)
     except (RecordingError, ValueError) as exc:
         return console.fail(str(exc))
     except Exception as exc:  # zmq.ZMQError on bind: say which address

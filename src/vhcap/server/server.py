@@ -81,13 +81,18 @@ class CaptureServer:
     def __init__(self, rig: Rig, grid: VoxelGrid, settings: ServerSettings, *, record: str | Path | None = None,
                  triangulate: Triangulator | None = None, on_frame: Callable[[FrameRecord], None] | None = None,
                  on_preview: Callable[[int, str, bytes, bytes], None] | None = None,
-                 context: zmq.Context | None = None) -> None:
+                 keys: str | Path | None = None, context: zmq.Context | None = None) -> None:
         self.rig, self.grid, self.settings = rig, grid, settings
         self.triangulate, self.on_frame, self.on_preview = triangulate, on_frame, on_preview
         self.ctx = context or zmq.Context.instance()
         self.socket = self.ctx.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.MAXMSGSIZE, max(SERVER_MAX_MESSAGE_FLOOR, 2 * grid.n_voxels))
         self.socket.setsockopt(zmq.LINGER, 500)
+        self.auth = None
+        if keys is not None:
+            from vhcap.keys import secure_server
+
+            self.auth = secure_server(self.socket, self.ctx, keys)
         self.socket.bind(settings.bind)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.clients: dict[str, _Client] = {}
@@ -309,6 +314,8 @@ class CaptureServer:
             if self.writer is not None:
                 self.writer.close()
             self.socket.close(linger=500)
+            if self.auth is not None:
+                self.auth.stop()
         return self.stats
 
     def _keep(self, record: FrameRecord) -> None:
