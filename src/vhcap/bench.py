@@ -12,22 +12,7 @@ from typing import Callable
 import numpy as np
 
 from vhcap.console import Row
-
-
-def best_ms(fn: Callable[[], object], *, repeat: int = 5, min_time: float = 0.2) -> float:
-    """Best-of-``repeat`` milliseconds per call, each round running ``fn`` for at least ``min_time`` seconds."""
-    fn()  # warm up (numba compilation, caches)
-    best = float("inf")
-    for _ in range(repeat):
-        n, t0 = 0, time.perf_counter()
-        while True:
-            fn()
-            n += 1
-            elapsed = time.perf_counter() - t0
-            if elapsed >= min_time:
-                break
-        best = min(best, elapsed / n)
-    return best * 1e3
+from vhcap.timing import best_ms
 
 
 def bench_synth() -> list[Row]:

@@ -282,11 +282,10 @@ def evaluate(take: Take) -> list[Row]:
 
 def score_recording(recording, take: Take, *, max_frames: int = HULL_MAX_FRAMES) -> list[Row]:
     """A live recording of a synthetic take against the take's truth: hull and 3D features, frame by frame."""
-    from vhcap import PART_NAMES, rle
-    from vhcap.grid import VoxelGrid
+    from vhcap import PART_NAMES
 
     truth = take.truth
-    grid = VoxelGrid(lower=recording["grid_lo"], upper=recording["grid_hi"], shape=tuple(recording["grid_shape"]))
+    grid = recording.grid()
     frames = [int(f) for f in recording["frame_index"]]
     if not frames or max(frames) >= truth.n_frames:
         raise HullScoreError(f"{recording.path}: frames {frames[:1]}..{frames[-1:]} do not fit the take's "
@@ -295,9 +294,8 @@ def score_recording(recording, take: Take, *, max_frames: int = HULL_MAX_FRAMES)
     occupancy = np.empty(grid.shape, bool)
     body_total = kept = hull_total = 0
     for i in scored:
-        if not recording.hull_rle(i):
+        if recording.hull(i, grid, out=occupancy) is None:
             continue
-        rle.decode(recording.hull_rle(i), grid, out=occupancy)
         body = _true_body(truth, frames[i], grid)
         body_total += int(body.sum())
         kept += int((occupancy & body).sum())

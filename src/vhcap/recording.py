@@ -253,6 +253,23 @@ class Recording:
         o = self.arrays["hull_offsets"]
         return self.arrays["hull_data"][o[f]: o[f + 1]].tobytes()
 
+    def grid(self):  # -> vhcap.grid.VoxelGrid
+        """The voxel grid the hulls were carved on."""
+        from vhcap.grid import VoxelGrid
+
+        try:
+            return VoxelGrid(lower=self.arrays["grid_lo"], upper=self.arrays["grid_hi"],
+                             shape=tuple(int(v) for v in self.arrays["grid_shape"]))
+        except ValueError as exc:
+            raise RecordingError(f"{self.path}: grid_lo/grid_hi/grid_shape: {exc}") from None
+
+    def hull(self, f: int, grid, *, out: np.ndarray | None = None) -> np.ndarray | None:
+        """Frame ``f``'s merged hull (bool of ``grid.shape``), None where no hull was made."""
+        from vhcap import rle
+
+        data = self.hull_rle(f)
+        return rle.decode(data, grid, out=out) if data else None
+
     def rig(self):  # -> vhcap.calib.Rig
         from vhcap.calib import loads_rig
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -34,7 +33,7 @@ from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.fitter.body import BodyDims
 from vhcap.fitter.filter import FRESH, LOST, FeatureFilter, FilterParams
 from vhcap.fitter.layer2 import (
-    LIMB_NAMES, SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, LimbResult, fit_limbs, sample_cylinders,
+    SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, LimbResult, fit_limbs, sample_cylinders,
 )
 from vhcap.fitter.skeleton import BONE, BONE_NAMES, JOINT_BONES, bone_frame, forward_kinematics, local_from_global
 from vhcap.fitter.skeleton import rest_skeleton

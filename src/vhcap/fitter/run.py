@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import JOINT_NAMES, PART_NAMES, rle
+from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.files import atomic_path, load_npz
 from vhcap.fitter.body import BodyDims, detect_init_frames, estimate_body, write_body
 from vhcap.fitter.fit import FitParams, FitResult, Fitter
@@ -55,14 +55,6 @@ class FitOutput:
     features: npt.NDArray[np.float64]  # (F, 5, 3)
 
 
-def recording_grid(recording: Recording) -> VoxelGrid:
-    try:
-        return VoxelGrid(lower=recording["grid_lo"], upper=recording["grid_hi"],
-                         shape=tuple(int(v) for v in recording["grid_shape"]))
-    except ValueError as exc:
-        raise ValueError(f"{recording.path}: grid_lo/grid_hi/grid_shape: {exc}") from None
-
-
 def recording_settings(recording: Recording) -> dict:
     try:
         settings = json.loads(str(recording["settings"])) if "settings" in recording.arrays else {}
@@ -81,13 +73,6 @@ def recording_fps(recording: Recording) -> float:
     return float(1.0 / np.median(steps)) if steps.size else 30.0
 
 
-def hull_of(recording: Recording, grid: VoxelGrid, f: int, out: np.ndarray) -> np.ndarray | None:
-    data = recording.hull_rle(f)
-    if not data:
-        return None
-    return rle.decode(data, grid, out=out)
-
-
 def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int | None = None
                         ) -> tuple[BodyDims, int]:
     """The body estimated from the recording's init-pose frames, and their count (from the recording's settings,
@@ -100,7 +85,7 @@ def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int 
     scratch = np.empty(grid.shape, bool)
     hulls = []
     for f in range(init_frames):
-        h = hull_of(recording, grid, f, scratch)
+        h = recording.hull(f, grid, out=scratch)
         if h is not None:
             hulls.append(h.copy())
     return estimate_body(feats[:init_frames], hulls, grid), init_frames
@@ -110,7 +95,7 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
                   init_frames: int | None = None, progress: Callable[[int, int], None] | None = None,
                   frames: slice | None = None) -> FitOutput:
     """Fit every frame of ``recording`` (or ``frames``); the body is estimated from the init pose unless given."""
-    grid = recording_grid(recording)
+    grid = recording.grid()
     fps = recording_fps(recording)
     if body is None:
         body, init_frames = body_from_recording(recording, grid, init_frames)
@@ -129,7 +114,7 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
     scratch = np.empty(grid.shape, bool)
     feats, conf = recording["features3d"], recording["confidence3d"]
     for i, f in enumerate(indices):
-        occ = hull_of(recording, grid, f, scratch)
+        occ = recording.hull(f, grid, out=scratch)
         results.append(fitter.fit_frame(occ, feats[f], conf[f]))
         if progress is not None:
             progress(i + 1, len(indices))

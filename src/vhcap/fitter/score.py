@@ -114,7 +114,7 @@ def _body_rows(body, truth) -> list[Row]:
 
 def bench_rows() -> list[Row]:
     """Per-frame fitting times on the true occupancy of a waving body (64^3 over the server's box)."""
-    from vhcap.bench import best_ms
+    from vhcap.timing import best_ms
     from vhcap.fitter.body import BodyDims
     from vhcap.fitter.fit import FitParams, Fitter
     from vhcap.fitter.layer2 import SEARCH_LOCAL, Layer2Params, fit_limbs

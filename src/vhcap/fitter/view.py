@@ -56,14 +56,13 @@ def write_rrd(path, recording, fit) -> None:
     """``fit.rrd``: the recording's hulls and features and the fitted skeleton per frame (timeline "frame")."""
     import rerun as rr
 
-    from vhcap.fitter.run import hull_of, recording_grid
     from vhcap.grid import occupied_centres
     from vhcap.server.view import log_rig
 
     stream = rr.RecordingStream("vhcap-fit")
     stream.save(str(path))
     r = _Stream(rr, stream)
-    grid = recording_grid(recording)
+    grid = recording.grid()
     try:
         log_rig(r, recording.rig())
     except ValueError:
@@ -72,7 +71,7 @@ def write_rrd(path, recording, fit) -> None:
     radius = float(grid.voxel_size.min() * 0.45)
     for i, f in enumerate(fit.frame_index):
         r.set_time("frame", sequence=int(f))
-        occ = hull_of(recording, grid, int(f), scratch) if int(f) < recording.n_frames else None
+        occ = recording.hull(int(f), grid, out=scratch) if int(f) < recording.n_frames else None
         if occ is not None:
             r.log("world/hull", rr.Points3D(occupied_centres(grid, occ), radii=radius, colors=[150, 170, 200]))
         else:
