@@ -6,11 +6,7 @@ change to the renderer never serves a stale take. Set VHCAP_TEST_CACHE to put th
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
-import shutil
-from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -29,30 +25,11 @@ def shared_clip(name: str) -> Path:
     return path
 
 
-def _studio_source_hash() -> str:
-    import vhcap.synth
-
-    h = hashlib.sha256()
-    for name in ("body.py", "motions.py", "render.py", "studio.py"):  # what a motion take is made of
-        h.update((Path(vhcap.synth.__file__).parent / name).read_bytes())
-    return h.hexdigest()[:12]
-
-
 def render_cached(**settings) -> Path:
     """Render (or reuse) a synthetic take with these TakeSettings fields."""
-    from vhcap.synth.studio import TakeSettings, make_take
+    from vhcap.synth.studio import TakeSettings, cached_take
 
-    s = TakeSettings(**settings)
-    key = hashlib.sha256(json.dumps(asdict(s), sort_keys=True, default=str).encode()).hexdigest()[:12]
-    out = CACHE / f"take-{_studio_source_hash()}-{key}"
-    if (out / "truth.npz").is_file():
-        return out
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    make_take(tmp, s)
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.rename(out)
-    return out
+    return cached_take(TakeSettings(**settings), CACHE)
 
 
 @pytest.fixture(scope="session")

@@ -119,23 +119,10 @@ def capture_take(take: str | Path, record: str | Path, *, client_views: Sequence
 
 def cached_take(settings, *, root: str | Path | None = None) -> Path:
     """A synthetic take rendered once and kept in the user's cache (``$VHCAP_CACHE``, default ~/.cache/vhcap)."""
-    import hashlib
-    from dataclasses import asdict
+    from vhcap.synth.studio import cached_take as render_once
 
-    from vhcap.synth.studio import make_take
-
-    base = Path(root or os.environ.get("VHCAP_CACHE", Path.home() / ".cache" / "vhcap")) / "takes"
-    key = hashlib.sha256(json.dumps(asdict(settings), sort_keys=True, default=str).encode()).hexdigest()[:12]
-    out = base / f"{settings.motion}-{settings.size[0]}x{settings.size[1]}-{key}"
-    if not (out / "truth.npz").is_file():
-        tmp = out.with_name(out.name + ".partial")
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
-        make_take(tmp, settings)
-        shutil.rmtree(out, ignore_errors=True)
-        tmp.rename(out)
-    return out
+    base = Path(root or os.environ.get("VHCAP_CACHE", Path.home() / ".cache" / "vhcap"))
+    return render_once(settings, base / "takes")
 
 
 #: Client stages (their own timings) and server stages, in pipeline order, for the latency rows.

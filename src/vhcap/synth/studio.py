@@ -251,3 +251,33 @@ def _settings_dict(settings: TakeSettings) -> dict:
     d = asdict(settings)
     d["size"] = list(settings.size)
     return d
+
+
+def studio_version() -> str:
+    """A hash of the code a motion take is made of: a take cached under an older studio is not reused."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in ("body.py", "motions.py", "render.py", "studio.py"):
+        h.update((Path(__file__).parent / name).read_bytes())
+    return h.hexdigest()[:12]
+
+
+def cached_take(settings: TakeSettings, directory: str | Path) -> Path:
+    """Render a take into ``directory`` once and reuse it, keyed by ``settings`` and :func:`studio_version`.
+
+    The take is rendered beside its final name and renamed when whole, so an interrupted render is never reused.
+    """
+    import hashlib
+    import shutil
+
+    key = hashlib.sha256(json.dumps(asdict(settings), sort_keys=True, default=str).encode()).hexdigest()[:12]
+    out = Path(directory) / f"{settings.motion.replace('/', '_')}-{settings.size[0]}x{settings.size[1]}-" \
+                            f"{studio_version()}-{key}"
+    if not (out / "truth.npz").is_file():
+        tmp = out.with_name(out.name + ".partial")
+        shutil.rmtree(tmp, ignore_errors=True)
+        make_take(tmp, settings)
+        shutil.rmtree(out, ignore_errors=True)
+        tmp.rename(out)
+    return out
