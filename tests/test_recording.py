@@ -66,7 +66,7 @@ def test_recover_after_a_torn_last_record(tmp_path):
         recover(path)
 
 
-def test_a_corrupt_record_ends_the_recovered_part(tmp_path):
+def test_a_corrupt_record_is_skipped_and_the_records_after_it_are_kept(tmp_path):
     path = tmp_path / "rec.npz"
     writer = RecordingWriter(path, _meta())
     for f in range(6):
@@ -74,11 +74,11 @@ def test_a_corrupt_record_ends_the_recovered_part(tmp_path):
     writer._log.close()
     log = journal_dir(path) / "frames.log"
     data = bytearray(log.read_bytes())
-    data[len(data) // 2] ^= 0xFF  # a flipped bit in the middle: the checksum catches it
+    data[len(data) // 2] ^= 0xFF  # a flipped byte in the middle: the checksum catches it
     log.write_bytes(bytes(data))
     recover(path)
-    n = read_recording(path).n_frames
-    assert 1 <= n < 6
+    kept = read_recording(path)["frame_index"].tolist()
+    assert len(kept) == 5 and set(kept) < set(range(6)) and kept == sorted(kept)
 
 
 def test_an_unfinished_journal_is_not_overwritten(tmp_path):

@@ -41,6 +41,8 @@ RECORDING_FORMAT_VERSION = 1
 STATUS_COMPLETE, STATUS_INCOMPLETE = 0, 1
 _MAGIC = b"VHJ1"
 _MAX_RECORD = 256 * 1024 * 1024
+#: The server carves at most 512 voxels per axis; a recording claiming more is refused before a hull is decoded.
+MAX_GRID_AXIS = 1024
 
 
 class RecordingError(ValueError):
@@ -75,6 +77,12 @@ class FrameRecord:
     def from_wire(parts: list[bytes]) -> FrameRecord:
         msg = wire.unpack(parts, max_buffer_bytes=_MAX_RECORD, expect={"result"})
         a = msg.arrays
+        missing = [k for k in ("hull", "features3d", "confidence3d", "features2d", "confidence2d", "capture_times")
+                   if k not in a]
+        if missing:
+            raise wire.WireError(f"result: no {', '.join(missing)}")
+        if a["hull"].dtype != np.uint8 or a["hull"].ndim != 1:
+            raise wire.WireError(f"result: hull is {a['hull'].dtype} {a['hull'].shape}, expected bytes")
         return FrameRecord(
             frame=int(wire.field_of(msg, "frame", int)), status=int(wire.field_of(msg, "status", int)),
             trigger_time=float(wire.field_of(msg, "trigger_time", (int, float))), hull_rle=a["hull"].tobytes(),
@@ -121,52 +129,92 @@ class RecordingWriter:
 
 
 def read_journal(journal: str | Path) -> tuple[dict[str, Any], Iterator[FrameRecord]]:
-    """The meta and the complete records of a journal (a torn last record is dropped with a warning)."""
+    """The meta and the intact records of a journal. A torn last record is dropped with a warning; a corrupt record
+    in the middle (a flipped bit on disk) is skipped, and reading goes on at the next record's magic, which the
+    checksum keeps from being found by accident."""
     journal = Path(journal)
     try:
-        meta = json.loads((journal / "meta.json").read_text())
+        meta = json.loads((journal / "meta.json").read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise RecordingError(f"{journal}: no meta.json (not a vhcap recording journal)") from None
-    except json.JSONDecodeError as exc:
-        raise RecordingError(f"{journal}/meta.json: not JSON ({exc})") from None
-    if meta.get("format_version") != RECORDING_FORMAT_VERSION:
-        raise RecordingError(f"{journal}/meta.json: format_version {meta.get('format_version')!r}, "
-                             f"this vhcap reads {RECORDING_FORMAT_VERSION}")
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise RecordingError(f"{journal}/meta.json: not JSON ({type(exc).__name__}: {exc})") from None
+    _check_meta(meta, journal / "meta.json")
     data = (journal / "frames.log").read_bytes() if (journal / "frames.log").is_file() else b""
-    return meta, _records(data, journal / "frames.log")
+    return meta, _records(data, journal / "frames.log", len(meta.get("views", [])))
 
 
-def _records(data: bytes, where: Path) -> Iterator[FrameRecord]:
-    stream = io.BytesIO(data)
-    n = 0
-    while True:
-        start = stream.tell()
-        magic = stream.read(4)
-        if not magic:
-            return
+def _check_meta(meta: Any, where: Path) -> None:
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{where}: not a JSON object")
+    if meta.get("format_version") != RECORDING_FORMAT_VERSION:
+        raise RecordingError(f"{where}: format_version {meta.get('format_version')!r}, "
+                             f"this vhcap reads {RECORDING_FORMAT_VERSION}")
+    checks = {"rig_toml": lambda v: isinstance(v, str),
+              "views": lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
+              "grid_lo": lambda v: _numbers(v, 3), "grid_hi": lambda v: _numbers(v, 3),
+              "grid_shape": lambda v: _numbers(v, 3) and all(isinstance(x, int) and 1 <= x <= MAX_GRID_AXIS for x in v),
+              "settings": lambda v: isinstance(v, dict)}
+    for key, ok in checks.items():
+        if key in meta and not ok(meta[key]):
+            raise RecordingError(f"{where}: {key} is {str(meta[key])[:80]!r}, which is not what a server writes")
+
+
+def _numbers(value: Any, n: int) -> bool:
+    return (isinstance(value, list) and len(value) == n
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value))
+
+
+def _records(data: bytes, where: Path, n_views: int) -> Iterator[FrameRecord]:
+    position, n, skipped = 0, 0, 0
+    while position < len(data):
         try:
-            if magic != _MAGIC:
-                raise ValueError("bad magic")
-            (n_parts,) = struct.unpack("<I", _read(stream, 4))
-            if n_parts > wire.MAX_BUFFERS + 1:
-                raise ValueError(f"{n_parts} parts")
-            parts = []
-            for _ in range(n_parts):
-                (length,) = struct.unpack("<I", _read(stream, 4))
-                if length > _MAX_RECORD:
-                    raise ValueError(f"part of {length} bytes")
-                parts.append(_read(stream, length))
-            (crc,) = struct.unpack("<I", _read(stream, 4))
-            body = data[start + 4: stream.tell() - 4]
-            if zlib.crc32(body) != crc:
-                raise ValueError("checksum mismatch")
-            record = FrameRecord.from_wire(parts)
+            record, end = _record_at(data, position, n_views)
         except (ValueError, struct.error) as exc:
-            log.warning("%s: record %d at byte %d is torn or corrupt (%s); keeping the %d frames before it",
-                        where, n, start, exc, n)
-            return
+            following = data.find(_MAGIC, position + 1)
+            if following < 0:
+                log.warning("%s: the record at byte %d is torn (%s); keeping the %d records before it",
+                            where, position, exc, n)
+                return
+            skipped += 1
+            log.warning("%s: the record at byte %d is corrupt (%s); skipped to the next record at byte %d",
+                        where, position, exc, following)
+            position = following
+            continue
         n += 1
+        position = end
         yield record
+
+
+def _record_at(data: bytes, start: int, n_views: int) -> tuple[FrameRecord, int]:
+    stream = io.BytesIO(data)
+    stream.seek(start)
+    if _read(stream, 4) != _MAGIC:
+        raise ValueError("bad magic")
+    (n_parts,) = struct.unpack("<I", _read(stream, 4))
+    if n_parts > wire.MAX_BUFFERS + 1:
+        raise ValueError(f"{n_parts} parts")
+    parts = []
+    for _ in range(n_parts):
+        (length,) = struct.unpack("<I", _read(stream, 4))
+        if length > _MAX_RECORD:
+            raise ValueError(f"part of {length} bytes")
+        parts.append(_read(stream, length))
+    (crc,) = struct.unpack("<I", _read(stream, 4))
+    end = stream.tell()
+    if zlib.crc32(data[start + 4: end - 4]) != crc:
+        raise ValueError("checksum mismatch")
+    record = FrameRecord.from_wire(parts)
+    shapes = {"features3d": (len(PART_NAMES), 3), "confidence3d": (len(PART_NAMES),),
+              "features2d": (n_views, len(PART_NAMES), 2), "confidence2d": (n_views, len(PART_NAMES)),
+              "capture_times": (n_views,)}
+    for key, shape in shapes.items():
+        got = getattr(record, key)
+        if got.shape != shape or got.dtype.kind != "f":
+            raise ValueError(f"frame {record.frame}: {key} is {got.dtype} {got.shape}, expected floats {shape}")
+    if record.status not in (STATUS_COMPLETE, STATUS_INCOMPLETE):
+        raise ValueError(f"frame {record.frame}: status {record.status}")
+    return record, end
 
 
 def _read(stream: io.BytesIO, n: int) -> bytes:
@@ -268,12 +316,24 @@ class Recording:
         from vhcap import rle
 
         data = self.hull_rle(f)
-        return rle.decode(data, grid, out=out) if data else None
+        try:
+            return rle.decode(data, grid, out=out) if data else None
+        except rle.RLEError as exc:
+            raise RecordingError(f"{self.path}: frame {f}'s hull: {exc}") from None
 
     def rig(self):  # -> vhcap.calib.Rig
-        from vhcap.calib import loads_rig
+        from vhcap.calib import RigError, loads_rig
 
-        return loads_rig(str(self.arrays["rig_toml"]), source=f"{self.path}:rig_toml")
+        try:
+            return loads_rig(str(self.arrays["rig_toml"]), source=f"{self.path}:rig_toml")
+        except RigError as exc:
+            raise RecordingError(str(exc)) from None
+
+
+_KINDS = {"rig_toml": "U", "settings": "U", "views": "U", "grid_lo": "fiu", "grid_hi": "fiu", "grid_shape": "iu",
+          "frame_index": "iu", "status": "iu", "trigger_time": "fiu", "hull_offsets": "iu", "hull_data": "u",
+          "features3d": "f", "confidence3d": "f", "features2d": "f", "confidence2d": "f", "capture_times": "f"}
+_KIND_TEXT = {"U": "text", "fiu": "numbers", "iu": "integers", "u": "bytes", "f": "floats"}
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -283,13 +343,35 @@ def read_recording(path: str | Path) -> Recording:
         raise RecordingError(f"{path}: not finished; a journal is beside it: run `vhcap-server --recover {path}`")
     arrays = load_npz(path, version=RECORDING_FORMAT_VERSION, required=_REQUIRED, error=RecordingError,
                       missing_hint="no such recording")
+    for key in ("frame_index", "views", "hull_data"):
+        if arrays[key].ndim != 1:
+            raise RecordingError(f"{path}: {key} has shape {arrays[key].shape}, expected a list")
     f, v = len(arrays["frame_index"]), len(arrays["views"])
     expect = {"status": (f,), "trigger_time": (f,), "hull_offsets": (f + 1,), "features3d": (f, len(PART_NAMES), 3),
               "confidence3d": (f, len(PART_NAMES)), "features2d": (f, v, len(PART_NAMES), 2),
               "confidence2d": (f, v, len(PART_NAMES)), "capture_times": (f, v), "grid_shape": (3,)}
+    for key, kinds in _KINDS.items():
+        if key in arrays and arrays[key].dtype.kind not in kinds:
+            raise RecordingError(f"{path}: {key} has dtype {arrays[key].dtype}, expected {_KIND_TEXT[kinds]}")
+    for key in ("rig_toml", "settings"):
+        if key in arrays and arrays[key].shape != ():
+            raise RecordingError(f"{path}: {key} has shape {arrays[key].shape}, expected one string")
     for key, shape in expect.items():
         if arrays[key].shape != shape:
             raise RecordingError(f"{path}: {key} has shape {arrays[key].shape}, expected {shape}")
+    if np.any(arrays["grid_shape"] < 1) or np.any(arrays["grid_shape"] > MAX_GRID_AXIS):
+        raise RecordingError(f"{path}: grid_shape {arrays['grid_shape'].tolist()} is outside 1..{MAX_GRID_AXIS}")
+    if not np.all(np.isfinite(arrays["grid_lo"])) or not np.all(np.isfinite(arrays["grid_hi"])) \
+            or arrays["grid_lo"].shape != (3,) or arrays["grid_hi"].shape != (3,):
+        raise RecordingError(f"{path}: grid_lo/grid_hi must be 3 finite numbers each")
+    try:
+        settings = json.loads(str(arrays["settings"])) if "settings" in arrays else {}
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise RecordingError(f"{path}: settings is not JSON ({type(exc).__name__}: {exc})") from None
+    if not isinstance(settings, dict):
+        raise RecordingError(f"{path}: settings is not a JSON object")
+    if np.any((arrays["status"] != STATUS_COMPLETE) & (arrays["status"] != STATUS_INCOMPLETE)):
+        raise RecordingError(f"{path}: status holds values other than {STATUS_COMPLETE} and {STATUS_INCOMPLETE}")
     offsets = arrays["hull_offsets"]
     if f and (offsets[0] != 0 or np.any(np.diff(offsets) < 0) or offsets[-1] != len(arrays["hull_data"])):
         raise RecordingError(f"{path}: hull_offsets do not index hull_data")

@@ -12,6 +12,7 @@ wrong-version message raises :class:`WireError` and never allocates more than th
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -74,12 +75,14 @@ def unpack(frames: Sequence[bytes | memoryview | Any], *, max_buffer_bytes: int 
         header = json.loads(head.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise WireError(f"header is not UTF-8 JSON ({exc})") from None
+    except RecursionError:
+        raise WireError("header nests JSON too deeply") from None
     if not isinstance(header, dict):
         raise WireError("header is not a JSON object")
     kind, version = header.get("kind"), header.get("version")
-    if version != PROTOCOL_VERSION:
+    if type(version) is not int or version != PROTOCOL_VERSION:  # JSON true is not version 1
         raise WireError(f"protocol version {version!r}, this vhcap speaks {PROTOCOL_VERSION}")
-    if kind not in KINDS:
+    if not isinstance(kind, str) or kind not in KINDS:
         raise WireError(f"unknown message kind {kind!r}")
     if expect is not None and kind not in expect:
         raise WireError(f"unexpected {kind!r} message (expected {' or '.join(sorted(expect))})")
@@ -90,7 +93,7 @@ def unpack(frames: Sequence[bytes | memoryview | Any], *, max_buffer_bytes: int 
     arrays: dict[str, np.ndarray] = {}
     for i, (desc, buf) in enumerate(zip(descriptors, raw[1:])):
         name, dtype, shape = _descriptor(kind, i, desc)
-        nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize if shape else np.dtype(dtype).itemsize
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize  # Python ints: a shape's product cannot wrap around
         if nbytes > max_buffer_bytes:
             raise WireError(f"{kind}: buffer {name!r} of {nbytes} bytes is over the {max_buffer_bytes}-byte limit")
         if len(buf) != nbytes:

@@ -119,6 +119,8 @@ def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: s
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RigError(f"{path}: not a valid TOML file: {exc}") from None
+    except RecursionError:
+        raise RigError(f"{path}: not a valid rig file: its TOML nests too deeply") from None
 
     metadata = document.get("metadata", {})
     if not isinstance(metadata, dict):

@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         return console.fail(str(exc))
     if fit is not None:
         stats.latency_ms["fit"] = fit.fit_ms
-    text = summary_json(stats)
+    text = summary_json(stats, session=server.session)
     if args.summary is not None:
         args.summary.write_text(text)
     console.say(f"captured {stats.frames} frames ({stats.complete} complete, {stats.incomplete} incomplete) "

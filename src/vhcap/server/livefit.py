@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 
 import numpy as np
 
@@ -33,7 +34,9 @@ class LiveFit:
         self._init_features: list[np.ndarray] = []
         self._init_hulls: list[np.ndarray] = []
         self.fitted = 0
-        self.fit_ms: list[float] = []
+        from vhcap.server.server import LATENCY_WINDOW
+
+        self.fit_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)  # the recent frames: a long capture stays flat
 
     def _occupancy(self, record: FrameRecord) -> np.ndarray | None:
         return rle.decode(record.hull_rle, self.grid) if record.hull_rle else None

@@ -10,9 +10,12 @@ dropped, never mixed into another frame. A client that misses ``drop_after`` fra
 from __future__ import annotations
 
 import json
+import resource
+import secrets
 import logging
 import signal
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -30,6 +33,10 @@ log = logging.getLogger(__name__)
 
 #: Results carry a hull of at most the grid's voxel count in bytes (RLE never grows past one varint per voxel).
 SERVER_MAX_MESSAGE_FLOOR = 4 * 1024 * 1024
+#: Latency medians are over the last this many frames; at most this many named stages are kept.
+LATENCY_WINDOW, MAX_STAGES = 4096, 32
+#: Messages queued per peer in each direction (ZeroMQ's high-water marks).
+RECEIVE_QUEUE = 256
 
 
 @dataclass(frozen=True)
@@ -64,7 +71,16 @@ class CaptureStats:
     bad_messages: int = 0
     refused: int = 0
     seconds: float = 0.0
-    latency_ms: dict[str, list[float]] = field(default_factory=dict)
+    latency_ms: dict[str, deque[float]] = field(default_factory=dict)
+
+    def note(self, stage: str, ms: float) -> None:
+        """One latency sample; only the last LATENCY_WINDOW per stage are kept, and at most MAX_STAGES stages (the
+        clients name theirs), so that hours of capture do not grow the server."""
+        if stage not in self.latency_ms:
+            if len(self.latency_ms) >= MAX_STAGES:
+                return
+            self.latency_ms[stage] = deque(maxlen=LATENCY_WINDOW)
+        self.latency_ms[stage].append(ms)
 
     @property
     def fps(self) -> float:
@@ -73,7 +89,8 @@ class CaptureStats:
     def summary(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k != "latency_ms"}
         d["fps"] = self.fps
-        d["latency_ms"] = {k: float(np.median(v)) for k, v in self.latency_ms.items() if v}
+        d["latency_ms"] = {k: float(np.median(list(v))) for k, v in self.latency_ms.items() if v}
+        d["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kilobytes
         return d
 
 
@@ -88,6 +105,15 @@ class CaptureServer:
         self.socket = self.ctx.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.MAXMSGSIZE, max(SERVER_MAX_MESSAGE_FLOOR, 2 * grid.n_voxels))
         self.socket.setsockopt(zmq.LINGER, 500)
+        # A client restarted under its old name connects with its old identity before the server has noticed the
+        # dead connection: the new connection takes the name over (ZeroMQ would otherwise ignore it).
+        self.socket.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        # Bounded queues: a peer that floods the server fills its own pipe, not the server's memory.
+        self.socket.setsockopt(zmq.RCVHWM, RECEIVE_QUEUE)
+        self.socket.setsockopt(zmq.SNDHWM, RECEIVE_QUEUE)
+        #: Names this run of the server: clients log it with what they send, so that results can be matched to the
+        #: recording of the server that received them (a restarted server is a new session).
+        self.session = secrets.token_hex(6)
         self.auth = None
         if keys is not None:
             from vhcap.keys import secure_server
@@ -101,7 +127,8 @@ class CaptureServer:
         if record is not None:
             self.writer = RecordingWriter(record, {
                 "rig_toml": dumps_rig(rig), "grid_lo": grid.lower.tolist(), "grid_hi": grid.upper.tolist(),
-                "grid_shape": list(grid.shape), "views": list(rig.names), "settings": asdict(settings)})
+                "grid_shape": list(grid.shape), "views": list(rig.names),
+                "settings": {**asdict(settings), "session": self.session}})
         self._stop = False
 
     # -- messages ---------------------------------------------------------------------------------------------------
@@ -129,10 +156,11 @@ class CaptureServer:
         if msg.kind == "hello":
             self._hello(identity, msg)
             return
-        client = self.clients.get(msg.header.get("client"))
+        name = msg.header.get("client")
+        client = self.clients.get(name) if isinstance(name, str) else None
         if client is None or client.identity != identity:
             self.stats.bad_messages += 1
-            log.warning("dropped a ready from an unknown client %r", msg.header.get("client"))
+            log.warning("dropped a ready from an unknown client %r", str(name)[:40])
             return
         client.ready = True
         log.info("client %s is ready", msg.header.get("client"))
@@ -146,11 +174,15 @@ class CaptureServer:
             return
         name = msg.header["client"]
         rejoin = name in self.clients
-        self.clients[name] = _Client(identity=identity, views=tuple(msg.header["views"]))
+        views = tuple(msg.header["views"])
+        for other in [n for n, c in self.clients.items() if n != name and set(c.views) & set(views)]:
+            log.info("client %s takes over view(s) of client %s, which is gone", name, other)
+            del self.clients[other]  # inactive (else the hello was refused): forget it, so that names do not pile up
+        self.clients[name] = _Client(identity=identity, views=views)
         log.info("client %s %s with views %s", name, "rejoined" if rejoin else "joined", ", ".join(msg.header["views"]))
         self._send(identity, wire.pack("welcome", {
             "grid_lo": self.grid.lower.tolist(), "grid_hi": self.grid.upper.tolist(), "grid_shape": list(self.grid.shape),
-            "fps": self.settings.fps, "views": list(self.rig.names)}))
+            "fps": self.settings.fps, "views": list(self.rig.names), "session": self.session}))
 
     def _check_hello(self, msg: wire.Message) -> str | None:
         name, views, sizes = msg.header.get("client"), msg.header.get("views"), msg.header.get("sizes")
@@ -158,8 +190,9 @@ class CaptureServer:
             return "hello has no client name"
         if not isinstance(views, list) or not views or not all(isinstance(v, str) for v in views):
             return "hello lists no views"
-        if not isinstance(sizes, list) or len(sizes) != len(views):
-            return "hello gives no image size per view"
+        if (not isinstance(sizes, list) or len(sizes) != len(views)
+                or not all(isinstance(s, list) and len(s) == 2 and all(type(v) is int for v in s) for s in sizes)):
+            return "hello gives no image size (width, height) per view"
         for view, size in zip(views, sizes):
             if view not in self.rig.names:
                 return f"unknown view {view!r}: the server's rig has {', '.join(self.rig.names)}"
@@ -189,7 +222,11 @@ class CaptureServer:
                 return
             got = self._receive(int(min(remaining, 0.5) * 1000))
             if got and got[1] is not None and got[1].kind in ("hello", "ready"):
-                self._handshake(*got)
+                try:
+                    self._handshake(*got)
+                except Exception:  # as in capture_frame: one message must not stop the server
+                    self.stats.bad_messages += 1
+                    log.exception("a %s message could not be handled; dropped it", got[1].kind)
 
     def capture_frame(self, frame: int) -> FrameRecord | None:
         """Trigger one frame, collect and merge it. None when every client has run out of frames."""
@@ -216,27 +253,21 @@ class CaptureServer:
             identity, msg = got
             if msg is None:
                 continue
-            if msg.kind in ("hello", "ready"):
-                self._handshake(identity, msg)
-                continue
-            name = msg.header.get("client")
-            client = self.clients.get(name) if isinstance(name, str) else None
-            if client is None or client.identity != identity:
+            try:
+                name, part = self._dispatch(identity, msg, frame, t_trigger)
+            except Exception:  # a bug in handling one message must not end hours of capture: log it, go on
                 self.stats.bad_messages += 1
-                log.warning("dropped a %s from an unregistered client %r", msg.kind, name)
+                log.exception("a %s message from %r could not be handled; dropped it", msg.kind, identity[:40])
                 continue
-            if msg.kind == "bye":
-                client.active = False
-                waiting.discard(name)
-                continue
-            part = self._result(name, client, msg, frame, t_trigger)
-            if part is None:
+            if name is None:
                 continue
             waiting.discard(name)
+            if part is None:  # a bye
+                continue
             idle = False
             if part is not True:
                 parts.append(part)
-                capture_times.update(zip(part.views, msg.header.get("capture_times", [])))
+                capture_times.update(zip(part.views, msg.header["capture_times"]))
         for name in waiting:  # active clients that did not answer in time
             client = self.clients[name]
             client.missed += 1
@@ -253,6 +284,24 @@ class CaptureServer:
         self._lap("merge", t_merge)
         return record
 
+    def _dispatch(self, identity: bytes, msg: wire.Message, frame: int, t_trigger: float):
+        """Act on one message while frame ``frame`` is being collected: (client name, its part) for a result of this
+        frame (the part is True for an end-of-file notice), (name, None) for a bye, (None, None) otherwise."""
+        if msg.kind in ("hello", "ready"):
+            self._handshake(identity, msg)
+            return None, None
+        name = msg.header.get("client")
+        client = self.clients.get(name) if isinstance(name, str) else None
+        if client is None or client.identity != identity:
+            self.stats.bad_messages += 1
+            log.warning("dropped a %s from an unregistered client %r", msg.kind, str(name)[:40])
+            return None, None
+        if msg.kind == "bye":
+            client.active = False
+            return name, None
+        part = self._result(name, client, msg, frame, t_trigger)
+        return (name, part) if part is not None else (None, None)
+
     def _result(self, name: str, client: _Client, msg: wire.Message, frame: int, t_trigger: float):
         """A ClientFrame for this frame, True for an end-of-file notice, None for a late or malformed result."""
         got = msg.header.get("frame")
@@ -265,10 +314,14 @@ class CaptureServer:
             client.eof = True
             return True
         views = msg.header.get("views")
+        times = msg.header.get("capture_times", [])
         a = msg.arrays
         n = len(client.views)
-        if (views != list(client.views) or "hull" not in a or a.get("features2d", np.empty(0)).shape != (n, 5, 2)
-                or a.get("confidence2d", np.empty(0)).shape != (n, 5)):
+        if (views != list(client.views) or "hull" not in a or a["hull"].dtype != np.uint8 or a["hull"].ndim != 1
+                or a.get("features2d", np.empty(0)).shape != (n, 5, 2)
+                or a.get("confidence2d", np.empty(0)).shape != (n, 5)
+                or not isinstance(times, list) or len(times) != n
+                or not all(isinstance(t, (int, float)) and not isinstance(t, bool) for t in times)):
             self.stats.bad_messages += 1
             log.warning("dropped a malformed result of frame %d from %s", frame, name)
             return None
@@ -278,14 +331,15 @@ class CaptureServer:
                 jpeg, png = a.get(f"preview_jpeg_{k}"), a.get(f"silhouette_png_{k}")
                 if jpeg is not None and png is not None and jpeg.ndim == 1 and png.ndim == 1:
                     self.on_preview(frame, view, jpeg.tobytes(), png.tobytes())
-        for stage, ms in (msg.header.get("timings_ms") or {}).items():
-            if isinstance(ms, (int, float)):
-                self.stats.latency_ms.setdefault(stage, []).append(float(ms))
+        timings = msg.header.get("timings_ms")
+        for stage, ms in (timings.items() if isinstance(timings, dict) else ()):
+            if isinstance(ms, (int, float)) and not isinstance(ms, bool):
+                self.stats.note(stage, float(ms))
         self._lap("round_trip", t_trigger)
         return ClientFrame(tuple(views), a["hull"].tobytes(), a["features2d"], a["confidence2d"])
 
     def _lap(self, stage: str, t0: float) -> None:
-        self.stats.latency_ms.setdefault(stage, []).append((time.perf_counter() - t0) * 1e3)
+        self.stats.note(stage, (time.perf_counter() - t0) * 1e3)
 
     def run(self) -> CaptureStats:
         """Capture until ``frames``, the end of every client's files, or SIGINT/SIGTERM; then close the recording."""
@@ -334,5 +388,5 @@ class CaptureServer:
             self._lap("view", t)
 
 
-def summary_json(stats: CaptureStats) -> str:
-    return json.dumps(stats.summary(), indent=1)
+def summary_json(stats: CaptureStats, **extra) -> str:
+    return json.dumps({**stats.summary(), **extra}, indent=1)
