@@ -1,4 +1,4 @@
-"""``vhcap``: the umbrella command (demo, eval, bench)."""
+"""``vhcap``: the umbrella command (demo, eval, bench, keys, soak)."""
 
 from __future__ import annotations
 
@@ -42,6 +42,17 @@ def build_parser() -> argparse.ArgumentParser:
                                     "PC, and to client PC i DIR/server/server.key and DIR/clients/client_<i>.key_secret.")
     ke.add_argument("dir", type=Path, help="folder to create the keys in")
     ke.add_argument("--clients", type=int, default=2, help="client key pairs to make (default: 2)")
+    so = sub.add_parser("soak", help="run the live system under faults and report what it lost",
+                        description="A server and two clients on 127.0.0.1 play a synthetic take in a loop while "
+                                    "clients are killed and restarted, one is stalled, garbage reaches the server's "
+                                    "port and the server is killed once and recovered; then every recording is read "
+                                    "back and matched against what the clients sent. Exit code 1 when a frame was "
+                                    "lost, a recording is unreadable or has gaps.")
+    so.add_argument("--seconds", type=float, default=180.0, help="how long to run (default: 180)")
+    so.add_argument("--fps", type=float, default=15.0, help="trigger rate (default: 15)")
+    so.add_argument("--seed", type=int, default=0, help="seed of the fault schedule (default: 0)")
+    so.add_argument("--out", type=Path, default=Path("soak"), help="folder for recordings and logs (default: soak)")
+    so.add_argument("--json", action="store_true", help="print a JSON list of {name, value, unit} rows")
     be = sub.add_parser("bench", help="benchmark one stage",
                         description="Measure a stage's speed on this machine; baselines run in the same process.")
     be.add_argument("stage", choices=sorted(STAGES), help="the stage to benchmark")
@@ -83,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
             return console.fail(str(exc))
         console.print_rows(rows, as_json=args.json, title=f"vhcap eval {args.take}")
         return 0
+    if args.command == "soak":
+        from vhcap.soak import main_soak
+
+        if args.seconds < 10:
+            return console.fail(f"--seconds must be at least 10 (one of each fault), got {args.seconds:g}")
+        return main_soak(args)
     if args.command == "bench":
         from vhcap.bench import STAGES
 

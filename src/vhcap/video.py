@@ -93,6 +93,13 @@ class FrameSource:
         return (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
                 float(self._cap.get(cv2.CAP_PROP_FPS)))
 
+    def frame_count(self) -> int | None:
+        """Frames in a file as its container states them (None for live sources, or when the container does not say)."""
+        if not self.is_file:
+            return None
+        n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        return n if n > 0 else None
+
     def grab(self) -> bool:
         return bool(self._cap.grab())
 

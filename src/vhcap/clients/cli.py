@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CURVE keys from `vhcap keys` (server/server.key and clients/<name>.key_secret)")
     p.add_argument("--key-name", default=None, help="this client's key in DIR/clients (default: the only one)")
     p.add_argument("--segment-config", type=Path, default=None, help="TOML with a [segment] table of thresholds")
+    p.add_argument("--loop", action="store_true", help="video files: play them again from the start at their end")
+    p.add_argument("--sent-log", type=Path, default=None, metavar="FILE",
+                   help="append 'SESSION FRAME' for every result sent (to find frames lost between client and server)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -132,8 +135,9 @@ def main(argv: list[str] | None = None) -> int:
 
             tracker_factory = make_tracker_factory()
         name = args.name or f"{socket.gethostname()}-{'+'.join(views)}"
-        sent = run_client(rig, views, frame_sources, models, ClientSettings(name=name, server=args.server,
-                                                                              keys=args.keys, key_name=args.key_name),
+        sent = run_client(rig, views, frame_sources, models, ClientSettings(
+            name=name, server=args.server, keys=args.keys, key_name=args.key_name, loop=args.loop,
+            sent_log=str(args.sent_log) if args.sent_log else None),
                           params=params, tracker_factory=tracker_factory)
     except Refused as exc:
         return console.fail(str(exc))

@@ -48,6 +48,9 @@ class ClientSettings:
     preview_every: int = 5  # send each view's image and silhouette for the live view every N frames (0: never)
     keys: str | None = None  # CURVE key folder (vhcap.keys); None: plain TCP
     key_name: str | None = None  # this client's key in keys/clients (default: the only one there)
+    rehello_after: float = 3.0  # seconds without a trigger before saying hello again (a restarted server learns us)
+    loop: bool = False  # files: start again from the first frame at the end (soak tests, demos)
+    sent_log: str | None = None  # append "SESSION FRAME" for every result sent (soak tests, debugging lost frames)
 
 
 def _hello(socket: zmq.Socket, settings: ClientSettings, views: Sequence[str], sizes: list[list[int]],
@@ -121,6 +124,7 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
         secure_client(socket, settings.keys, name=settings.key_name)
     socket.connect(settings.server)
     cameras = [rig[v] for v in views]
+    sent_log = None
     try:
         welcome = _hello(socket, settings, views, [list(c.size) for c in cameras], tracker_factory is not None)
         grid = grid_from_welcome(welcome)
@@ -129,14 +133,27 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
         pipeline = ClientPipeline(cameras, backgrounds, grid, params=params, tracker_factory=tracker_factory)
         log.info("client %s: kernels ready in %.2f s", settings.name, pipeline.warm_up())
         socket.send_multipart(wire.pack("ready", {"client": settings.name}), copy=False)
+        session = str(welcome.header.get("session", ""))
+        sent_log = open(settings.sent_log, "a", encoding="utf-8") if settings.sent_log else None
+        hello = wire.pack("hello", {"client": settings.name, "views": list(views),
+                                    "sizes": [list(c.size) for c in cameras], "track": tracker_factory is not None})
         sent = 0
-        last_trigger = time.monotonic()
+        period: int | None = None  # frames in the files, once --loop has seen their end
+        last_trigger = last_hello = time.monotonic()
         while True:
-            if not socket.poll(1000):
-                if time.monotonic() - last_trigger > settings.idle_timeout:
+            if not socket.poll(500):
+                now = time.monotonic()
+                if now - last_trigger > settings.idle_timeout:
                     log.warning("client %s: no trigger for %.0f s; the server is gone, stopping", settings.name,
                                 settings.idle_timeout)
                     return sent
+                if now - max(last_trigger, last_hello) > settings.rehello_after:
+                    # Quiet for a while: the server may have restarted and not know us. Saying hello again is
+                    # harmless to a server that does (it answers welcome, and we say ready again).
+                    log.info("client %s: no trigger for %.0f s; saying hello again", settings.name,
+                             now - last_trigger)
+                    socket.send_multipart(hello, copy=False)
+                    last_hello = now
                 continue
             try:
                 msg = _newest(socket)
@@ -148,12 +165,31 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
                 return sent
             if msg.kind == "refuse":
                 raise Refused(f"server refused client {settings.name}: {msg.header.get('reason')}")
-            if msg.kind == "welcome":  # a late duplicate of the handshake
+            if msg.kind == "welcome":  # the answer to a hello again: (re)registered, perhaps by a new server
+                new_grid = grid_from_welcome(msg)
+                if new_grid != grid:
+                    grid = new_grid
+                    pipeline = ClientPipeline(cameras, backgrounds, grid, params=params,
+                                              tracker_factory=tracker_factory)
+                    pipeline.warm_up()
+                if str(msg.header.get("session", "")) != session:
+                    session = str(msg.header.get("session", ""))
+                    log.info("client %s: joined server session %s", settings.name, session)
+                socket.send_multipart(wire.pack("ready", {"client": settings.name}), copy=False)
                 continue
             last_trigger = time.monotonic()
             frame = int(wire.field_of(msg, "frame", int))
+            if frame < 0:
+                raise wire.WireError(f"trigger for frame {frame}")
             t0 = time.perf_counter()
-            frames, capture_times = grab_all(list(sources), frame)
+            frames, capture_times = grab_all(list(sources), frame % period if period else frame)
+            if settings.loop and period is None and frame > 0 and any(f is None for f in frames):
+                # The files' length, not this frame's number: a client restarted mid-capture first reads past the
+                # end at whatever frame the server has reached.
+                counts = [n for n in (s.frame_count() for s in sources) if n]
+                period = min(counts) if len(counts) == len(sources) else frame
+                log.info("client %s: the files hold %d frames; playing them again", settings.name, period)
+                frames, capture_times = grab_all(list(sources), frame % period)
             decode_ms = (time.perf_counter() - t0) * 1e3
             header = {"client": settings.name, "frame": frame, "views": list(views),
                       "capture_times": capture_times, "eof": False}
@@ -169,7 +205,12 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
                 buffers.update(previews(frames, pipeline.masks))
             socket.send_multipart(wire.pack("result", header, buffers), copy=False)
             sent += 1
+            if sent_log is not None:
+                sent_log.write(f"{session} {frame}\n")
+                sent_log.flush()
     finally:
+        if sent_log is not None:
+            sent_log.close()
         socket.close(linger=500)
         for s in sources:
             s.close()

@@ -49,6 +49,7 @@ class ServerSettings:
     timeout: float = 1.0  # seconds to wait for a frame's results
     first_frame_timeout: float = 20.0  # ... while a client has sent no frame yet (its first frames compile kernels)
     drop_after: int = 3  # consecutive missed frames before a client is no longer waited for
+    catch_up: float = 0.1  # seconds to wait, once the active clients have answered, for a dropped one still talking
 
 
 @dataclass
@@ -60,6 +61,7 @@ class _Client:
     missed: int = 0
     eof: bool = False
     frames: int = 0
+    heard: float = 0.0  # time.monotonic() of its last result, in time or late
 
 
 @dataclass
@@ -242,12 +244,25 @@ class CaptureServer:
             self._send(self.clients[name].identity, wire.pack("trigger", {"frame": frame, "time": trigger_time}))
         waiting = {n for n in targets if self.clients[n].active}
         idle = not waiting
+        # A dropped client that is still sending (late) results gets a short while after the active ones have
+        # answered: without it, one that fell a frame behind (a stall) would answer each frame just after the server
+        # moved on, and never be in time again.
+        now = time.monotonic()
+        behind = {n for n in targets if not self.clients[n].active and now - self.clients[n].heard < 1.0}
+        catch_up_until: float | None = None
         parts: list[ClientFrame] = []
         capture_times: dict[str, float] = {}
         fresh = any(self.clients[n].frames == 0 for n in waiting)
         deadline = time.monotonic() + (max(s.timeout, s.first_frame_timeout) if fresh else s.timeout)
-        while (waiting or idle) and not self._stop:
-            got = self._receive(int((deadline - time.monotonic()) * 1000))
+        while not self._stop:
+            until = deadline
+            if not (waiting or idle):
+                if not behind:
+                    break
+                if catch_up_until is None:
+                    catch_up_until = min(deadline, time.monotonic() + s.catch_up)
+                until = catch_up_until
+            got = self._receive(int((until - time.monotonic()) * 1000))
             if got is None:
                 break
             identity, msg = got
@@ -262,6 +277,7 @@ class CaptureServer:
             if name is None:
                 continue
             waiting.discard(name)
+            behind.discard(name)
             if part is None:  # a bye
                 continue
             idle = False
@@ -273,7 +289,7 @@ class CaptureServer:
             client.missed += 1
             if client.missed >= s.drop_after and client.active:
                 client.active = False
-                log.warning("client %s missed %d frames in a row; not waiting for it until it says hello again",
+                log.warning("client %s missed %d frames in a row; not waiting for it until it answers a frame in time",
                             name, client.missed)
         triggered = [self.clients[n] for n in targets if n in self.clients]
         if not parts and any(c.eof for c in triggered) and all(c.eof or not c.active for c in triggered):
@@ -305,6 +321,7 @@ class CaptureServer:
     def _result(self, name: str, client: _Client, msg: wire.Message, frame: int, t_trigger: float):
         """A ClientFrame for this frame, True for an end-of-file notice, None for a late or malformed result."""
         got = msg.header.get("frame")
+        client.heard = time.monotonic()
         if got != frame:
             self.stats.late_results += 1
             log.info("late result of frame %s from %s (now at frame %d): dropped", got, name, frame)
