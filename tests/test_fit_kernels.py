@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 
+from vhcap.fitter.body import BodyDims
 from vhcap.fitter.layer2 import (
-    SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, fit_limbs, sample_cylinders,
+    SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, fit_limbs, sample_cylinders, twist_of,
 )
 from vhcap.fitter.skeleton import rotation_about, torso_rotation
-from vhcap.fitter.torso import _rigid_counts, torso_rotations
+from vhcap.fitter.torso import TorsoParams, _rigid_counts, torso_rotations, torso_samples
 from vhcap.grid import VoxelGrid, occupancy_at
 
 GRID = VoxelGrid(lower=np.array([-1.0, -1.0, 0.0]), upper=np.array([1.0, 1.0, 2.0]), shape=(20, 22, 24))
@@ -80,6 +81,41 @@ def _reference_limb(occ, root, part, side_ref, along, side, a, b, rest_dir, rest
     end = end_from(_unit(part - chain(end, theta)[0]))
     middle, end_c, hinge = chain(end, theta)
     return theta, middle, end_c, bent, count(end, theta) / len(samples)
+
+
+def test_twist_of_inverts_the_kernels_parameterisation():
+    """theta -> bend direction by the reference's carried rest bend, then back by twist_of; also near the singular
+    segment (the opposite of the rest direction), where the carried frame swings round."""
+    rng = np.random.default_rng(7)
+    segments = rng.normal(size=(40, 3))
+    segments[:5] = -REST_DIR[1] + rng.normal(0, 0.02, (5, 3))  # right arm's rest is -x: near +x is singular
+    thetas = rng.uniform(-math.pi, math.pi, 40)
+    bends = []
+    for v, theta in zip(segments, thetas):
+        vh = _unit(v)
+        e0 = _shortest_rotation(REST_DIR[1], vh) @ REST_BEND[1]
+        e0 = _unit(e0 - (e0 @ vh) * vh)
+        bends.append(rotation_about(vh, theta) @ e0)
+    got = twist_of(np.array(bends), segments * rng.uniform(0.1, 2.0, (40, 1)), REST_DIR[1], REST_BEND[1])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got - thetas))), 0.0, atol=1e-7)
+
+
+def test_torso_samples_fill_the_cylinder_then_a_ball_about_each_shoulder():
+    body = BodyDims()
+    p = TorsoParams(samples=100, shoulder_samples=30, shoulder_radius=1.2)
+    s = torso_samples(body, p)
+    assert s.shape == (160, 3)
+    cyl = s[:100]
+    assert ((cyl[:, 0] / body.chest_half_width) ** 2 + (cyl[:, 1] / body.chest_half_depth) ** 2
+            <= p.width_fraction ** 2 + 1e-12).all()
+    shoulder_z = -body.neck_to_head - body.shoulder_drop
+    for side, ball in ((1.0, s[100:130]), (-1.0, s[130:])):
+        offset = ball - (side * body.shoulder_half_width, 0.0, shoulder_z)
+        radius = np.linalg.norm(offset, axis=1)
+        assert radius.max() <= 1.2 * body.upper_arm_radius + 1e-12
+        assert radius.max() > 0.8 * 1.2 * body.upper_arm_radius  # filled out to the surface, not a clump
+        assert np.linalg.norm(offset.mean(axis=0)) < 0.3 * body.upper_arm_radius
+    assert len(torso_samples(body, TorsoParams(samples=100, shoulder_samples=0))) == 100
 
 
 def _random_limbs(rng):

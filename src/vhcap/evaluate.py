@@ -256,10 +256,11 @@ def score_silhouettes(take: Take) -> list[Row]:
 
 def score_fit(take: Take) -> list[Row]:
     """The two-layer skeleton fitted to hulls of the true silhouettes and the truth's features with noise and losses
-    (see :mod:`vhcap.fitter.score`): per-joint errors, with and without the layer-2 twist, and the body estimate."""
-    from vhcap.fitter.score import score_take
+    (see :mod:`vhcap.fitter.score`): per-joint errors, with and without the layer-2 twist, and the body estimate;
+    then the ``*_tracked`` rows: the fit on vhcap.segment's masks, their hulls and the real tracker's features."""
+    from vhcap.fitter.score import score_take, score_take_tracked
 
-    return score_take(take)
+    return score_take(take) + score_take_tracked(take)
 
 
 def score_features(take: Take) -> list[Row]:

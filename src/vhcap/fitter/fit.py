@@ -11,7 +11,9 @@ Each frame:
    places neck, pelvis, shoulders and hips as a rigid body hanging from the head; each shoulder-to-wrist and
    hip-to-ankle segment takes the measured length and the shortest rotation onto its target;
 3. layer 2 (:mod:`vhcap.fitter.layer2`): elbows and knees by the law of cosines, the twist searched in the hull for
-   bent limbs; wrists and ankles come from the hand and foot centres and the chain's own lower bones;
+   bent limbs, each search starting from the limb's last bend carried onto its new segment (theta's own reference
+   swings round near the opposite of the rest direction); wrists and ankles come from the hand and foot centres and
+   the chain's own lower bones;
 4. the global bone rotations of the output skeleton (:mod:`vhcap.fitter.skeleton`) and, by forward kinematics from
    them, the 15 joints: ``joints.npz`` and ``pose.bvh`` therefore agree exactly.
 
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -33,7 +35,7 @@ from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.fitter.body import BodyDims
 from vhcap.fitter.filter import FRESH, LOST, FeatureFilter, FilterParams
 from vhcap.fitter.layer2 import (
-    SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, LimbResult, fit_limbs, sample_cylinders,
+    SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, LimbResult, fit_limbs, sample_cylinders, twist_of,
 )
 from vhcap.fitter.skeleton import BONE, BONE_NAMES, JOINT_BONES, bone_frame, forward_kinematics, local_from_global
 from vhcap.fitter.skeleton import rest_skeleton
@@ -120,6 +122,9 @@ class Fitter:
         self.torso_angles = np.zeros(3)
         self.theta = np.zeros(4)
         self.was_bent = np.zeros(4, bool)
+        # Each limb's last segment direction and bend direction, in the torso's frame (NaN before the first fit).
+        self.limb_dir = np.full((4, 3), np.nan)
+        self.limb_bend = np.full((4, 3), np.nan)
         self.previous: FitResult | None = None
         self.frames = 0
 
@@ -194,10 +199,27 @@ class Fitter:
         radius = p.torso_exclusion * min(self.body.chest_half_width, self.body.chest_half_depth * 1.5)
         torso_capsule = (layer1["pelvis"] + r_torso @ np.array([0.0, 0.0, 0.1 * self.body.torso]),
                          layer1["neck"] - r_torso @ np.array([0.0, 0.0, 0.05 * self.body.torso]), radius)
+        # A searched limb starts from its last bend carried onto this frame's segment (the shortest rotation from the
+        # last segment, both moved with the torso), not from its last theta: theta is measured from the rest bend
+        # carried from the rest direction, which swings round fast where a segment nears the opposite of the rest
+        # direction (a right arm pointing to the world's +x when the person has turned), so the same theta there
+        # means a different elbow from one frame to the next and the local search would start on the wrong side.
+        rest_dir, rest_bend, theta_prev = _REST_DIR.copy(), _REST_BEND.copy(), self.theta.copy()
+        carry = (search != SEARCH_NONE) & np.isfinite(self.limb_bend).all(axis=1)
+        rest_dir[carry] = self.limb_dir[carry] @ r_torso.T
+        rest_bend[carry] = self.limb_bend[carry] @ r_torso.T
+        theta_prev[carry] = 0.0
         limbs = fit_limbs(occupancy if have_hull else np.zeros(self.grid.shape, bool), self.grid, roots=roots,
                           parts=limb_parts, side_ref=side_ref, part_offsets=self.part_offsets, lengths=self.lengths,
-                          rest_dir=_REST_DIR, rest_bend=_REST_BEND, theta_prev=self.theta, search=search,
+                          rest_dir=rest_dir, rest_bend=rest_bend, theta_prev=theta_prev, search=search,
                           was_bent=self.was_bent, samples=self.samples, params=p.layer2, torso=torso_capsule)
+        segments = limbs.end - roots
+        if carry.any():  # report theta in the usual frame (from the rest bend)
+            theta = limbs.theta.copy()
+            theta[carry] = twist_of(limbs.bend[carry], segments[carry], _REST_DIR[carry], _REST_BEND[carry])
+            limbs = replace(limbs, theta=theta)
+        self.limb_dir = (segments / np.linalg.norm(segments, axis=1, keepdims=True)) @ r_torso
+        self.limb_bend = limbs.bend @ r_torso
         self.theta = limbs.theta
         if p.torso.fit and p.torso.knee_yaw_gain > 0 and have_hull:
             angles = angles.copy()

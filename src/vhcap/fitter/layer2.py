@@ -133,6 +133,23 @@ def fit_limbs(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, *, roots: npt.N
     return LimbResult(theta=out_theta, length=out_d, bent=out_bent, filled=out_filled, **out)
 
 
+def twist_of(bend: npt.NDArray[np.float64], segment: npt.NDArray[np.float64], rest_dir: npt.NDArray[np.float64],
+             rest_bend: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """The twist theta (L,) radians of bend directions ``bend`` (L, 3) about layer-1 segments ``segment`` (L, 3, any
+    length), measured from ``rest_bend`` carried by the shortest rotation of ``rest_dir`` onto each segment: the
+    inverse of the kernel's parameterisation, so a chain fitted in one reference frame can be reported in another."""
+    bend = np.ascontiguousarray(bend, np.float64).reshape(-1, 3)
+    segment = np.ascontiguousarray(segment, np.float64).reshape(-1, 3)
+    rest_dir = np.ascontiguousarray(np.broadcast_to(rest_dir, segment.shape), np.float64)
+    rest_bend = np.ascontiguousarray(np.broadcast_to(rest_bend, segment.shape), np.float64)
+    out = np.empty(len(segment))
+    e0, e1, zero = np.empty(3), np.empty(3), np.zeros(3)
+    for k in range(len(segment)):
+        _carried_bend(zero, segment[k], rest_dir[k], rest_bend[k], e0, e1)
+        out[k] = math.atan2(float(bend[k] @ e1), float(bend[k] @ e0))
+    return out
+
+
 # -- kernels ------------------------------------------------------------------------------------------------------
 
 

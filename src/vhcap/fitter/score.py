@@ -1,10 +1,10 @@
 """The fitter's figures: ``vhcap eval`` rows on a synthetic take, ``vhcap bench fit`` rows.
 
-Eval inputs (until the real feature tracks are scored here): hulls carved from the take's true silhouettes and the
-truth's features (head centre, hand and foot skin centroids) with :data:`EVAL_NOISE_M` of noise per axis and
-:data:`EVAL_LOSS_RATE` of each part's frames lost in bursts (:mod:`vhcap.fitter.synthetic`). To score the real
-pipeline's features instead, pass them to :func:`score_take` (``features=``, ``confidence=``), e.g. from
-:func:`vhcap.features.track_take` (``.points``, ``.confidence``).
+Eval inputs of :func:`score_take`: hulls carved from the take's true silhouettes and the truth's features (head
+centre, hand and foot skin centroids) with :data:`EVAL_NOISE_M` of noise per axis and :data:`EVAL_LOSS_RATE` of each
+part's frames lost in bursts (:mod:`vhcap.fitter.synthetic`): the fitter's own figures, apart from the stages before
+it. :func:`score_take_tracked` fits the real pipeline's inputs instead: :mod:`vhcap.segment`'s masks, the features
+:func:`vhcap.features.track_take` finds on them, and hulls carved from the same masks (rows ``*_tracked``).
 
 Errors are over the frames after the init pose and the joints the fit marks valid.
 """
@@ -93,6 +93,69 @@ def score_take(take, *, features=None, confidence=None, noise_m: float = EVAL_NO
     return rows
 
 
+class _UnpackedMasks:
+    """Per-frame masks (C, H, W) uint8 kept bit-packed (a take's worth of 4 x 320 x 240 masks is 10 MB packed)."""
+
+    def __init__(self, packed: list[np.ndarray], width: int) -> None:
+        self.packed, self.width = packed, width
+
+    def __len__(self) -> int:
+        return len(self.packed)
+
+    def __getitem__(self, f: int) -> np.ndarray:
+        return np.unpackbits(self.packed[f], axis=-1, count=self.width)
+
+
+TRACKED_ROWS = ("mpjpe_cm_tracked", "elbow_knee_err_cm_tracked", "mpjpe_cm_tracked_true_hulls",
+                "elbow_knee_err_cm_tracked_true_hulls", "fit_valid_fraction_tracked")
+
+
+def score_take_tracked(take) -> list[Row]:
+    """The fit on the real pipeline's inputs: :func:`vhcap.segment.segment_take`'s masks, the features
+    :func:`vhcap.features.track_take` finds on them (5 init frames, as its own scorer), and hulls carved from the same
+    masks; the body is estimated from those inputs too. Also the same features on hulls of the true silhouettes, to
+    tell the segmentation's share from the tracker's. NaN rows, saying why, when a stage refuses the take."""
+    from vhcap import PART_NAMES
+    from vhcap.fitter.fit import FitParams
+    from vhcap.fitter.run import fit_recording
+    from vhcap.fitter.synthetic import recording_from_take
+    from vhcap.recording import read_recording
+
+    truth = take.truth
+    try:
+        from vhcap.features import track_take
+        from vhcap.segment import segment_take
+
+        packed = [np.packbits(m.astype(bool), axis=-1) for _, m in segment_take(take)]
+        masks = _UnpackedMasks(packed, truth.image_size[0])
+        tracked = track_take(take, ((f, masks[f]) for f in range(len(masks))),
+                             init_frames=min(5, truth.init_frames))
+    except (ImportError, ValueError) as exc:
+        return [Row(name, float("nan"), "", f"failed: {exc}") for name in TRACKED_ROWS]
+    n = min(len(tracked.points), len(masks), truth.n_frames)
+    features = np.full((truth.n_frames, len(PART_NAMES), 3), np.nan)
+    confidence = np.zeros((truth.n_frames, len(PART_NAMES)))
+    features[:n], confidence[:n] = tracked.points[:n], tracked.confidence[:n]
+    with tempfile.TemporaryDirectory(prefix="vhcap-fit-eval-") as tmp:
+        seg = recording_from_take(take, Path(tmp) / "tracked.npz", features=features, confidence=confidence,
+                                  masks=masks, n_frames=n)
+        fit = fit_recording(read_recording(seg), params=FitParams())
+        true_hulls = recording_from_take(take, Path(tmp) / "tracked_true_hulls.npz", features=features,
+                                         confidence=confidence, n_frames=n)
+        fit_true_hulls = fit_recording(read_recording(true_hulls), params=FitParams())
+    err, valid = _errors(fit, truth)
+    e2, v2 = _errors(fit_true_hulls, truth)
+    return [
+        Row("mpjpe_cm_tracked", _mean(err, valid), "cm", "all 15 joints; vhcap.segment masks, their hulls and "
+            "vhcap.features.track_take's features; the body estimated from them"),
+        Row("elbow_knee_err_cm_tracked", _mean(err, valid, ELBOWS_KNEES), "cm", "the same, elbows and knees"),
+        Row("mpjpe_cm_tracked_true_hulls", _mean(e2, v2), "cm", "tracked features, hulls of the true silhouettes"),
+        Row("elbow_knee_err_cm_tracked_true_hulls", _mean(e2, v2, ELBOWS_KNEES), "cm"),
+        Row("fit_valid_fraction_tracked", float(valid.mean()) if valid.size else 0.0, "fraction",
+            "joints marked valid after the init pose (the tracker's lost parts make them invalid)"),
+    ]
+
+
 def _body_rows(body, truth) -> list[Row]:
     """The estimated body against the synthetic body's true dimensions."""
     try:
@@ -176,7 +239,7 @@ def bench_rows() -> list[Row]:
             f"({n_evals} sample tests); the paper: 800 ms"),
         Row("fit_layer2_fps", 1e3 / layer2_ms, "fps", "target >= 500 on one core"),
         Row("fit_torso_ms", torso_ms, "ms", f"torso orientation search, {d.torso.sweeps} sweeps x 3 angles x "
-            f"{d.torso.steps} candidates x {d.torso.samples} samples"),
+            f"{d.torso.steps} candidates x {len(fitter.torso_samples)} samples (cylinder and shoulders)"),
         Row("fit_frame_ms", frame_ms, "ms", "the whole default per-frame fit (what vhcap-server --fit runs)"),
         Row("fit_frame_fps", 1e3 / frame_ms, "fps"),
     ]

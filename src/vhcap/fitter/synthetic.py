@@ -10,6 +10,9 @@ NaN with confidence 0). Or pass ``features``/``confidence`` from the real featur
     tf = track_take(take, masks)                     # masks: (frame, (C, H, W)) from vhcap.segment or the truth
     recording_from_take(take, path, features=tf.points, confidence=tf.confidence)
 
+``masks`` (per frame, (C, H, W) in rig order, e.g. from :func:`vhcap.segment.segment_take`) carve the hulls from
+those silhouettes instead of the true ones.
+
 The recording's ``settings`` say where it came from and hold ``init_frames`` and ``fps``, which the fitter reads.
 """
 
@@ -17,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -69,11 +72,12 @@ def truth_features(take, *, noise_m: float = 0.0, loss_rate: float = 0.0, seed: 
 def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None,
                         features: npt.ArrayLike | None = None, confidence: npt.ArrayLike | None = None,
                         noise_m: float = 0.0, loss_rate: float = 0.0, seed: int = 0, n_frames: int | None = None,
+                        masks: Sequence[npt.ArrayLike] | None = None,
                         progress: Callable[[int, int], None] | None = None) -> Path:
     """Write ``path`` (recording.npz) for ``take`` (a :class:`vhcap.take.Take` with truth); see the module docstring.
 
     ``features`` (F, 5, 3) and ``confidence`` (F, 5) replace the truth's features (then ``noise_m``/``loss_rate``
-    are not used)."""
+    are not used). ``masks[f]`` (C, H, W), for every frame written, replace the true silhouettes."""
     truth = take.truth
     rig = take.rig
     grid = grid or take_grid(take)
@@ -90,6 +94,10 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
             raise ValueError(f"features must have shape ({truth.n_frames}, 5, 3) and confidence "
                              f"({truth.n_frames}, 5), got {feats.shape} and {conf.shape}")
     count = truth.n_frames if n_frames is None else min(n_frames, truth.n_frames)
+    if masks is not None:
+        if len(masks) < count:
+            raise ValueError(f"masks: {len(masks)} frames for the {count} frames of {take.root}")
+        source["silhouettes"] = "given"
     path = Path(path)
     if journal_dir(path).exists():
         import shutil
@@ -97,7 +105,8 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
         shutil.rmtree(journal_dir(path))
     meta = {"rig_toml": dumps_rig(rig), "grid_lo": grid.lower.tolist(), "grid_hi": grid.upper.tolist(),
             "grid_shape": list(grid.shape), "views": list(rig.names),
-            "settings": {"source": "vhcap.fitter.synthetic (true silhouettes)", "take": str(take.root),
+            "settings": {"source": "vhcap.fitter.synthetic (" + ("given" if masks is not None else "true")
+                         + " silhouettes)", "take": str(take.root),
                          "fps": truth.fps, "init_frames": truth.init_frames, **source}}
     carver = Carver(build_projection_tables(rig.cameras, grid))
     hull = np.empty(grid.shape, bool)
@@ -105,7 +114,7 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
     writer = RecordingWriter(path, meta)
     try:
         for f in range(count):
-            carver(truth.silhouettes(f), out=hull)
+            carver(truth.silhouettes(f) if masks is None else masks[f], out=hull)
             t = f / truth.fps
             writer.append(FrameRecord(
                 frame=f, status=STATUS_COMPLETE, trigger_time=t, hull_rle=rle.encode(hull, grid),
@@ -116,5 +125,6 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
                 progress(f + 1, count)
     finally:
         writer.close()
-    log.info("wrote %s: %d frames of %s, hulls carved from the true silhouettes", path, count, take.root)
+    log.info("wrote %s: %d frames of %s, hulls carved from the %s silhouettes", path, count, take.root,
+             "given" if masks is not None else "true")
     return path

@@ -4,8 +4,11 @@ METHOD.md step 8 assumes an upright upper body that barely turns about the verti
 torso's yaw, pitch and roll (:func:`vhcap.fitter.skeleton.torso_rotation`) about the head: volume samples fill an
 elliptic cylinder from just above the pelvis to just below the neck, and each angle in turn is set, like layer 2's
 twist, to the mean of ``K`` equidistant candidates about its last value weighted by ``n_i ** p`` (``n_i`` = the
-samples in occupied voxels). The angles carry over from frame to frame; a sweep over the three angles is repeated
-with half the interval. With ``fit=False`` the torso stays upright and facing the front cameras (the paper's model).
+samples in occupied voxels). At the studio's 64^3 voxels that cylinder's section is nearly round, so it tells the
+pitch and roll but hardly the yaw of an upright person; balls of samples about the two shoulders, which a wrong yaw
+swings into the empty space in front of and behind the chest, tell it (issue 8: the CMU clip 131_01 turns by up to
+104 degrees). The angles carry over from frame to frame; a sweep over the three angles is repeated with half the
+interval. With ``fit=False`` the torso stays upright and facing the front cameras (the paper's model).
 """
 
 from __future__ import annotations
@@ -45,10 +48,17 @@ class TorsoParams:
     knee_yaw_gain: float = 0.3
     knee_ratio: float = 0.92
     knee_gate_deg: float = 45.0  # knees farther than this from the torso's front are ignored
+    #: Samples in a ball about each shoulder joint (this many per shoulder, radius = ``shoulder_radius`` x the upper
+    #: arm's): the torso's cross-section is nearly round in a bloated 4-view hull, so the cylinder alone hardly
+    #: tells the yaw of an upright person, but the shoulders stick out sideways and a wrong yaw puts them in the
+    #: empty space in front of and behind the chest. 0 turns them off.
+    shoulder_samples: int = 32
+    shoulder_radius: float = 1.0
 
 
 def torso_samples(body: BodyDims, params: TorsoParams) -> npt.NDArray[np.float64]:
-    """Samples of shape (M, 3), metres, in the rest pose relative to the head (world axes, facing -y)."""
+    """Samples of shape (M, 3), metres, in the rest pose relative to the head (world axes, facing -y): ``samples``
+    in the elliptic cylinder, then ``shoulder_samples`` in a ball about each shoulder (left first)."""
     n = params.samples
     golden = (math.sqrt(5.0) - 1.0) / 2.0
     out = np.empty((n, 3))
@@ -60,7 +70,20 @@ def torso_samples(body: BodyDims, params: TorsoParams) -> npt.NDArray[np.float64
         s = params.span[0] + (params.span[1] - params.span[0]) * t
         out[i] = (r * math.cos(phi) * body.chest_half_width, r * math.sin(phi) * body.chest_half_depth,
                   -body.neck_to_head - (1.0 - s) * body.torso)
-    return out
+    m = params.shoulder_samples
+    if m <= 0:
+        return out
+    radius = params.shoulder_radius * body.upper_arm_radius
+    ball = np.empty((m, 3))
+    for i in range(m):  # a Fibonacci sphere at radii uniform in volume
+        z = 1.0 - 2.0 * (i + 0.5) / m
+        phi = 2.0 * math.pi * math.fmod(i * golden, 1.0)
+        r = radius * math.fmod(0.5 + i * golden * golden * 3.0, 1.0) ** (1.0 / 3.0)
+        ball[i] = (r * math.sqrt(1.0 - z * z) * math.cos(phi), r * math.sqrt(1.0 - z * z) * math.sin(phi), r * z)
+    shoulder_z = -body.neck_to_head - body.shoulder_drop
+    left = ball + (body.shoulder_half_width, 0.0, shoulder_z)
+    right = ball + (-body.shoulder_half_width, 0.0, shoulder_z)
+    return np.concatenate([out, left, right])
 
 
 def torso_rotations(yaw: npt.NDArray[np.float64], pitch: npt.NDArray[np.float64], roll: npt.NDArray[np.float64]
