@@ -199,3 +199,17 @@ def test_a_baseline_too_short_to_pin_the_point_down_can_be_refused():
     assert np.isfinite(triangulate_consistent(pixels, cams).points_in_world).all()
     refused = triangulate_consistent(pixels, cams, max_sigma_m=0.2)  # 1 cm baseline: metres of depth per pixel
     assert np.isnan(refused.points_in_world).all()
+
+
+def test_points_marked_unanchored_may_go_without_an_anchor_view():
+    # A part neither front view sees (hidden behind another part) is triangulated from the side views alone when the
+    # caller says it may; the other points still need an anchor.
+    rng = np.random.default_rng(7)
+    points = points_in_volume(rng, 6)
+    pixels = project_all(points)
+    pixels[[0, 1], :3] = np.nan
+    anchored = np.array([True, False, False, True, True, True])
+    result = triangulate_consistent(pixels, CAMERAS, anchors=(0, 1), anchored=anchored)
+    assert np.isnan(result.points_in_world[0]).all()
+    np.testing.assert_allclose(result.points_in_world[1:], points[1:], atol=1e-9)
+    assert not result.used[[0, 1], 1:3].any()

@@ -20,6 +20,15 @@ every triangulation holds at least one front view (two side views can agree on a
 views see may not move outside the front pair's own uncertainty (``front_agreement_chi2``): the other views sharpen
 the depth, they do not carry the point off. A view whose observation disagreed restarts that tracker at the 3D point.
 
+**Which part is which** (issue 5: a person who turns, crosses the legs, or puts a hand on the head). The views' side
+rules (left foot on the image's right, hands by the head's side) hold only while the person faces the front cameras, so
+every view is handed the projections of the 3D predictions as the parts' identities (``identity_from_3d``). Before
+triangulating, the part-swap check (``swap_check``) triangulates each pair (hands, feet) as labelled and swapped and
+keeps the labels nearer the two tracks' predictions, then puts each view's labels the way the chosen points say. A
+part the predictions put behind another in a front view (``occlusion_check``: a foot behind the other as the person
+walks across) is no observation there; a part neither front view sees is triangulated from the other views alone
+(``unanchored_when_front_blind``), and two parts measured at one place are one part (``min_separation_m``).
+
 **Centres and joints from parts.** The trackers see a part's visible skin; the limb it joins hides its base (the
 cuff the wrist, the shin the heel, the collar the chin), so that centroid lies towards the part's tip: ``visible_offset``
 moves it back to the part's centre along the part's axis. The paper equates the hand centroid with the wrist and the
@@ -101,6 +110,30 @@ class FeatureParams:
     foot_slope: float = 0.35
     #: A blob is elongated enough to give an axis when the ratio of its standard deviations exceeds this.
     min_elongation: float = 1.35
+    #: Hand the views the projections of the 3D predictions as the parts' identities (which tracker keeps a shared
+    #: blob, swapped feet or hands, which free blob a lost part takes), in place of the left/right side rules.
+    identity_from_3d: bool = True
+    #: The part-swap check on the hands and the feet against their 3D predictions (see ``_resolve_swaps``): swap
+    #: when the exchanged labels cost less than ``swap_ratio`` times, and ``swap_margin_m`` less than, the labels as
+    #: they are (sum over the pair of the distances to the predictions, each capped at ``swap_cap_m``); per view,
+    #: when the exchanged labels lie ``swap_margin_px`` nearer the chosen 3D points' projections (and by the ratio).
+    swap_check: bool = True
+    swap_ratio: float = 0.6
+    swap_margin_m: float = 0.08
+    swap_cap_m: float = 0.5
+    swap_margin_px: float = 4.0
+    #: No two parts' centres come closer than this (feet side by side: about 0.12 m): two parts measured closer are
+    #: one part seen twice.
+    min_separation_m: float = 0.07
+    #: Occlusion by the 3D predictions (see ``_hidden``): a part is hidden in a view behind a part at least
+    #: ``occlusion_depth_m`` nearer the camera whose projection lies within ``occlusion_fraction`` of its image radius.
+    occlusion_check: bool = True
+    occlusion_fraction: float = 1.0
+    occlusion_depth_m: float = 0.1
+    occlusion_front_only: bool = True
+    #: A part neither front view sees (lost there, or hidden by the 3D predictions) is triangulated from the other
+    #: views alone, which follow its 3D track.
+    unanchored_when_front_blind: bool = True
 
 
 @dataclass(frozen=True)
@@ -304,24 +337,37 @@ class FeatureTracker:
             if tracker is None:
                 observations.append(None)
                 continue
-            pred_uv = None
+            pred_uv = ident_uv = None
             have = np.isfinite(predicted).all(axis=1)
             if have.any():
                 uv = np.full((n_parts, 2), np.nan)
                 uv[have] = self.cameras[c].project(predicted[have])
+                ident_uv = uv.copy() if p.identity_from_3d else None
                 if c in self.front:
                     # The front views keep their own 2D prediction while they hold a part.
                     uv[tracker.frames_since_seen == 0] = np.nan
                 pred_uv = uv
-            observations.append(tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv))
+            observations.append(tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv,
+                                               identity_uv=ident_uv))
+        if p.swap_check:
+            observations = self._resolve_swaps(observations, predicted)
+        hidden = self._hidden(predicted) if p.occlusion_check else np.zeros((n_views, n_parts), bool)
         pixels = np.full((n_views, n_parts, 2), np.nan)
         for c, ob in enumerate(observations):
             if ob is not None:
                 pixels[c] = ob.centres_uv
+        # A part hidden behind another in a view: what that view's tracker holds is the other part.
+        pixels[hidden] = np.nan
         a, b = self.front
         front_tri = _expand(triangulate(pixels[[a, b]], [self.cameras[a], self.cameras[b]]), (a, b), n_views)
         if p.use_side_views:
-            tri = triangulate_consistent(pixels, self.cameras, gate_px=p.gate_px, anchors=self.front)
+            # A part both front views cannot see may be triangulated from the other views alone (their trackers
+            # follow its 3D track, which the front views started).
+            anchored = np.isfinite(pixels[[a, b]]).all(axis=-1).any(axis=0)
+            if not p.unanchored_when_front_blind:
+                anchored[:] = True
+            tri = triangulate_consistent(pixels, self.cameras, gate_px=p.gate_px, anchors=self.front,
+                                         anchored=anchored, max_sigma_m=None)
             tri = self._agree_with_front(tri, front_tri)
         else:
             tri = front_tri
@@ -329,12 +375,19 @@ class FeatureTracker:
         lo, hi = np.asarray(p.capture_box[0]), np.asarray(p.capture_box[1])
         outside = np.isfinite(measured).all(axis=1) & ((measured < lo) | (measured > hi)).any(axis=1)
         measured[outside] = np.nan  # rays paired wrongly meet far away: that is no measurement
+        duplicates = self._duplicates(measured, predicted)
+        measured[duplicates] = np.nan
         if p.use_filter:
             points, status, accepted = self.filters.step(measured, tri.covariance)
         else:
             points = measured.copy()
             status = np.where(np.isfinite(measured).all(axis=1), FRESH, LOST).astype(np.int8)
         self._feedback(observations, tri.used, points, status)
+        self._restart_duplicates(observations, duplicates, measured, predicted)
+        for c, k in zip(*np.nonzero(hidden)):
+            if self.trackers[c] is not None and observations[c] is not None and observations[c].status[k] != LOST_2D:
+                self.trackers[c].restart_part(int(k), self.cameras[c].project(points[k])
+                                              if np.isfinite(points[k]).all() else None)
         self._last_points = np.where(np.isfinite(points), points, self._last_points)
         confidence = self._confidence(tri, status)
         centres, joints = self._centres_and_joints(points, observations, tri.used)
@@ -365,6 +418,109 @@ class FeatureTracker:
                 reprojection[k], covariance[k] = front_tri.reprojection_px[k], front_tri.covariance[k]
         return Triangulation(points_in_world=points, reprojection_px=reprojection, residuals_px=residuals, used=used,
                              covariance=covariance)
+
+    def _resolve_swaps(self, observations, predicted):
+        """The part-swap check: for each pair (hands, feet) whose 3D tracks both predict, triangulate the pair as
+        labelled and with the labels exchanged in every view; when the exchanged labels land much nearer the two
+        predictions, the trackers swapped parts (after the parts crossed or touched) and are swapped back. Then, per
+        view, each pair's labels are set to the ones nearer the projections of the chosen 3D points, so that a view
+        that swapped alone is corrected too. Returns the observations, relabelled where needed."""
+        p = self.params
+        cams = self.cameras
+        out = list(observations)
+        tracked = [c for c, ob in enumerate(out) if ob is not None]
+        if len(tracked) < 2:
+            return out
+        anchors = self.front if p.use_side_views else ()
+        views = tracked if p.use_side_views else [c for c in tracked if c in self.front]
+        for pair in (_HANDS, _FEET):
+            pa, pb = pair
+            if not np.isfinite(predicted[[pa, pb]]).all():
+                continue
+            pixels = np.full((len(cams), 2, 2), np.nan)
+            for c in views:
+                pixels[c] = out[c].centres_uv[[pa, pb]]
+            costs, points = [], []
+            for crossed in (False, True):
+                px = pixels[:, ::-1] if crossed else pixels
+                tri = triangulate_consistent(px, cams, gate_px=p.gate_px, anchors=anchors)
+                pts = tri.points_in_world
+                err = np.linalg.norm(pts - predicted[[pa, pb]], axis=1)
+                costs.append(float(np.sum(np.where(np.isfinite(err), np.minimum(err, p.swap_cap_m), p.swap_cap_m))))
+                points.append(pts)
+            crossed = costs[1] < p.swap_ratio * costs[0] and costs[0] - costs[1] > p.swap_margin_m
+            target = points[1] if crossed else points[0]
+            target = np.where(np.isfinite(target), target, predicted[[pa, pb]])
+            for c in views:
+                ob = out[c]
+                if ob.status[pa] == LOST_2D or ob.status[pb] == LOST_2D:
+                    continue
+                uv = cams[c].project(target)
+                here = ob.centres_uv[[pa, pb]]
+                straight = np.hypot(*(here - uv).T).sum()
+                other = np.hypot(*(here[::-1] - uv).T).sum()
+                if other < p.swap_ratio * straight and straight - other > p.swap_margin_px:
+                    out[c] = _swap_observation(ob, pa, pb)
+                    self.trackers[c].swap_parts(pa, pb)
+                    log.debug("frame %d: %s and %s swapped back in camera %r", self._frame, PART_NAMES[pa],
+                              PART_NAMES[pb], cams[c].name)
+        return out
+
+    def _hidden(self, predicted) -> np.ndarray:
+        """(V, 5) bool: by the 3D predictions, part k is hidden in view c behind another part j -- its projection lies
+        within ``occlusion_fraction`` of its own image radius of j's and it is ``occlusion_depth_m`` further away
+        (a foot behind the other one in the front views, as the person walks across them)."""
+        p = self.params
+        n_views, n_parts = len(self.cameras), len(PART_NAMES)
+        hidden = np.zeros((n_views, n_parts), bool)
+        have = np.isfinite(predicted).all(axis=1)
+        if have.sum() < 2:
+            return hidden
+        radius_m = np.asarray(p.part_radius_m)
+        for c, cam in enumerate(self.cameras):
+            if self.trackers[c] is None or (p.occlusion_front_only and c not in self.front):
+                continue
+            uv = np.full((n_parts, 2), np.nan)
+            depth = np.full(n_parts, np.nan)
+            uv[have] = cam.project(predicted[have])
+            depth[have] = cam.depth(predicted[have])
+            for k in np.flatnonzero(have):
+                radius_px = radius_m[k] * cam.matrix[0, 0] / max(depth[k], 1e-6)
+                for j in np.flatnonzero(have):
+                    if j == k or depth[k] - depth[j] < p.occlusion_depth_m:
+                        continue
+                    if np.hypot(*(uv[k] - uv[j])) < p.occlusion_fraction * radius_px:
+                        hidden[c, k] = True
+        return hidden
+
+    def _duplicates(self, measured, predicted) -> np.ndarray:
+        """Parts measured at one place (closer than ``min_separation_m``: two trackers on one blob in every view) are
+        one part: the other one, further from its own prediction (or with none), is no measurement. (5,) bool."""
+        p = self.params
+        out = np.zeros(len(PART_NAMES), bool)
+        ok = np.isfinite(measured).all(axis=1)
+        for i in range(len(PART_NAMES)):
+            for j in range(i + 1, len(PART_NAMES)):
+                if not (ok[i] and ok[j]) or out[i] or out[j]:
+                    continue
+                if np.linalg.norm(measured[i] - measured[j]) >= p.min_separation_m:
+                    continue
+                di = np.linalg.norm(measured[i] - predicted[i]) if np.isfinite(predicted[i]).all() else np.inf
+                dj = np.linalg.norm(measured[j] - predicted[j]) if np.isfinite(predicted[j]).all() else np.inf
+                out[j if dj >= di else i] = True
+        return out
+
+    def _restart_duplicates(self, observations, duplicates, measured, predicted) -> None:
+        """The trackers of a part dropped as a duplicate search afresh (about its prediction, if it has one) in every
+        view where they sit on the other part."""
+        if not duplicates.any():
+            return
+        for k in np.flatnonzero(duplicates):
+            for c, (tracker, ob) in enumerate(zip(self.trackers, observations)):
+                if tracker is None or ob is None or ob.status[k] == LOST_2D:
+                    continue
+                uv = self.cameras[c].project(predicted[k]) if np.isfinite(predicted[k]).all() else None
+                tracker.restart_part(int(k), uv)
 
     def _feedback(self, observations, used, points, status) -> None:
         """A view whose observation of a part disagreed with the views that triangulated it restarts that part's
@@ -472,6 +628,16 @@ class FeatureTracker:
             return None
         axis = vt[-1]
         return axis / np.linalg.norm(axis)
+
+
+def _swap_observation(ob: ViewObservation, a: int, b: int) -> ViewObservation:
+    """The observation with parts ``a`` and ``b`` exchanged."""
+    fields = {}
+    for name in ("centres_uv", "status", "windows", "mass_px", "axis_uv", "elongation", "length_px"):
+        array = getattr(ob, name).copy()
+        array[[a, b]] = array[[b, a]]
+        fields[name] = array
+    return replace(ob, **fields)
 
 
 def _expand(tri, views: tuple[int, int], n_views: int):

@@ -19,6 +19,12 @@ extremities in the part's place: the head's blob in the silhouette's top part, t
 left or right of the head by the person's side; a part with a recent position takes the nearest such blob. Such a
 position is fresh (measured in this frame) and flagged :data:`REACQUIRED`.
 
+**Which part is which.** Left and right by the image side only hold while the person faces the camera; a person who
+turns, crosses the legs or puts a hand on the head breaks them. A caller with a 3D track hands in ``identity_uv``, the
+projection of each part's 3D prediction: where it is known it decides, in place of the side rules, which of two
+trackers on one blob keeps it, whether the two feet (or hands) are to be swapped back, and which free blob a lost part
+takes. Without it (no 3D yet, a client on its own) the side rules apply.
+
 Coordinates are (u, v) = (col, row) pixels; windows are OpenCV's (x, y, w, h).
 """
 
@@ -84,6 +90,13 @@ class TrackParams:
     #: skin of one of them, instead of losing one.
     split_pairs: tuple[tuple[int, int], ...] = ((3, 4),)
     split_mass_ratio: float = 1.15
+    #: A split pair is undone when a free blob in the foot zone holds this fraction of a part's reference skin.
+    unsplit_mass_fraction: float = 0.5
+    #: With ``identity_uv``: the parts of a pair (hands, feet) are swapped when the swapped labels lie closer to the
+    #: identity positions by this fraction of the person's height (summed over both parts) ...
+    swap_margin_fraction: float = 0.03
+    #: ... and by this factor.
+    swap_ratio: float = 0.6
 
     def __post_init__(self) -> None:
         if self.mode not in ("histogram", "interval"):
@@ -150,10 +163,13 @@ class ViewTracker:
     # -- one frame ------------------------------------------------------------------------------------------------
 
     def update(self, frame_bgr: npt.NDArray[np.uint8], silhouette: npt.NDArray, *,
-               predicted_uv: npt.ArrayLike | None = None) -> ViewObservation:
+               predicted_uv: npt.ArrayLike | None = None,
+               identity_uv: npt.ArrayLike | None = None) -> ViewObservation:
         """Track the five parts in one frame (BGR (H, W, 3) uint8, silhouette (H, W) 0/1).
 
-        ``predicted_uv`` (5, 2), NaN where unknown, replaces the tracker's own constant-velocity prediction.
+        ``predicted_uv`` (5, 2), NaN where unknown, replaces the tracker's own constant-velocity prediction (where the
+        search starts). ``identity_uv`` (5, 2), NaN where unknown, is where each part is expected by a 3D track: it
+        decides which part a blob belongs to (see the module's notes).
         """
         p = self.params
         if frame_bgr.shape[:2] != (self.height, self.width) or silhouette.shape != (self.height, self.width):
@@ -175,6 +191,10 @@ class ViewTracker:
             known = known | have
 
         n = len(PART_NAMES)
+        if identity_uv is not None:
+            ident = np.asarray(identity_uv, np.float64).reshape(n, 2)
+        else:
+            ident = np.full((n, 2), np.nan)
         centres = np.full((n, 2), np.nan)
         status = np.zeros(n, np.int8)
         windows = self.windows.copy()
@@ -214,10 +234,21 @@ class ViewTracker:
             axis[k], elong[k], length[k] = m[3:5], m[5], m[6]
 
         self._split_now = np.zeros(n, bool)
-        self._resolve_collapses(prob, centres, status, windows, mass, guess)
+        self._resolve_collapses(prob, centres, status, windows, mass, guess, ident)
+        if self._split_now.any():
+            self._unsplit(prob, roi, centres, status, windows, mass, axis, elong, length, ident)
         if (status == LOST).any():
-            self._reacquire(prob, roi, centres, status, windows, mass, axis, elong, length, guess, known)
-        if p.ordered_feet and status[_L_FOOT] != LOST and status[_R_FOOT] != LOST:
+            self._reacquire(prob, roi, centres, status, windows, mass, axis, elong, length, guess, known, ident)
+        arrays = (centres, status, windows, mass, axis, elong, length)
+        feet_by_identity = False
+        for a, b in ((_L_HAND, _R_HAND), (_L_FOOT, _R_FOOT)):
+            if status[a] == LOST or status[b] == LOST or not np.isfinite(ident[[a, b]]).all():
+                continue
+            feet_by_identity |= a == _L_FOOT
+            if self._swapped(centres[a], centres[b], ident[a], ident[b]):
+                for array in arrays:
+                    array[[a, b]] = array[[b, a]]
+        if p.ordered_feet and not feet_by_identity and status[_L_FOOT] != LOST and status[_R_FOOT] != LOST:
             # Feet do not cross: after they touch, two trackers may have swapped blobs. Swap them back.
             left_u, right_u = centres[_L_FOOT, 0], centres[_R_FOOT, 0]
             if (left_u < right_u) == self.left_is_right:
@@ -239,6 +270,32 @@ class ViewTracker:
         self._mass_seen |= alone
         return ViewObservation(camera=self.camera, centres_uv=centres, status=status, windows=windows, mass_px=mass,
                                axis_uv=axis, elongation=elong, length_px=length)
+
+    def swap_parts(self, a: int, b: int) -> None:
+        """Exchange the state of parts ``a`` and ``b``: each tracker was following the other's part."""
+        for array in (self.centres, self.velocity, self.windows, self.frames_since_seen, self.was_found,
+                      self.reference_mass, self._mass_seen):
+            array[[a, b]] = array[[b, a]]
+
+    def restart_part(self, k: int, centre_uv: npt.ArrayLike | None) -> None:
+        """Part ``k``'s tracker held something else: search afresh next frame, about ``centre_uv`` (NaN or None: with
+        no recent position, from the silhouette's extremities)."""
+        self.velocity[k] = 0.0
+        self.was_found[k] = False
+        uv = None if centre_uv is None else np.asarray(centre_uv, np.float64)
+        if uv is not None and np.isfinite(uv).all():
+            self.centres[k] = uv
+            self.frames_since_seen[k] = max(int(self.frames_since_seen[k]), 1)
+        else:
+            self.frames_since_seen[k] = self.params.memory_frames + 1
+
+    def _swapped(self, ca, cb, ia, ib) -> bool:
+        """Whether two parts found at ``ca``, ``cb`` are each nearer the other's identity position (ia, ib)."""
+        p = self.params
+        straight = np.hypot(*(ca - ia)) + np.hypot(*(cb - ib))
+        crossed = np.hypot(*(ca - ib)) + np.hypot(*(cb - ia))
+        return bool(crossed < p.swap_ratio * straight and
+                    straight - crossed > p.swap_margin_fraction * self.person_height_px)
 
     # -- helpers --------------------------------------------------------------------------------------------------
 
@@ -269,7 +326,7 @@ class ViewTracker:
             return None
         return x0, y0, x1 - x0, y1 - y0
 
-    def _resolve_collapses(self, prob, centres, status, windows, mass, guess) -> None:
+    def _resolve_collapses(self, prob, centres, status, windows, mass, guess, ident) -> None:
         p = self.params
         tracked = np.flatnonzero(status != LOST)
         for a_i, a in enumerate(tracked):
@@ -281,9 +338,11 @@ class ViewTracker:
                     continue
                 if (a, b) in p.split_pairs and self._split(prob, a, b, centres, windows, mass, guess):
                     continue
-                # Both on one blob: the one that had to move further from its own prediction lost it.
-                da = np.hypot(*(centres[a] - guess[a])) if np.isfinite(guess[a]).all() else np.inf
-                db = np.hypot(*(centres[b] - guess[b])) if np.isfinite(guess[b]).all() else np.inf
+                # Both on one blob: the part the 3D track puts further from it, else the one that had to move
+                # further from its own prediction, lost it.
+                ref = ident if np.isfinite(ident[[a, b]]).all() else guess
+                da = np.hypot(*(centres[a] - ref[a])) if np.isfinite(ref[a]).all() else np.inf
+                db = np.hypot(*(centres[b] - ref[b])) if np.isfinite(ref[b]).all() else np.inf
                 loser = a if da > db else b
                 status[loser] = LOST
                 centres[loser] = np.nan
@@ -323,15 +382,15 @@ class ViewTracker:
             self._split_now[k] = True
         return True
 
-    def _reacquire(self, prob, roi, centres, status, windows, mass, axis, elong, length, guess, known) -> None:
+    def _free_blobs(self, prob, roi, centres, status) -> list:
+        """The skin blobs (probability >= ``blob_threshold``, at least ``blob_min_px``) no found part lies in, as
+        (window, moments) pairs."""
         p = self.params
         x0, y0, rw, rh = roi
         if rw <= 0 or rh <= 0:
-            return
+            return []
         blobs = (prob[y0: y0 + rh, x0: x0 + rw] >= p.blob_threshold).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(blobs, connectivity=8)
-        if n <= 1:
-            return
         candidates = []
         for b in range(1, n):
             bx, by, bw, bh, area = stats[b]
@@ -341,10 +400,44 @@ class ViewTracker:
             m = _moments(prob, win, labels=labels, label=b, offset=(x0, y0))
             if m is None:
                 continue
-            # Blobs a tracker holds are not free.
             held = any(status[k] != LOST and _inside_window(centres[k], win, grow=1) for k in range(len(status)))
             if not held:
                 candidates.append((win, m))
+        return candidates
+
+    def _unsplit(self, prob, roi, centres, status, windows, mass, axis, elong, length, ident) -> None:
+        """Two feet split on one blob while a foot-sized skin blob lies free in the silhouette's foot zone: one foot
+        was hidden behind the other and has come out (the split was wrong). The foot nearer the free blob takes it;
+        the other keeps the whole blob."""
+        p = self.params
+        for a, b in p.split_pairs:
+            if not (self._split_now[a] and self._split_now[b]):
+                continue
+            x0, y0, rw, rh = roi
+            foot_line = y0 + rh - p.foot_zone * rh
+            free = [(win, m) for win, m in self._free_blobs(prob, roi, centres, status)
+                    if m[2] >= foot_line and m[0] >= p.unsplit_mass_fraction * min(self.reference_mass[[a, b]])]
+            if not free:
+                continue
+            middle = 0.5 * (centres[a] + centres[b])
+            win, m = min(free, key=lambda wm: np.hypot(*(wm[1][1:3] - middle)))
+            # The foot the 3D track puts nearer the free blob moves there (by the split halves without one).
+            ref = ident if np.isfinite(ident[[a, b]]).all() else centres
+            mover = a if np.hypot(*(ref[a] - m[1:3])) <= np.hypot(*(ref[b] - m[1:3])) else b
+            stay = b if mover == a else a
+            whole = _moments(prob, tuple(int(v) for v in windows[stay]))
+            centres[mover], status[mover], windows[mover], mass[mover] = m[1:3], REACQUIRED, win, m[0]
+            axis[mover], elong[mover], length[mover] = m[3:5], m[5], m[6]
+            if whole is not None:
+                centres[stay], mass[stay] = whole[1:3], whole[0]
+                axis[stay], elong[stay], length[stay] = whole[3:5], whole[5], whole[6]
+            self._split_now[[a, b]] = False
+
+    def _reacquire(self, prob, roi, centres, status, windows, mass, axis, elong, length, guess, known,
+                   ident) -> None:
+        p = self.params
+        x0, y0, rw, rh = roi
+        candidates = self._free_blobs(prob, roi, centres, status)
         if not candidates:
             return
         top, bottom = y0, y0 + rh
@@ -357,10 +450,17 @@ class ViewTracker:
         order = sorted(np.flatnonzero(status == LOST), key=lambda k: (not known[k], (0, 3, 4, 1, 2).index(k)))
         for k in order:
             best, best_cost = None, np.inf
+            by_identity = bool(np.isfinite(ident[k]).all())
             for i, (win, m) in enumerate(candidates):
                 if i in taken:
                     continue
                 u, v = m[1], m[2]
+                if by_identity:
+                    # The 3D track says where the part is: the nearest free blob within a frame's jump of it.
+                    cost = np.hypot(u - ident[k, 0], v - ident[k, 1])
+                    if cost <= max_jump and cost < best_cost:
+                        best, best_cost = i, cost
+                    continue
                 if k == _HEAD and v > head_line:
                     continue
                 if k in (_L_FOOT, _R_FOOT) and v < foot_line:

@@ -60,14 +60,16 @@ def triangulate(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], *, min_view
 
 def triangulate_consistent(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], *, gate_px: float = 3.0,
                            min_views: int = 2, required: Sequence[int] = (), refine: bool = True,
-                           max_sigma_m: float | None = None, anchors: Sequence[int] = ()) -> Triangulation:
+                           max_sigma_m: float | None = None, anchors: Sequence[int] = (),
+                           anchored: npt.ArrayLike | None = None) -> Triangulation:
     """Like :func:`triangulate`, but each point uses the largest subset of its views (at least ``min_views``, and
     always the views in ``required`` when they see it) whose every reprojection error is below ``gate_px``, and whose
     geometry pins the point down: the largest standard deviation of the point for one pixel of noise must be below
     ``max_sigma_m`` (two cameras facing each other agree on anything along their common axis). With ``anchors``, a
     subset must hold at least one of those views: views that know which part is which (the front views, labelled by
     the GVD decomposition), where the others only follow the 3D prediction and can agree with each other on a wrong
-    blob.
+    blob. ``anchored`` (N,) bool says which points need an anchor view (default: all); a point none of the anchor
+    views can see (hidden there behind another point) may go without.
 
     A point whose every candidate subset fails the gate is triangulated from the required views (if they see it) or
     left NaN. For V views this tries at most 2^V subsets per point; V is 2 to 8 here.
@@ -78,6 +80,7 @@ def triangulate_consistent(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], 
     required_mask = np.zeros(n_views, bool)
     required_mask[list(required)] = True
     anchor_set = set(int(a) for a in anchors)
+    need_anchor = np.ones(n_points, bool) if anchored is None else np.asarray(anchored, bool).reshape(n_points)
     best_used = np.zeros((n_views, n_points), bool)
     best_size = np.zeros(n_points, np.int64)
     best_error = np.full(n_points, np.inf)
@@ -87,13 +90,16 @@ def triangulate_consistent(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], 
         if not open_points.any():
             break
         for subset in itertools.combinations(range(n_views), size):
-            if anchor_set and not anchor_set & set(subset):
+            unanchored = bool(anchor_set) and not anchor_set & set(subset)
+            if unanchored and need_anchor.all():
                 continue
             mask = np.zeros(n_views, bool)
             mask[list(subset)] = True
             usable = seen & mask[:, None]
             # The subset must contain every required view that sees the point, and all its views must see it.
             ok = open_points & usable[list(subset)].all(axis=0) & ~(seen & required_mask[:, None] & ~mask[:, None]).any(0)
+            if unanchored:
+                ok &= ~need_anchor
             if not ok.any():
                 continue
             # The linear solution is within a small fraction of a pixel of the optimum for agreeing views; refine
