@@ -43,3 +43,16 @@ def tiny_take() -> Path:
 @pytest.fixture(scope="session")
 def take_factory():
     return render_cached
+
+
+def cylinder_occupancy(grid, segments, radius):
+    """Occupancy of ``grid`` (bool of its shape): voxel centres within ``radius`` of any segment (a, b)."""
+    import numpy as np
+
+    centres = grid.centres()
+    inside = np.zeros(len(centres), bool)
+    for a, b in segments:
+        ab = b - a
+        t = np.clip((centres - a) @ ab / (ab @ ab), 0, 1)
+        inside |= np.linalg.norm(centres - a - t[:, None] * ab, axis=1) <= radius
+    return inside.reshape(grid.shape)

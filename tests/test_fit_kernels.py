@@ -14,6 +14,7 @@ from vhcap.fitter.layer2 import (
 from vhcap.fitter.skeleton import rotation_about, torso_rotation
 from vhcap.fitter.torso import TorsoParams, _rigid_counts, torso_rotations, torso_samples
 from vhcap.grid import VoxelGrid, occupancy_at
+from conftest import cylinder_occupancy
 
 GRID = VoxelGrid(lower=np.array([-1.0, -1.0, 0.0]), upper=np.array([1.0, 1.0, 2.0]), shape=(20, 22, 24))
 REST_DIR = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, -1.0], [0, 0, -1.0]])
@@ -175,16 +176,6 @@ def test_layer2_on_an_empty_hull_keeps_the_previous_twist_and_counts_nothing():
     np.testing.assert_allclose(got.end, parts, atol=1e-12)
 
 
-def _cylinder_occupancy(grid, segments, radius):
-    centres = grid.centres()
-    inside = np.zeros(len(centres), bool)
-    for a, b in segments:
-        ab = b - a
-        t = np.clip((centres - a) @ ab / (ab @ ab), 0, 1)
-        inside |= np.linalg.norm(centres - a - t[:, None] * ab, axis=1) <= radius
-    return inside.reshape(grid.shape)
-
-
 @pytest.mark.parametrize("mode, start_offset_deg", [(SEARCH_LOCAL, 30.0), (SEARCH_GLOBAL, 150.0)])
 def test_layer2_search_recovers_a_known_elbow(mode, start_offset_deg):
     """An arm of two cylinders bent at a known elbow, voxelised at 3 cm: the twist search finds the elbow (a local
@@ -198,7 +189,7 @@ def test_layer2_search_recovers_a_known_elbow(mode, start_offset_deg):
     true_theta = math.radians(70.0)
     e = rotation_about(v, true_theta) @ np.array([0.0, 1.0, 0.0])  # rest bend (+y) carried by the identity
     elbow = shoulder + a * (cos_alpha * v + math.sqrt(1 - cos_alpha ** 2) * e)
-    occ = _cylinder_occupancy(grid, [(shoulder, elbow), (elbow, wrist)], 0.05)
+    occ = cylinder_occupancy(grid, [(shoulder, elbow), (elbow, wrist)], 0.05)
     samples = np.stack([sample_cylinders(256, (0.05, 0.04))] * 4)
     kwargs = dict(roots=np.stack([shoulder] * 4), parts=np.stack([wrist] * 4), side_ref=np.tile([1.0, 0, 0], (4, 1)),
                   part_offsets=np.zeros((4, 2)), lengths=np.tile([a, b], (4, 1)), rest_dir=np.tile([1.0, 0, 0], (4, 1)),

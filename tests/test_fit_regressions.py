@@ -14,20 +14,11 @@ from vhcap.fitter.body import BodyDims
 from vhcap.fitter.fit import FitParams, Fitter
 from vhcap.fitter.torso import TorsoParams, fit_torso, torso_samples
 from vhcap.grid import VoxelGrid
+from conftest import cylinder_occupancy
 
 
 def _unit(v):
     return v / np.linalg.norm(v)
-
-
-def _cylinders(grid, segments, radius):
-    centres = grid.centres()
-    inside = np.zeros(len(centres), bool)
-    for a, b in segments:
-        ab = b - a
-        t = np.clip((centres - a) @ ab / (ab @ ab), 0, 1)
-        inside |= np.linalg.norm(centres - a - t[:, None] * ab, axis=1) <= radius
-    return inside.reshape(grid.shape)
 
 
 def test_the_elbow_is_kept_where_the_twist_frame_swings_round():
@@ -53,7 +44,7 @@ def test_the_elbow_is_kept_where_the_twist_frame_swings_round():
         elbow = shoulder + a * (cos_alpha * along + math.sqrt(1 - cos_alpha ** 2) * bend)
         wrist = shoulder + d * along
         hand = wrist + body.hand_offset * _unit(wrist - elbow)
-        occupancy = _cylinders(grid, [(shoulder, elbow), (elbow, wrist)], 0.045)
+        occupancy = cylinder_occupancy(grid, [(shoulder, elbow), (elbow, wrist)], 0.045)
         result = fitter.fit_frame(occupancy, np.stack([head, others[0], hand, others[1], others[2]]), np.ones(5))
         errors.append(np.linalg.norm(result.joints[JOINT_NAMES.index("r_elbow")] - elbow))
         thetas.append(result.theta[1])
