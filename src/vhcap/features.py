@@ -35,8 +35,9 @@ moves it back to the part's centre along the part's axis. The paper equates the 
 foot centroid with the ankle; vhcap moves on along the axis: the hand's axis is triangulated from the blob's major
 axis in every agreeing view where the hand looks elongated (the plane through the camera centre and the 2D axis,
 intersected over the views), pointing to the finger tips (away from the shoulder, taken 0.25 m below the head); the
-wrist lies ``hand_centre_to_wrist`` back from the centre. A foot's axis lies in the sagittal plane, from the views
-other than the front ones (which see it end-on), pointing forward (the person faces the front cameras); the ankle lies
+wrist lies ``hand_centre_to_wrist`` back from the centre. A foot's axis comes from the blob axes
+of every view where the foot looks elongated, with the sagittal plane as a light prior (``foot_sagittal_weight``: a
+turned person's feet leave it), pointing forward (the person faces the front cameras); the ankle lies
 ``foot_centre_to_ankle`` back along it and up. Without an axis from the images, the last frame's is kept (or a
 standing foot's slope). These offsets are body dimensions (METHOD.md step 7): the defaults fit the synthetic studio's
 adult.
@@ -108,6 +109,13 @@ class FeatureParams:
                                                        (0.05, -0.017))
     #: A foot's slope (drop per unit forward) from ankle to toes, for feet whose axis the images do not give.
     foot_slope: float = 0.35
+    #: The weight of a foot's sagittal plane (normal: the person's left, facing the front cameras) among the views'
+    #: blob-axis planes when intersecting them into the foot's axis, and whether the front views' planes count. A
+    #: person who turns turns the feet out of that plane, and the front views, which see a forward foot end-on, see
+    #: a turned one side-on: a light prior, and every view (CMU 131_01: foot joints 6.6 / 9.5 cm median -> see
+    #: tests/test_features_axes.py).
+    foot_sagittal_weight: float = 0.5
+    foot_axis_front_views: bool = True
     #: A blob is elongated enough to give an axis when the ratio of its standard deviations exceeds this.
     min_elongation: float = 1.35
     #: Hand the views the projections of the 3D predictions as the parts' identities (which tracker keeps a shared
@@ -600,15 +608,16 @@ class FeatureTracker:
         """The part's 3D axis from the blob axes of the views where it looks elongated and that agreed on its position
         (``used``, per view); sign arbitrary."""
         normals, weights = [], []
-        if k in _FEET:
+        p = self.params
+        if k in _FEET and p.foot_sagittal_weight > 0:
             # A foot points forward: its axis lies in the person's sagittal plane (normal: the person's left), and the
             # front views, which see it end-on, say nothing more about it.
             normals.append(np.cross(np.array([0.0, 0.0, 1.0]), self._forward))
-            weights.append(2.0)
+            weights.append(p.foot_sagittal_weight)
         for c, ob in enumerate(observations):
             if ob is None or ob.status[k] == LOST_2D or ob.elongation[k] < self.params.min_elongation:
                 continue
-            if not used[c] or (k in _FEET and c in self.front):
+            if not used[c] or (k in _FEET and c in self.front and not p.foot_axis_front_views):
                 continue
             cam = self.cameras[c]
             centre = ob.centres_uv[k]
