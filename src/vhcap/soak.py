@@ -241,11 +241,12 @@ def _session_report(record: Path, sent: dict[str, set[tuple[str, int]]], killed:
     return out
 
 
-def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None = None, say=print) -> SoakReport:
+def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None = None, say=print,
+             progress=None) -> SoakReport:
     """Run the soak into ``out`` (recordings, logs, sent logs) and report what was sent, recorded and lost.
 
     ``take``: the take the clients play (default: the built-in ``mix`` motion at ``settings.size``, rendered once
-    into the user's cache)."""
+    into the user's cache); ``progress(done, total)`` is called about once a second with seconds run."""
     from vhcap.live import cached_take
     from vhcap.synth.studio import TakeSettings
 
@@ -297,7 +298,11 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
         for name, v in CLIENTS:
             run.start_client(list(v), *client_args[name], name=name)
         say(f"soak: server and clients up on {run.address}; {len(events)} faults over {d:g} s")
+        shown = -1
         while now() < d:
+            if progress is not None and int(now()) != shown:
+                shown = int(now())
+                progress(min(shown, int(d) - 1), int(d))
             while restarts and restarts[0][0] <= now():
                 _, name = restarts.pop(0)
                 run.start_client(list(views[name]), *client_args[name], name=name)
@@ -336,6 +341,8 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
                     sampler.pid = run.start_server(*server_args).pid
                     faults.note(now(), "started a new server on the same port")
             time.sleep(0.05)
+        if progress is not None:
+            progress(int(d), int(d))
         say("soak: stopping")
     finally:
         sampler.stop()
@@ -358,7 +365,7 @@ def main_soak(args) -> int:
 
     settings = SoakSettings(seconds=args.seconds, seed=args.seed, fps=args.fps)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else console.say
-    report = run_soak(settings, args.out, say=say)
+    report = run_soak(settings, args.out, say=say, progress=console.Progress("soak"))
     console.print_rows(report.rows(), as_json=args.json, title=f"vhcap soak ({args.out}, pid {os.getpid()})")
     if not args.json:
         console.say("faults:\n  " + "\n  ".join(report.faults.log))
