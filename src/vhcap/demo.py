@@ -16,19 +16,26 @@ log = logging.getLogger(__name__)
 
 
 def ensure_take(path: Path, settings) -> Path:
-    """Reuse the take at ``path`` if it was rendered with ``settings``, else render it."""
-    from vhcap.synth.studio import _settings_dict, make_take
+    """Reuse the take at ``path`` if it was rendered with ``settings`` by today's studio code, else render it."""
+    from vhcap.synth.studio import _settings_dict, make_take, studio_version
     from vhcap.take import Take, TakeError
 
     wanted = _settings_dict(settings)
+    marker = path / "studio_version.txt"  # the studio code the take was rendered with
     try:
         have = json.loads(str(Take(path).truth["settings"]))
-        if have == json.loads(json.dumps(wanted)):
+        same_studio = marker.is_file() and marker.read_text().strip() == studio_version()
+        if have == json.loads(json.dumps(wanted)) and same_studio:
             log.info("reusing the synthetic take in %s", path)
             return path
+        if have == json.loads(json.dumps(wanted)):
+            log.info("the synthetic take in %s was rendered by another version of the studio; rendering it again",
+                     path)
     except (TakeError, KeyError, ValueError):
         pass
-    return make_take(path, settings, progress=console.Progress(f"rendering {path}"))
+    take = make_take(path, settings, progress=console.Progress(f"rendering {path}"))
+    marker.write_text(studio_version() + "\n")
+    return take
 
 
 def run_demo(out: Path, *, motion: str = "mix", size: tuple[int, int] = (320, 240), grid: int = 64,
