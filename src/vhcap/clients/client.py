@@ -14,6 +14,7 @@ Protocol (all messages :mod:`vhcap.wire`, over a DEALER socket to the server's R
 from __future__ import annotations
 
 import logging
+import secrets
 import time
 from dataclasses import dataclass
 from typing import Sequence
@@ -53,10 +54,8 @@ class ClientSettings:
     sent_log: str | None = None  # append "SESSION FRAME" for every result sent (soak tests, debugging lost frames)
 
 
-def _hello(socket: zmq.Socket, settings: ClientSettings, views: Sequence[str], sizes: list[list[int]],
-           track: bool) -> wire.Message:
-    socket.send_multipart(wire.pack("hello", {"client": settings.name, "views": list(views), "sizes": sizes,
-                                              "track": track}), copy=False)
+def _hello(socket: zmq.Socket, hello: list, settings: ClientSettings) -> wire.Message:
+    socket.send_multipart(hello, copy=False)
     deadline = time.monotonic() + settings.hello_timeout
     while True:
         if not socket.poll(max(0, int((deadline - time.monotonic()) * 1000))):
@@ -125,8 +124,11 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
     socket.connect(settings.server)
     cameras = [rig[v] for v in views]
     sent_log = None
+    # ``instance`` tells the server a hello again from this process (keep me as I am) from a restarted one.
+    hello = wire.pack("hello", {"client": settings.name, "views": list(views), "sizes": [list(c.size) for c in cameras],
+                                "track": tracker_factory is not None, "instance": secrets.token_hex(6)})
     try:
-        welcome = _hello(socket, settings, views, [list(c.size) for c in cameras], tracker_factory is not None)
+        welcome = _hello(socket, hello, settings)
         grid = grid_from_welcome(welcome)
         log.info("client %s: welcomed by %s; grid %s over %s..%s", settings.name, settings.server, grid.shape,
                  grid.lower.tolist(), grid.upper.tolist())
@@ -135,8 +137,6 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
         socket.send_multipart(wire.pack("ready", {"client": settings.name}), copy=False)
         session = str(welcome.header.get("session", ""))
         sent_log = open(settings.sent_log, "a", encoding="utf-8") if settings.sent_log else None
-        hello = wire.pack("hello", {"client": settings.name, "views": list(views),
-                                    "sizes": [list(c.size) for c in cameras], "track": tracker_factory is not None})
         sent = 0
         period: int | None = None  # frames in the files, once --loop has seen their end
         last_trigger = last_hello = time.monotonic()

@@ -62,6 +62,7 @@ class _Client:
     eof: bool = False
     frames: int = 0
     heard: float = 0.0  # time.monotonic() of its last result, in time or late
+    instance: str | None = None  # the client process's own id (a restarted client has a new one)
 
 
 @dataclass
@@ -175,13 +176,22 @@ class CaptureServer:
             self._send(identity, wire.pack("refuse", {"reason": reason}))
             return
         name = msg.header["client"]
-        rejoin = name in self.clients
         views = tuple(msg.header["views"])
-        for other in [n for n, c in self.clients.items() if n != name and set(c.views) & set(views)]:
-            log.info("client %s takes over view(s) of client %s, which is gone", name, other)
-            del self.clients[other]  # inactive (else the hello was refused): forget it, so that names do not pile up
-        self.clients[name] = _Client(identity=identity, views=views)
-        log.info("client %s %s with views %s", name, "rejoined" if rejoin else "joined", ", ".join(msg.header["views"]))
+        instance = msg.header.get("instance")
+        known = self.clients.get(name)
+        if (known is not None and isinstance(instance, str) and instance and known.instance == instance
+                and known.identity == identity and known.views == views):
+            # The same running client saying hello again (it heard no trigger for a while, e.g. while the server
+            # waited for the others): welcome it, and keep it as it is, ready and counted.
+            log.debug("client %s said hello again", name)
+        else:
+            for other in [n for n, c in self.clients.items() if n != name and set(c.views) & set(views)]:
+                log.info("client %s takes over view(s) of client %s, which is gone", name, other)
+                del self.clients[other]  # inactive (else the hello was refused): forget it, so names do not pile up
+            self.clients[name] = _Client(identity=identity, views=views,
+                                         instance=instance if isinstance(instance, str) else None)
+            log.info("client %s %s with views %s", name, "rejoined" if known is not None else "joined",
+                     ", ".join(views))
         self._send(identity, wire.pack("welcome", {
             "grid_lo": self.grid.lower.tolist(), "grid_hi": self.grid.upper.tolist(), "grid_shape": list(self.grid.shape),
             "fps": self.settings.fps, "views": list(self.rig.names), "session": self.session}))
