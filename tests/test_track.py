@@ -265,3 +265,22 @@ def test_client_trackers_and_the_server_triangulator(tiny_take):
     points, confidence = triangulate_features(cameras, features2d, confidence2d)
     error = np.linalg.norm(points - truth["part_centres"][truth.init_frames - 1], axis=-1)
     assert np.nanmedian(error) < 0.06 and (confidence[np.isfinite(error)] > 0).all()
+
+
+@pytest.mark.parametrize("retry_frames", [3, -1])
+def test_a_part_that_stops_dead_is_found_where_it_stopped(retry_frames):
+    # The right hand swings down, up to 20 px per frame, and stops (the top or bottom of a swing, CMU 131_01 frame 90):
+    # the constant-velocity guess lies beyond the search window's reach and the jump limit, so only a search at the
+    # last position finds it; without one (retry_frames = -1) the hand is lost on the frame it stops.
+    tracker = make_tracker(retry_frames=retry_frames)
+    centres = START.copy()
+    for f, down in enumerate((0.0, 5.0, 15.0, 30.0, 50.0)):  # speeding up to 20 px per frame
+        centres[1] = START[1] + (0.0, down)
+        ob = tracker.update(*draw(centres))
+        assert ob.status[1] == TRACKED, f
+    ob = tracker.update(*draw(centres))  # stopped
+    if retry_frames >= 0:
+        assert ob.status[1] == TRACKED
+        assert np.hypot(*(ob.centres_uv[1] - disc_centre(centres[1]))) < 0.6
+    else:
+        assert ob.status[1] == LOST_2D

@@ -19,6 +19,9 @@ further than ``side_max_jump_fraction`` of the person's height from its predicte
 every triangulation holds at least one front view (two side views can agree on a wrong blob); and a part both front
 views see may not move outside the front pair's own uncertainty (``front_agreement_chi2``): the other views sharpen
 the depth, they do not carry the point off. A view whose observation disagreed restarts that tracker at the 3D point.
+The other views are tracked after the front ones and follow the prediction corrected by the front pair's point of the
+frame (``side_guide_from_front``: a step outruns the prediction); a point three views agree on passes the filter's
+gate (``gate_free_views``: a kick outruns the motion model); nothing is measured below the floor (``capture_box``).
 
 **Which part is which** (issue 5: a person who turns, crosses the legs, or puts a hand on the head). The views' side
 rules (left foot on the image's right, hands by the head's side) hold only while the person faces the front cameras, so
@@ -85,8 +88,11 @@ class FeatureParams:
     use_filter: bool = True
     #: Views whose reprojection error exceeds this are left out of a part's triangulation.
     gate_px: float = 3.0
-    #: Triangulated points outside this box (world metres, min and max corner) are no measurements.
-    capture_box: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-3.0, -3.0, -0.3), (3.0, 3.0, 2.8))
+    #: Triangulated points outside this box (world metres, min and max corner) are no measurements. Its bottom is the
+    #: floor (z = 0) less a few pixels' error: no visible skin lies below the floor, and a foot paired with the other
+    #: foot's blob in one front view meets the other ray there (CMU 131_01, frame 202: z = -0.07 m).
+    capture_box: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-3.0, -3.0, -0.02),
+                                                                                  (3.0, 3.0, 2.8))
     #: A part both front views see keeps the front pair's point unless the other views' point lies within this
     #: chi-square (3 dof) of it, on the front pair's covariance.
     front_agreement_chi2: float = 11.34
@@ -142,6 +148,13 @@ class FeatureParams:
     #: A part neither front view sees (lost there, or hidden by the 3D predictions) is triangulated from the other
     #: views alone, which follow its 3D track.
     unanchored_when_front_blind: bool = True
+    #: The other views follow the 3D prediction corrected by this frame's front-pair point (see ``_front_guide``),
+    #: not the prediction alone.
+    side_guide_from_front: bool = True
+    #: A point that this many views agree on passes the filter's gate whatever the prediction (0: never): three rays
+    #: within ``gate_px`` of one point are no chance pairing, and a kick outruns the motion model (CMU 131_01, frame
+    #: 212: measured 3 cm from the truth, rejected for the prediction 13 cm off, and the foot lost for five frames).
+    gate_free_views: int = 3
 
 
 @dataclass(frozen=True)
@@ -340,23 +353,30 @@ class FeatureTracker:
         p = self.params
         n_views, n_parts = len(self.cameras), len(PART_NAMES)
         predicted = self.filters.predicted() if p.use_filter else self._last_points
-        observations: list[ViewObservation | None] = []
-        for c, tracker in enumerate(self.trackers):
+        observations: list[ViewObservation | None] = [None] * n_views
+        a, b = self.front
+        # The front views first; the other views then follow the prediction corrected by the front pair's point.
+        order = [a, b] + [c for c in range(n_views) if c not in self.front]
+        guide = predicted
+        for c in order:
+            tracker = self.trackers[c]
+            if c not in self.front and guide is predicted and p.side_guide_from_front and p.use_filter:
+                guide = self._front_guide(observations, predicted)
             if tracker is None:
-                observations.append(None)
                 continue
+            target = predicted if c in self.front else guide
             pred_uv = ident_uv = None
-            have = np.isfinite(predicted).all(axis=1)
+            have = np.isfinite(target).all(axis=1)
             if have.any():
                 uv = np.full((n_parts, 2), np.nan)
-                uv[have] = self.cameras[c].project(predicted[have])
+                uv[have] = self.cameras[c].project(target[have])
                 ident_uv = uv.copy() if p.identity_from_3d else None
                 if c in self.front:
                     # The front views keep their own 2D prediction while they hold a part.
                     uv[tracker.frames_since_seen == 0] = np.nan
                 pred_uv = uv
-            observations.append(tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv,
-                                               identity_uv=ident_uv))
+            observations[c] = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv,
+                                             identity_uv=ident_uv)
         if p.swap_check:
             observations = self._resolve_swaps(observations, predicted)
         hidden = self._hidden(predicted) if p.occlusion_check else np.zeros((n_views, n_parts), bool)
@@ -386,7 +406,8 @@ class FeatureTracker:
         duplicates = self._duplicates(measured, predicted)
         measured[duplicates] = np.nan
         if p.use_filter:
-            points, status, accepted = self.filters.step(measured, tri.covariance)
+            trusted = (tri.used.sum(axis=0) >= p.gate_free_views) if p.gate_free_views > 0 else None
+            points, status, accepted = self.filters.step(measured, tri.covariance, trusted=trusted)
         else:
             points = measured.copy()
             status = np.where(np.isfinite(measured).all(axis=1), FRESH, LOST).astype(np.int8)
@@ -404,6 +425,24 @@ class FeatureTracker:
         return FrameFeatures(frame=frame, observations=tuple(observations), points_measured=measured,
                              views_used=tri.used, reprojection_px=tri.reprojection_px, points_visible=points,
                              points=centres, status=status, confidence=confidence, joints=joints)
+
+    def _front_guide(self, observations, predicted) -> np.ndarray:
+        """(5, 3): the 3D predictions corrected by this frame's front-pair points (the filter's update, previewed).
+
+        A foot that steps towards the front cameras moves along their depth, where the front pair is weak but not
+        blind; the prediction alone lags a step's acceleration by the time the side views, which follow it, lose the
+        foot behind the other leg and take the other foot's blob (CMU 131_01, frames 196-200)."""
+        a, b = self.front
+        pixels = np.full((2, len(PART_NAMES), 2), np.nan)
+        for i, c in enumerate((a, b)):
+            if observations[c] is not None:
+                pixels[i] = observations[c].centres_uv
+        if self.params.occlusion_check:
+            pixels[:, self._hidden(predicted)[[a, b]].any(axis=0)] = np.nan
+        if not np.isfinite(pixels).all(axis=-1).all(axis=0).any():
+            return predicted
+        front = triangulate(pixels, [self.cameras[a], self.cameras[b]])
+        return self.filters.preview(front.points_in_world, front.covariance)
 
     def _agree_with_front(self, tri, front_tri):
         """Where both front views see a part, the other views may sharpen its depth but not move it outside the front

@@ -84,10 +84,34 @@ class TrackFilters:
         out[self.since_measured >= self.params.max_bridge_frames + 1] = np.nan
         return out
 
-    def step(self, measurements: npt.ArrayLike, covariances: npt.ArrayLike | None = None
+    def preview(self, measurements: npt.ArrayLike, covariances: npt.ArrayLike | None = None
+                ) -> npt.NDArray[np.float64]:
+        """Where each track would be this frame given these measurements (n, 3) and covariances (as :meth:`step`),
+        without advancing: the filtered position where a measurement passes the gate, else the prediction (NaN for
+        tracks lost or never started). For stages that need a position before the frame's final measurement."""
+        p = self.params
+        z = np.asarray(measurements, np.float64).reshape(self.n, 3)
+        r_unit = (np.full((self.n, 3, 3), np.nan) if covariances is None
+                  else np.asarray(covariances, np.float64).reshape(self.n, 3, 3))
+        out = self.predicted()
+        floor = p.min_sigma_m ** 2 * np.eye(3)
+        for k in range(self.n):
+            if not (np.isfinite(out[k]).all() and np.isfinite(z[k]).all()):
+                continue
+            r = (p.pixel_sigma ** 2 * r_unit[k] if np.isfinite(r_unit[k]).all() else np.zeros((3, 3))) + floor
+            cov = (self.transition @ self.cov[k] @ self.transition.T + self.process)[:3, :3]
+            innovation = z[k] - out[k]
+            s = cov + r
+            if float(innovation @ np.linalg.solve(s, innovation)) <= p.gate_chi2:
+                out[k] = out[k] + cov @ np.linalg.solve(s, innovation)
+        return out
+
+    def step(self, measurements: npt.ArrayLike, covariances: npt.ArrayLike | None = None, *,
+             trusted: npt.ArrayLike | None = None
              ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int8], npt.NDArray[np.bool_]]:
         """Advance one frame. measurements (n, 3) metres, NaN where there is none; covariances (n, 3, 3) for one pixel
-        of noise (NaN or None: isotropic ``min_sigma_m``).
+        of noise (NaN or None: isotropic ``min_sigma_m``); ``trusted`` (n,) bool: measurements that pass without the
+        gate (the caller has independent evidence for them; the motion model, not the measurement, is wrong).
 
         Returns (positions (n, 3), status (n,) FRESH/BRIDGED/LOST, accepted (n,) whether the measurement was used).
         """
@@ -101,6 +125,7 @@ class TrackFilters:
         status = np.full(self.n, LOST, np.int8)
         accepted = np.zeros(self.n, bool)
         floor = p.min_sigma_m ** 2 * np.eye(3)
+        trust = np.zeros(self.n, bool) if trusted is None else np.asarray(trusted, bool).reshape(self.n)
         for k in range(self.n):
             has_z = bool(np.isfinite(z[k]).all())
             r = (p.pixel_sigma ** 2 * r_unit[k] if np.isfinite(r_unit[k]).all() else np.zeros((3, 3))) + floor
@@ -118,7 +143,7 @@ class TrackFilters:
                 innovation = z[k] - x[:3]
                 s = cov[:3, :3] + r
                 d2 = float(innovation @ np.linalg.solve(s, innovation))
-                if d2 <= p.gate_chi2:
+                if d2 <= p.gate_chi2 or trust[k]:
                     gain = cov[:, :3] @ np.linalg.inv(s)
                     x = x + gain @ innovation
                     cov = (np.eye(6) - gain[:, :3] @ np.eye(3, 6)) @ cov

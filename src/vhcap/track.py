@@ -4,7 +4,9 @@ Each frame, :class:`ViewTracker` computes the skin probability image of the back
 (:meth:`vhcap.skin.SkinModel.probability`, only inside the silhouette's bounding box) and runs OpenCV's continuously
 adaptive mean shift (Bradski's CamShift) for each part, started from the part's predicted position: the last position
 plus the last velocity, or a position handed in (the projection of the 3D prediction, for views without a GVD
-initialisation). The part's position is the centroid of the probability inside the converged window.
+initialisation). The part's position is the centroid of the probability inside the converged window. A part seen in
+the last ``retry_frames`` frames that the prediction does not find is searched for again at its last position (it
+stopped: a hand at the top of a swing).
 
 A part is **lost** for the frame, and reported as NaN, never as its last position, when
 
@@ -73,6 +75,9 @@ class TrackParams:
     min_mass_px: float = 2.5
     #: Further than this from the prediction (fraction of the person's height): lost.
     max_jump_fraction: float = 0.15
+    #: A part seen in the last ``retry_frames`` frames (0: last frame only, -1: never) whose prediction (last position
+    #: plus velocity, or the 3D track's) finds nothing is searched for again at its last position.
+    retry_frames: int = 3
     #: Two parts whose centres are closer than this fraction of their mean window size have collapsed.
     collapse_fraction: float = 0.5
     #: Re-acquisition: skin blobs of probability >= this and at least this many pixels.
@@ -208,30 +213,17 @@ class ViewTracker:
             if not known[k]:
                 continue
             limit = min(max_win, int(np.ceil(p.max_window_scale * self.reference_size[k])))
-            window = self._search_window(guess[k], self.windows[k, 2:], limit)
-            if window is None:
-                continue
-            # CamShift measures the blob in its window grown by 10 px (OpenCV's fixed tolerance), which at 320x240
-            # reaches the other foot or the head: give it only the search window and a margin to look at.
-            x, y, w, h = window
-            margin = max(2, int(round(p.context_fraction * max(w, h))))
-            xa, ya = max(x - margin, 0), max(y - margin, 0)
-            xb, yb = min(x + w + margin, self.width), min(y + h + margin, self.height)
-            try:
-                _, win = cv2.CamShift(prob[ya:yb, xa:xb], (x - xa, y - ya, w, h), self._criteria)
-            except cv2.error:
-                continue
-            win = self._clip_window((win[0] + xa, win[1] + ya, win[2], win[3]), limit)
-            if win is None:
-                continue
-            m = _moments(prob, win)
-            if m is None or m[0] < p.min_mass_px:
-                continue
-            c = m[1:3]
-            if np.hypot(*(c - guess[k])) > max_jump:
-                continue
-            centres[k], status[k], windows[k], mass[k] = c, TRACKED, win, m[0]
-            axis[k], elong[k], length[k] = m[3:5], m[5], m[6]
+            found = self._camshift(prob, guess[k], self.windows[k, 2:], limit, max_jump)
+            if found is None and self.frames_since_seen[k] <= p.retry_frames:
+                # A part that stopped or turned (a hand at the top of a swing) is where it was, not where its
+                # velocity or the 3D track points: try there when the prediction finds nothing.
+                last = self.centres[k]
+                if np.isfinite(last).all() and abs(last[0] - guess[k, 0]) + abs(last[1] - guess[k, 1]) >= 1:
+                    found = self._camshift(prob, last, self.windows[k, 2:], limit, max_jump)
+            if found is not None:
+                win, m = found
+                centres[k], status[k], windows[k], mass[k] = m[1:3], TRACKED, win, m[0]
+                axis[k], elong[k], length[k] = m[3:5], m[5], m[6]
 
         self._split_now = np.zeros(n, bool)
         self._resolve_collapses(prob, centres, status, windows, mass, guess, ident)
@@ -288,6 +280,32 @@ class ViewTracker:
             self.frames_since_seen[k] = max(int(self.frames_since_seen[k]), 1)
         else:
             self.frames_since_seen[k] = self.params.memory_frames + 1
+
+    def _camshift(self, prob, start, size, limit: int, max_jump: float):
+        """CamShift from ``start`` (u, v) with a window of ``size`` (w, h) grown by ``search_scale``: (window,
+        moments) of the converged window, or None when it holds too little skin or ends more than ``max_jump`` from
+        ``start``."""
+        p = self.params
+        window = self._search_window(start, size, limit)
+        if window is None:
+            return None
+        # CamShift measures the blob in its window grown by 10 px (OpenCV's fixed tolerance), which at 320x240
+        # reaches the other foot or the head: give it only the search window and a margin to look at.
+        x, y, w, h = window
+        margin = max(2, int(round(p.context_fraction * max(w, h))))
+        xa, ya = max(x - margin, 0), max(y - margin, 0)
+        xb, yb = min(x + w + margin, self.width), min(y + h + margin, self.height)
+        try:
+            _, win = cv2.CamShift(prob[ya:yb, xa:xb], (x - xa, y - ya, w, h), self._criteria)
+        except cv2.error:
+            return None
+        win = self._clip_window((win[0] + xa, win[1] + ya, win[2], win[3]), limit)
+        if win is None:
+            return None
+        m = _moments(prob, win)
+        if m is None or m[0] < p.min_mass_px or np.hypot(*(m[1:3] - start)) > max_jump:
+            return None
+        return win, m
 
     def _swapped(self, ca, cb, ia, ib) -> bool:
         """Whether two parts found at ``ca``, ``cb`` are each nearer the other's identity position (ia, ib)."""
