@@ -294,40 +294,10 @@ class FeatureTracker:
                        f"{p.init_agreement_px} px{hint or '; are both views of the same moment and is the rig right?'}")
 
     def _side_view(self, c: int, points: np.ndarray, frames, masks, prior: SkinModel):
-        p = self.params
         cam = self.cameras[c]
-        w, h = cam.size
-        uv = cam.project(points)
-        depth = cam.depth(points)
-        radius_px = np.asarray(p.part_radius_m) * cam.matrix[0, 0] / np.maximum(depth, 1e-6)
-        if not ((uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (depth > 0)).all():
-            raise FeatureError(f"camera {cam.name!r}: the init parts do not all project into the image")
-        rows, cols = np.mgrid[0:h, 0:w]
-        part_masks, clothes = [], []
-        for i in range(len(frames)):
-            sil = np.asarray(masks[i][c]) != 0
-            discs = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= radius_px[k] ** 2) & sil
-                              for k in range(len(PART_NAMES))])
-            part_masks.append(discs)
-            grown = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= (2 * radius_px[k]) ** 2)
-                              for k in range(len(PART_NAMES))]).any(axis=0)
-            clothes.append(sil & ~grown)
-        skin = fit_skin_model([frames[i][c] for i in range(len(frames))], part_masks, clothes, camera=cam.name,
-                              params=p.skin, prior=prior)
-        size = np.maximum(np.round(2 * radius_px), p.track.min_window_px).astype(np.int64)
-        windows = np.column_stack([np.round(uv[:, 0] - size / 2), np.round(uv[:, 1] - size / 2), size, size])
-        windows[:, 0] = np.clip(windows[:, 0], 0, w - 1)
-        windows[:, 1] = np.clip(windows[:, 1], 0, h - 1)
-        sil0 = np.asarray(masks[0][c]) != 0
-        ys = np.flatnonzero(sil0.any(axis=1))
-        height_px = float(ys[-1] - ys[0] + 1) if len(ys) else float(h) / 2
-        left_right = self._person_left_is_image_right(cam)
-        # Seen from the side, feet are one behind the other, not side by side: no blob splitting, no left/right order.
-        # And these views follow the 3D prediction: a blob far from it is another part or the occluder, not this one.
-        side_params = replace(p.track, split_pairs=(), ordered_feet=False, max_jump_fraction=p.side_max_jump_fraction)
-        tracker = ViewTracker(cam.name, skin, windows.astype(np.int64), person_height_px=height_px,
-                              image_size=cam.size, person_left_is_image_right=left_right, params=side_params)
-        return skin, tracker
+        return view_from_projections(cam, points, [fs[c] for fs in frames], [ms[c] for ms in masks],
+                                     params=self.params, prior=prior,
+                                     person_left_is_image_right=self._person_left_is_image_right(cam))
 
     def _forward_direction(self) -> np.ndarray:
         """The person's forward direction: horizontal, towards the front cameras (from the capture volume's centre)."""
@@ -676,6 +646,53 @@ class FeatureTracker:
             return None
         axis = vt[-1]
         return axis / np.linalg.norm(axis)
+
+
+def view_from_projections(cam: Camera, points_in_world: npt.NDArray[np.float64],
+                          frames: Sequence[npt.NDArray[np.uint8]], masks: Sequence[npt.NDArray], *,
+                          params: FeatureParams, prior: SkinModel | None = None,
+                          person_left_is_image_right: bool = True) -> tuple[SkinModel, ViewTracker]:
+    """A skin model and trackers for a view the GVD decomposition does not label, from the parts' 3D positions.
+
+    points_in_world: ndarray of shape (5, 3), the parts (PART_NAMES order) at the moment of ``frames`` / ``masks``
+    (this camera's BGR frames and silhouettes; the person holds still across them). The skin samples are the
+    silhouette pixels within ``part_radius_m`` of each part's projection, the clothes the silhouette beyond twice
+    that; ``prior`` (another view's model) keeps only skin-like samples. The trackers follow the 3D prediction:
+    no blob splitting, no left/right order of the feet, ``side_max_jump_fraction``. Raises :class:`FeatureError`
+    when a part does not project into the image, :class:`~vhcap.skin.SkinError` when the samples hold no skin colour.
+    """
+    p = params
+    w, h = cam.size
+    uv = cam.project(points_in_world)
+    depth = cam.depth(points_in_world)
+    radius_px = np.asarray(p.part_radius_m) * cam.matrix[0, 0] / np.maximum(depth, 1e-6)
+    if not ((uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (depth > 0)).all():
+        raise FeatureError(f"camera {cam.name!r}: the init parts do not all project into the image")
+    rows, cols = np.mgrid[0:h, 0:w]
+    part_masks, clothes = [], []
+    for mask in masks:
+        sil = np.asarray(mask) != 0
+        discs = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= radius_px[k] ** 2) & sil
+                          for k in range(len(PART_NAMES))])
+        part_masks.append(discs)
+        grown = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= (2 * radius_px[k]) ** 2)
+                          for k in range(len(PART_NAMES))]).any(axis=0)
+        clothes.append(sil & ~grown)
+    skin = fit_skin_model(list(frames), part_masks, clothes, camera=cam.name, params=p.skin, prior=prior)
+    size = np.maximum(np.round(2 * radius_px), p.track.min_window_px).astype(np.int64)
+    windows = np.column_stack([np.round(uv[:, 0] - size / 2), np.round(uv[:, 1] - size / 2), size, size])
+    windows[:, 0] = np.clip(windows[:, 0], 0, w - 1)
+    windows[:, 1] = np.clip(windows[:, 1], 0, h - 1)
+    sil0 = np.asarray(masks[0]) != 0
+    ys = np.flatnonzero(sil0.any(axis=1))
+    height_px = float(ys[-1] - ys[0] + 1) if len(ys) else float(h) / 2
+    # Seen from the side, feet are one behind the other, not side by side: no blob splitting, no left/right order.
+    # And these views follow the 3D prediction: a blob far from it is another part or the occluder, not this one.
+    side_params = replace(p.track, split_pairs=(), ordered_feet=False, max_jump_fraction=p.side_max_jump_fraction)
+    tracker = ViewTracker(cam.name, skin, windows.astype(np.int64), person_height_px=height_px,
+                          image_size=cam.size, person_left_is_image_right=person_left_is_image_right,
+                          params=side_params)
+    return skin, tracker
 
 
 def _swap_observation(ob: ViewObservation, a: int, b: int) -> ViewObservation:
@@ -1030,26 +1047,47 @@ def benchmark(best_ms, *, sizes=((320, 240), (640, 480)), n_frames: int = 12) ->
 class ClientFeatureTracker:
     """2D tracking in one capture client's views (METHOD.md step 4), for :class:`vhcap.pipeline.ClientPipeline`.
 
-    A client has no 3D: each view that decomposes into the five parts on one of the first ``init_attempts`` frames
-    (the init pose; the front views) gets its skin model and trackers; the others report nothing. ``update`` returns
-    ``features2d`` (V, 5, 2) float32 (u, v), NaN where lost, and ``confidence2d`` (V, 5): 1 tracked, 0.7
-    re-acquired, 0 lost or not tracked.
+    A view that decomposes into the five parts on one of the first ``init_attempts`` frames (the init pose; the front
+    views) gets its skin model and trackers from the decomposition. The server sends with each trigger its 3D
+    prediction of the parts for that frame (``predicted_in_world``, see :class:`vhcap.pipeline.FeaturePredictor`):
+    a view the decomposition cannot label (the side views) starts from the projections of that prediction once it
+    holds all five parts (:func:`view_from_projections`, as :class:`FeatureTracker` starts its other views), and
+    every view is handed the projections as the parts' identities and, where its own trackers hold nothing (the
+    views started from 3D: always), as where to search -- as in :meth:`FeatureTracker.update`, with the prediction
+    alone for guide (this client does not see the other client's views of the frame). Without a prediction (an older
+    server, or none yet) the views track as before and the side views report nothing.
+
+    ``update`` returns ``features2d`` (V, 5, 2) float32 (u, v), NaN where lost, and ``confidence2d`` (V, 5): 1 tracked,
+    0.7 re-acquired, 0 lost or not tracked.
     """
 
     def __init__(self, cameras: Sequence[Camera], *, params: FeatureParams | None = None,
-                 init_attempts: int = 5) -> None:
+                 init_attempts: int = 5, start_retry_frames: int = 5) -> None:
         self.cameras = tuple(cameras)
         self.params = params if params is not None else FeatureParams()
         self.init_attempts = int(init_attempts)
+        #: A view whose start from the 3D prediction failed (no skin colour found) tries again after this many frames.
+        self.start_retry_frames = int(start_retry_frames)
         self.trackers: list[ViewTracker | None] = [None] * len(self.cameras)
+        #: Per view: started from the 3D prediction (it follows the prediction) rather than from the decomposition.
+        self.from_3d = [False] * len(self.cameras)
         self._tries = 0
+        self._next_start = [0] * len(self.cameras)
 
-    def update(self, frame_index: int, frames: Sequence[npt.NDArray[np.uint8]],
-               masks: Sequence[npt.NDArray]) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    def update(self, frame_index: int, frames: Sequence[npt.NDArray[np.uint8]], masks: Sequence[npt.NDArray], *,
+               predicted_in_world: npt.ArrayLike | None = None
+               ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """One frame of this client's views. ``predicted_in_world``: ndarray of shape (5, 3), the server's 3D
+        prediction of the parts for this frame (world metres, PART_NAMES order), NaN where it has none."""
         p = self.params
-        n_views = len(self.cameras)
-        features = np.full((n_views, len(PART_NAMES), 2), np.nan, np.float32)
-        confidence = np.zeros((n_views, len(PART_NAMES)), np.float32)
+        n_views, n_parts = len(self.cameras), len(PART_NAMES)
+        features = np.full((n_views, n_parts, 2), np.nan, np.float32)
+        confidence = np.zeros((n_views, n_parts), np.float32)
+        predicted = None
+        if predicted_in_world is not None:
+            predicted = np.array(predicted_in_world, np.float64).reshape(n_parts, 3)
+            if not np.isfinite(predicted).any():
+                predicted = None
         if self._tries < self.init_attempts:
             self._tries += 1
             for c, cam in enumerate(self.cameras):
@@ -1057,20 +1095,66 @@ class ClientFeatureTracker:
                     continue
                 try:
                     dec = decompose(masks[c], camera=cam.name, params=p.gvd)
-                    skin = fit_skin_model([frames[c]], [np.stack([dec.labels == k for k in range(len(PART_NAMES))])],
+                    skin = fit_skin_model([frames[c]], [np.stack([dec.labels == k for k in range(n_parts)])],
                                           [dec.labels == LABEL_BODY], camera=cam.name, params=p.skin)
                 except (GvdError, SkinError) as exc:
                     log.info("frame %d: camera %r is not tracked yet: %s", frame_index, cam.name, exc)
                     continue
                 self.trackers[c] = ViewTracker(cam.name, skin, dec.part_boxes, person_height_px=dec.height_px,
                                                image_size=cam.size, params=p.track)
+        if predicted is not None and np.isfinite(predicted).all():
+            for c in range(n_views):
+                if self.trackers[c] is None and frame_index >= self._next_start[c]:
+                    self._start_from_3d(c, frame_index, frames[c], masks[c], predicted)
         for c, tracker in enumerate(self.trackers):
             if tracker is None:
                 continue
-            ob = tracker.update(frames[c], np.asarray(masks[c]))
+            pred_uv = ident_uv = None
+            if predicted is not None:
+                uv = _projections(self.cameras[c], predicted)
+                ident_uv = uv.copy() if p.identity_from_3d else None
+                if not self.from_3d[c]:
+                    # A view started from its own decomposition keeps its own 2D prediction while it holds a part.
+                    uv[tracker.frames_since_seen == 0] = np.nan
+                pred_uv = uv
+            ob = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv, identity_uv=ident_uv)
             features[c] = ob.centres_uv
             confidence[c] = np.where(ob.status == LOST_2D, 0.0, np.where(ob.status == 2, 0.7, 1.0))
         return features, confidence
+
+    def _start_from_3d(self, c: int, frame_index: int, frame: npt.NDArray[np.uint8], mask: npt.NDArray,
+                       predicted: npt.NDArray[np.float64]) -> None:
+        cam = self.cameras[c]
+        try:
+            _, tracker = view_from_projections(cam, predicted, [frame], [np.asarray(mask)], params=self.params,
+                                               person_left_is_image_right=_left_is_image_right(cam, predicted))
+        except (SkinError, FeatureError) as exc:
+            log.info("frame %d: camera %r does not start from the 3D prediction yet: %s", frame_index, cam.name, exc)
+            self._next_start[c] = frame_index + max(self.start_retry_frames, 1)
+            return
+        log.info("frame %d: camera %r tracks from the 3D prediction", frame_index, cam.name)
+        self.trackers[c], self.from_3d[c] = tracker, True
+
+
+def _projections(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(5, 2) pixels (u, v) of the parts ``points_in_world`` (5, 3), NaN where a point is unknown or behind the
+    camera."""
+    uv = np.full((len(points_in_world), 2), np.nan)
+    have = np.isfinite(points_in_world).all(axis=1)
+    if have.any():
+        got = cam.project(points_in_world[have])
+        got[~(cam.depth(points_in_world[have]) > 0)] = np.nan
+        uv[have] = got
+    return uv
+
+
+def _left_is_image_right(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> bool:
+    """Whether the person's left appears on the image's right in ``cam``, with the person's left taken from the
+    hands (level with the shoulders in the init pose); for views started from 3D it only decides re-acquisition
+    preferences."""
+    left = points_in_world[_L_HAND] - points_in_world[_R_HAND]
+    left[2] = 0.0
+    return bool(left @ cam.R[0] >= 0)
 
 
 def tracker_factory(params: FeatureParams | None = None):
@@ -1081,6 +1165,10 @@ def tracker_factory(params: FeatureParams | None = None):
     return make
 
 
+#: Pixel coordinates beyond this (either axis) are no observation for :func:`triangulate_features`.
+MAX_PIXEL = 1e5
+
+
 def triangulate_features(cameras: Sequence[Camera], features2d: npt.ArrayLike, confidence2d: npt.ArrayLike, *,
                          gate_px: float = 3.0, anchors: Sequence[int] = (0, 1)
                          ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -1088,8 +1176,12 @@ def triangulate_features(cameras: Sequence[Camera], features2d: npt.ArrayLike, c
     (V, 5) of the rig's views -> features3d (5, 3) (NaN where fewer than two agreeing views, one of them an anchor
     view) and confidence3d (5,) 0..1."""
     pixels = np.array(features2d, np.float64)
-    conf = np.asarray(confidence2d, np.float64)
-    pixels[conf <= 0] = np.nan
+    conf = np.clip(np.nan_to_num(np.asarray(confidence2d, np.float64), nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+    # The clients' pixels come from the network: a point far off every image is no observation (and huge finite
+    # values would break the SVD of the triangulation).
+    with np.errstate(invalid="ignore"):
+        off = ~(np.abs(pixels) <= MAX_PIXEL).all(axis=-1)
+    pixels[(conf <= 0) | off] = np.nan
     tri = triangulate_consistent(pixels, list(cameras), gate_px=gate_px,
                                  anchors=[a for a in anchors if a < len(cameras)])
     used_conf = np.where(tri.used, conf, 0.0).sum(axis=0) / max(len(cameras), 1)

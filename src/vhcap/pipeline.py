@@ -21,6 +21,7 @@ from vhcap.background import BackgroundModel
 from vhcap.calib import Camera, Rig
 from vhcap.carve import Carver, build_projection_tables
 from vhcap.grid import VoxelGrid
+from vhcap.motion_filter import FilterParams, TrackFilters
 from vhcap.recording import STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRecord
 from vhcap.segment import SegmentParams, Segmenter
 
@@ -28,7 +29,9 @@ log = logging.getLogger(__name__)
 N_PARTS = len(PART_NAMES)
 
 #: Makes a 2D feature tracker for some cameras: ``factory(cameras) -> tracker`` with
-#: ``tracker.update(frame_index, frames, masks) -> (features2d (V, 5, 2) float32, confidence2d (V, 5) float32)``.
+#: ``tracker.update(frame_index, frames, masks) -> (features2d (V, 5, 2) float32, confidence2d (V, 5) float32)``;
+#: when the server sends a 3D prediction with the trigger, it is passed on as the keyword ``predicted_in_world``
+#: (ndarray of shape (5, 3), world metres, NaN where unknown).
 TrackerFactory = Callable[[Sequence[Camera]], object]
 
 
@@ -81,7 +84,10 @@ class ClientPipeline:
         rle.encode(self.hull, self.grid)
         return time.perf_counter() - t0
 
-    def process(self, frame_index: int, frames: Sequence[np.ndarray]) -> ClientFrame:
+    def process(self, frame_index: int, frames: Sequence[np.ndarray], *,
+                predicted_in_world: npt.NDArray[np.float64] | None = None) -> ClientFrame:
+        """One frame of this client's views; ``predicted_in_world`` (5, 3) is the server's 3D prediction of the parts
+        for this frame (:class:`FeaturePredictor`), None when the trigger brought none."""
         timings: dict[str, float] = {}
         t = time.perf_counter()
         for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
@@ -90,7 +96,11 @@ class ClientPipeline:
         self.carver(self.masks, out=self.hull)
         t = _lap(timings, "carve", t)
         if self.tracker is not None:
-            features2d, confidence2d = self.tracker.update(frame_index, frames, self.masks)
+            if predicted_in_world is None:  # as before: trackers that know no prediction keep working
+                features2d, confidence2d = self.tracker.update(frame_index, frames, self.masks)
+            else:
+                features2d, confidence2d = self.tracker.update(frame_index, frames, self.masks,
+                                                               predicted_in_world=predicted_in_world)
             t = _lap(timings, "track", t)
         else:
             features2d = np.full((len(frames), N_PARTS, 2), np.nan, np.float32)
@@ -110,6 +120,37 @@ def _lap(timings: dict[str, float], name: str, t0: float) -> float:
 #: Combines 2D features of all views into 3D: ``f(rig_cameras, features2d (V,5,2), confidence2d (V,5)) ->
 #: (features3d (5, 3), confidence3d (5,))``.
 Triangulator = Callable[[Sequence[Camera], np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class FeaturePredictor:
+    """The server's 3D state for the clients' trackers: a constant-velocity filter per part
+    (:class:`vhcap.motion_filter.TrackFilters`) over the triangulated features of the frames merged so far.
+
+    :meth:`predicted` is where the parts will be in the next frame; the server sends it with that frame's trigger, so
+    that a client's views the GVD decomposition does not label (the side views) can start and follow the parts from
+    their projections, as the offline :class:`vhcap.features.FeatureTracker` does with its own filter.
+    """
+
+    #: Triangulated points further than this from the world origin (metres) are no measurements.
+    MAX_RANGE_M = 100.0
+
+    def __init__(self, *, fps: float = 30.0, params: FilterParams | None = None) -> None:
+        self.filters = TrackFilters(N_PARTS, fps, params)
+
+    def predicted(self) -> npt.NDArray[np.float64]:
+        """ndarray of shape (5, 3): the parts' positions expected in the next frame, NaN where a part is lost."""
+        return self.filters.predicted()
+
+    def update(self, features3d: npt.ArrayLike, confidence3d: npt.ArrayLike) -> None:
+        """Advance by one merged frame: features3d (5, 3) world metres, confidence3d (5,); a part with no finite
+        point, confidence 0 or a point beyond ``MAX_RANGE_M`` is not measured in this frame."""
+        points = np.array(features3d, np.float64).reshape(N_PARTS, 3)
+        conf = np.array(confidence3d, np.float64).reshape(N_PARTS)
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.isfinite(points).all(axis=1) & (conf > 0)
+                    & (np.abs(points) <= self.MAX_RANGE_M).all(axis=1))
+        points[bad] = np.nan
+        self.filters.step(points)
 
 
 def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, parts: Sequence[ClientFrame],
@@ -149,8 +190,12 @@ def default_client_views(rig: Rig) -> list[list[str]]:
 
 def process_take(take, grid: VoxelGrid, *, client_views: list[list[str]] | None = None,
                  params: SegmentParams | None = None, tracker_factory: TrackerFactory | None = None,
-                 triangulate: Triangulator | None = None, n_frames: int | None = None) -> Iterator[FrameRecord]:
-    """The whole online pipeline on a take in one process: what a live capture of the take records."""
+                 triangulate: Triangulator | None = None, n_frames: int | None = None,
+                 predict: bool | None = None) -> Iterator[FrameRecord]:
+    """The whole online pipeline on a take in one process: what a live capture of the take records.
+
+    ``predict``: keep a :class:`FeaturePredictor` over the triangulated features and hand its prediction to the
+    trackers, as the server does with its triggers (default: when there are both a tracker and a triangulator)."""
     from vhcap.background import background_from_video
     from vhcap.video import iter_frames
 
@@ -162,14 +207,21 @@ def process_take(take, grid: VoxelGrid, *, client_views: list[list[str]] | None 
         bgs = [background_from_video(take.background_path(v), camera=v) for v in views]
         pipelines.append(ClientPipeline(cams, bgs, grid, params=params, tracker_factory=tracker_factory))
     streams = {v: iter_frames(take.video_path(v)) for views in client_views for v in views}
+    if predict is None:
+        predict = tracker_factory is not None and triangulate is not None
+    predictor = FeaturePredictor() if predict and triangulate is not None else None
     frame = 0
     try:
         while n_frames is None or frame < n_frames:
             frames = {v: next(s, None) for v, s in streams.items()}
             if any(f is None for f in frames.values()):
                 return
-            parts = [p.process(frame, [frames[v] for v in p.views]) for p in pipelines]
-            yield merge_frame(rig, grid, frame, frame / 30.0, parts, {}, triangulate=triangulate)
+            predicted = predictor.predicted() if predictor is not None else None
+            parts = [p.process(frame, [frames[v] for v in p.views], predicted_in_world=predicted) for p in pipelines]
+            record = merge_frame(rig, grid, frame, frame / 30.0, parts, {}, triangulate=triangulate)
+            if predictor is not None:
+                predictor.update(record.features3d, record.confidence3d)
+            yield record
             frame += 1
     finally:
         for s in streams.values():

@@ -5,7 +5,8 @@ Protocol (all messages :mod:`vhcap.wire`, over a DEALER socket to the server's R
 - client -> ``hello`` {client, views, sizes, track}; server -> ``welcome`` {grid_lo, grid_hi, grid_shape, ...} or
   ``refuse`` {reason}, which the client prints before it exits; the client builds its tables, warms up its kernels,
   then sends ``ready`` {client}: only then does the server trigger it;
-- server -> ``trigger`` {frame, time}; client -> ``result`` {client, frame, views, capture_times, timings_ms, eof}
+- server -> ``trigger`` {frame, time}, with the buffer ``predicted3d`` (5, 3) float64 (the parts' predicted 3D
+  positions for the frame, NaN where unknown) from a server that triangulates; client -> ``result`` {client, frame, views, capture_times, timings_ms, eof}
   with buffers ``hull`` (the RLE partial hull), ``features2d`` (V, 5, 2) and ``confidence2d`` (V, 5), and every
   few frames ``preview_jpeg_<k>`` / ``silhouette_png_<k>`` for the live view;
 - server -> ``bye``: the capture is over.
@@ -97,6 +98,29 @@ def previews(frames: Sequence[np.ndarray], masks: np.ndarray) -> dict[str, np.nd
             out[f"preview_jpeg_{k}"] = jpeg.reshape(-1)
             out[f"silhouette_png_{k}"] = png.reshape(-1)
     return out
+
+
+#: Predicted points further than this from the world origin (metres) are taken for unknown.
+MAX_PREDICTION_RANGE_M = 100.0
+
+
+def prediction_from_trigger(msg: wire.Message) -> np.ndarray | None:
+    """The trigger's 3D prediction (5, 3) float64 world metres, NaN where unknown; None when it brings none (an older
+    server, or no features yet) or a malformed one (logged)."""
+    from vhcap import PART_NAMES
+
+    array = msg.arrays.get("predicted3d")
+    if array is None:
+        return None
+    if array.dtype.kind != "f" or array.shape != (len(PART_NAMES), 3):
+        log.warning("trigger %s: ignored a predicted3d buffer of %s %s (expected float (%d, 3))",
+                    msg.header.get("frame"), array.dtype, list(array.shape), len(PART_NAMES))
+        return None
+    points = np.array(array, np.float64)
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(points) <= MAX_PREDICTION_RANGE_M).all(axis=1)  # NaN and inf too
+    points[bad] = np.nan
+    return points if np.isfinite(points).any() else None
 
 
 def grid_from_welcome(msg: wire.Message) -> VoxelGrid:
@@ -197,7 +221,7 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
                 header["eof"] = True
                 socket.send_multipart(wire.pack("result", header), copy=False)
                 continue
-            result = pipeline.process(frame, frames)
+            result = pipeline.process(frame, frames, predicted_in_world=prediction_from_trigger(msg))
             header["timings_ms"] = {"decode": decode_ms, **result.timings_ms}
             buffers = {"hull": np.frombuffer(result.hull_rle, np.uint8), "features2d": result.features2d,
                        "confidence2d": result.confidence2d}

@@ -5,6 +5,11 @@ to every active client, collect their results until all have answered or ``timeo
 (:func:`vhcap.pipeline.merge_frame`), record it and show it. A result for an older frame is late: it is logged and
 dropped, never mixed into another frame. A client that misses ``drop_after`` frames in a row is no longer waited for
 (its views are missing, so frames are incomplete) until it says hello again.
+
+With a triangulator, the server also keeps the parts' 3D state (:class:`vhcap.pipeline.FeaturePredictor`) and sends
+each trigger with the parts' predicted 3D positions for that frame (buffer ``predicted3d``, float64 (5, 3), NaN where
+unknown): the clients start and guide their views' trackers from its projections. A client that does not know the
+buffer ignores it.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import zmq
 from vhcap import wire
 from vhcap.calib import Rig, dumps_rig
 from vhcap.grid import VoxelGrid
-from vhcap.pipeline import ClientFrame, Triangulator, merge_frame
+from vhcap.pipeline import ClientFrame, FeaturePredictor, Triangulator, merge_frame
 from vhcap.recording import STATUS_COMPLETE, FrameRecord, RecordingWriter
 
 log = logging.getLogger(__name__)
@@ -101,9 +106,16 @@ class CaptureServer:
     def __init__(self, rig: Rig, grid: VoxelGrid, settings: ServerSettings, *, record: str | Path | None = None,
                  triangulate: Triangulator | None = None, on_frame: Callable[[FrameRecord], None] | None = None,
                  on_preview: Callable[[int, str, bytes, bytes], None] | None = None,
-                 keys: str | Path | None = None, context: zmq.Context | None = None) -> None:
+                 keys: str | Path | None = None, context: zmq.Context | None = None,
+                 predict: bool | None = None) -> None:
         self.rig, self.grid, self.settings = rig, grid, settings
         self.triangulate, self.on_frame, self.on_preview = triangulate, on_frame, on_preview
+        #: The 3D prediction sent with every trigger (``predict``; default: when there is a triangulator). Its motion
+        #: model runs at the trigger rate (30 fps, a camera's, when the server triggers as fast as the clients answer).
+        if predict is None:
+            predict = triangulate is not None
+        self._predict_fps = settings.fps if settings.fps > 0 else 30.0
+        self.predictor = FeaturePredictor(fps=self._predict_fps) if predict else None
         self.ctx = context or zmq.Context.instance()
         self.socket = self.ctx.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.MAXMSGSIZE, max(SERVER_MAX_MESSAGE_FLOOR, 2 * grid.n_voxels))
@@ -250,8 +262,9 @@ class CaptureServer:
             return None
         # Dropped clients still get triggers (a slow one can catch up), but only active ones are waited for; with
         # none active, the whole timeout is theirs to come back in, which also paces the loop.
+        trigger = wire.pack("trigger", {"frame": frame, "time": trigger_time}, self._prediction())
         for name in targets:
-            self._send(self.clients[name].identity, wire.pack("trigger", {"frame": frame, "time": trigger_time}))
+            self._send(self.clients[name].identity, trigger)
         waiting = {n for n in targets if self.clients[n].active}
         idle = not waiting
         # A dropped client that is still sending (late) results gets a short while after the active ones have
@@ -307,8 +320,20 @@ class CaptureServer:
         t_merge = time.perf_counter()
         record = merge_frame(self.rig, self.grid, frame, trigger_time, parts, capture_times,
                              triangulate=self.triangulate)
+        if self.predictor is not None:
+            try:
+                self.predictor.update(record.features3d, record.confidence3d)
+            except Exception:  # the features come from the network: a bad frame must not end the capture
+                log.exception("frame %d: the 3D prediction could not be updated; starting it afresh", frame)
+                self.predictor = FeaturePredictor(fps=self._predict_fps)
         self._lap("merge", t_merge)
         return record
+
+    def _prediction(self) -> dict[str, np.ndarray]:
+        """The trigger's buffers: the parts' predicted 3D positions for the frame (none without a predictor)."""
+        if self.predictor is None:
+            return {}
+        return {"predicted3d": np.ascontiguousarray(self.predictor.predicted(), np.float64)}
 
     def _dispatch(self, identity: bytes, msg: wire.Message, frame: int, t_trigger: float):
         """Act on one message while frame ``frame`` is being collected: (client name, its part) for a result of this
