@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import secrets
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -72,17 +73,23 @@ def _hello(socket: zmq.Socket, hello: list, settings: ClientSettings) -> wire.Me
     return msg
 
 
-def _newest(socket: zmq.Socket) -> wire.Message:
+def _newest(socket: zmq.Socket, pending: deque[wire.Message]) -> wire.Message:
     """The next message, but if triggers queued up while this client was busy, only the newest of them: a late
-    frame is worth nothing to the server, and answering stale triggers would keep the client behind for good."""
-    msg = wire.unpack(socket.recv_multipart(copy=False), expect={"trigger", "bye", "refuse", "welcome"})
+    frame is worth nothing to the server, and answering stale triggers would keep the client behind for good. A
+    message of another kind behind a trigger (the welcome answering a hello again) waits in ``pending`` until the
+    trigger is answered: neither is dropped."""
+    msg = pending.popleft() if pending else wire.unpack(socket.recv_multipart(copy=False), expect=_FROM_SERVER)
     while msg.kind == "trigger" and socket.poll(0):
-        newer = wire.unpack(socket.recv_multipart(copy=False), expect={"trigger", "bye", "refuse", "welcome"})
+        newer = wire.unpack(socket.recv_multipart(copy=False), expect=_FROM_SERVER)
         if newer.kind != "trigger":
-            return newer
+            pending.append(newer)
+            break
         log.debug("skipping trigger %s: a newer one is waiting", msg.header.get("frame"))
         msg = newer
     return msg
+
+
+_FROM_SERVER = frozenset({"trigger", "bye", "refuse", "welcome"})
 
 
 def previews(frames: Sequence[np.ndarray], masks: np.ndarray) -> dict[str, np.ndarray]:
@@ -164,8 +171,9 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
         sent = 0
         period: int | None = None  # frames in the files, once --loop has seen their end
         last_trigger = last_hello = time.monotonic()
+        pending: deque[wire.Message] = deque()  # messages read behind a trigger, handled after it
         while True:
-            if not socket.poll(500):
+            if not pending and not socket.poll(500):
                 now = time.monotonic()
                 if now - last_trigger > settings.idle_timeout:
                     log.warning("client %s: no trigger for %.0f s; the server is gone, stopping", settings.name,
@@ -180,7 +188,7 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
                     last_hello = now
                 continue
             try:
-                msg = _newest(socket)
+                msg = _newest(socket, pending)
             except wire.WireError as exc:
                 log.warning("client %s: dropped a bad message from the server: %s", settings.name, exc)
                 continue
