@@ -2,7 +2,9 @@
 
 Pixels are undistorted (:meth:`vhcap.calib.Camera.undistort`) and the point is found by the linear DLT on the
 normalised image coordinates, then refined by Gauss-Newton on the pixel reprojection error (through the full camera
-model, distortion included). Every function takes any number of views >= 2; a view whose pixel is NaN does not count.
+model, distortion included). The maths runs in numba kernels (:func:`_solve_kernel`) on the cameras' parameters
+packed once per camera tuple; the tests keep the vectorised numpy version it replaced as the reference. Every
+function takes any number of views >= 2; a view whose pixel is NaN does not count.
 
 :func:`triangulate` also gives the point's covariance from the reprojection Jacobian, ``sigma_px^2 (J^T J)^-1``: the
 two front cameras of the studio, 0.7 m apart at 4 m, leave the depth about ten times less certain than the lateral
@@ -19,10 +21,12 @@ import itertools
 from dataclasses import dataclass
 from typing import Sequence
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
 from vhcap.calib import Camera
+from vhcap.calib.camera import _UNDISTORT_MAX_ITERATIONS, _UNDISTORT_TOLERANCE  # Camera.undistort's, kept in step
 
 
 class TriangulationError(ValueError):
@@ -84,6 +88,7 @@ def triangulate_consistent(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], 
     best_used = np.zeros((n_views, n_points), bool)
     best_size = np.zeros(n_points, np.int64)
     best_error = np.full(n_points, np.inf)
+    normalised = _undistort_kernel(pixels, _camera_parameters(cameras))  # once per view, not once per subset
     # Larger subsets first: the first passing size is the answer; smaller ones only for points still without one.
     for size in range(n_views, min_views - 1, -1):
         open_points = best_size == 0
@@ -104,7 +109,8 @@ def triangulate_consistent(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], 
                 continue
             # The linear solution is within a small fraction of a pixel of the optimum for agreeing views; refine
             # only the winner.
-            trial = _solve(pixels[:, ok], cameras, usable[:, ok], min_views=min_views, refine=False, iterations=0)
+            trial = _solve(pixels[:, ok], cameras, usable[:, ok], min_views=min_views, refine=False, iterations=0,
+                           normalised=normalised[:, ok])
             residual = np.where(trial.used, trial.residuals_px, 0.0)
             passed = (residual <= gate_px).all(axis=0) & np.isfinite(trial.points_in_world).all(axis=1)
             if max_sigma_m is not None:
@@ -117,7 +123,8 @@ def triangulate_consistent(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], 
     fallback = best_size == 0
     if fallback.any() and required_mask.any():
         best_used[:, fallback] = seen[:, fallback] & required_mask[:, None]
-    result = _solve(pixels, cameras, best_used, min_views=min_views, refine=refine, iterations=3)
+    result = _solve(pixels, cameras, best_used, min_views=min_views, refine=refine, iterations=3,
+                    normalised=normalised)
     return _squeezed(result) if squeeze else result
 
 
@@ -139,96 +146,278 @@ def _check(pixels_uv, cameras, min_views) -> tuple[np.ndarray, bool]:
 
 
 def _solve(pixels: np.ndarray, cameras: Sequence[Camera], used: np.ndarray, *, min_views: int, refine: bool,
-           iterations: int) -> Triangulation:
-    n_views, n_points = pixels.shape[:2]
-    used = used & np.isfinite(pixels).all(axis=-1)
-    enough = used.sum(axis=0) >= min_views
-    used = used & enough[None, :]
-    # DLT on undistorted normalised coordinates: x P3 - P1 = 0, y P3 - P2 = 0 for each view, P = [R | t].
-    rows = np.zeros((n_points, 2 * n_views, 4))
-    for c, cam in enumerate(cameras):
-        seen = used[c]
-        if not seen.any():
-            continue
-        xy = np.zeros((n_points, 2))
-        xy[seen] = cam.undistort(pixels[c, seen])
-        projection = np.hstack([cam.R, cam.translation[:, None]])
-        w = seen[:, None].astype(np.float64)
-        rows[:, 2 * c] = w * (xy[:, :1] * projection[2] - projection[0])
-        rows[:, 2 * c + 1] = w * (xy[:, 1:] * projection[2] - projection[1])
-    points = np.full((n_points, 3), np.nan)
-    if enough.any():
-        # Row scaling does not change the null space; normalising keeps the SVD well conditioned.
-        a = rows[enough]
-        a /= np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-300)
-        _, _, vt = np.linalg.svd(a)
-        homogeneous = vt[:, -1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            points[enough] = homogeneous[:, :3] / homogeneous[:, 3:4]
-    if refine and enough.any():
-        for _ in range(iterations):
-            step = _gauss_newton_step(points, pixels, cameras, used, enough)
-            points[enough] += step[enough]
-            if np.nanmax(np.abs(step[enough])) < 1e-9:
-                break
-    # A point behind a camera that sees it is no intersection of its rays (two rays diverging from a wrong pairing
-    # meet behind the cameras, or nearly at infinity).
-    for c, cam in enumerate(cameras):
-        seen = used[c] & np.isfinite(points).all(axis=1)
-        if seen.any():
-            behind = np.zeros(n_points, bool)
-            behind[seen] = cam.depth(points[seen]) <= 0
-            if behind.any():
-                points[behind], used[:, behind], enough[behind] = np.nan, False, False
-    residuals = np.full((n_views, n_points), np.nan)
-    jacobians = np.zeros((n_points, 2 * n_views, 3))
-    for c, cam in enumerate(cameras):
-        seen = used[c]
-        if not seen.any():
-            continue
-        projected = cam.project(points[seen])
-        residuals[c, seen] = np.linalg.norm(projected - pixels[c, seen], axis=-1)
-        jacobians[seen, 2 * c: 2 * c + 2] = _projection_jacobian(cam, points[seen])
-    squared = np.where(used, np.nan_to_num(residuals), 0.0) ** 2
-    rms = np.full(n_points, np.nan)
-    rms[enough] = np.sqrt(squared[:, enough].sum(axis=0) / used[:, enough].sum(axis=0))
-    covariance = np.full((n_points, 3, 3), np.nan)
-    if enough.any():
-        jtj = np.einsum("nki,nkj->nij", jacobians[enough], jacobians[enough])
-        good = np.linalg.cond(jtj) < 1e12
-        cov = np.full_like(jtj, np.nan)
-        cov[good] = np.linalg.inv(jtj[good])
-        covariance[enough] = cov
-    return Triangulation(points_in_world=points, reprojection_px=rms, residuals_px=residuals, used=used,
+           iterations: int, normalised: np.ndarray | None = None) -> Triangulation:
+    """Triangulate pixels (V, N, 2) from the views in ``used`` (V, N); ``normalised`` (V, N, 2) are the pixels already
+    undistorted by :func:`_undistort_kernel` (callers that solve many subsets undistort once)."""
+    parameters = _camera_parameters(cameras)
+    pixels = np.ascontiguousarray(pixels, np.float64)
+    if normalised is None:
+        normalised = _undistort_kernel(pixels, parameters)
+    points, residuals, used_out, rms, covariance = _solve_kernel(
+        pixels, np.ascontiguousarray(normalised, np.float64), np.ascontiguousarray(used, np.bool_), parameters,
+        int(min_views), bool(refine), int(iterations))
+    return Triangulation(points_in_world=points, reprojection_px=rms, residuals_px=residuals, used=used_out,
                          covariance=covariance)
 
 
-def _projection_jacobian(cam: Camera, points: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """d pixel / d point, ndarray of shape (N, 2, 3), by forward differences through the full camera model (one
-    call for the four points of each: the function is smooth and eps is a micrometre)."""
-    n = len(points)
-    probes = np.concatenate([points[None], points[None] + eps * np.eye(3)[:, None, :]])  # (4, N, 3)
-    projected = cam.project(probes.reshape(-1, 3)).reshape(4, n, 2)
-    return np.transpose((projected[1:] - projected[0]) / eps, (1, 2, 0))
+# Packed camera parameters, one row per view: R (row-major, 9), t (3), fx, skew, cx, fy, cy, k1, k2, p1, p2, k3.
+_N_PARAMETERS = 22
+# Keyed by the cameras' ids; the entry holds the cameras, so an id cannot be reused while its entry lives.
+_PACKED: dict[tuple[int, ...], tuple[tuple[Camera, ...], np.ndarray]] = {}
+_PACKED_MAX = 64
 
 
-def _gauss_newton_step(points, pixels, cameras, used, enough) -> np.ndarray:
-    n_points = points.shape[0]
-    jtj = np.zeros((n_points, 3, 3))
-    jtr = np.zeros((n_points, 3))
+def _camera_parameters(cameras: Sequence[Camera]) -> np.ndarray:
+    """ndarray of shape (V, 22): the cameras' parameters for the kernels, cached per tuple of cameras (Camera is
+    frozen with read-only arrays, so a packing stays valid)."""
+    key = tuple(id(cam) for cam in cameras)
+    hit = _PACKED.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], cameras)):
+        return hit[1]
+    packed = np.zeros((len(cameras), _N_PARAMETERS))
     for c, cam in enumerate(cameras):
-        seen = used[c] & enough
-        if not seen.any():
+        packed[c, 0:9] = cam.R.ravel()
+        packed[c, 9:12] = cam.translation
+        packed[c, 12:17] = cam.matrix[0, 0], cam.matrix[0, 1], cam.matrix[0, 2], cam.matrix[1, 1], cam.matrix[1, 2]
+        packed[c, 17:22] = cam.distortions
+    packed.setflags(write=False)
+    if len(_PACKED) >= _PACKED_MAX:  # a rig changes rarely; forgetting everything is simplest (and thread-safe)
+        _PACKED.clear()
+    _PACKED[key] = (tuple(cameras), packed)
+    return packed
+
+
+# --- kernels ---------------------------------------------------------------------------------------------------------
+# error_model="numpy": a point on a camera's z = 0 plane projects to inf/nan, as in Camera.project, instead of raising.
+
+_JACOBIAN_EPS = 1e-6  # forward differences through the full camera model: the function is smooth, eps is a micrometre
+_STEP_TOLERANCE_M = 1e-9
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _undistort_kernel(pixels_uv, parameters):
+    """pixels_uv (V, N, 2) -> normalised (V, N, 2), (x/z, y/z) undistorted; Camera.undistort's Newton iteration, run
+    per point (NaN pixels give NaN)."""
+    n_views, n_points = pixels_uv.shape[0], pixels_uv.shape[1]
+    out = np.empty((n_views, n_points, 2))
+    for c in range(n_views):
+        fx, skew, cx = parameters[c, 12], parameters[c, 13], parameters[c, 14]
+        fy, cy = parameters[c, 15], parameters[c, 16]
+        k1, k2, p1, p2 = parameters[c, 17], parameters[c, 18], parameters[c, 19], parameters[c, 20]
+        k3 = parameters[c, 21]
+        distorted = k1 != 0.0 or k2 != 0.0 or p1 != 0.0 or p2 != 0.0 or k3 != 0.0
+        for n in range(n_points):
+            target_y = (pixels_uv[c, n, 1] - cy) / fy
+            target_x = (pixels_uv[c, n, 0] - cx - skew * target_y) / fx
+            x, y = target_x, target_y
+            if distorted:
+                for _ in range(_UNDISTORT_MAX_ITERATIONS):
+                    r2 = x * x + y * y
+                    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                    radial_slope = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+                    residual_x = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - target_x
+                    residual_y = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - target_y
+                    dxd_dx = radial + 2.0 * x * x * radial_slope + 2.0 * p1 * y + 6.0 * p2 * x
+                    dyd_dy = radial + 2.0 * y * y * radial_slope + 6.0 * p1 * y + 2.0 * p2 * x
+                    cross = 2.0 * x * y * radial_slope + 2.0 * p1 * x + 2.0 * p2 * y
+                    determinant = dxd_dx * dyd_dy - cross * cross
+                    step_x = (dyd_dy * residual_x - cross * residual_y) / determinant
+                    step_y = (dxd_dx * residual_y - cross * residual_x) / determinant
+                    x -= step_x
+                    y -= step_y
+                    if not abs(step_x) > _UNDISTORT_TOLERANCE and not abs(step_y) > _UNDISTORT_TOLERANCE:
+                        break  # nan steps, where the model folds over, count as done (as in Camera.undistort)
+            out[c, n, 0] = x
+            out[c, n, 1] = y
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _project_one(parameters, c, px, py, pz):
+    """Camera.project of one world point through view c -> (u, v, depth)."""
+    xc = parameters[c, 0] * px + parameters[c, 1] * py + parameters[c, 2] * pz + parameters[c, 9]
+    yc = parameters[c, 3] * px + parameters[c, 4] * py + parameters[c, 5] * pz + parameters[c, 10]
+    zc = parameters[c, 6] * px + parameters[c, 7] * py + parameters[c, 8] * pz + parameters[c, 11]
+    x = xc / zc
+    y = yc / zc
+    k1, k2, p1, p2, k3 = parameters[c, 17], parameters[c, 18], parameters[c, 19], parameters[c, 20], parameters[c, 21]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xy = x * y
+    distorted_x = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x)
+    distorted_y = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy
+    u = parameters[c, 12] * distorted_x + parameters[c, 13] * distorted_y + parameters[c, 14]
+    v = parameters[c, 15] * distorted_y + parameters[c, 16]
+    return u, v, zc
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _jacobian_one(parameters, c, px, py, pz, jacobian):
+    """d pixel / d point of view c, into jacobian (2, 3), by forward differences; returns the point's (u, v)."""
+    u0, v0, _ = _project_one(parameters, c, px, py, pz)
+    u, v, _ = _project_one(parameters, c, px + _JACOBIAN_EPS, py, pz)
+    jacobian[0, 0] = (u - u0) / _JACOBIAN_EPS
+    jacobian[1, 0] = (v - v0) / _JACOBIAN_EPS
+    u, v, _ = _project_one(parameters, c, px, py + _JACOBIAN_EPS, pz)
+    jacobian[0, 1] = (u - u0) / _JACOBIAN_EPS
+    jacobian[1, 1] = (v - v0) / _JACOBIAN_EPS
+    u, v, _ = _project_one(parameters, c, px, py, pz + _JACOBIAN_EPS)
+    jacobian[0, 2] = (u - u0) / _JACOBIAN_EPS
+    jacobian[1, 2] = (v - v0) / _JACOBIAN_EPS
+    return u0, v0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _solve_3x3(a, b, x):
+    """LU with partial pivoting (LAPACK's gesv, for 3x3) of a copy of a: x = a^-1 b; returns det(a)."""
+    m = a.copy()
+    rhs = b.copy()
+    det = 1.0
+    for k in range(3):
+        pivot = k
+        for i in range(k + 1, 3):
+            if abs(m[i, k]) > abs(m[pivot, k]):
+                pivot = i
+        if pivot != k:
+            det = -det
+            for j in range(3):
+                m[k, j], m[pivot, j] = m[pivot, j], m[k, j]
+            rhs[k], rhs[pivot] = rhs[pivot], rhs[k]
+        det *= m[k, k]
+        for i in range(k + 1, 3):
+            factor = m[i, k] / m[k, k]
+            for j in range(k + 1, 3):
+                m[i, j] -= factor * m[k, j]
+            rhs[i] -= factor * rhs[k]
+    for i in range(2, -1, -1):
+        s = rhs[i]
+        for j in range(i + 1, 3):
+            s -= m[i, j] * x[j]
+        x[i] = s / m[i, i]
+    return det
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _solve_kernel(pixels_uv, normalised, used_in, parameters, min_views, refine, iterations):
+    """DLT on the undistorted normalised coordinates, Gauss-Newton on the pixel error, the behind-camera check,
+    residuals and covariance, for all N points from the views in used_in (V, N).
+
+    Returns points_in_world (N, 3), residuals_px (V, N), used (V, N), reprojection_px (N,), covariance (N, 3, 3)."""
+    n_views, n_points = pixels_uv.shape[0], pixels_uv.shape[1]
+    used = np.zeros((n_views, n_points), np.bool_)
+    enough = np.zeros(n_points, np.bool_)
+    for n in range(n_points):
+        count = 0
+        for c in range(n_views):
+            if used_in[c, n] and np.isfinite(pixels_uv[c, n, 0]) and np.isfinite(pixels_uv[c, n, 1]):
+                used[c, n] = True
+                count += 1
+        if count >= min_views:
+            enough[n] = True
+        else:
+            for c in range(n_views):
+                used[c, n] = False
+    points = np.full((n_points, 3), np.nan)
+    # DLT: x P3 - P1 = 0, y P3 - P2 = 0 for each view, P = [R | t]; rows of views not used stay zero.
+    rows = np.zeros((2 * n_views, 4))
+    for n in range(n_points):
+        if not enough[n]:
             continue
-        jac = _projection_jacobian(cam, points[seen])
-        residual = pixels[c, seen] - cam.project(points[seen])
-        jtj[seen] += np.einsum("nki,nkj->nij", jac, jac)
-        jtr[seen] += np.einsum("nki,nk->ni", jac, residual)
+        rows[:] = 0.0
+        finite = True
+        for c in range(n_views):
+            if not used[c, n]:
+                continue
+            for axis in range(2):
+                xy = normalised[c, n, axis]
+                for j in range(4):
+                    third = parameters[c, 6 + j] if j < 3 else parameters[c, 11]
+                    own = parameters[c, 3 * axis + j] if j < 3 else parameters[c, 9 + axis]
+                    rows[2 * c + axis, j] = xy * third - own
+        # Row scaling does not change the null space; normalising keeps the SVD well conditioned.
+        for r in range(2 * n_views):
+            norm = np.sqrt(rows[r, 0] ** 2 + rows[r, 1] ** 2 + rows[r, 2] ** 2 + rows[r, 3] ** 2)
+            norm = max(norm, 1e-300)
+            for j in range(4):
+                rows[r, j] /= norm
+                if not np.isfinite(rows[r, j]):
+                    finite = False
+        if not finite:
+            continue  # an undistortion that diverged: no point
+        _, _, vt = np.linalg.svd(rows)
+        for i in range(3):
+            points[n, i] = vt[3, i] / vt[3, 3]
+    jacobian = np.zeros((2, 3))
+    jtj = np.zeros((3, 3))
+    jtr = np.zeros(3)
     step = np.zeros((n_points, 3))
-    solvable = enough & (np.abs(np.linalg.det(jtj)) > 1e-30)
-    if solvable.any():
-        step[solvable] = np.linalg.solve(jtj[solvable], jtr[solvable][..., None])[..., 0]
-    return step
+    if refine:
+        for _ in range(iterations):
+            largest = -1.0  # max |step| over the points, nan ignored (np.nanmax)
+            for n in range(n_points):
+                if not enough[n]:
+                    continue
+                jtj[:] = 0.0
+                jtr[:] = 0.0
+                for c in range(n_views):
+                    if not used[c, n]:
+                        continue
+                    u, v = _jacobian_one(parameters, c, points[n, 0], points[n, 1], points[n, 2], jacobian)
+                    ru = pixels_uv[c, n, 0] - u
+                    rv = pixels_uv[c, n, 1] - v
+                    for i in range(3):
+                        for j in range(3):
+                            jtj[i, j] += jacobian[0, i] * jacobian[0, j] + jacobian[1, i] * jacobian[1, j]
+                        jtr[i] += jacobian[0, i] * ru + jacobian[1, i] * rv
+                x = step[n]
+                det = _solve_3x3(jtj, jtr, x)
+                if not abs(det) > 1e-30:
+                    x[:] = 0.0
+                for i in range(3):
+                    points[n, i] += x[i]
+                    if abs(x[i]) > largest:
+                        largest = abs(x[i])
+            if 0.0 <= largest < _STEP_TOLERANCE_M:
+                break  # over all points at once, as the vectorised reference does
+    # A point behind a camera that sees it is no intersection of its rays (two rays diverging from a wrong pairing
+    # meet behind the cameras, or nearly at infinity).
+    for n in range(n_points):
+        if not (np.isfinite(points[n, 0]) and np.isfinite(points[n, 1]) and np.isfinite(points[n, 2])):
+            continue
+        for c in range(n_views):
+            if used[c, n]:
+                _, _, depth = _project_one(parameters, c, points[n, 0], points[n, 1], points[n, 2])
+                if depth <= 0.0:
+                    points[n, :] = np.nan
+                    used[:, n] = False
+                    enough[n] = False
+                    break
+    residuals = np.full((n_views, n_points), np.nan)
+    rms = np.full(n_points, np.nan)
+    covariance = np.full((n_points, 3, 3), np.nan)
+    for n in range(n_points):
+        if not enough[n]:
+            continue
+        jtj[:] = 0.0
+        squared = 0.0
+        count = 0
+        for c in range(n_views):
+            if not used[c, n]:
+                continue
+            u, v = _jacobian_one(parameters, c, points[n, 0], points[n, 1], points[n, 2], jacobian)
+            residual = np.sqrt((u - pixels_uv[c, n, 0]) ** 2 + (v - pixels_uv[c, n, 1]) ** 2)
+            residuals[c, n] = residual
+            if np.isnan(residual):
+                residual = 0.0  # np.nan_to_num, as the reference's RMS
+            squared += residual * residual
+            count += 1
+            for i in range(3):
+                for j in range(3):
+                    jtj[i, j] += jacobian[0, i] * jacobian[0, j] + jacobian[1, i] * jacobian[1, j]
+        rms[n] = np.sqrt(squared / count)
+        if np.isfinite(jtj).all() and np.linalg.cond(jtj) < 1e12:
+            covariance[n] = np.linalg.inv(jtj)
+    return points, residuals, used, rms, covariance
 
 
 def _largest_sigma(covariance: np.ndarray) -> np.ndarray:
