@@ -56,3 +56,36 @@ def cylinder_occupancy(grid, segments, radius):
         t = np.clip((centres - a) @ ab / (ab @ ab), 0, 1)
         inside |= np.linalg.norm(centres - a - t[:, None] * ab, axis=1) <= radius
     return inside.reshape(grid.shape)
+
+
+def registered_server(ctx, name: str, *, triangulate=None, **settings):
+    """A real CaptureServer on 127.0.0.1 (the studio rig at 160x120, an 8^3 grid) and a DEALER registered with it as
+    client ``name`` for cam_0 and cam_1: hello, welcome, ready. Returns (server, dealer); close them both."""
+    import time
+
+    import zmq
+
+    from vhcap import wire
+    from vhcap.grid import VoxelGrid
+    from vhcap.server.server import CaptureServer, ServerSettings
+    from vhcap.synth.studio import studio_rig
+
+    grid = VoxelGrid(lower=(-1.2, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=(8, 8, 8))
+    server = CaptureServer(studio_rig((160, 120)), grid,
+                           ServerSettings(bind="tcp://127.0.0.1:*", clients=1, **settings),
+                           triangulate=triangulate, context=ctx)
+    dealer = ctx.socket(zmq.DEALER)
+    dealer.setsockopt(zmq.IDENTITY, name.encode())
+    dealer.setsockopt(zmq.LINGER, 0)
+    dealer.connect(server.endpoint)
+    dealer.send_multipart(wire.pack("hello", {"client": name, "views": ["cam_0", "cam_1"],
+                                              "sizes": [[160, 120], [160, 120]]}))
+    deadline = time.monotonic() + 10
+    while name not in server.clients and time.monotonic() < deadline:
+        got = server._receive(100)
+        if got and got[1] is not None:
+            server._handshake(*got)
+    assert wire.unpack(dealer.recv_multipart()).kind == "welcome"
+    dealer.send_multipart(wire.pack("ready", {"client": name}))
+    server.wait_for_clients()
+    return server, dealer

@@ -28,8 +28,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import registered_server
 from vhcap import rle, wire
-from vhcap.bvh import BvhError, forward_kinematics, parse_bvh, read_bvh
+from vhcap.bvh import BvhError, forward_kinematics, read_bvh
 from vhcap.calib import RigError, dumps_rig, load_rig
 from vhcap.grid import VoxelGrid
 from vhcap.recording import FrameRecord, RecordingError, RecordingWriter, journal_dir, read_recording, recover
@@ -168,28 +169,9 @@ def live_server():
     """A real CaptureServer on 127.0.0.1 with one registered client (this test's DEALER) for cam_0 and cam_1."""
     import zmq
 
-    from vhcap.server.server import CaptureServer, ServerSettings
-
-    rig = studio_rig((160, 120))
-    grid = VoxelGrid(lower=(-1.2, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=(8, 8, 8))
     ctx = zmq.Context()
-    server = CaptureServer(rig, grid, ServerSettings(bind="tcp://127.0.0.1:*", clients=1, wait_clients=10,
-                                                     timeout=0.2, first_frame_timeout=0.2, drop_after=10 ** 9),
-                           context=ctx)
-    dealer = ctx.socket(zmq.DEALER)
-    dealer.setsockopt(zmq.IDENTITY, b"fuzzer")
-    dealer.setsockopt(zmq.LINGER, 0)
-    dealer.connect(server.endpoint)
-    dealer.send_multipart(wire.pack("hello", {"client": "fuzzer", "views": ["cam_0", "cam_1"],
-                                              "sizes": [[160, 120], [160, 120]]}))
-    deadline = time.monotonic() + 10
-    while "fuzzer" not in server.clients and time.monotonic() < deadline:
-        got = server._receive(100)
-        if got and got[1] is not None:
-            server._handshake(*got)
-    dealer.recv_multipart()  # welcome
-    dealer.send_multipart(wire.pack("ready", {"client": "fuzzer"}))
-    server.wait_for_clients()
+    server, dealer = registered_server(ctx, "fuzzer", wait_clients=10, timeout=0.2, first_frame_timeout=0.2,
+                                       drop_after=10 ** 9)
     handler = _Errors()
     logging.getLogger("vhcap.server.server").addHandler(handler)
     yield server, dealer, handler

@@ -4,19 +4,17 @@ front pair alone)."""
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
 import zmq
 
+from conftest import registered_server
 from vhcap import PART_NAMES, rle, wire
 from vhcap.clients.client import prediction_from_trigger
 from vhcap.features import tracker_factory, triangulate_features
 from vhcap.grid import VoxelGrid, floor_box
 from vhcap.pipeline import FeaturePredictor, process_take
-from vhcap.server.server import CaptureServer, ServerSettings
-from vhcap.synth.studio import studio_rig
 from vhcap.take import Take
 
 
@@ -144,25 +142,8 @@ def test_a_trigger_prediction_is_checked_before_use(buffer, expect):
 def triangulating_server():
     """A real CaptureServer with the triangulator (so with the 3D prediction) and a DEALER as its one client."""
     ctx = zmq.Context()
-    grid = VoxelGrid(lower=(-1.2, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=(8, 8, 8))
-    server = CaptureServer(studio_rig((160, 120)), grid,
-                           ServerSettings(bind="tcp://127.0.0.1:*", clients=1, timeout=0.5, first_frame_timeout=0.5,
-                                          drop_after=10 ** 9),
-                           triangulate=triangulate_features, context=ctx)
-    dealer = ctx.socket(zmq.DEALER)
-    dealer.setsockopt(zmq.IDENTITY, b"front")
-    dealer.setsockopt(zmq.LINGER, 0)
-    dealer.connect(server.endpoint)
-    dealer.send_multipart(wire.pack("hello", {"client": "front", "views": ["cam_0", "cam_1"],
-                                              "sizes": [[160, 120], [160, 120]]}))
-    deadline = time.monotonic() + 10
-    while "front" not in server.clients and time.monotonic() < deadline:
-        got = server._receive(100)
-        if got and got[1] is not None:
-            server._handshake(*got)
-    assert wire.unpack(dealer.recv_multipart()).kind == "welcome"
-    dealer.send_multipart(wire.pack("ready", {"client": "front"}))
-    server.wait_for_clients()
+    server, dealer = registered_server(ctx, "front", triangulate=triangulate_features, timeout=0.5,
+                                       first_frame_timeout=0.5, drop_after=10 ** 9)
     yield server, dealer
     dealer.close()
     server.socket.close(linger=0)
