@@ -3,7 +3,6 @@ without the layer-2 twist), and vhcap-fit on the committed tiny take."""
 
 from __future__ import annotations
 
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -37,8 +36,9 @@ def test_filter_tracks_predicts_then_holds():
 def true_body_motion():
     """Init pose then squatting, of the synthetic body; occupancy = the true body at the voxel centres (no cameras),
     features = head centre and skin centroids, as tracking would report them."""
+    from vhcap.fitter.synthetic import body_frames
     from vhcap.grid import floor_box
-    from vhcap.synth.body import BodyShape, dress, inside_body
+    from vhcap.synth.body import BodyShape
     from vhcap.synth.motions import procedural_motion, with_init
     from vhcap.synth.studio import studio_rig
 
@@ -47,15 +47,8 @@ def true_body_motion():
     shape = BodyShape()
     poses, n_init = with_init(procedural_motion("squat", 15.0, 30, shape), 15.0, shape, init_seconds=0.2,
                               blend_seconds=0.4)
-    centres = grid.centres()
-    occupancies, features = [], []
-    for pose in poses:
-        prims = dress(pose, shape)
-        occupancies.append(inside_body(prims.capsules, prims.ellipsoids, centres).reshape(grid.shape))
-        feats = prims.part_centres.copy()
-        feats[0] = pose[0]
-        features.append(feats)
-    return grid, occupancies, np.array(features), poses[:, : len(JOINT_NAMES)], n_init, shape
+    occupancies, features = body_frames(poses, shape, grid)
+    return grid, occupancies, features, poses[:, : len(JOINT_NAMES)], n_init, shape
 
 
 def _fit(grid, body, occupancies, features, params):

@@ -184,7 +184,8 @@ def bench_rows() -> list[Row]:
     from vhcap.fitter.torso import fit_torso
     from vhcap.grid import VoxelGrid
     from vhcap.grid import floor_box
-    from vhcap.synth.body import BodyShape, dress, inside_body
+    from vhcap.fitter.synthetic import body_frames
+    from vhcap.synth.body import BodyShape
     from vhcap.synth.motions import procedural_motion
     from vhcap.synth.studio import studio_rig
 
@@ -192,14 +193,7 @@ def bench_rows() -> list[Row]:
     grid = VoxelGrid(np.array(lo), np.array(hi), 64)
     shape = BodyShape()
     poses = procedural_motion("wave", 30.0, 40, shape)[::4]
-    centres = grid.centres()
-    occupancies, features = [], []
-    for pose in poses:
-        prims = dress(pose, shape)
-        occupancies.append(inside_body(prims.capsules, prims.ellipsoids, centres).reshape(grid.shape))
-        f = prims.part_centres.copy()
-        f[0] = pose[0]
-        features.append(f)
+    occupancies, features = body_frames(poses, shape, grid)
     body = BodyDims()
     d = FitParams()
     counter = [0]

@@ -42,6 +42,24 @@ def take_grid(take, resolution: int = 64) -> VoxelGrid:
     return VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=resolution)
 
 
+def body_frames(poses: npt.NDArray[np.float64], shape, grid: VoxelGrid
+                ) -> tuple[list[npt.NDArray[np.bool_]], npt.NDArray[np.float64]]:
+    """The exact occupancy of ``grid`` by the synthetic body (:class:`vhcap.synth.body.BodyShape` ``shape``) in each
+    of ``poses`` (F, J, 3), and its features as tracking reports them: the head joint, then the hands' and feet's
+    part centres; returns (F occupancies of ``grid.shape``, features (F, 5, 3))."""
+    from vhcap.synth.body import dress, inside_body
+
+    centres = grid.centres()
+    occupancies, features = [], []
+    for pose in poses:
+        prims = dress(pose, shape)
+        occupancies.append(inside_body(prims.capsules, prims.ellipsoids, centres).reshape(grid.shape))
+        f = prims.part_centres.copy()
+        f[0] = pose[0]
+        features.append(f)
+    return occupancies, np.array(features)
+
+
 def truth_features(take, *, noise_m: float = 0.0, loss_rate: float = 0.0, seed: int = 0
                    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """features3d (F, 5, 3) and confidence3d (F, 5) from the truth: head centre, hand and foot skin centroids, with
