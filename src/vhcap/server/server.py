@@ -15,9 +15,9 @@ buffer ignores it.
 from __future__ import annotations
 
 import json
+import logging
 import resource
 import secrets
-import logging
 import signal
 import time
 from collections import deque
@@ -246,11 +246,7 @@ class CaptureServer:
                 return
             got = self._receive(int(min(remaining, 0.5) * 1000))
             if got and got[1] is not None and got[1].kind in ("hello", "ready"):
-                try:
-                    self._handshake(*got)
-                except Exception:  # as in capture_frame: one message must not stop the server
-                    self.stats.bad_messages += 1
-                    log.exception("a %s message could not be handled; dropped it", got[1].kind)
+                self._handle(*got, frame=-1, t_trigger=0.0)
 
     def capture_frame(self, frame: int) -> FrameRecord | None:
         """Trigger one frame, collect and merge it. None when every client has run out of frames."""
@@ -291,12 +287,7 @@ class CaptureServer:
             identity, msg = got
             if msg is None:
                 continue
-            try:
-                name, part = self._dispatch(identity, msg, frame, t_trigger)
-            except Exception:  # a bug in handling one message must not end hours of capture: log it, go on
-                self.stats.bad_messages += 1
-                log.exception("a %s message from %r could not be handled; dropped it", msg.kind, identity[:40])
-                continue
+            name, part = self._handle(identity, msg, frame=frame, t_trigger=t_trigger)
             if name is None:
                 continue
             waiting.discard(name)
@@ -334,6 +325,16 @@ class CaptureServer:
         if self.predictor is None:
             return {}
         return {"predicted3d": np.ascontiguousarray(self.predictor.predicted(), np.float64)}
+
+    def _handle(self, identity: bytes, msg: wire.Message, *, frame: int, t_trigger: float):
+        """:meth:`_dispatch`, but a bug in handling one message must not end hours of capture: it is logged with its
+        traceback, counted as a bad message and dropped ((None, None))."""
+        try:
+            return self._dispatch(identity, msg, frame, t_trigger)
+        except Exception:
+            self.stats.bad_messages += 1
+            log.exception("a %s message from %r could not be handled; dropped it", msg.kind, identity[:40])
+            return None, None
 
     def _dispatch(self, identity: bytes, msg: wire.Message, frame: int, t_trigger: float):
         """Act on one message while frame ``frame`` is being collected: (client name, its part) for a result of this
