@@ -28,7 +28,7 @@ from vhcap import wire
 from vhcap.background import BackgroundModel
 from vhcap.calib import Rig
 from vhcap.grid import VoxelGrid
-from vhcap.pipeline import ClientPipeline, TrackerFactory
+from vhcap.pipeline import ClientPipeline, FeaturePredictor, TrackerFactory
 from vhcap.segment import SegmentParams
 from vhcap.video import FrameSource, grab_all
 
@@ -107,13 +107,10 @@ def previews(frames: Sequence[np.ndarray], masks: np.ndarray) -> dict[str, np.nd
     return out
 
 
-#: Predicted points further than this from the world origin (metres) are taken for unknown.
-MAX_PREDICTION_RANGE_M = 100.0
-
-
 def prediction_from_trigger(msg: wire.Message) -> np.ndarray | None:
-    """The trigger's 3D prediction (5, 3) float64 world metres, NaN where unknown; None when it brings none (an older
-    server, or no features yet) or a malformed one (logged)."""
+    """The trigger's 3D prediction (5, 3) float64 world metres, NaN where unknown (or beyond the range the server's
+    predictor measures in); None when it brings none (an older server, or no features yet) or a malformed one
+    (logged)."""
     from vhcap import PART_NAMES
 
     array = msg.arrays.get("predicted3d")
@@ -125,7 +122,7 @@ def prediction_from_trigger(msg: wire.Message) -> np.ndarray | None:
         return None
     points = np.array(array, np.float64)
     with np.errstate(invalid="ignore"):
-        bad = ~(np.abs(points) <= MAX_PREDICTION_RANGE_M).all(axis=1)  # NaN and inf too
+        bad = ~(np.abs(points) <= FeaturePredictor.MAX_RANGE_M).all(axis=1)  # NaN and inf too
     points[bad] = np.nan
     return points if np.isfinite(points).any() else None
 
