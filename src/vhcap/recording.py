@@ -321,6 +321,11 @@ class Recording:
         except rle.RLEError as exc:
             raise RecordingError(f"{self.path}: frame {f}'s hull: {exc}") from None
 
+    @property
+    def settings(self) -> dict[str, Any]:
+        """The capture's settings (a JSON object; {} when the recording has none)."""
+        return _settings(self.arrays, self.path)
+
     def rig(self):  # -> vhcap.calib.Rig
         from vhcap.calib import RigError, loads_rig
 
@@ -336,6 +341,16 @@ _KINDS = {"rig_toml": "U", "settings": "U", "views": "U", "grid_lo": "fiu", "gri
 _KIND_TEXT = {"U": "text", "fiu": "numbers", "iu": "integers", "u": "bytes", "f": "floats"}
 
 
+def _settings(arrays: dict[str, np.ndarray], path: Path) -> dict[str, Any]:
+    try:
+        settings = json.loads(str(arrays["settings"])) if "settings" in arrays else {}
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise RecordingError(f"{path}: settings is not JSON ({type(exc).__name__}: {exc})") from None
+    if not isinstance(settings, dict):
+        raise RecordingError(f"{path}: settings is not a JSON object")
+    return settings
+
+
 def read_recording(path: str | Path) -> Recording:
     """Read and check ``recording.npz``; raise :class:`RecordingError` naming the file and the field."""
     path = Path(path)
@@ -349,7 +364,8 @@ def read_recording(path: str | Path) -> Recording:
     f, v = len(arrays["frame_index"]), len(arrays["views"])
     expect = {"status": (f,), "trigger_time": (f,), "hull_offsets": (f + 1,), "features3d": (f, len(PART_NAMES), 3),
               "confidence3d": (f, len(PART_NAMES)), "features2d": (f, v, len(PART_NAMES), 2),
-              "confidence2d": (f, v, len(PART_NAMES)), "capture_times": (f, v), "grid_shape": (3,)}
+              "confidence2d": (f, v, len(PART_NAMES)), "capture_times": (f, v), "grid_shape": (3,), "grid_lo": (3,),
+              "grid_hi": (3,)}
     for key, kinds in _KINDS.items():
         if key in arrays and arrays[key].dtype.kind not in kinds:
             raise RecordingError(f"{path}: {key} has dtype {arrays[key].dtype}, expected {_KIND_TEXT[kinds]}")
@@ -361,15 +377,9 @@ def read_recording(path: str | Path) -> Recording:
             raise RecordingError(f"{path}: {key} has shape {arrays[key].shape}, expected {shape}")
     if np.any(arrays["grid_shape"] < 1) or np.any(arrays["grid_shape"] > MAX_GRID_AXIS):
         raise RecordingError(f"{path}: grid_shape {arrays['grid_shape'].tolist()} is outside 1..{MAX_GRID_AXIS}")
-    if not np.all(np.isfinite(arrays["grid_lo"])) or not np.all(np.isfinite(arrays["grid_hi"])) \
-            or arrays["grid_lo"].shape != (3,) or arrays["grid_hi"].shape != (3,):
+    if not np.all(np.isfinite(arrays["grid_lo"])) or not np.all(np.isfinite(arrays["grid_hi"])):
         raise RecordingError(f"{path}: grid_lo/grid_hi must be 3 finite numbers each")
-    try:
-        settings = json.loads(str(arrays["settings"])) if "settings" in arrays else {}
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise RecordingError(f"{path}: settings is not JSON ({type(exc).__name__}: {exc})") from None
-    if not isinstance(settings, dict):
-        raise RecordingError(f"{path}: settings is not a JSON object")
+    _settings(arrays, path)
     if np.any((arrays["status"] != STATUS_COMPLETE) & (arrays["status"] != STATUS_INCOMPLETE)):
         raise RecordingError(f"{path}: status holds values other than {STATUS_COMPLETE} and {STATUS_INCOMPLETE}")
     offsets = arrays["hull_offsets"]

@@ -216,7 +216,7 @@ def _session_report(record: Path, sent: dict[str, set[tuple[str, int]]], killed:
         grid = rec.grid()
         for f in range(rec.n_frames):
             rec.hull(f, grid)
-        settings = json.loads(str(rec["settings"]))
+        settings = rec.settings
     except (RecordingError, ValueError) as exc:
         out["error"] = str(exc)
         return out

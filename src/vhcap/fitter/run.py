@@ -13,7 +13,6 @@ Outputs in the folder given (METHOD.md step 11):
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,16 +54,8 @@ class FitOutput:
     features: npt.NDArray[np.float64]  # (F, 5, 3)
 
 
-def recording_settings(recording: Recording) -> dict:
-    try:
-        settings = json.loads(str(recording["settings"])) if "settings" in recording.arrays else {}
-    except json.JSONDecodeError:
-        settings = {}
-    return settings if isinstance(settings, dict) else {}
-
-
 def recording_fps(recording: Recording) -> float:
-    fps = recording_settings(recording).get("fps")
+    fps = recording.settings.get("fps")
     if isinstance(fps, (int, float)) and fps > 0:
         return float(fps)
     t = recording["trigger_time"]
@@ -79,7 +70,7 @@ def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int 
     else detected: :func:`vhcap.fitter.body.detect_init_frames`)."""
     feats = recording["features3d"]
     if init_frames is None:
-        given = recording_settings(recording).get("init_frames")
+        given = recording.settings.get("init_frames")
         init_frames = int(given) if isinstance(given, int) and given > 0 else detect_init_frames(feats)
     init_frames = max(1, min(init_frames, recording.n_frames))
     scratch = np.empty(grid.shape, bool)
