@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -35,6 +36,7 @@ import zmq
 from vhcap import wire
 from vhcap.console import Row
 from vhcap.live import LiveRun, _env, free_port
+from vhcap.recording import RecordingError, journal_dir, read_recording
 
 CLIENTS = (("soak_a", ("cam_0", "cam_1")), ("soak_b", ("cam_2", "cam_3")))
 
@@ -206,8 +208,6 @@ def _longest_run(times: np.ndarray, flag: np.ndarray) -> float:
 
 
 def _session_report(record: Path, sent: dict[str, set[tuple[str, int]]], killed: bool) -> dict:
-    from vhcap.recording import RecordingError, read_recording
-
     out = {"record": str(record), "killed": killed, "valid": False, "recorded": 0, "complete": 0, "incomplete": 0,
            "lost": 0, "in_flight": 0, "gaps": 0, "results_sent": 0, "bad_messages": 0, "session": None,
            "longest_incomplete_s": 0.0}
@@ -261,10 +261,7 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
     for r in records:
         for stale in (r, Path(str(r) + ".summary.json")):
             stale.unlink(missing_ok=True)
-        if Path(str(r) + ".journal").exists():
-            import shutil
-
-            shutil.rmtree(str(r) + ".journal")
+        shutil.rmtree(journal_dir(r), ignore_errors=True)
     sent_logs = {name: out / f"sent-{name}.log" for name, _ in CLIENTS}
     for p in sent_logs.values():
         p.unlink(missing_ok=True)
