@@ -5,9 +5,13 @@ While capturing, frames are appended to a journal directory beside the target (`
 
     b"VHJ1" | u32 n_parts | (u32 length | bytes) * n_parts | u32 crc32 of everything after the magic
 
-where the parts are one :mod:`vhcap.wire` message (JSON header + buffers). Every record is flushed to the OS as it is
-written, so a server killed with SIGKILL loses at most the record it was writing; :func:`recover` packs every complete
+where the parts are one :mod:`vhcap.wire` message (JSON header + buffers). Every record is written to the OS as it is
+appended, so a server killed with SIGKILL loses at most the record it was writing; :func:`recover` packs every complete
 record into a valid ``recording.npz``. A clean stop packs the journal the same way and removes it.
+
+When the volume fills up (or writing fails otherwise), :meth:`RecordingWriter.append` cuts the torn record off, syncs
+the journal and raises :class:`RecordingFull`; the journal is then left for :func:`recover` with ``out`` on another
+volume (packing needs about as much room again as the journal holds, so it is never tried on the full one).
 
 ``recording.npz`` (``format_version`` 1) holds ``rig_toml``, ``grid_lo``/``grid_hi``/``grid_shape``, ``views``,
 ``part_names``, and per frame F: ``frame_index``, ``status`` (0 complete, 1 incomplete: some client's data missing),
@@ -19,9 +23,11 @@ where lost, ``confidence3d`` (F, 5), ``features2d`` (F, V, 5, 2) pixels (u, v) w
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import logging
+import os
 import shutil
 import struct
 import zlib
@@ -45,8 +51,29 @@ _MAX_RECORD = 256 * 1024 * 1024
 MAX_GRID_AXIS = 1024
 
 
+#: The capture server warns before the first trigger when the recording's volume holds less than this many seconds.
+LOW_DISK_SECONDS = 5 * 60
+#: A generous visual hull of one person, for estimating a frame's size before any is recorded: the floor area its
+#: voxel columns cover (m²; a hull carved from few cameras is much wider than the body) and the RLE runs per column
+#: (runs go along z: empty below, the body, empty above, and a gap where the arms are).
+_PERSON_FOOTPRINT_M2, _RUNS_PER_COLUMN = 0.5, 4
+
+
 class RecordingError(ValueError):
     """A recording or its journal is malformed (the text names the file and what is wrong)."""
+
+
+class RecordingFull(RecordingError):
+    """Writing the recording failed: its volume is full (ENOSPC, EDQUOT) or another OS error. The capture must stop;
+    the journal keeps ``frames_safe`` whole frames, synced, for :func:`recover` with ``out`` on another volume."""
+
+    def __init__(self, path: Path, journal: Path, frames_safe: int, cause: OSError, *, packing: bool = False) -> None:
+        self.path, self.journal, self.frames_safe, self.cause = path, journal, frames_safe, cause
+        self.disk_full = cause.errno in (errno.ENOSPC, errno.EDQUOT)
+        what = "the disk is full" if self.disk_full else f"writing failed ({cause.strerror or cause})"
+        super().__init__(
+            f"{path}: {what}{' while packing the recording' if packing else ''}; {frames_safe} frames are safe in "
+            f"{journal}: recover them onto another volume with `vhcap-server --recover {path} --out OTHER.npz`")
 
 
 def journal_dir(path: str | Path) -> Path:
@@ -106,26 +133,115 @@ class RecordingWriter:
                 f"{self.journal} exists: an earlier capture did not finish; run `vhcap-server --recover "
                 f"{self.path}` to keep it, or delete the folder"
             )
-        self.journal.mkdir(parents=True)
-        write_text_atomic(self.journal / "meta.json", json.dumps({"format_version": RECORDING_FORMAT_VERSION, **meta}))
-        self._log: BinaryIO = open(self.journal / "frames.log", "ab")
+        try:
+            self.journal.mkdir(parents=True)
+        except OSError as exc:
+            raise RecordingError(f"{self.journal}: cannot start the recording ({exc.strerror or exc})") from None
+        try:
+            write_text_atomic(self.journal / "meta.json",
+                              json.dumps({"format_version": RECORDING_FORMAT_VERSION, **meta}))
+            # Unbuffered: each record goes to the OS in whole as it is appended (it survives SIGKILL of this
+            # process), and a failed write leaves nothing in a buffer for close() to fail on again.
+            self._log: BinaryIO = open(self.journal / "frames.log", "ab", buffering=0)
+        except OSError as exc:
+            shutil.rmtree(self.journal, ignore_errors=True)
+            raise RecordingError(f"{self.journal}: cannot start the recording ({exc.strerror or exc})") from None
         self.n_frames = 0
+        self.n_bytes = 0  # of frames.log, whole records only
+        #: Set when writing failed (see :meth:`append`, :meth:`close`): the journal is kept, nothing is packed.
+        self.stopped: RecordingFull | None = None
 
     def append(self, record: FrameRecord) -> None:
-        parts = [bytes(p) for p in record.to_wire()]
-        body = struct.pack("<I", len(parts)) + b"".join(struct.pack("<I", len(p)) + p for p in parts)
-        self._log.write(_MAGIC + body + struct.pack("<I", zlib.crc32(body)))
-        self._log.flush()  # to the OS: survives SIGKILL of this process
+        """Append one frame to the journal. On an OS error (a full disk) the torn record is cut off, the journal is
+        synced and closed, and :class:`RecordingFull` is raised (again on every later call)."""
+        if self.stopped is not None:
+            raise self.stopped
+        data = memoryview(_encode_record(record))
+        try:
+            while data:
+                written = self._log.write(data)
+                if not written:  # write(2) returning 0 for a regular file: no room, without saying so
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                data = data[written:]
+            self._log.flush()
+        except OSError as exc:
+            self._give_up(exc)
+            raise self.stopped from exc  # type: ignore[misc]
+        self.n_bytes = self._log.tell()
         self.n_frames += 1
 
+    def _give_up(self, cause: OSError, *, packing: bool = False) -> None:
+        where = self.journal / "frames.log"
+        if not self._log.closed:
+            try:
+                self._log.truncate(self.n_bytes)
+            except OSError as exc:  # recovery drops a torn last record anyway
+                log.warning("%s: could not cut off the torn record at byte %d (%s)", where, self.n_bytes, exc)
+            try:
+                os.fsync(self._log.fileno())
+            except OSError as exc:
+                log.warning("%s: could not sync the journal to disk (%s)", where, exc)
+            try:
+                self._log.close()
+            except OSError:
+                pass
+        self.stopped = RecordingFull(self.path, self.journal, self.n_frames, cause, packing=packing)
+        log.warning("%s: %s (%s); the journal keeps its %d whole frames", self.path, cause.strerror or cause,
+                    "packing it" if packing else f"appending the frame after {self.n_frames}", self.n_frames)
+
     def close(self) -> Path:
-        """Pack the journal into the recording and remove the journal."""
+        """Pack the journal into the recording and remove the journal; returns the recording's path.
+
+        Never after :meth:`append` failed, and never raising for want of room: then the journal is left in place for
+        :func:`recover` (``out`` on another volume), :attr:`stopped` says so, and the journal's path is returned."""
+        if self.stopped is not None:
+            return self.journal
         if self._log.closed:
             return self.path
         self._log.close()
-        pack_journal(self.journal, self.path)
+        try:
+            pack_journal(self.journal, self.path)
+        except OSError as exc:  # the partial .npz is gone (atomic_path); the journal is whole
+            self._give_up(exc, packing=True)
+            return self.journal
         shutil.rmtree(self.journal)
         return self.path
+
+
+def _encode_record(record: FrameRecord) -> bytes:
+    """One journal record (see the module's docstring)."""
+    parts = [bytes(p) for p in record.to_wire()]
+    body = struct.pack("<I", len(parts)) + b"".join(struct.pack("<I", len(p)) + p for p in parts)
+    return _MAGIC + body + struct.pack("<I", zlib.crc32(body))
+
+
+def estimate_frame_bytes(grid_shape: tuple[int, int, int], grid_lo: npt.ArrayLike, grid_hi: npt.ArrayLike, *,
+                         n_views: int) -> int:
+    """A generous estimate of the bytes one frame takes in the journal (and about as many in ``recording.npz``),
+    before any frame is recorded: the fixed part (header and per-view arrays, measured on an empty frame) plus the
+    run-length hull of a person: :data:`_RUNS_PER_COLUMN` runs in every (x, y) voxel column through a floor area of
+    :data:`_PERSON_FOOTPRINT_M2`, each run a varint as long as a whole column's length needs."""
+    from vhcap.rle import HEADER_SIZE  # rle imports numba; reading and writing recordings does not need it
+
+    nx, ny, nz = (int(v) for v in grid_shape)
+    extent = np.asarray(grid_hi, np.float64) - np.asarray(grid_lo, np.float64)
+    column_area = float(extent[0] / nx * extent[1] / ny)
+    columns = min(nx * ny, int(np.ceil(_PERSON_FOOTPRINT_M2 / column_area))) if column_area > 0 else nx * ny
+    varint_bytes = max(1, (nz.bit_length() + 6) // 7)
+    n_parts = len(PART_NAMES)
+    empty = FrameRecord(frame=2 ** 31, status=STATUS_INCOMPLETE, trigger_time=1.0e9 + 0.123456789, hull_rle=b"",
+                        features3d=np.zeros((n_parts, 3)), confidence3d=np.zeros(n_parts),
+                        features2d=np.zeros((n_views, n_parts, 2), np.float32),
+                        confidence2d=np.zeros((n_views, n_parts), np.float32), capture_times=np.zeros(n_views))
+    return len(_encode_record(empty)) + HEADER_SIZE + columns * _RUNS_PER_COLUMN * varint_bytes
+
+
+def room_for(path: str | Path, frame_bytes: float, *, fps: float) -> tuple[int, float]:
+    """The free bytes on the volume that recording ``path`` goes to, and the seconds of frames of ``frame_bytes`` at
+    ``fps`` they hold. Until the end each frame is on disk twice over: in the journal, and in ``recording.npz``
+    packed from it beside the journal before the journal is removed."""
+    free = shutil.disk_usage(Path(path).absolute().parent).free
+    return free, free / max(2.0 * frame_bytes * fps, 1e-9)
 
 
 def read_journal(journal: str | Path) -> tuple[dict[str, Any], Iterator[FrameRecord]]:
@@ -267,14 +383,40 @@ def _stack(items: list[np.ndarray], shape: tuple[int, ...], dtype: type) -> np.n
         raise RecordingError(f"frame arrays do not agree in shape (expected {shape[1:]} per frame): {exc}") from None
 
 
-def recover(path: str | Path) -> Path:
-    """Turn the journal a killed server left beside ``path`` into a valid recording, then remove the journal."""
+def recover(path: str | Path, out: str | Path | None = None) -> Path:
+    """Pack the journal a killed (or full-disk) server left beside ``path`` into a valid recording: ``path`` itself,
+    or ``out`` (on another volume, when the journal's is full); returns the recording's path.
+
+    The journal is removed only after packing succeeded, and only when packing in place: with ``out`` it is kept,
+    for the user to delete once the recording is checked (a later capture to ``path`` refuses to start meanwhile).
+    A failed write (a full disk) leaves no partial output and raises :class:`RecordingError` saying what to do."""
     journal = journal_dir(path)
     if not journal.is_dir():
         raise RecordingError(f"{journal}: no journal to recover (was the recording finished cleanly?)")
-    pack_journal(journal, path)
-    shutil.rmtree(journal)
-    return Path(path)
+    target = Path(out) if out is not None else Path(path)
+    in_place = target.absolute() == Path(path).absolute()
+    try:
+        pack_journal(journal, target)
+    except OSError as exc:
+        log_file = journal / "frames.log"
+        size = log_file.stat().st_size if log_file.is_file() else 0
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise RecordingError(
+                f"{target}: the disk is full (the recording needs about {_size_text(size)}); the journal {journal} is "
+                f"untouched: give --out on another volume, e.g. `vhcap-server --recover {path} --out OTHER.npz`"
+            ) from None
+        raise RecordingError(f"cannot recover {journal} into {target}: "
+                             f"{exc.filename + ': ' if exc.filename else ''}{exc.strerror or exc}") from None
+    if in_place:
+        shutil.rmtree(journal)
+    return target
+
+
+def _size_text(n_bytes: float) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= scale:
+            return f"{n_bytes / scale:.1f} {unit}"
+    return f"{int(n_bytes)} bytes"
 
 
 _REQUIRED = ("rig_toml", "grid_lo", "grid_hi", "grid_shape", "views", "frame_index", "status", "trigger_time",
