@@ -182,7 +182,7 @@ def live_server():
 
 
 @settings(max_examples=max(20, EXAMPLES // 3), deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.sampled_from(["hello", "ready", "result", "bye"]),
+@given(st.sampled_from(["hello", "warming", "ready", "result", "bye"]),
        st.dictionaries(st.sampled_from(["client", "views", "sizes", "frame", "eof", "capture_times", "timings_ms"]),
                        _HEADER_VALUES, max_size=7),
        st.dictionaries(st.sampled_from(["hull", "features2d", "confidence2d", "preview_jpeg_0", "silhouette_png_0"]),
@@ -208,6 +208,44 @@ def test_the_server_survives_well_formed_messages_with_any_content(live_server, 
         got = server._receive(2000)
         assert got and got[1] is not None
         server._handshake(*got)
+    assert not errors.records, errors.records[0].exc_text or errors.records[0].getMessage()
+
+
+@settings(max_examples=max(20, EXAMPLES // 3), deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.data())
+def test_the_server_survives_a_registered_clients_result_with_any_hull_bytes(live_server, data):
+    """A result right in every field but its hull: valid RLE of another grid, or a valid hull's bytes mutated. The
+    hull is checked on arrival, inside the guarded handler: the frame is recorded without it (from no view of that
+    client) and the capture goes on; before, the bad bytes reached the merge and ended the capture loop."""
+    server, dealer, errors = live_server
+    grid = server.grid
+    occupancy = np.zeros(grid.shape, bool)
+    occupancy[2:6, 3:5, 1:7] = True
+    other = VoxelGrid(lower=(-1.0, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=grid.shape)
+    seed = data.draw(st.sampled_from([rle.encode(occupancy, grid), rle.encode(occupancy, other)]))
+    hull = data.draw(st.one_of(st.just(seed), mutated(seed)))
+    try:
+        rle.check(hull, grid)
+        valid = True
+    except rle.RLEError:
+        valid = False
+    frame = server.stats.frames
+    client = server.clients["fuzzer"]
+    client.ready = client.active = True
+    client.eof = False
+    bad_before = server.stats.bad_messages
+    dealer.send_multipart(wire.pack("result", {"client": "fuzzer", "frame": frame, "views": ["cam_0", "cam_1"],
+                                               "capture_times": [0.0, 0.0]},
+                                    {"hull": np.frombuffer(hull, np.uint8),
+                                     "features2d": np.full((2, 5, 2), np.nan, np.float32),
+                                     "confidence2d": np.zeros((2, 5), np.float32)}))
+    record = server.capture_frame(frame)
+    assert record is not None
+    server._keep(record)
+    while dealer.poll(0):
+        dealer.recv_multipart()
+    assert server.stats.bad_messages == bad_before + (not valid)
+    assert bool(record.hull_rle) == valid and np.isfinite(record.capture_times[:2]).all() == valid
     assert not errors.records, errors.records[0].exc_text or errors.records[0].getMessage()
 
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import sys
 import time
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 
 @dataclass(frozen=True)
@@ -33,6 +35,34 @@ def fail(message: str, code: int = 2) -> int:
     """Print an error for the user (stderr) and return the exit code to use."""
     print(f"error: {message}", file=sys.stderr, flush=True)
     return code
+
+
+def os_error_text(exc: OSError) -> str:
+    """An OS error as a user reads it: the file first, then what went wrong ("rig.toml: No such file or directory"),
+    not Python's "[Errno 2] ..." form."""
+    what = exc.strerror or str(exc)
+    if exc.filename is not None and exc.filename2 is not None:
+        return f"{exc.filename} -> {exc.filename2}: {what}"
+    if exc.filename is not None:
+        return f"{exc.filename}: {what}"
+    return what
+
+
+def guarded(main: Callable[..., int]) -> Callable[..., int]:
+    """Wraps a console script's ``main``: an OS error that reaches it (a missing or unreadable file, a full disk)
+    ends in one ``error:`` line naming the file and exit code 2, Ctrl-C in 130, never a traceback. Each tool still
+    turns its own format errors into ``error:`` lines where it reads the input."""
+
+    @functools.wraps(main)
+    def run(argv: list[str] | None = None) -> int:
+        try:
+            return main(argv)
+        except OSError as exc:
+            return fail(os_error_text(exc))
+        except KeyboardInterrupt:
+            return 130
+
+    return run
 
 
 def not_yet(tool: str, what: str, issue: int) -> int:

@@ -140,6 +140,12 @@ def read_header(buffer: Any, grid: VoxelGrid | None = None) -> RLEHeader:
     return header
 
 
+def check(buffer: Any, grid: VoxelGrid) -> RLEHeader:
+    """Check a whole buffer, header and payload, for ``grid`` without decoding it (the server checks each client's
+    hull on arrival); raises :class:`RLEError` naming what is wrong."""
+    return _checked(buffer, grid)[0]
+
+
 def decode(buffer: Any, grid: VoxelGrid, *, out: npt.NDArray[np.bool_] | None = None) -> npt.NDArray[np.bool_]:
     """The occupancy (bool ndarray of shape grid.shape) in a run-length buffer written for ``grid``.
 

@@ -115,6 +115,7 @@ def _boards(args: argparse.Namespace, board_file: Path | None):
         raise BoardError(f"board description: {exc}") from None
 
 
+@console.guarded
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)

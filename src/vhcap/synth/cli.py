@@ -74,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@console.guarded
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
