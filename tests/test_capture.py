@@ -55,7 +55,8 @@ def test_a_client_with_an_unknown_view_is_refused_with_the_reason(tiny_take, tmp
     port = free_port()
     run = LiveRun(take=tiny_take, record=tmp_path / "rec.npz", port=port, logs=tmp_path)
     with run:
-        run.start_server("--clients", "1", "--grid", str(GRID), "--wait-clients", "60")
+        # One client for two of the four cameras: every frame is incomplete, which is this test's point, not a fault
+        run.start_server("--clients", "1", "--grid", str(GRID), "--wait-clients", "60", "--min-complete", "0")
         rig_file = tmp_path / "other_rig.toml"
         text = (tiny_take / "rig.toml").read_text().replace('name = "cam_3"', 'name = "cam_9"')
         rig_file.write_text(text)
@@ -70,6 +71,9 @@ def test_a_client_with_an_unknown_view_is_refused_with_the_reason(tiny_take, tmp
         assert run.wait_server(120) == 0
     assert read_recording(tmp_path / "rec.npz").n_frames == 16
     assert "refused client 'intruder'" in run.log_text()
+    assert run.summary()["missing_clients"] == [
+        "camera(s) cam_2, cam_3 (no client joined) missing from 16 of 16 frames, first at frame 0, last from frame 0 "
+        "to 15"]
 
 
 def test_garbage_truncated_oversized_and_wrong_version_messages_are_dropped(tiny_take, tmp_path):
@@ -102,7 +106,8 @@ def test_garbage_truncated_oversized_and_wrong_version_messages_are_dropped(tiny
 def test_a_killed_client_leaves_incomplete_frames_and_rejoins(tiny_take, tmp_path):
     run = LiveRun(take=tiny_take, record=tmp_path / "rec.npz", port=free_port(), logs=tmp_path)
     with run:
-        run.start_server("--clients", "2", "--grid", str(GRID), "--fps", "1.5", "--timeout", "0.3")
+        run.start_server("--clients", "2", "--grid", str(GRID), "--fps", "1.5", "--timeout", "0.3",
+                         "--min-complete", "0")  # incomplete frames are what this test makes
         run.start_client(["cam_0", "cam_1"], name="front")
         side = run.start_client(["cam_2", "cam_3"], name="side")
         _wait_for(lambda: run.log_text().count("is ready") >= 2, 60, "clients ready")
@@ -118,6 +123,9 @@ def test_a_killed_client_leaves_incomplete_frames_and_rejoins(tiny_take, tmp_pat
     assert 1 in status, status  # frames without the side views are marked incomplete...
     first_gap = status.index(1)
     assert STATUS_COMPLETE in status[first_gap:], status  # ...and the restarted client rejoined
+    missing = run.summary()["missing_clients"]
+    assert len(missing) == 1 and missing[0].startswith("client side (cam_2, cam_3) missing from "), missing
+    assert f"first at frame {first_gap}," in missing[0], (missing, status)
     assert "rejoined" in run.log_text()
     incomplete = [f for f, s in enumerate(status) if s != STATUS_COMPLETE]
     assert np.all(np.isnan(rec["capture_times"][incomplete, 2:])), "a missing view must not carry a time"
@@ -198,7 +206,7 @@ def test_curve_keys_let_known_clients_in_and_keep_strangers_out(tiny_take, tmp_p
             [sys.executable, "-m", "vhcap.clients.cli", "--take", str(tiny_take), "--views", "cam_0,cam_1",
              "--server", run.address, "--name", "stranger", "--keys", str(tmp_path / "other")],
             capture_output=True, text=True, timeout=120)
-        assert stranger.returncode != 0 and "no answer" in stranger.stderr
+        assert stranger.returncode != 0 and "authentication" in stranger.stderr
         run.start_client(["cam_0", "cam_1"], "--keys", str(tmp_path / "keys"), "--key-name", "client_0")
         run.start_client(["cam_2", "cam_3"], "--keys", str(tmp_path / "keys"), "--key-name", "client_1")
         assert run.wait_server(180) == 0

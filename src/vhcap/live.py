@@ -25,8 +25,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
+def _env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    env = {**os.environ, **(extra or {})}
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
 
@@ -41,6 +41,7 @@ class LiveRun:
     logs: Path
     server: subprocess.Popen | None = None
     clients: dict[str, subprocess.Popen] = field(default_factory=dict)
+    env: dict[str, str] | None = None  # added to this process's environment for the server and the clients
 
     @property
     def address(self) -> str:
@@ -53,7 +54,7 @@ class LiveRun:
         if not any(a in args for a in ("--save", "--connect", "--serve", "--stdout")):
             cmd.append("--headless")
         self.server = subprocess.Popen(cmd, stdout=open(self.logs / "server.log", "ab"), stderr=subprocess.STDOUT,
-                                       env=_env())
+                                       env=_env(self.env))
         return self.server
 
     def start_client(self, views: Sequence[str], *args: str, name: str | None = None) -> subprocess.Popen:
@@ -61,7 +62,7 @@ class LiveRun:
         cmd = [sys.executable, "-m", "vhcap.clients.cli", "--take", str(self.take), "--views", ",".join(views),
                "--server", self.address, "--name", name, *args]
         log = open(self.logs / f"client-{name}.log", "ab")
-        self.clients[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=_env())
+        self.clients[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=_env(self.env))
         return self.clients[name]
 
     def wait_server(self, timeout: float) -> int:
@@ -98,15 +99,17 @@ class LiveRun:
 
 def capture_take(take: str | Path, record: str | Path, *, client_views: Sequence[Sequence[str]] | None = None,
                  server_args: Sequence[str] = (), client_args: Sequence[str] = (), timeout: float = 600.0,
-                 logs: str | Path | None = None, per_client_args: Sequence[Sequence[str]] | None = None) -> dict:
-    """Capture a take with a real server and clients on 127.0.0.1; returns the server's summary."""
+                 logs: str | Path | None = None, per_client_args: Sequence[Sequence[str]] | None = None,
+                 env: dict[str, str] | None = None) -> dict:
+    """Capture a take with a real server and clients on 127.0.0.1; returns the server's summary (``env``: added to
+    the processes' environment)."""
     from vhcap.pipeline import default_client_views
     from vhcap.take import Take
 
     take = Path(take)
     views = [list(v) for v in (client_views or default_client_views(Take(take).rig))]
     record = Path(record)
-    run = LiveRun(take=take, record=record, port=free_port(), logs=Path(logs or str(record) + ".logs"))
+    run = LiveRun(take=take, record=record, port=free_port(), logs=Path(logs or str(record) + ".logs"), env=env)
     with run:
         run.start_server("--clients", str(len(views)), *server_args)
         for i, v in enumerate(views):

@@ -66,13 +66,15 @@ class ClientPipeline:
         w, h = cameras[0].size
         self.masks = np.empty((len(cameras), h, w), np.uint8)
         self.hull = np.empty(grid.shape, np.bool_)
+        self._tracker_factory = tracker_factory
         self.tracker = tracker_factory(self.cameras) if tracker_factory is not None else None
 
     def warm_up(self) -> float:
         """Run every kernel once on the background images (compiling what numba has not cached), without touching
-        the background's drift or the trackers; returns the seconds it took. A client does this before it says it
-        is ready, so that its first real frame is not late."""
+        the background's drift or the trackers (a throwaway tracker runs the tracking's); returns the seconds it
+        took. A client does this before it says it is ready, so that its first real frame is not late."""
         t0 = time.perf_counter()
+        frames = []
         for c, seg in enumerate(self.segmenters):
             frame = np.clip(seg.mean, 0, 255).astype(np.uint8)
             h, w = frame.shape[:2]
@@ -80,8 +82,14 @@ class ClientPipeline:
             seen = seg.frames_seen  # the drift schedule counts frames: the warm-up must not shift it
             seg.segment(frame, out=self.masks[c], update=False)  # a foreground blob runs the cleanup paths too
             seg.frames_seen = seen
+            frames.append(frame)
         self.carver(self.masks, out=self.hull)
         rle.encode(self.hull, self.grid)
+        if self._tracker_factory is not None:
+            try:  # a box is no person: the decomposition refuses it, after its kernels have run
+                self._tracker_factory(self.cameras).update(0, frames, self.masks)
+            except Exception as exc:  # noqa: BLE001 - the warm-up's result is thrown away; the real frames count
+                log.debug("tracker warm-up: %s", exc)
         return time.perf_counter() - t0
 
     def process(self, frame_index: int, frames: Sequence[np.ndarray], *,
@@ -180,6 +188,53 @@ def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, part
     return FrameRecord(frame=frame, status=status, trigger_time=trigger_time, hull_rle=hull_rle,
                        features3d=np.asarray(features3d, np.float64), confidence3d=np.asarray(confidence3d, np.float64),
                        features2d=features2d, confidence2d=confidence2d, capture_times=times)
+
+
+def warm_up_scene(grid: VoxelGrid) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+    """A person in the init pose standing at the middle of ``grid``'s floor, made of boxes: (occupancy, bool of
+    ``grid.shape``; features3d, ndarray of shape (5, 3), world metres). Only for running every kernel once before a
+    capture starts (numba compiles on first use), so that the first real frames are not late: it is plausible enough
+    for every code path, and no measurement."""
+    middle = 0.5 * (grid.lower + grid.upper)
+    floor = grid.lower[2]
+    # Head, hands at shoulder height with the arms spread along x (the person's left is +x), feet together.
+    features3d = np.array([[0.0, 0.0, 1.60], [0.80, 0.0, 1.42], [-0.80, 0.0, 1.42], [0.10, 0.03, 0.06],
+                           [-0.10, 0.03, 0.06]]) + np.array([middle[0], middle[1], floor])
+    boxes = [((-0.17, -0.11, 0.85), (0.17, 0.11, 1.50)),  # torso
+             ((-0.10, -0.10, 1.50), (0.10, 0.10, 1.72)),  # head
+             ((-0.90, -0.05, 1.37), (0.90, 0.05, 1.47)),  # arms
+             ((-0.16, -0.07, 0.0), (0.16, 0.07, 0.85)),  # legs
+             ((-0.16, -0.05, 0.0), (0.16, 0.16, 0.08))]  # feet
+    x, y, z = (grid.axis_centres(a) for a in range(3))
+    occupancy = np.zeros(grid.shape, np.bool_)
+    for lo, hi in boxes:
+        lo = np.array(lo) + (middle[0], middle[1], floor)
+        hi = np.array(hi) + (middle[0], middle[1], floor)
+        occupancy |= (((x >= lo[0]) & (x <= hi[0]))[:, None, None] & ((y >= lo[1]) & (y <= hi[1]))[None, :, None]
+                      & ((z >= lo[2]) & (z <= hi[2]))[None, None, :])
+    return occupancy, features3d
+
+
+def warm_up_parts(rig: Rig, grid: VoxelGrid, client_views: Sequence[Sequence[str]] | None = None
+                  ) -> list[ClientFrame]:
+    """What the clients would send for :func:`warm_up_scene`: each client's hull (the scene itself) and the parts
+    projected into each of its views (confidence 1 where in front of the camera and inside its image)."""
+    occupancy, features3d = warm_up_scene(grid)
+    hull_rle = rle.encode(occupancy, grid)
+    parts = []
+    for views in client_views or default_client_views(rig):
+        features2d = np.full((len(views), N_PARTS, 2), np.nan, np.float32)
+        confidence2d = np.zeros((len(views), N_PARTS), np.float32)
+        for k, view in enumerate(views):
+            cam = rig[view]
+            uv = cam.project(features3d)
+            w, h = cam.size
+            seen = (cam.depth(features3d) > 0) & np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) \
+                & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            features2d[k][seen] = uv[seen]
+            confidence2d[k][seen] = 1.0
+        parts.append(ClientFrame(tuple(views), hull_rle, features2d, confidence2d))
+    return parts
 
 
 def default_client_views(rig: Rig) -> list[list[str]]:

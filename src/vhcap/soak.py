@@ -150,6 +150,10 @@ class _Sampler(threading.Thread):
         self.join(timeout=2)
 
 
+#: Seconds for the server and clients to start sending frames before the soak gives up.
+START_TIMEOUT_S = 600.0
+
+
 def _garbage(rng: np.random.Generator, client_name: str) -> list[list[bytes]]:
     """One burst of bad messages, of every kind the server must shrug off."""
     valid = [bytes(p) for p in wire.pack("result", {"client": client_name, "frame": 10**9, "views": ["cam_0"]},
@@ -271,9 +275,9 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
     client_args = {name: ["--loop", "--sent-log", str(sent_logs[name])] for name, _ in CLIENTS}
     views = dict(CLIENTS)
     faults = Faults()
-    t0 = time.monotonic()
-    sampler = _Sampler(t0)
-    now = lambda: time.monotonic() - t0  # noqa: E731
+    clock = {"t0": time.monotonic()}  # restarted once the capture runs: the schedule counts from its first frames
+    sampler = _Sampler(clock["t0"])
+    now = lambda: time.monotonic() - clock["t0"]  # noqa: E731
 
     # The schedule, in seconds from the start: (time, action, argument).
     d = settings.seconds
@@ -294,6 +298,15 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
         sampler.start()
         for name, v in CLIENTS:
             run.start_client(list(v), *client_args[name], name=name)
+        # Faults begin once both clients are sending: on a loaded machine, or with a cold numba cache, starting
+        # takes from seconds to minutes, and a fault that lands before the first frame tests nothing it means to.
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not all(_read_sent(p) for p in sent_logs.values()):
+            if time.monotonic() > deadline or run.server.poll() is not None:
+                raise RuntimeError(f"soak: the capture did not start within {START_TIMEOUT_S:g} s:\n"
+                                   f"{run.log_text()[-3000:]}")
+            time.sleep(0.1)
+        clock["t0"] = sampler.t0 = time.monotonic()
         say(f"soak: server and clients up on {run.address}; {len(events)} faults over {d:g} s")
         shown = -1
         while now() < d:

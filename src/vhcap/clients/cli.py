@@ -53,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CURVE keys from `vhcap keys` (server/server.key and clients/<name>.key_secret)")
     p.add_argument("--key-name", default=None, help="this client's key in DIR/clients (default: the only one)")
     p.add_argument("--segment-config", type=Path, default=None, help="TOML with a [segment] table of thresholds")
+    p.add_argument("--wait", type=float, default=60.0, metavar="SECONDS",
+                   help="give up when the server has been unreachable this long at the start (default: 60; the "
+                        "client may start before its server). A server that is reachable but busy is always waited "
+                        "for; during a capture the client stops once the server has been unreachable for 30 s")
     p.add_argument("--loop", action="store_true", help="video files: play them again from the start at their end")
     p.add_argument("--sent-log", type=Path, default=None, metavar="FILE",
                    help="append 'SESSION FRAME' for every result sent (to find frames lost between client and server)")
@@ -84,6 +88,7 @@ def _background(spec: str | None, source, view: str, n_frames: int):
     return bg.background_from_video(path, camera=view)
 
 
+@console.guarded
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
@@ -136,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             tracker_factory = make_tracker_factory()
         name = args.name or f"{socket.gethostname()}-{'+'.join(views)}"
         sent = run_client(rig, views, frame_sources, models, ClientSettings(
-            name=name, server=args.server, keys=args.keys, key_name=args.key_name, loop=args.loop,
+            name=name, server=args.server, wait=args.wait, keys=args.keys, key_name=args.key_name, loop=args.loop,
             sent_log=str(args.sent_log) if args.sent_log else None),
                           params=params, tracker_factory=tracker_factory)
     except Refused as exc:

@@ -3,7 +3,8 @@
 Protocol (all messages :mod:`vhcap.wire`, over a DEALER socket to the server's ROUTER):
 
 - client -> ``hello`` {client, views, sizes, track}; server -> ``welcome`` {grid_lo, grid_hi, grid_shape, ...} or
-  ``refuse`` {reason}, which the client prints before it exits; the client builds its tables, warms up its kernels,
+  ``refuse`` {reason}, which the client prints before it exits; the client builds its tables, warms up its kernels
+  (saying ``warming`` {client} every few seconds meanwhile: on a fresh install compiling takes a minute or more),
   then sends ``ready`` {client}: only then does the server trigger it;
 - server -> ``trigger`` {frame, time}, with the buffer ``predicted3d`` (5, 3) float64 (the parts' predicted 3D
   positions for the frame, NaN where unknown) from a server that triangulates; client -> ``result`` {client, frame, views, capture_times, timings_ms, eof}
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import secrets
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -46,8 +48,8 @@ class Refused(RuntimeError):
 class ClientSettings:
     name: str
     server: str = "tcp://127.0.0.1:5555"
-    hello_timeout: float = 10.0  # seconds to wait for the welcome before giving up
-    idle_timeout: float = 30.0  # seconds without a trigger before the client assumes the server is gone
+    wait: float = 60.0  # seconds the server may be unreachable at the start before the client gives up
+    idle_timeout: float = 30.0  # seconds the server may be unreachable during a capture before the client stops
     preview_every: int = 5  # send each view's image and silhouette for the live view every N frames (0: never)
     keys: str | None = None  # CURVE key folder (vhcap.keys); None: plain TCP
     key_name: str | None = None  # this client's key in keys/clients (default: the only one there)
@@ -56,18 +58,124 @@ class ClientSettings:
     sent_log: str | None = None  # append "SESSION FRAME" for every result sent (soak tests, debugging lost frames)
 
 
-def _hello(socket: zmq.Socket, hello: list, settings: ClientSettings) -> wire.Message:
-    socket.send_multipart(hello, copy=False)
-    deadline = time.monotonic() + settings.hello_timeout
+#: ZeroMQ heartbeats on the client's connection (ms): the server's ZeroMQ I/O thread answers them even while its
+#: Python is busy (compiling kernels on a fresh install, fitting), so a server that stops answering them is gone
+#: (killed, stopped, or its machine unreachable), and one that answers is alive, however long it takes to trigger.
+HEARTBEAT_INTERVAL_MS, HEARTBEAT_TIMEOUT_MS = 1000, 5000
+#: While waiting for the server, a line every this many seconds.
+WAIT_REPORT_S = 5.0
+#: While compiling its kernels, the client tells the server it is alive this often (seconds); the server waits for
+#: a joined client as long as it hears from it (:data:`vhcap.server.server.WARMING_GRACE_S`).
+WARMING_EVERY_S = 2.0
+
+
+def warm_up_in_touch(socket: zmq.Socket, pipeline: ClientPipeline, name: str) -> float:
+    """``pipeline.warm_up()`` in a thread, while this one sends the server ``warming`` every
+    :data:`WARMING_EVERY_S`: with an empty numba cache on a loaded machine the warm-up took over a minute, longer
+    than a server waits for clients it does not hear from. Returns the warm-up's seconds."""
+    result: dict[str, object] = {}
+
+    def work() -> None:
+        try:
+            result["seconds"] = pipeline.warm_up()
+        except BaseException as exc:  # noqa: BLE001 - raised again in the calling thread
+            result["error"] = exc
+
+    thread = threading.Thread(target=work, name="vhcap-client-warm-up", daemon=True)
+    thread.start()
     while True:
-        if not socket.poll(max(0, int((deadline - time.monotonic()) * 1000))):
-            raise TimeoutError(f"client {settings.name}: no answer from {settings.server} within "
-                               f"{settings.hello_timeout:g} s (is vhcap-server running there?)")
-        msg = wire.unpack(socket.recv_multipart(copy=False), expect={"welcome", "refuse", "trigger", "bye"})
-        if msg.kind in ("welcome", "refuse"):
+        thread.join(WARMING_EVERY_S)
+        if not thread.is_alive():
             break
-        # A client restarted under the same name can receive triggers meant for its predecessor until the server
-        # has read this hello: they are not for us yet.
+        socket.send_multipart(wire.pack("warming", {"client": name}), copy=False)
+    if "error" in result:
+        raise result["error"]  # type: ignore[misc]
+    return float(result["seconds"])  # type: ignore[arg-type]
+
+
+class ServerLink:
+    """Whether the server can be reached right now, from the socket's own connection events (with heartbeats, see
+    :data:`HEARTBEAT_TIMEOUT_MS`). The client's patience counts only the time the server is unreachable: a server
+    that is alive but busy is waited for, one that is gone is not. Attach before ``connect``."""
+
+    _EVENTS = zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL \
+        | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+
+    def __init__(self, socket: zmq.Socket) -> None:
+        socket.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_INTERVAL_MS)
+        socket.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        self._socket = socket
+        self._monitor = socket.get_monitor_socket(self._EVENTS)
+        self.connected = False
+        self.connections = 0  # handshakes so far: a new one after the first is a reconnection
+        self.failure: str | None = None  # why the last handshake failed (e.g. CURVE authentication), if it did
+        self.auth_failed = False  # ... and whether the server's authenticator refused our key
+        self._lost_since = time.monotonic()
+
+    def poll(self) -> None:
+        from zmq.utils.monitor import recv_monitor_message
+
+        while self._monitor.poll(0):
+            event = recv_monitor_message(self._monitor)["event"]
+            if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+                self.connected, self.failure = True, None
+                self.connections += 1
+            elif event == zmq.EVENT_DISCONNECTED:
+                if self.connected:
+                    self._lost_since = time.monotonic()
+                self.connected = False
+            else:
+                self.auth_failed = event == zmq.EVENT_HANDSHAKE_FAILED_AUTH
+                self.failure = "the handshake failed" + (
+                    " (authentication: is this client's key in the server's authorized/ folder, and is "
+                    "server.key the server's?)" if event == zmq.EVENT_HANDSHAKE_FAILED_AUTH else "")
+
+    def unreachable_for(self) -> float:
+        """Seconds since the server was last reachable (0 while it is)."""
+        self.poll()
+        return 0.0 if self.connected else time.monotonic() - self._lost_since
+
+    def close(self) -> None:
+        try:
+            self._socket.disable_monitor()
+        except zmq.ZMQError:
+            pass
+        self._monitor.close(linger=0)
+
+
+def _hello(socket: zmq.Socket, hello: list, settings: ClientSettings, link: ServerLink) -> wire.Message:
+    """Send the hello and wait for the welcome; gives up only when the server has been unreachable for
+    ``settings.wait`` seconds (a client may start before its server), saying every few seconds that it waits."""
+    socket.send_multipart(hello, copy=False)
+    connections = link.connections
+    last_report = time.monotonic()
+    while True:
+        if socket.poll(200):
+            msg = wire.unpack(socket.recv_multipart(copy=False), expect={"welcome", "refuse", "trigger", "bye"})
+            if msg.kind in ("welcome", "refuse"):
+                break
+            # A client restarted under the same name can receive triggers meant for its predecessor until the
+            # server has read this hello: they are not for us yet.
+            continue
+        away = link.unreachable_for()
+        if link.connections > max(connections, 1):
+            # Reconnected (a server restarted while we waited): what was queued for the old connection is lost.
+            socket.send_multipart(hello, copy=False)
+        connections = link.connections
+        if link.failure is not None and link.auth_failed:
+            # The server's authenticator turned our key down: waiting will not change that.
+            raise Refused(f"server {settings.server} refused client {settings.name}: {link.failure}")
+        if away > settings.wait:
+            why = f"; {link.failure}" if link.failure else " (is vhcap-server running there, and the address right?)"
+            raise TimeoutError(f"client {settings.name}: no server at {settings.server} for {settings.wait:g} s{why}")
+        if time.monotonic() - last_report >= WAIT_REPORT_S:
+            last_report = time.monotonic()
+            if link.connected:
+                log.info("client %s: connected to %s, waiting for its welcome (the server is busy)", settings.name,
+                         settings.server)
+            else:
+                log.info("client %s: waiting for the server at %s (%.0f s of %g s)%s", settings.name,
+                         settings.server, away, settings.wait, f": {link.failure}" if link.failure else "")
     if msg.kind == "refuse":
         raise Refused(f"server {settings.server} refused client {settings.name}: {msg.header.get('reason')}")
     return msg
@@ -149,6 +257,7 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
         from vhcap.keys import secure_client
 
         secure_client(socket, settings.keys, name=settings.key_name)
+    link = ServerLink(socket)
     socket.connect(settings.server)
     cameras = [rig[v] for v in views]
     sent_log = None
@@ -156,12 +265,12 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
     hello = wire.pack("hello", {"client": settings.name, "views": list(views), "sizes": [list(c.size) for c in cameras],
                                 "track": tracker_factory is not None, "instance": secrets.token_hex(6)})
     try:
-        welcome = _hello(socket, hello, settings)
+        welcome = _hello(socket, hello, settings, link)
         grid = grid_from_welcome(welcome)
         log.info("client %s: welcomed by %s; grid %s over %s..%s", settings.name, settings.server, grid.shape,
                  grid.lower.tolist(), grid.upper.tolist())
         pipeline = ClientPipeline(cameras, backgrounds, grid, params=params, tracker_factory=tracker_factory)
-        log.info("client %s: kernels ready in %.2f s", settings.name, pipeline.warm_up())
+        log.info("client %s: kernels ready in %.2f s", settings.name, warm_up_in_touch(socket, pipeline, settings.name))
         socket.send_multipart(wire.pack("ready", {"client": settings.name}), copy=False)
         session = str(welcome.header.get("session", ""))
         sent_log = open(settings.sent_log, "a", encoding="utf-8") if settings.sent_log else None
@@ -172,9 +281,10 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
         while True:
             if not pending and not socket.poll(500):
                 now = time.monotonic()
-                if now - last_trigger > settings.idle_timeout:
-                    log.warning("client %s: no trigger for %.0f s; the server is gone, stopping", settings.name,
-                                settings.idle_timeout)
+                away = link.unreachable_for()
+                if away > settings.idle_timeout:
+                    log.warning("client %s: the server has been unreachable for %.0f s; it is gone, stopping",
+                                settings.name, away)
                     return sent
                 if now - max(last_trigger, last_hello) > settings.rehello_after:
                     # Quiet for a while: the server may have restarted and not know us. Saying hello again is
@@ -200,7 +310,7 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
                     grid = new_grid
                     pipeline = ClientPipeline(cameras, backgrounds, grid, params=params,
                                               tracker_factory=tracker_factory)
-                    pipeline.warm_up()
+                    warm_up_in_touch(socket, pipeline, settings.name)
                 if str(msg.header.get("session", "")) != session:
                     session = str(msg.header.get("session", ""))
                     log.info("client %s: joined server session %s", settings.name, session)
@@ -240,6 +350,7 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
     finally:
         if sent_log is not None:
             sent_log.close()
+        link.close()
         socket.close(linger=500)
         for s in sources:
             s.close()

@@ -24,6 +24,16 @@ def _bounds(text: str) -> tuple[list[float], list[float]]:
     return v[:3], v[3:]
 
 
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction from 0 to 1, got {text!r}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vhcap-server",
@@ -52,8 +62,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--timeout", type=float, default=1.0,
                    help="seconds to wait for a frame's results before recording it incomplete (default: 1)")
+    p.add_argument("--min-complete", type=_fraction, default=0.9, metavar="FRACTION",
+                   help="exit with status 1 when fewer than this fraction of the frames are complete (every "
+                        "camera's data present; default: 0.9); the clients that went missing are named either way")
     p.add_argument("--recover", type=Path, default=None, metavar="RECORDING",
                    help="pack the journal a crashed server left beside RECORDING into a valid recording, then exit")
+    p.add_argument("--out", type=Path, default=None, metavar="OTHER.npz",
+                   help="with --recover: write the recording here instead (on another volume when RECORDING's is "
+                        "full); the journal is then kept, to delete once OTHER.npz is checked. Without --out it is "
+                        "removed after a successful pack, and only then")
     p.add_argument("--summary", type=Path, default=None, help="write the capture's figures as JSON here")
     p.add_argument("--fit", action="store_true",
                    help="fit the skeleton to every frame as it arrives and show it (the body from --body, or "
@@ -69,19 +86,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@console.guarded
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
     from vhcap.recording import RecordingError, recover
 
+    if args.out is not None and args.recover is None:
+        return console.fail("--out is for --recover RECORDING --out OTHER.npz")
     if args.recover is not None:
         try:
-            path = recover(args.recover)
+            path = recover(args.recover, out=args.out)
         except RecordingError as exc:
             return console.fail(str(exc))
-        from vhcap.recording import read_recording
+        from vhcap.recording import journal_dir, read_recording
 
-        console.say(f"recovered {read_recording(path).n_frames} frames into {path}")
+        kept = journal_dir(args.recover)
+        console.say(f"recovered {read_recording(path).n_frames} frames into {path}"
+                    + (f"; the journal {kept} is kept: delete it once {path} is checked" if kept.is_dir() else ""))
         return 0
     if args.calib is None:
         return console.fail("--calib rig.toml is required")
@@ -96,19 +118,17 @@ def main(argv: list[str] | None = None) -> int:
         rig = load_rig(args.calib)
         lo, hi = args.bounds if args.bounds is not None else floor_box(rig)
         grid = VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=args.grid)
-    except (RigError, ValueError, OSError) as exc:
+    except (RigError, ValueError) as exc:  # an OSError (no such file) is an error line from console.guarded
         return console.fail(str(exc))
     host = args.bind.split("://")[-1].split(":")[0]
     if host not in ("127.0.0.1", "localhost", "[::1]") and args.keys is None:
         log.warning("listening on %s without --keys: any machine that reaches this port can send frames to this "
                     "server and read what it sends; make keys with `vhcap keys DIR` and pass --keys DIR", args.bind)
     view = rr = fit = None
-    if not args.headless:
-        import rerun as rr
+    from vhcap.server.view import LiveView, setup_viewer
 
-        from vhcap.server.view import LiveView
-
-        rr.script_setup(args, "vhcap")
+    rr = setup_viewer(args, "vhcap")
+    if rr is not None:
         view = LiveView(rr, rig, grid)
     if args.fit:
         from vhcap.fitter.body import BodyError, read_body
@@ -139,11 +159,31 @@ def main(argv: list[str] | None = None) -> int:
         return console.fail(str(exc))
     if fit is not None:
         stats.latency_ms["fit"] = fit.fit_ms
-    text = summary_json(stats, session=server.session)
+    stopped = server.writer.stopped if server.writer is not None else None
+    if stopped is not None:  # the disk filled up, while capturing or packing: what is safe, and how to recover it
+        stats.disk_full, stats.frames_safe = stopped.disk_full, stopped.frames_safe
+        if args.summary is not None:
+            try:
+                args.summary.write_text(summary_json(stats, session=server.session))
+            except OSError as exc:  # likely on the same full volume: the error line below matters more
+                args.summary.unlink(missing_ok=True)
+                log.warning("could not write %s: %s", args.summary, exc.strerror or exc)
+        return console.fail(str(stopped), code=1)
+    missing = server.missing_report()
+    for line in missing:
+        log.warning("%s", line)
+    enough = stats.frames > 0 and stats.complete_fraction >= args.min_complete
+    text = summary_json(stats, session=server.session, missing_clients=missing, min_complete=args.min_complete,
+                        enough_complete=enough)
     if args.summary is not None:
         args.summary.write_text(text)
     console.say(f"captured {stats.frames} frames ({stats.complete} complete, {stats.incomplete} incomplete) "
-                f"at {stats.fps:.1f} fps" + (f" into {args.record}" if args.record else ""))
+                f"at {stats.fps:.1f} fps" + (f" into {args.record}" if args.record else "")
+                + (f", after {stats.warm_up_s:.1f} s warming up" if stats.warm_up_s >= 1.0 else ""))
+    if not enough:
+        return console.fail(f"only {stats.complete} of {stats.frames} frames are complete "
+                            f"({100 * stats.complete_fraction:.0f} %; --min-complete asks for "
+                            f"{100 * args.min_complete:.0f} %)" + (f": {missing[0]}" if missing else ""), code=1)
     return 0
 
 

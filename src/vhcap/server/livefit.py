@@ -38,6 +38,21 @@ class LiveFit:
 
         self.fit_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)  # the recent frames: a long capture stays flat
 
+    def warm_up(self, record: FrameRecord) -> None:
+        """Compile the fit's kernels before the capture: estimate a body from ``record`` (a made-up init-pose frame,
+        see :meth:`vhcap.server.server.CaptureServer.warm_up`) and fit it a few times with a throwaway fitter; the
+        capture's own state is not touched."""
+        from vhcap.fitter.body import BodyDims, BodyError, estimate_body
+
+        occupancy = self._occupancy(record)
+        try:
+            body = estimate_body(record.features3d[None], [occupancy] if occupancy is not None else [], self.grid)
+        except BodyError:
+            body = BodyDims()
+        fitter = self._make(body)
+        for _ in range(2):
+            fitter.fit_frame(occupancy, record.features3d, record.confidence3d)
+
     def _occupancy(self, record: FrameRecord) -> np.ndarray | None:
         return rle.decode(record.hull_rle, self.grid) if record.hull_rle else None
 
@@ -78,14 +93,22 @@ class LiveFit:
         self._init_features, self._init_hulls = [], []
 
 
-def chain(*hooks):
-    """One ``on_frame`` hook calling several in turn (None entries skipped)."""
-    hooks = [h for h in hooks if h is not None]
-    if not hooks:
-        return None
+class _Chain:
+    def __init__(self, hooks) -> None:
+        self.hooks = hooks
 
-    def call(record: FrameRecord) -> None:
-        for h in hooks:
+    def __call__(self, record: FrameRecord) -> None:
+        for h in self.hooks:
             h(record)
 
-    return call
+    def warm_up(self, record: FrameRecord) -> None:
+        for h in self.hooks:
+            if hasattr(h, "warm_up"):
+                h.warm_up(record)
+
+
+def chain(*hooks):
+    """One ``on_frame`` hook calling several in turn (None entries skipped), and their ``warm_up`` where they have
+    one; None when there are none."""
+    hooks = [h for h in hooks if h is not None]
+    return _Chain(hooks) if hooks else None

@@ -19,20 +19,22 @@ import logging
 import resource
 import secrets
 import signal
+import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import zmq
 
-from vhcap import wire
+from vhcap import rle, wire
 from vhcap.calib import Rig, dumps_rig
 from vhcap.grid import VoxelGrid
-from vhcap.pipeline import ClientFrame, FeaturePredictor, Triangulator, merge_frame
-from vhcap.recording import STATUS_COMPLETE, FrameRecord, RecordingWriter
+from vhcap.pipeline import ClientFrame, FeaturePredictor, Triangulator, merge_frame, warm_up_parts
+from vhcap.recording import (LOW_DISK_SECONDS, STATUS_COMPLETE, FrameRecord, RecordingFull, RecordingWriter,
+                             estimate_frame_bytes, room_for)
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +44,9 @@ SERVER_MAX_MESSAGE_FLOOR = 4 * 1024 * 1024
 LATENCY_WINDOW, MAX_STAGES = 4096, 32
 #: Messages queued per peer in each direction (ZeroMQ's high-water marks).
 RECEIVE_QUEUE = 256
+#: A client that joined and is still compiling its kernels says ``warming`` every couple of seconds; while one has
+#: been heard from within this many seconds, the server waits for it beyond ``wait_clients``.
+WARMING_GRACE_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -79,7 +84,27 @@ class CaptureStats:
     bad_messages: int = 0
     refused: int = 0
     seconds: float = 0.0
+    warm_up_s: float = 0.0  # compiling and loading the server's kernels, before the first trigger (not in fps)
+    disk_full: bool = False  # the recording stopped the capture: its volume filled up
+    frames_safe: int | None = None  # when the recording stopped the capture: the frames its journal keeps
     latency_ms: dict[str, deque[float]] = field(default_factory=dict)
+    #: Per view that was missing from some frames: {"frames": how many, "first": the first such frame, "last": the
+    #: last, "since": the frame its current (or last) gap began}.
+    missing: dict[str, dict[str, int]] = field(default_factory=dict)
+
+    def note_missing(self, frame: int, views: Sequence[str], present: Sequence[bool]) -> None:
+        for view, here in zip(views, present):
+            if here:
+                continue
+            gap = self.missing.setdefault(view, {"frames": 0, "first": frame, "last": frame, "since": frame})
+            if gap["last"] != frame - 1 and gap["frames"]:
+                gap["since"] = frame
+            gap["frames"] += 1
+            gap["last"] = frame
+
+    @property
+    def complete_fraction(self) -> float:
+        return self.complete / self.frames if self.frames else 0.0
 
     def note(self, stage: str, ms: float) -> None:
         """One latency sample; only the last LATENCY_WINDOW per stage are kept, and at most MAX_STAGES stages (the
@@ -97,6 +122,7 @@ class CaptureStats:
     def summary(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k != "latency_ms"}
         d["fps"] = self.fps
+        d["complete_fraction"] = self.complete_fraction
         d["latency_ms"] = {k: float(np.median(list(v))) for k, v in self.latency_ms.items() if v}
         d["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kilobytes
         return d
@@ -161,7 +187,7 @@ class CaptureServer:
         identity = parts[0].bytes
         try:
             return identity, wire.unpack(parts[1:], max_buffer_bytes=max(SERVER_MAX_MESSAGE_FLOOR, 2 * self.grid.n_voxels),
-                                         expect={"hello", "ready", "result", "bye"})
+                                         expect={"hello", "warming", "ready", "result", "bye"})
         except wire.WireError as exc:
             self.stats.bad_messages += 1
             log.warning("dropped a bad message from %r: %s", identity[:40], exc)
@@ -175,7 +201,11 @@ class CaptureServer:
         client = self.clients.get(name) if isinstance(name, str) else None
         if client is None or client.identity != identity:
             self.stats.bad_messages += 1
-            log.warning("dropped a ready from an unknown client %r", str(name)[:40])
+            log.warning("dropped a %s from an unknown client %r", msg.kind, str(name)[:40])
+            return
+        client.heard = time.monotonic()
+        if msg.kind == "warming":
+            log.debug("client %s is still warming up", name)
             return
         client.ready = True
         log.info("client %s is ready", msg.header.get("client"))
@@ -200,7 +230,7 @@ class CaptureServer:
             for other in [n for n, c in self.clients.items() if n != name and set(c.views) & set(views)]:
                 log.info("client %s takes over view(s) of client %s, which is gone", name, other)
                 del self.clients[other]  # inactive (else the hello was refused): forget it, so names do not pile up
-            self.clients[name] = _Client(identity=identity, views=views,
+            self.clients[name] = _Client(identity=identity, views=views, heard=time.monotonic(),
                                          instance=instance if isinstance(instance, str) else None)
             log.info("client %s %s with views %s", name, "rejoined" if known is not None else "joined",
                      ", ".join(views))
@@ -235,18 +265,76 @@ class CaptureServer:
         self._stop = True
 
     def wait_for_clients(self) -> None:
+        """Until ``clients`` clients are ready. After ``wait_clients`` seconds, start with those that are, or give up
+        when none is; but not while a client that joined is still warming up and saying so (its first start on a
+        fresh install compiles for a minute or more)."""
         deadline = time.monotonic() + self.settings.wait_clients
         while sum(c.ready for c in self.clients.values()) < self.settings.clients and not self._stop:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            now = time.monotonic()
+            warming = [n for n, c in self.clients.items() if not c.ready and now - c.heard < WARMING_GRACE_S]
+            if now >= deadline and not warming:
                 n_ready = sum(c.ready for c in self.clients.values())
                 if not n_ready:
                     raise TimeoutError(f"no client got ready within {self.settings.wait_clients:g} s on {self.endpoint}")
                 log.warning("only %d of %d clients are ready; starting anyway", n_ready, self.settings.clients)
                 return
-            got = self._receive(int(min(remaining, 0.5) * 1000))
-            if got and got[1] is not None and got[1].kind in ("hello", "ready"):
+            got = self._receive(500)
+            if got and got[1] is not None and got[1].kind in ("hello", "warming", "ready"):
                 self._handle(*got, frame=-1, t_trigger=0.0)
+
+    def warm_up(self) -> float:
+        """Run once every kernel a frame runs on the server (merge and RLE, triangulation, the prediction, and the
+        ``on_frame`` hook's own through its ``warm_up(record)``: the live view's decoding, the live fit) on a made-up
+        frame (:func:`vhcap.pipeline.warm_up_parts`), touching nothing of the capture. On a fresh install numba
+        compiles them on first use, 16-30 s on two cores: inside the capture that stalled the first frame until the
+        clients gave up. Returns the seconds it took."""
+        t0 = time.perf_counter()
+        record = merge_frame(self.rig, self.grid, -1, 0.0, warm_up_parts(self.rig, self.grid), {},
+                             triangulate=self.triangulate)
+        if self.predictor is not None:
+            predictor = FeaturePredictor(fps=self._predict_fps)
+            for _ in range(3):
+                predictor.update(record.features3d, record.confidence3d)
+                predictor.predicted()
+        rle.decode(record.hull_rle, self.grid)
+        hook_warm_up = getattr(self.on_frame, "warm_up", None)
+        if hook_warm_up is not None:
+            hook_warm_up(record)
+        return time.perf_counter() - t0
+
+    def _warm_up_while_waiting(self) -> None:
+        """:meth:`warm_up` in a thread while the clients join (they warm up their own kernels meanwhile); returns
+        once both are done, answering hellos all the while. A failing warm-up is logged, not fatal: the capture
+        then compiles as it goes, as before."""
+        result: dict[str, object] = {}
+
+        def work() -> None:
+            try:
+                result["seconds"] = self.warm_up()
+            except Exception as exc:  # noqa: BLE001 - logged with its traceback below, in the main thread
+                result["error"] = exc
+
+        thread = threading.Thread(target=work, name="vhcap-server-warm-up", daemon=True)
+        t0 = time.monotonic()
+        thread.start()
+        self.wait_for_clients()
+        said = time.monotonic()
+        while thread.is_alive() and not self._stop:
+            got = self._receive(200)
+            if got and got[1] is not None and got[1].kind in ("hello", "warming", "ready"):
+                self._handle(*got, frame=-1, t_trigger=0.0)
+            if time.monotonic() - said > 5.0:
+                log.info("still compiling the server's kernels (%.0f s so far; once per install, later starts load "
+                         "them from numba's cache)", time.monotonic() - t0)
+                said = time.monotonic()
+        if self._stop:
+            return  # stopped while compiling: the thread is a daemon, and nothing waits for its result
+        thread.join()
+        if "error" in result:
+            log.error("warming up the server's kernels failed; the first frames may be late", exc_info=result["error"])
+        else:
+            self.stats.warm_up_s = float(result.get("seconds", 0.0))
+            log.info("server kernels ready in %.2f s", self.stats.warm_up_s)
 
     def capture_frame(self, frame: int) -> FrameRecord | None:
         """Trigger one frame, collect and merge it. None when every client has run out of frames."""
@@ -339,7 +427,7 @@ class CaptureServer:
     def _dispatch(self, identity: bytes, msg: wire.Message, frame: int, t_trigger: float):
         """Act on one message while frame ``frame`` is being collected: (client name, its part) for a result of this
         frame (the part is True for an end-of-file notice), (name, None) for a bye, (None, None) otherwise."""
-        if msg.kind in ("hello", "ready"):
+        if msg.kind in ("hello", "warming", "ready"):
             self._handshake(identity, msg)
             return None, None
         name = msg.header.get("client")
@@ -378,6 +466,13 @@ class CaptureServer:
             self.stats.bad_messages += 1
             log.warning("dropped a malformed result of frame %d from %s", frame, name)
             return None
+        try:  # here, inside the guarded handler: a bad hull must not reach the merge, outside it
+            rle.check(a["hull"], self.grid)
+        except rle.RLEError as exc:
+            self.stats.bad_messages += 1
+            log.warning("dropped the result of frame %d from %s: its hull is no hull of this grid: %s", frame, name,
+                        exc)
+            return None
         client.frames += 1
         if self.on_preview is not None:
             for k, view in enumerate(client.views):
@@ -398,7 +493,8 @@ class CaptureServer:
         """Capture until ``frames``, the end of every client's files, or SIGINT/SIGTERM; then close the recording."""
         previous = {sig: signal.signal(sig, self.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            self.wait_for_clients()
+            self._warm_up_while_waiting()
+            self.check_disk()
             t0 = time.perf_counter()
             frame = 0
             period = 1.0 / self.settings.fps if self.settings.fps > 0 else 0.0
@@ -425,20 +521,69 @@ class CaptureServer:
                 self.auth.stop()
         return self.stats
 
+    def check_disk(self, frame_bytes: float | None = None) -> float | None:
+        """Warn when the recording's volume holds less than LOW_DISK_SECONDS of capture at the trigger rate (30 fps,
+        a camera's, when triggering as fast as the clients answer), saying how long it lasts. ``frame_bytes``: as
+        measured on the frames recorded so far, else a generous estimate from the grid. Returns the seconds the free
+        space holds (None without a recording)."""
+        if self.writer is None:
+            return None
+        how = "measured" if frame_bytes is not None else "estimated from the grid"
+        if frame_bytes is None:
+            frame_bytes = estimate_frame_bytes(self.grid.shape, self.grid.lower, self.grid.upper,
+                                               n_views=len(self.rig.names))
+        try:
+            free, seconds = room_for(self.writer.path, frame_bytes, fps=self._predict_fps)
+        except OSError as exc:
+            log.warning("cannot tell the free space for %s: %s", self.writer.path, exc)
+            return None
+        if seconds < LOW_DISK_SECONDS:
+            log.warning("only %s free for %s: at %.1f kB a frame (%s) and %g fps that holds about %s of capture "
+                        "(in the journal, and in the recording packed from it at the end); the recording stops the "
+                        "capture when the disk is full",
+                        f"{free / 1e6:.1f} MB" if free >= 1e6 else f"{free // 1000} kB", self.writer.path,
+                        frame_bytes / 1e3, how, self._predict_fps,
+                        f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.2g} s")
+        return seconds
+
     def _keep(self, record: FrameRecord) -> None:
         self.stats.frames += 1
         if record.status == STATUS_COMPLETE:
             self.stats.complete += 1
         else:
             self.stats.incomplete += 1
-        if self.writer is not None:
+            self.stats.note_missing(record.frame, self.rig.names, np.isfinite(record.capture_times))
+        if self.writer is not None and self.writer.stopped is None:
             t = time.perf_counter()
-            self.writer.append(record)
-            self._lap("record", t)
+            try:
+                self.writer.append(record)
+            except RecordingFull as exc:  # the journal is synced up to the last whole frame; run() closes the rest
+                self.stats.disk_full, self.stats.frames_safe = exc.disk_full, exc.frames_safe
+                log.warning("frame %d could not be recorded; stopping the capture", record.frame)
+                self._stop = True
+            else:
+                self._lap("record", t)
+                if self.writer.n_frames == 30:  # a second in: the free space again, at the frames' measured size
+                    self.check_disk(self.writer.n_bytes / self.writer.n_frames)
         if self.on_frame is not None:
             t = time.perf_counter()
             self.on_frame(record)
             self._lap("view", t)
+
+    def missing_report(self) -> list[str]:
+        """One line per client (or camera with no client) whose views were missing from frames of the capture:
+        which, from which frame, and how many frames."""
+        owner = {v: name for name, c in self.clients.items() for v in c.views}
+        by_owner: dict[str, list[str]] = {}
+        for view in self.stats.missing:
+            by_owner.setdefault(owner.get(view, ""), []).append(view)
+        lines = []
+        for name, views in by_owner.items():
+            gap = self.stats.missing[views[0]]
+            who = f"client {name} ({', '.join(views)})" if name else f"camera(s) {', '.join(views)} (no client joined)"
+            lines.append(f"{who} missing from {gap['frames']} of {self.stats.frames} frames, first at frame "
+                         f"{gap['first']}, last from frame {gap['since']} to {gap['last']}")
+        return lines
 
 
 def summary_json(stats: CaptureStats, **extra) -> str:

@@ -8,6 +8,13 @@ from __future__ import annotations
 
 import argparse
 import collections
+import logging
+import os
+import shutil
+import socket as socketlib
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -16,6 +23,8 @@ from vhcap.calib import Rig
 from vhcap.grid import VoxelGrid, occupied_centres
 from vhcap.recording import STATUS_COMPLETE, FrameRecord
 
+log = logging.getLogger(__name__)
+
 _PART_COLOURS = np.array([[255, 210, 60], [60, 220, 255], [255, 120, 40], [120, 255, 120], [255, 80, 200]], np.uint8)
 
 
@@ -23,6 +32,50 @@ def add_rerun_args(parser: argparse.ArgumentParser) -> None:
     import rerun as rr
 
     rr.script_add_args(parser)
+
+
+def has_display() -> bool:
+    """Whether a native window can open here (on Linux: an X11 or Wayland display is set)."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def viewer_command(port: int) -> list[str]:
+    """The native rerun viewer on ``port`` of 127.0.0.1 only (rerun's own spawn listens on every interface)."""
+    exe = shutil.which("rerun", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
+    base = [exe] if exe else [sys.executable, "-m", "rerun"]
+    return [*base, "--port", str(port), "--bind", "127.0.0.1", "--memory-limit", "75%", "--expect-data-soon"]
+
+
+def setup_viewer(args: argparse.Namespace, application_id: str):
+    """Start rerun as the viewer flags ask (``--save``, ``--connect``, ``--serve``, ``--stdout``; ``--headless``: no
+    view), else spawn the native viewer on 127.0.0.1 when there is a display. Returns the rerun module, or None when
+    nothing is shown. Without a display and without a flag nothing is spawned (it would fail after seconds, with a
+    port open on every interface meanwhile); the log says once how to watch instead."""
+    import rerun as rr
+
+    sink = args.stdout or args.serve or args.connect or args.save is not None
+    if args.headless and not sink:
+        return None
+    if sink:
+        if args.serve:
+            log.warning("--serve: rerun's web viewer and its gRPC server listen on every interface of this machine")
+        rr.script_setup(args, application_id)
+        return rr
+    if not has_display():
+        log.warning("no display here (neither DISPLAY nor WAYLAND_DISPLAY is set), so no viewer is started. To watch: "
+                    "--save capture.rrd (open it later with `rerun capture.rrd`), --connect --url "
+                    "rerun+http://VIEWER_PC:9876/proxy (a viewer running on another PC), or --serve (a web viewer "
+                    "served from this machine)")
+        return None
+    with socketlib.socket(socketlib.AF_INET, socketlib.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    subprocess.Popen(viewer_command(port), stdin=subprocess.DEVNULL, start_new_session=True)
+    rr.init(application_id, default_enabled=True, strict=True)
+    rr.connect_grpc(f"rerun+http://127.0.0.1:{port}/proxy")
+    return rr
 
 
 def log_rig(rr, rig: Rig) -> None:
@@ -43,6 +96,12 @@ class LiveView:
         self.trails = [collections.deque(maxlen=trail_frames) for _ in PART_NAMES]
         self.occupancy = np.empty(grid.shape, np.bool_)
         log_rig(rr, rig)
+
+    def warm_up(self, record: FrameRecord) -> None:
+        """The per-frame work that compiles (decoding the hull, its voxel centres), without logging anything."""
+        if record.hull_rle:
+            rle.decode(record.hull_rle, self.grid, out=self.occupancy)
+            occupied_centres(self.grid, self.occupancy)
 
     def preview(self, frame: int, view: str, jpeg: bytes, png: bytes) -> None:
         """A view's current image and silhouette, shown in its camera frustum (sent every few frames)."""
