@@ -65,8 +65,8 @@ def registered_server(ctx, name: str, *, triangulate=None, **settings):
 
     import zmq
 
-    from vhcap import wire
-    from vhcap.grid import VoxelGrid
+    from vhcap.formats import wire
+    from vhcap.formats.grid import VoxelGrid
     from vhcap.server.server import CaptureServer, ServerSettings
     from vhcap.synth.studio import studio_rig
 

@@ -6,13 +6,21 @@ import cv2
 import numpy as np
 import pytest
 
-from vhcap.background import (
-    BACKGROUND_FORMAT_VERSION, MIN_BACKGROUND_FRAMES, BackgroundError, BackgroundModel, background_from_frames,
-    background_from_images, background_from_source, background_from_video, load_background, save_background,
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
+from vhcap.stages.background import (
+    BACKGROUND_FORMAT_VERSION,
+    MIN_BACKGROUND_FRAMES,
+    BackgroundError,
+    BackgroundModel,
+    background_from_frames,
+    background_from_images,
+    background_from_source,
+    background_from_video,
+    load_background,
+    save_background,
     take_backgrounds,
 )
-from vhcap.take import Take
-from vhcap.video import read_video
 
 
 def _write_video(path, frames, fps=10.0):

@@ -1,4 +1,4 @@
-"""Tests for vhcap.bvh: parsing, errors, forward kinematics, unit/up guesses, world conversion, writing."""
+"""Tests for vhcap.formats.bvh: parsing, errors, forward kinematics, unit/up guesses, world conversion, writing."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from vhcap.bvh import (
+from vhcap.formats.bvh import (
     UNITS,
     Bvh,
     BvhError,

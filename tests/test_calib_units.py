@@ -9,8 +9,19 @@ import pytest
 from vhcap.calib import Rig
 from vhcap.calib.board import Board, BoardError, detect
 from vhcap.calib.bundle import Observations, adjust, project, rotation_matrices
-from vhcap.calib.importers import ImportError_, import_rig, load_easymocap, save_easymocap, save_pose2sim
-from vhcap.synth.calibration import BoardView, floor_poses, intrinsics_poses, render_board
+from vhcap.calib.importers import (
+    ImportError_,
+    import_rig,
+    load_easymocap,
+    save_easymocap,
+    save_pose2sim,
+)
+from vhcap.synth.calibration import (
+    BoardView,
+    floor_poses,
+    intrinsics_poses,
+    render_board,
+)
 from vhcap.synth.render import Light
 from vhcap.synth.studio import sensor_image, studio_rig
 

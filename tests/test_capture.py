@@ -8,16 +8,14 @@ import sys
 import time
 
 import numpy as np
-import pytest
 import zmq
 
-from vhcap import wire
-from vhcap.grid import VoxelGrid
-from vhcap.live import LiveRun, capture_take, free_port
-from vhcap.pipeline import process_take
-from vhcap.recording import STATUS_COMPLETE, journal_dir, read_recording
-from vhcap.grid import floor_box
-from vhcap.take import Take
+from vhcap.formats import wire
+from vhcap.formats.grid import VoxelGrid, floor_box
+from vhcap.formats.recording import STATUS_COMPLETE, journal_dir, read_recording
+from vhcap.formats.take import Take
+from vhcap.tools.live import LiveRun, capture_take, free_port
+from vhcap.tools.single_process import process_take
 
 GRID = 32  # small grid: these tests are about processes and messages, the hull tests check carving
 
@@ -158,7 +156,7 @@ def test_sigint_finishes_the_recording_and_sigkill_leaves_a_recoverable_journal(
 
 
 def test_demo_runs_the_whole_system_and_scores_it(tmp_path, capsys):
-    from vhcap import cli
+    from vhcap.tools import cli
 
     assert cli.main(["demo", "--out", str(tmp_path / "demo"), "--frames", "12", "--json"]) == 0
     import json
@@ -179,7 +177,7 @@ def test_previews_decode_to_the_views_image_and_silhouette(tiny_take):
     import cv2
 
     from vhcap.clients.client import previews
-    from vhcap.video import read_video
+    from vhcap.formats.video import read_video
 
     take = Take(tiny_take)
     frame = read_video(take.video_path("cam_0"), frames=[3])[0]
@@ -191,7 +189,7 @@ def test_previews_decode_to_the_views_image_and_silhouette(tiny_take):
 
 
 def test_curve_keys_let_known_clients_in_and_keep_strangers_out(tiny_take, tmp_path):
-    from vhcap.keys import make_keys
+    from vhcap.formats.keys import make_keys
 
     make_keys(tmp_path / "keys", 2)
     make_keys(tmp_path / "other", 1)  # a client key the server has never seen...

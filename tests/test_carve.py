@@ -8,12 +8,18 @@ import numpy as np
 import pytest
 
 from vhcap.calib import Camera
-from vhcap.carve import (
-    OUTSIDE, CarveError, Carver, build_projection_tables, carve, choose_method, projection_table,
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.take import Take
+from vhcap.stages.carve import (
+    OUTSIDE,
+    CarveError,
+    Carver,
+    build_projection_tables,
+    carve,
+    choose_method,
+    projection_table,
 )
-from vhcap.grid import VoxelGrid
 from vhcap.synth.body import inside_body
-from vhcap.take import Take
 
 KERNELS = ("dense", "hierarchical")
 
@@ -292,8 +298,8 @@ def test_the_tiny_take_hull_keeps_the_body(tiny_take):
 
 
 def test_the_hull_scores_of_vhcap_eval_on_the_tiny_take(tiny_take):
-    from vhcap import evaluate
     from vhcap.synth.body import inside_body as exact
+    from vhcap.tools import evaluate
 
     take = Take(tiny_take)
     frames = evaluate.hull_frames(take, max_frames=4)

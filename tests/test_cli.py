@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vhcap import cli as vhcap_cli
 from vhcap.calib import cli as calib_cli
 from vhcap.clients import cli as client_cli
 from vhcap.fitter import cli as fit_cli
 from vhcap.server import cli as server_cli
 from vhcap.synth import cli as synth_cli
+from vhcap.tools import cli as vhcap_cli
 
 SCRIPTS = ("vhcap", "vhcap-synth", "vhcap-calib", "vhcap-client", "vhcap-server", "vhcap-fit")
 

@@ -7,8 +7,8 @@ from collections import deque
 
 import zmq
 
-from vhcap import wire
 from vhcap.clients.client import _newest
+from vhcap.formats import wire
 
 
 def test_a_welcome_behind_a_trigger_waits_and_stale_triggers_are_skipped():

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from vhcap.demo import ensure_take
 from vhcap.synth.studio import TakeSettings, studio_version
+from vhcap.tools.demo import ensure_take
 
 
 def test_the_demo_take_is_rendered_again_when_the_studio_changed(tmp_path):

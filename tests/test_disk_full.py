@@ -23,14 +23,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-
 from conftest import cylinder_occupancy, registered_server
-from vhcap import rle, wire
+
 from vhcap.calib import dumps_rig
-from vhcap.grid import VoxelGrid
-from vhcap.recording import (
-    _MAGIC, STATUS_COMPLETE, FrameRecord, RecordingError, RecordingFull, RecordingWriter, estimate_frame_bytes,
-    journal_dir, read_journal, read_recording, recover,
+from vhcap.formats import rle, wire
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.recording import (
+    _MAGIC,
+    STATUS_COMPLETE,
+    FrameRecord,
+    RecordingError,
+    RecordingFull,
+    RecordingWriter,
+    estimate_frame_bytes,
+    journal_dir,
+    read_journal,
+    read_recording,
+    recover,
 )
 from vhcap.synth.studio import studio_rig
 
@@ -239,7 +248,7 @@ def test_a_writer_that_cannot_start_says_so(tmp_path, monkeypatch):
     def no_room(path, text):
         raise _enospc()
 
-    monkeypatch.setattr("vhcap.recording.write_text_atomic", no_room)
+    monkeypatch.setattr("vhcap.formats.recording.write_text_atomic", no_room)
     with pytest.raises(RecordingError, match=r"cannot start the recording \(No space left on device\)"):
         RecordingWriter(tmp_path / "rec.npz", _meta())
     assert not journal_dir(tmp_path / "rec.npz").exists()  # so that the next capture is not refused for it
@@ -358,9 +367,9 @@ class _ServerOnAFullDisk:
 
 
 def test_vhcap_server_ends_with_one_error_line_on_a_full_disk(tmp_path, monkeypatch, capsys):
-    from vhcap.server import cli, server
+    from vhcap.server import cli
 
-    monkeypatch.setattr(server, "CaptureServer", _ServerOnAFullDisk)
+    monkeypatch.setattr(cli, "CaptureServer", _ServerOnAFullDisk)
     record = tmp_path / "rec.npz"
     code = cli.main(["--calib", str(Path(__file__).parents[1] / "fixtures" / "tiny_take" / "rig.toml"), "--record",
                      str(record), "--grid", "8", "--headless", "--summary", str(tmp_path / "summary.json")])
@@ -396,7 +405,7 @@ def test_the_frame_size_estimate_covers_a_person_sized_hull():
     body = [((0, 0, 0.9), (0, 0, 1.5)), ((0.1, 0, 0.05), (0.1, 0, 0.9)), ((-0.1, 0, 0.05), (-0.1, 0, 0.9)),
             ((-0.8, 0, 1.4), (0.8, 0, 1.4)), ((0, 0, 1.55), (0, 0, 1.75))]
     segments = [(np.array(a, float), np.array(b, float)) for a, b in body]
-    from vhcap.recording import _encode_record
+    from vhcap.formats.recording import _encode_record
 
     for n in (32, 64, 128):
         grid = VoxelGrid(lower=(-1.2, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=n)
@@ -465,10 +474,10 @@ def test_a_live_capture_onto_a_tiny_volume_stops_with_one_error_and_recovers_els
                                                                                       tmp_path):
     """Real server and clients on the committed take (16 frames at 32^3, about 1.1 kB each) recording onto a 12 kB
     tmpfs: the journal fills up after a few frames."""
-    from vhcap.grid import floor_box
-    from vhcap.live import LiveRun, free_port
-    from vhcap.pipeline import process_take
-    from vhcap.take import Take
+    from vhcap.formats.grid import floor_box
+    from vhcap.formats.take import Take
+    from vhcap.tools.live import LiveRun, free_port
+    from vhcap.tools.single_process import process_take
 
     volume = small_volume(12)
     record = volume / "rec.npz"

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from vhcap import PART_NAMES
-from vhcap.features import FeatureParams, FeatureTracker
+from vhcap.stages.features import FeatureParams, FeatureTracker
+from vhcap.stages.track import TRACKED, ViewObservation
 from vhcap.synth.studio import studio_rig
-from vhcap.track import TRACKED, ViewObservation
 
 _L_FOOT = 3
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from vhcap import PART_NAMES
-from vhcap.features import FeatureParams, FeatureTracker
-from vhcap.motion_filter import BRIDGED, FRESH, FilterParams, TrackFilters
+from vhcap.stages.features import FeatureParams, FeatureTracker
+from vhcap.stages.motion_filter import BRIDGED, FRESH, FilterParams, TrackFilters
+from vhcap.stages.track import TRACKED, ViewObservation
 from vhcap.synth.studio import studio_rig
-from vhcap.track import TRACKED, ViewObservation
 
 _L_FOOT = 3
 PARTS = np.array([[0.0, 0.0, 1.62], [0.75, 0.0, 1.4], [-0.75, 0.0, 1.4], [0.1, 0.0, 0.06], [-0.1, 0.0, 0.06]])

@@ -4,14 +4,13 @@ tracks' identities instead of the facing-the-camera side rules, and the part-swa
 from __future__ import annotations
 
 import numpy as np
+from test_track import START, disc_centre, draw, make_tracker
 
 from vhcap import PART_NAMES
-from vhcap.features import FeatureParams, FeatureTracker, _swap_observation
+from vhcap.stages.features import FeatureParams, FeatureTracker, _swap_observation
+from vhcap.stages.track import LOST as LOST_2D
+from vhcap.stages.track import TRACKED, ViewObservation
 from vhcap.synth.studio import studio_rig
-from vhcap.track import LOST as LOST_2D
-from vhcap.track import TRACKED, ViewObservation
-
-from test_track import START, disc_centre, draw, make_tracker
 
 _L_HAND, _R_HAND, _L_FOOT, _R_FOOT = 1, 2, 3, 4
 

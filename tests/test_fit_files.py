@@ -10,12 +10,19 @@ import numpy as np
 import pytest
 
 from vhcap import JOINT_NAMES
-from vhcap.bvh import format_bvh, parse_bvh, world_positions
 from vhcap.fitter.body import BodyDims, BodyError, format_body, read_body, write_body
 from vhcap.fitter.skeleton import (
-    BONE_NAMES, FILE_FROM_WORLD, JOINT_BONES, forward_kinematics, joints_from_transforms, local_from_global,
-    rest_skeleton, rotation_about, to_bvh,
+    BONE_NAMES,
+    FILE_FROM_WORLD,
+    JOINT_BONES,
+    forward_kinematics,
+    joints_from_transforms,
+    local_from_global,
+    rest_skeleton,
+    rotation_about,
+    to_bvh,
 )
+from vhcap.formats.bvh import format_bvh, parse_bvh, world_positions
 
 
 def test_body_toml_round_trip(tmp_path):

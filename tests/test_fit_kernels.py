@@ -6,15 +6,26 @@ import math
 
 import numpy as np
 import pytest
+from conftest import cylinder_occupancy
 
 from vhcap.fitter.body import BodyDims
 from vhcap.fitter.layer2 import (
-    SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, fit_limbs, sample_cylinders, twist_of,
+    SEARCH_GLOBAL,
+    SEARCH_LOCAL,
+    SEARCH_NONE,
+    Layer2Params,
+    fit_limbs,
+    sample_cylinders,
+    twist_of,
 )
 from vhcap.fitter.skeleton import rotation_about, torso_rotation
-from vhcap.fitter.torso import TorsoParams, _rigid_counts, torso_rotations, torso_samples
-from vhcap.grid import VoxelGrid, occupancy_at
-from conftest import cylinder_occupancy
+from vhcap.fitter.torso import (
+    TorsoParams,
+    _rigid_counts,
+    torso_rotations,
+    torso_samples,
+)
+from vhcap.formats.grid import VoxelGrid, occupancy_at
 
 GRID = VoxelGrid(lower=np.array([-1.0, -1.0, 0.0]), upper=np.array([1.0, 1.0, 2.0]), shape=(20, 22, 24))
 REST_DIR = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, -1.0], [0, 0, -1.0]])

@@ -3,7 +3,6 @@ without the layer-2 twist), and vhcap-fit on the committed tiny take."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
@@ -11,7 +10,7 @@ from vhcap import JOINT_NAMES
 from vhcap.fitter.body import BodyDims, estimate_body, read_body
 from vhcap.fitter.filter import FRESH, LOST, PREDICTED, FeatureFilter, FilterParams
 from vhcap.fitter.fit import FitParams, Fitter
-from vhcap.grid import VoxelGrid
+from vhcap.formats.grid import VoxelGrid
 
 ELBOWS_KNEES = [JOINT_NAMES.index(n) for n in ("l_elbow", "r_elbow", "l_knee", "r_knee")]
 
@@ -36,11 +35,11 @@ def test_filter_tracks_predicts_then_holds():
 def true_body_motion():
     """Init pose then squatting, of the synthetic body; occupancy = the true body at the voxel centres (no cameras),
     features = head centre and skin centroids, as tracking would report them."""
-    from vhcap.fitter.synthetic import body_frames
-    from vhcap.grid import floor_box
+    from vhcap.formats.grid import floor_box
     from vhcap.synth.body import BodyShape
     from vhcap.synth.motions import procedural_motion, with_init
     from vhcap.synth.studio import studio_rig
+    from vhcap.tools.synthetic import body_frames
 
     lo, hi = floor_box(studio_rig())
     grid = VoxelGrid(np.array(lo), np.array(hi), 64)
@@ -111,7 +110,7 @@ def test_vhcap_fit_end_to_end_on_the_tiny_take(tiny_take, tmp_path):
     from vhcap.fitter import cli
     from vhcap.fitter.run import read_joints
     from vhcap.fitter.skeleton import BONE_NAMES, FILE_FROM_WORLD, JOINT_BONES
-    from vhcap.take import Take
+    from vhcap.formats.take import Take
 
     out = tmp_path / "fit"
     assert cli.main(["--from-take", str(tiny_take), "--out", str(out)]) == 0
@@ -141,8 +140,8 @@ def test_vhcap_fit_end_to_end_on_the_tiny_take(tiny_take, tmp_path):
 
 def test_fitted_pose_bvh_drives_a_synthetic_take(tmp_path):
     """The BVH's joint names are the usual ones: vhcap's own retargeting (as any engine's) maps them."""
-    from vhcap.bvh import write_bvh
     from vhcap.fitter.skeleton import rest_skeleton, to_bvh
+    from vhcap.formats.bvh import write_bvh
     from vhcap.synth.body import BodyShape
     from vhcap.synth.motions import motion_from_bvh
 

@@ -8,13 +8,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import cylinder_occupancy
 
 from vhcap import JOINT_NAMES
 from vhcap.fitter.body import BodyDims
 from vhcap.fitter.fit import FitParams, Fitter
 from vhcap.fitter.torso import TorsoParams, fit_torso, torso_samples
-from vhcap.grid import VoxelGrid
-from conftest import cylinder_occupancy
+from vhcap.formats.grid import VoxelGrid
 
 
 def _unit(v):
@@ -56,7 +56,7 @@ def test_the_elbow_is_kept_where_the_twist_frame_swings_round():
 
 @pytest.fixture(scope="module")
 def standing_body():
-    from vhcap.grid import floor_box
+    from vhcap.formats.grid import floor_box
     from vhcap.synth.body import BodyShape
     from vhcap.synth.motions import procedural_motion
     from vhcap.synth.studio import studio_rig

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import zmq
 
-from vhcap import wire
-from vhcap.live import LiveRun, capture_take, free_port
-from vhcap.recording import STATUS_COMPLETE, read_recording
+from vhcap.formats import wire
+from vhcap.formats.recording import STATUS_COMPLETE, read_recording
+from vhcap.tools.live import LiveRun, capture_take, free_port
 
 GRID = 32
 
@@ -162,7 +162,7 @@ def _fake_server(ctx, *, silent_for: float, then: str):
     """A ROUTER that welcomes one client, stays silent for ``silent_for`` seconds with the client's ready unanswered
     (a server busy compiling), then either triggers frame 0 and says bye (``then="trigger"``) or closes its socket
     (``then="vanish"``). Returns (endpoint, thread, what it received)."""
-    from vhcap.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
+    from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
 
     router = ctx.socket(zmq.ROUTER)
     router.setsockopt(zmq.LINGER, 0)
@@ -196,10 +196,10 @@ def _fake_server(ctx, *, silent_for: float, then: str):
 
 
 def _client_on_tiny_take(tiny_take, endpoint: str, **settings):
-    from vhcap.background import background_from_video
     from vhcap.clients.client import ClientSettings, run_client
-    from vhcap.take import Take
-    from vhcap.video import FrameSource
+    from vhcap.formats.take import Take
+    from vhcap.formats.video import FrameSource
+    from vhcap.stages.background import background_from_video
 
     take = Take(tiny_take)
     views = ["cam_0"]

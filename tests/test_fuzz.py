@@ -25,15 +25,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import registered_server
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import registered_server
-from vhcap import rle, wire
-from vhcap.bvh import BvhError, forward_kinematics, read_bvh
 from vhcap.calib import RigError, dumps_rig, load_rig
-from vhcap.grid import VoxelGrid
-from vhcap.recording import FrameRecord, RecordingError, RecordingWriter, journal_dir, read_recording, recover
+from vhcap.formats import rle, wire
+from vhcap.formats.bvh import BvhError, forward_kinematics, read_bvh
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.recording import (
+    FrameRecord,
+    RecordingError,
+    RecordingWriter,
+    journal_dir,
+    read_recording,
+    recover,
+)
 from vhcap.synth.studio import studio_rig
 
 EXAMPLES = int(os.environ.get("VHCAP_FUZZ_EXAMPLES", "150"))

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vhcap.grid import GridError, VoxelGrid, occupancy_at, occupied_centres, surface_voxels
+from vhcap.formats.grid import (
+    GridError,
+    VoxelGrid,
+    occupancy_at,
+    occupied_centres,
+    surface_voxels,
+)
 
 
 def small_grid() -> VoxelGrid:

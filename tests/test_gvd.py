@@ -9,10 +9,10 @@ import pytest
 from scipy import ndimage
 
 from vhcap import PART_NAMES
-from vhcap import gvd
-from vhcap.features import part_labelled_correctly
-from vhcap.gvd import LABEL_BODY, GvdError, GvdParams, decompose
-from vhcap.take import Take
+from vhcap.formats.take import Take
+from vhcap.stages import gvd
+from vhcap.stages.gvd import LABEL_BODY, GvdError, GvdParams, decompose
+from vhcap.tools.score_features import part_labelled_correctly
 
 H, W = 180, 240
 CX = 120

@@ -4,18 +4,19 @@ front pair alone)."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import zmq
-
 from conftest import registered_server
-from vhcap import PART_NAMES, rle, wire
+
+from vhcap import PART_NAMES
 from vhcap.clients.client import prediction_from_trigger
-from vhcap.features import tracker_factory, triangulate_features
-from vhcap.grid import VoxelGrid, floor_box
-from vhcap.pipeline import FeaturePredictor, process_take
-from vhcap.take import Take
+from vhcap.clients.tracking import tracker_factory
+from vhcap.formats import rle, wire
+from vhcap.formats.grid import VoxelGrid, floor_box
+from vhcap.formats.take import Take
+from vhcap.server.merge import FeaturePredictor, triangulate_features
+from vhcap.tools.single_process import process_take
 
 
 def _side_pixel_errors(take: Take, records) -> np.ndarray:
@@ -72,7 +73,7 @@ def test_the_side_client_tracks_from_the_servers_prediction(demo_take):
 
 def test_without_a_prediction_the_side_views_report_nothing(tiny_take):
     # An older server sends triggers without ``predicted3d``: the clients track as before, the side views not at all.
-    from vhcap.video import read_video
+    from vhcap.formats.video import read_video
 
     take = Take(tiny_take)
     truth = take.truth

@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 
 from vhcap.calib import dumps_rig, loads_rig
-from vhcap.recording import (
-    STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRecord, RecordingError, RecordingWriter, journal_dir, read_recording,
+from vhcap.formats.recording import (
+    STATUS_COMPLETE,
+    STATUS_INCOMPLETE,
+    FrameRecord,
+    RecordingError,
+    RecordingWriter,
+    journal_dir,
+    read_recording,
     recover,
 )
 from vhcap.synth.studio import studio_rig

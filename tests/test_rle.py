@@ -10,9 +10,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vhcap import rle
-from vhcap.carve import build_projection_tables, carve
-from vhcap.grid import VoxelGrid
+from vhcap.formats import rle
+from vhcap.formats.grid import VoxelGrid
+from vhcap.stages.carve import build_projection_tables, carve
 
 PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -199,7 +199,7 @@ def test_merge_names_the_bad_partial_hull_and_needs_one():
 
 
 def test_and_of_partial_hulls_equals_the_all_view_hull(tiny_take):
-    from vhcap.take import Take
+    from vhcap.formats.take import Take
 
     take = Take(tiny_take)
     grid = VoxelGrid.studio(24)

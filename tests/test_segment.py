@@ -12,14 +12,28 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from vhcap.background import BackgroundError, BackgroundModel, background_from_frames, background_from_video
-from vhcap.evaluate import SilhouetteTally
-from vhcap.segment import (
-    LABEL_BACKGROUND, LABEL_FOREGROUND, LABEL_SHADOW, SegmentError, SegmentParams, Segmenter, _drop_small_components,
-    _ranges_kernel, load_params, segment_frame, segment_take,
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
+from vhcap.stages.background import (
+    BackgroundError,
+    BackgroundModel,
+    background_from_frames,
+    background_from_video,
 )
-from vhcap.take import Take
-from vhcap.video import read_video
+from vhcap.stages.segment import (
+    LABEL_BACKGROUND,
+    LABEL_FOREGROUND,
+    LABEL_SHADOW,
+    Segmenter,
+    SegmentError,
+    SegmentParams,
+    _drop_small_components,
+    _ranges_kernel,
+    load_params,
+    segment_frame,
+    segment_take,
+)
+from vhcap.tools.evaluate import SilhouetteTally
 
 # --- the reference -----------------------------------------------------------------------------------------------------
 

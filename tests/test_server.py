@@ -7,8 +7,8 @@ import time
 import pytest
 import zmq
 
-from vhcap import wire
-from vhcap.grid import VoxelGrid
+from vhcap.formats import wire
+from vhcap.formats.grid import VoxelGrid
 from vhcap.server.server import CaptureServer, ServerSettings
 from vhcap.synth.studio import studio_rig
 

@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from vhcap.gvd import LABEL_BODY, decompose
-from vhcap.skin import SkinError, SkinParams, fit_skin_model
-from vhcap.take import Take
-from vhcap.video import read_video
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
+from vhcap.stages.gvd import LABEL_BODY, decompose
+from vhcap.stages.skin import SkinError, SkinParams, fit_skin_model
 
 H, W = 120, 160
 

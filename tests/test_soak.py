@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from vhcap.soak import SoakSettings, run_soak
+from vhcap.tools.soak import SoakSettings, run_soak
 
 
 def test_a_short_soak_loses_no_frame_and_recovers_the_killed_server(tmp_path, take_factory):

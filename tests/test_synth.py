@@ -8,12 +8,27 @@ from conftest import shared_clip
 
 from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.calib import Camera
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
 from vhcap.synth import motions
-from vhcap.synth.body import BONES, P, BodyShape, directions_of, dress, inside_body, sole_height, torso_frame
-from vhcap.synth.render import LABEL_CLOTHES, LABEL_SKIN0, Light, render_body, trace_room
+from vhcap.synth.body import (
+    BONES,
+    BodyShape,
+    P,
+    directions_of,
+    dress,
+    inside_body,
+    sole_height,
+    torso_frame,
+)
+from vhcap.synth.render import (
+    LABEL_CLOTHES,
+    LABEL_SKIN0,
+    Light,
+    render_body,
+    trace_room,
+)
 from vhcap.synth.studio import TakeSettings, make_take, studio_albedo
-from vhcap.take import Take
-from vhcap.video import read_video
 
 FEATURES = [JOINT_NAMES.index(n) for n in ("head", "l_wrist", "r_wrist", "l_ankle", "r_ankle")]
 SHAPE = BodyShape()

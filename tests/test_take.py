@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vhcap.take import Take, TakeError, read_truth, write_truth
-from vhcap.video import VideoError, read_video
+from vhcap.formats.take import Take, TakeError, read_truth, write_truth
+from vhcap.formats.video import VideoError, read_video
 
 
 def _arrays(tiny_take):

@@ -9,14 +9,20 @@ import cv2
 import numpy as np
 import pytest
 
-from vhcap.features import FeatureParams, FeatureTracker, joint_indices, score_take, track_take
-from vhcap.gvd import GvdError
-from vhcap.motion_filter import FRESH, LOST
-from vhcap.skin import SkinError, fit_skin_model
-from vhcap.take import Take
-from vhcap.track import LOST as LOST_2D
-from vhcap.track import REACQUIRED, TRACKED, TrackParams, ViewTracker
-from vhcap.video import read_video
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
+from vhcap.stages.features import (
+    FeatureParams,
+    FeatureTracker,
+    joint_indices,
+    track_take,
+)
+from vhcap.stages.gvd import GvdError
+from vhcap.stages.motion_filter import FRESH, LOST
+from vhcap.stages.skin import SkinError, fit_skin_model
+from vhcap.stages.track import LOST as LOST_2D
+from vhcap.stages.track import REACQUIRED, TRACKED, TrackParams, ViewTracker
+from vhcap.tools.score_features import score_features
 
 H, W = 140, 200
 SKIN = (80, 140, 215)  # BGR
@@ -196,7 +202,7 @@ def test_features_on_a_rendered_take(take_factory):
 
 
 def test_score_rows_have_their_names(tiny_take):
-    rows = {r.name: r for r in score_take(Take(tiny_take), masks="truth")}
+    rows = {r.name: r for r in score_features(Take(tiny_take), masks="truth")}
     for name in ("gvd_parts_labelled", "track2d_err_px_median", "feature_err_cm_median", "feature_err_cm_p95",
                  "feature_joint_err_cm_median", "feature_lost_fraction", "feature_err_cm_median_front_only",
                  "feature_err_cm_median_no_filter"):
@@ -248,7 +254,8 @@ def test_front_views_must_agree(tiny_take):
 
 
 def test_client_trackers_and_the_server_triangulator(tiny_take):
-    from vhcap.features import tracker_factory, triangulate_features
+    from vhcap.clients.tracking import tracker_factory
+    from vhcap.server.merge import triangulate_features
 
     take = Take(tiny_take)
     truth = take.truth

@@ -6,9 +6,20 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from vhcap.motion_filter import BRIDGED, FRESH, LOST, FilterError, FilterParams, TrackFilters
+from vhcap.stages.motion_filter import (
+    BRIDGED,
+    FRESH,
+    LOST,
+    FilterError,
+    FilterParams,
+    TrackFilters,
+)
+from vhcap.stages.triangulate import (
+    TriangulationError,
+    triangulate,
+    triangulate_consistent,
+)
 from vhcap.synth.studio import studio_rig
-from vhcap.triangulate import TriangulationError, triangulate, triangulate_consistent
 
 RIG = studio_rig((320, 240), 4)
 CAMERAS = list(RIG.cameras)

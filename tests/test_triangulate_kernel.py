@@ -9,12 +9,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vhcap import triangulate as tri_module
 from vhcap.calib import Camera
+from vhcap.stages import triangulate as tri_module
+from vhcap.stages.triangulate import (
+    Triangulation,
+    _camera_parameters,
+    _largest_sigma,
+    _solve,
+    _undistort_kernel,
+    triangulate_consistent,
+)
 from vhcap.synth.studio import studio_rig
-from vhcap.triangulate import (Triangulation, _camera_parameters, _largest_sigma, _solve, _undistort_kernel,
-                               triangulate_consistent)
-
 
 # --- the slow reference (the Python path before the kernel) ----------------------------------------------------------
 

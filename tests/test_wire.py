@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vhcap import wire
-from vhcap.wire import WireError, pack, unpack
+from vhcap.formats import wire
+from vhcap.formats.wire import WireError, pack, unpack
 
 
 def _frames(msg):

@@ -22,10 +22,16 @@ from vhcap.calib.board import Board, Detection, detect, detection_scale, scales_
 from vhcap.calib.bundle import BundleResult, Observations, adjust
 from vhcap.calib.camera import Camera
 from vhcap.calib.errors import CalibrationError
-from vhcap.calib.extrinsics import FloorView, board_pose, chain_poses, reference_frame, transform
+from vhcap.calib.extrinsics import (
+    FloorView,
+    board_pose,
+    chain_poses,
+    reference_frame,
+    transform,
+)
 from vhcap.calib.intrinsics import Intrinsics, calibrate_intrinsics
 from vhcap.calib.rig import Rig
-from vhcap.video import VideoError
+from vhcap.formats.video import VideoError
 
 logger = logging.getLogger(__name__)
 

@@ -29,8 +29,8 @@ FloatArray = npt.NDArray[np.float64]
 
 # Newton on the distortion function converges quadratically for mild lenses; the cap only
 # matters for points where the model folds over (strong distortion far outside the image).
-_UNDISTORT_MAX_ITERATIONS = 30
-_UNDISTORT_TOLERANCE = 1e-15
+UNDISTORT_MAX_ITERATIONS = 30
+UNDISTORT_TOLERANCE = 1e-15
 
 
 @dataclass(frozen=True, eq=False)
@@ -246,7 +246,7 @@ def _undistort(distorted: FloatArray, distortions: FloatArray) -> FloatArray:
     if not distortions.any():
         return np.stack([x, y], axis=-1)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for _ in range(_UNDISTORT_MAX_ITERATIONS):
+        for _ in range(UNDISTORT_MAX_ITERATIONS):
             r2 = x * x + y * y
             radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
             radial_slope = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
@@ -260,7 +260,7 @@ def _undistort(distorted: FloatArray, distortions: FloatArray) -> FloatArray:
             step_y = (dxd_dx * residual_y - cross * residual_x) / determinant
             x -= step_x
             y -= step_y
-            if not (np.abs(step_x) > _UNDISTORT_TOLERANCE).any() and not (np.abs(step_y) > _UNDISTORT_TOLERANCE).any():
+            if not (np.abs(step_x) > UNDISTORT_TOLERANCE).any() and not (np.abs(step_y) > UNDISTORT_TOLERANCE).any():
                 break  # "not any(> tol)": nan steps, where the model folds over, count as done
     return np.stack([x, y], axis=-1)
 

@@ -11,6 +11,13 @@ from pathlib import Path
 from typing import Any
 
 from vhcap import console
+from vhcap.calib.board import Board, BoardError
+from vhcap.calib.calibrate import calibrate, find_recordings
+from vhcap.calib.errors import CalibrationError
+from vhcap.calib.importers import import_rig, save_easymocap, save_pose2sim
+from vhcap.calib.report import compare_rigs, summary_rows, write_report
+from vhcap.calib.rig import load_rig, save_rig
+from vhcap.formats.video import VideoError
 
 logger = logging.getLogger(__name__)
 
@@ -85,7 +92,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _boards(args: argparse.Namespace, board_file: Path | None):
-    from vhcap.calib.board import Board, BoardError
 
     settings: dict[str, dict[str, Any]] = {"intrinsics": {}, "floor": {}}
     if board_file is not None:
@@ -119,9 +125,6 @@ def _boards(args: argparse.Namespace, board_file: Path | None):
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
-    from vhcap.calib.errors import CalibrationError
-    from vhcap.calib.rig import load_rig
-    from vhcap.video import VideoError
 
     try:
         truth = load_rig(args.against) if args.against is not None else None
@@ -133,9 +136,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _import(args: argparse.Namespace, truth) -> int:
-    from vhcap.calib.importers import import_rig
-    from vhcap.calib.report import compare_rigs
-    from vhcap.calib.rig import save_rig
 
     rig = import_rig(args.import_files, size=args.size)
     rows = compare_rigs(rig, truth) if truth is not None else []
@@ -149,7 +149,6 @@ def _import(args: argparse.Namespace, truth) -> int:
 
 
 def _exports(args: argparse.Namespace, rig) -> None:
-    from vhcap.calib.importers import save_easymocap, save_pose2sim
 
     if args.export_easymocap is not None:
         save_easymocap(rig, args.export_easymocap)
@@ -158,10 +157,6 @@ def _exports(args: argparse.Namespace, rig) -> None:
 
 
 def _calibrate(args: argparse.Namespace, truth) -> int:
-    from vhcap.calib.calibrate import calibrate, find_recordings
-    from vhcap.calib.errors import CalibrationError
-    from vhcap.calib.report import compare_rigs, summary_rows, write_report
-    from vhcap.calib.rig import save_rig
 
     intrinsics_dir, floor_dir = args.intrinsics, args.floor
     board_file = args.boards

@@ -19,7 +19,7 @@ import numpy as np
 
 from vhcap.calib.camera import Camera
 from vhcap.calib.rig import Rig, RigError, load_rig
-from vhcap.files import atomic_path, write_text_atomic
+from vhcap.formats.files import atomic_path, write_text_atomic
 
 logger = logging.getLogger(__name__)
 

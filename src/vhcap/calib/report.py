@@ -18,10 +18,11 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap.calib.board import Board
+from vhcap.calib.calibrate import read_frames
 from vhcap.calib.camera import Camera
 from vhcap.calib.rig import Rig
 from vhcap.console import Row
-from vhcap.files import atomic_path, write_text_atomic
+from vhcap.formats.files import atomic_path, write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -127,7 +128,6 @@ def write_report(calibration, folder: str | Path, *, floor_board: Board, rrd: bo
 
 
 def _floor_image(path: Path, frame: int) -> npt.NDArray[np.uint8] | None:
-    from vhcap.calib.calibrate import read_frames
 
     for index, image in read_frames(path):
         if index == frame:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from vhcap.calib.camera import Camera
-from vhcap.files import write_text_atomic
+from vhcap.formats.files import write_text_atomic
 
 logger = logging.getLogger(__name__)
 

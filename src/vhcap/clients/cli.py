@@ -9,6 +9,15 @@ import sys
 from pathlib import Path
 
 from vhcap import console
+from vhcap.calib import RigError, load_rig
+from vhcap.clients.client import ClientSettings, Refused, run_client
+from vhcap.clients.tracking import tracker_factory as make_tracker_factory
+from vhcap.formats.take import Take
+from vhcap.formats.video import FrameSource, VideoError, parse_source
+from vhcap.formats.wire import WireError
+from vhcap.stages import background as bg
+from vhcap.stages.background import BackgroundError
+from vhcap.stages.segment import SegmentError, load_params
 
 log = logging.getLogger("vhcap.client")
 
@@ -73,7 +82,6 @@ def _default_view(source) -> str:
 
 
 def _background(spec: str | None, source, view: str, n_frames: int):
-    from vhcap import background as bg
 
     if spec is None:
         log.warning("camera %s: no --background given; learning the empty studio from its first %d frames "
@@ -92,16 +100,9 @@ def _background(spec: str | None, source, view: str, n_frames: int):
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
-    from vhcap.background import BackgroundError
-    from vhcap.calib import RigError, load_rig
-    from vhcap.clients.client import ClientSettings, Refused, run_client
-    from vhcap.segment import SegmentError, load_params
-    from vhcap.video import FrameSource, VideoError, parse_source
-    from vhcap.wire import WireError
 
     try:
         if args.take is not None:
-            from vhcap.take import Take
 
             take = Take(args.take)
             views = args.views or list(take.rig.names)
@@ -136,7 +137,6 @@ def main(argv: list[str] | None = None) -> int:
                                     f"{rig[v].size[0]}x{rig[v].size[1]}")
         tracker_factory = None
         if args.track:
-            from vhcap.features import tracker_factory as make_tracker_factory
 
             tracker_factory = make_tracker_factory()
         name = args.name or f"{socket.gethostname()}-{'+'.join(views)}"

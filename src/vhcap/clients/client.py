@@ -1,6 +1,6 @@
 """A camera client: handshake with the server, then on every trigger grab, segment, carve, track and send.
 
-Protocol (all messages :mod:`vhcap.wire`, over a DEALER socket to the server's ROUTER):
+Protocol (all messages :mod:`vhcap.formats.wire`, over a DEALER socket to the server's ROUTER):
 
 - client -> ``hello`` {client, views, sizes, track}; server -> ``welcome`` {grid_lo, grid_hi, grid_shape, ...} or
   ``refuse`` {reason}, which the client prints before it exits; the client builds its tables, warms up its kernels
@@ -26,13 +26,16 @@ from typing import Sequence
 import numpy as np
 import zmq
 
-from vhcap import wire
-from vhcap.background import BackgroundModel
+from vhcap import PART_NAMES
 from vhcap.calib import Rig
-from vhcap.grid import VoxelGrid
-from vhcap.pipeline import ClientPipeline, FeaturePredictor, TrackerFactory
-from vhcap.segment import SegmentParams
-from vhcap.video import FrameSource, grab_all
+from vhcap.clients.pipeline import ClientPipeline, TrackerFactory
+from vhcap.formats import wire
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.keys import secure_client
+from vhcap.formats.messages import MAX_RANGE_M
+from vhcap.formats.video import FrameSource, grab_all
+from vhcap.stages.background import BackgroundModel
+from vhcap.stages.segment import SegmentParams
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +54,7 @@ class ClientSettings:
     wait: float = 60.0  # seconds the server may be unreachable at the start before the client gives up
     idle_timeout: float = 30.0  # seconds the server may be unreachable during a capture before the client stops
     preview_every: int = 5  # send each view's image and silhouette for the live view every N frames (0: never)
-    keys: str | None = None  # CURVE key folder (vhcap.keys); None: plain TCP
+    keys: str | None = None  # CURVE key folder (vhcap.formats.keys); None: plain TCP
     key_name: str | None = None  # this client's key in keys/clients (default: the only one there)
     rehello_after: float = 3.0  # seconds without a trigger before saying hello again (a restarted server learns us)
     loop: bool = False  # files: start again from the first frame at the end (soak tests, demos)
@@ -219,7 +222,6 @@ def prediction_from_trigger(msg: wire.Message) -> np.ndarray | None:
     """The trigger's 3D prediction (5, 3) float64 world metres, NaN where unknown (or beyond the range the server's
     predictor measures in); None when it brings none (an older server, or no features yet) or a malformed one
     (logged)."""
-    from vhcap import PART_NAMES
 
     array = msg.arrays.get("predicted3d")
     if array is None:
@@ -230,7 +232,7 @@ def prediction_from_trigger(msg: wire.Message) -> np.ndarray | None:
         return None
     points = np.array(array, np.float64)
     with np.errstate(invalid="ignore"):
-        bad = ~(np.abs(points) <= FeaturePredictor.MAX_RANGE_M).all(axis=1)  # NaN and inf too
+        bad = ~(np.abs(points) <= MAX_RANGE_M).all(axis=1)  # NaN and inf too
     points[bad] = np.nan
     return points if np.isfinite(points).any() else None
 
@@ -254,7 +256,6 @@ def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
     socket.setsockopt(zmq.MAXMSGSIZE, CLIENT_MAX_MESSAGE)
     socket.setsockopt(zmq.LINGER, 1000)
     if settings.keys is not None:
-        from vhcap.keys import secure_client
 
         secure_client(socket, settings.keys, name=settings.key_name)
     link = ServerLink(socket)

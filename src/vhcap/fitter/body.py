@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.files import write_text_atomic
-from vhcap.grid import VoxelGrid
+from vhcap.formats.files import write_text_atomic
+from vhcap.formats.grid import VoxelGrid
 
 log = logging.getLogger(__name__)
 

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 from vhcap import console
+from vhcap.fitter.body import read_body
+from vhcap.fitter.fit import FitParams
+from vhcap.fitter.run import fit_recording, write_outputs
+from vhcap.formats.recording import read_recording
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vhcap.fitter.fit import FitParams
 
     d = FitParams()
     p = argparse.ArgumentParser(
@@ -65,10 +69,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
-    from vhcap.fitter.body import read_body
-    from vhcap.fitter.fit import FitParams
-    from vhcap.fitter.run import fit_recording, write_outputs
-    from vhcap.recording import read_recording
 
     try:
         d = FitParams()
@@ -83,13 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     path = args.recording
     try:
         if args.from_take is not None:
-            from vhcap.fitter.synthetic import recording_from_take
-            from vhcap.take import Take
-
             path = path or args.out / "recording.npz"
             args.out.mkdir(parents=True, exist_ok=True)
-            recording_from_take(Take(args.from_take), path, noise_m=args.noise,
-                                progress=console.Progress("carving hulls"))
+            # The synthetic recording is a tool's file (vhcap.tools.synthetic): the fitter reads recordings and
+            # imports no tools, so the tool runs as its own process and hands over the file.
+            made = subprocess.run([sys.executable, "-m", "vhcap.tools.synthetic", str(args.from_take), str(path),
+                                   "--noise", str(args.noise)])
+            if made.returncode != 0:
+                return made.returncode
         if path is None:
             return console.fail("give a recording.npz (or --from-take TAKE)")
         recording = read_recording(path)

@@ -35,12 +35,26 @@ from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.fitter.body import BodyDims
 from vhcap.fitter.filter import FRESH, LOST, FeatureFilter, FilterParams
 from vhcap.fitter.layer2 import (
-    SEARCH_GLOBAL, SEARCH_LOCAL, SEARCH_NONE, Layer2Params, LimbResult, fit_limbs, sample_cylinders, twist_of,
+    SEARCH_GLOBAL,
+    SEARCH_LOCAL,
+    SEARCH_NONE,
+    Layer2Params,
+    LimbResult,
+    fit_limbs,
+    sample_cylinders,
+    twist_of,
 )
-from vhcap.fitter.skeleton import BONE, BONE_NAMES, JOINT_BONES, bone_frame, forward_kinematics, local_from_global
-from vhcap.fitter.skeleton import rest_skeleton
+from vhcap.fitter.skeleton import (
+    BONE,
+    BONE_NAMES,
+    JOINT_BONES,
+    bone_frame,
+    forward_kinematics,
+    local_from_global,
+    rest_skeleton,
+)
 from vhcap.fitter.torso import TorsoParams, fit_torso, torso_rotations, torso_samples
-from vhcap.grid import VoxelGrid
+from vhcap.formats.grid import VoxelGrid
 
 log = logging.getLogger(__name__)
 
@@ -54,9 +68,9 @@ _LIMBS = (
     ("l_foot", "l_hip", "l_knee", "l_ankle", "LeftUpLeg", "LeftLeg", "LeftFoot", (0, 0, -1), (0, -1, 0)),
     ("r_foot", "r_hip", "r_knee", "r_ankle", "RightUpLeg", "RightLeg", "RightFoot", (0, 0, -1), (0, -1, 0)),
 )
-_REST_DIR = np.array([limb[7] for limb in _LIMBS], np.float64)
-_REST_BEND = np.array([limb[8] for limb in _LIMBS], np.float64)
-_REST_HINGE = np.cross(_REST_DIR, _REST_BEND)
+REST_DIR = np.array([limb[7] for limb in _LIMBS], np.float64)
+REST_BEND = np.array([limb[8] for limb in _LIMBS], np.float64)
+_REST_HINGE = np.cross(REST_DIR, REST_BEND)
 _TORSO_JOINTS = [J[n] for n in ("head", "neck", "pelvis", "l_shoulder", "r_shoulder", "l_hip", "r_hip")]
 
 
@@ -192,7 +206,7 @@ class Fitter:
                     limb_parts[k] = roots[k] + r_torso @ r_prev.T @ (prev_part - prev_root)
                 search[k] = SEARCH_NONE
         for k in np.flatnonzero(~np.isfinite(limb_parts).all(axis=1)):  # never seen: hang the limb straight
-            limb_parts[k] = roots[k] + r_torso @ _REST_DIR[k] * (self.lengths[k].sum() + self.part_offsets[k, 0])
+            limb_parts[k] = roots[k] + r_torso @ REST_DIR[k] * (self.lengths[k].sum() + self.part_offsets[k, 0])
             search[k] = SEARCH_NONE
         left = r_torso[:, 0]
         side_ref = np.stack([left] * 4)
@@ -204,7 +218,7 @@ class Fitter:
         # carried from the rest direction, which swings round fast where a segment nears the opposite of the rest
         # direction (a right arm pointing to the world's +x when the person has turned), so the same theta there
         # means a different elbow from one frame to the next and the local search would start on the wrong side.
-        rest_dir, rest_bend, theta_prev = _REST_DIR.copy(), _REST_BEND.copy(), self.theta.copy()
+        rest_dir, rest_bend, theta_prev = REST_DIR.copy(), REST_BEND.copy(), self.theta.copy()
         carry = (search != SEARCH_NONE) & np.isfinite(self.limb_bend).all(axis=1)
         rest_dir[carry] = self.limb_dir[carry] @ r_torso.T
         rest_bend[carry] = self.limb_bend[carry] @ r_torso.T
@@ -216,7 +230,7 @@ class Fitter:
         segments = limbs.end - roots
         if carry.any():  # report theta in the usual frame (from the rest bend)
             theta = limbs.theta.copy()
-            theta[carry] = twist_of(limbs.bend[carry], segments[carry], _REST_DIR[carry], _REST_BEND[carry])
+            theta[carry] = twist_of(limbs.bend[carry], segments[carry], REST_DIR[carry], REST_BEND[carry])
             limbs = replace(limbs, theta=theta)
         self.limb_dir = (segments / np.linalg.norm(segments, axis=1, keepdims=True)) @ r_torso
         self.limb_bend = limbs.bend @ r_torso
@@ -269,7 +283,7 @@ class Fitter:
         rotations = np.broadcast_to(np.eye(3), (len(BONE_NAMES), 3, 3)).copy()
         for name in ("Hips", "Spine", "Neck", "Head"):
             rotations[BONE[name]] = r_torso
-        rest_frames = bone_frame(_REST_DIR, _REST_HINGE)
+        rest_frames = bone_frame(REST_DIR, _REST_HINGE)
         for k, limb in enumerate(_LIMBS):
             upper = _unit(limbs.middle[k] - roots[k])
             lower = _unit(limbs.end[k] - limbs.middle[k])

@@ -30,7 +30,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.grid import VoxelGrid
+from vhcap.formats.grid import VoxelGrid
 
 #: Limb order in every array of this module.
 LIMB_NAMES: tuple[str, ...] = ("l_arm", "r_arm", "l_leg", "r_leg")

@@ -22,13 +22,15 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_NAMES, PART_NAMES
-from vhcap.files import atomic_path, load_npz
 from vhcap.fitter.body import BodyDims, detect_init_frames, estimate_body, write_body
 from vhcap.fitter.fit import FitParams, FitResult, Fitter
 from vhcap.fitter.layer2 import LIMB_NAMES
 from vhcap.fitter.skeleton import rest_skeleton, to_bvh
-from vhcap.grid import VoxelGrid
-from vhcap.recording import Recording
+from vhcap.fitter.view import write_rrd
+from vhcap.formats.bvh import write_bvh
+from vhcap.formats.files import atomic_path, load_npz
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.recording import Recording
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +145,6 @@ def read_joints(path: str | Path) -> dict[str, np.ndarray]:
 def write_outputs(out_dir: str | Path, fit: FitOutput, recording: Recording | None = None, *,
                   bvh_unit: float = 0.01, rerun: bool = True) -> dict[str, Path]:
     """Write pose.bvh, joints.npz, body.toml (and fit.rrd) into ``out_dir``; returns their paths."""
-    from vhcap.bvh import write_bvh
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -153,7 +154,6 @@ def write_outputs(out_dir: str | Path, fit: FitOutput, recording: Recording | No
     write_joints(paths["joints"], fit)
     write_body(paths["body"], fit.body, comment=fit.body_source)
     if rerun and recording is not None:
-        from vhcap.fitter.view import write_rrd
 
         paths["rrd"] = out / "fit.rrd"
         write_rrd(paths["rrd"], recording, fit)

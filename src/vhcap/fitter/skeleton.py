@@ -36,8 +36,8 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_NAMES
-from vhcap.bvh import Bvh
 from vhcap.fitter.body import BodyDims
+from vhcap.formats.bvh import Bvh
 
 #: ``file_from_world``: BVH file axes (Y up, facing +Z) from vhcap's world (z up, facing -y).
 FILE_FROM_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])

@@ -10,6 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from vhcap import console
+from vhcap.calib import RigError, load_rig
+from vhcap.fitter.body import BodyError, read_body
+from vhcap.formats.grid import VoxelGrid, floor_box
+from vhcap.formats.recording import RecordingError, journal_dir, read_recording, recover
+from vhcap.server.livefit import LiveFit, chain
+from vhcap.server.merge import triangulate_features
+from vhcap.server.server import CaptureServer, ServerSettings, summary_json
+from vhcap.server.view import LiveView, add_rerun_args, setup_viewer
 
 log = logging.getLogger("vhcap.server")
 
@@ -80,7 +88,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="authenticate and encrypt with CURVE: DIR from `vhcap keys` (server/server.key_secret and "
                         "authorized/*.key); only those clients are accepted")
     p.add_argument("-v", "--verbose", action="store_true")
-    from vhcap.server.view import add_rerun_args
 
     add_rerun_args(p)
     return p
@@ -90,7 +97,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
-    from vhcap.recording import RecordingError, recover
 
     if args.out is not None and args.recover is None:
         return console.fail("--out is for --recover RECORDING --out OTHER.npz")
@@ -99,7 +105,6 @@ def main(argv: list[str] | None = None) -> int:
             path = recover(args.recover, out=args.out)
         except RecordingError as exc:
             return console.fail(str(exc))
-        from vhcap.recording import journal_dir, read_recording
 
         kept = journal_dir(args.recover)
         console.say(f"recovered {read_recording(path).n_frames} frames into {path}"
@@ -109,10 +114,6 @@ def main(argv: list[str] | None = None) -> int:
         return console.fail("--calib rig.toml is required")
     if args.grid < 4 or args.grid > 512:
         return console.fail(f"--grid must be 4..512 voxels per axis, got {args.grid}")
-    from vhcap.calib import RigError, load_rig
-    from vhcap.features import triangulate_features
-    from vhcap.grid import VoxelGrid, floor_box
-    from vhcap.server.server import CaptureServer, ServerSettings, summary_json
 
     try:
         rig = load_rig(args.calib)
@@ -125,21 +126,17 @@ def main(argv: list[str] | None = None) -> int:
         log.warning("listening on %s without --keys: any machine that reaches this port can send frames to this "
                     "server and read what it sends; make keys with `vhcap keys DIR` and pass --keys DIR", args.bind)
     view = rr = fit = None
-    from vhcap.server.view import LiveView, setup_viewer
 
     rr = setup_viewer(args, "vhcap")
     if rr is not None:
         view = LiveView(rr, rig, grid)
     if args.fit:
-        from vhcap.fitter.body import BodyError, read_body
-        from vhcap.server.livefit import LiveFit
 
         try:
             body = read_body(args.body) if args.body is not None else None
         except BodyError as exc:
             return console.fail(str(exc))
         fit = LiveFit(grid, body=body, rr=rr, fps=args.fps or 30.0)
-    from vhcap.server.livefit import chain
 
     on_frame = chain(view, fit)
     settings = ServerSettings(bind=args.bind, clients=args.clients, wait_clients=args.wait_clients, fps=args.fps,

@@ -13,9 +13,13 @@ from collections import deque
 
 import numpy as np
 
-from vhcap import rle
-from vhcap.grid import VoxelGrid
-from vhcap.recording import FrameRecord
+from vhcap.fitter import FitParams, Fitter
+from vhcap.fitter.body import BodyDims, BodyError, estimate_body
+from vhcap.formats import rle
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.recording import FrameRecord
+from vhcap.server.server import LATENCY_WINDOW
+from vhcap.viz import log_skeleton
 
 log = logging.getLogger(__name__)
 
@@ -24,7 +28,6 @@ class LiveFit:
     """An ``on_frame`` hook: fits every frame and logs the skeleton (``rr`` is the rerun module, or None)."""
 
     def __init__(self, grid: VoxelGrid, *, body=None, rr=None, init_frames: int = 30, fps: float = 30.0) -> None:
-        from vhcap.fitter import FitParams, Fitter
 
         self.grid, self.rr = grid, rr
         self._params = FitParams(fps=fps)
@@ -34,7 +37,6 @@ class LiveFit:
         self._init_features: list[np.ndarray] = []
         self._init_hulls: list[np.ndarray] = []
         self.fitted = 0
-        from vhcap.server.server import LATENCY_WINDOW
 
         self.fit_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)  # the recent frames: a long capture stays flat
 
@@ -42,7 +44,6 @@ class LiveFit:
         """Compile the fit's kernels before the capture: estimate a body from ``record`` (a made-up init-pose frame,
         see :meth:`vhcap.server.server.CaptureServer.warm_up`) and fit it a few times with a throwaway fitter; the
         capture's own state is not touched."""
-        from vhcap.fitter.body import BodyDims, BodyError, estimate_body
 
         occupancy = self._occupancy(record)
         try:
@@ -66,12 +67,9 @@ class LiveFit:
         self.fit_ms.append((time.perf_counter() - t0) * 1e3)
         self.fitted += 1
         if self.rr is not None:
-            from vhcap.fitter.view import log_skeleton
-
             log_skeleton(self.rr, result.joints, result.valid)
 
     def _collect(self, record: FrameRecord, occupancy: np.ndarray | None) -> None:
-        from vhcap.fitter.body import BodyError, estimate_body
 
         if occupancy is None or not np.isfinite(record.features3d).all():
             return

@@ -2,11 +2,11 @@
 
 One ROUTER socket serves every client (see :mod:`vhcap.clients.client` for the messages). Each frame: send the trigger
 to every active client, collect their results until all have answered or ``timeout`` passes, then merge what came
-(:func:`vhcap.pipeline.merge_frame`), record it and show it. A result for an older frame is late: it is logged and
+(:func:`vhcap.server.merge.merge_frame`), record it and show it. A result for an older frame is late: it is logged and
 dropped, never mixed into another frame. A client that misses ``drop_after`` frames in a row is no longer waited for
 (its views are missing, so frames are incomplete) until it says hello again.
 
-With a triangulator, the server also keeps the parts' 3D state (:class:`vhcap.pipeline.FeaturePredictor`) and sends
+With a triangulator, the server also keeps the parts' 3D state (:class:`vhcap.server.merge.FeaturePredictor`) and sends
 each trigger with the parts' predicted 3D positions for that frame (buffer ``predicted3d``, float64 (5, 3), NaN where
 unknown): the clients start and guide their views' trackers from its projections. A client that does not know the
 buffer ignores it.
@@ -29,12 +29,26 @@ from typing import Callable, Sequence
 import numpy as np
 import zmq
 
-from vhcap import rle, wire
 from vhcap.calib import Rig, dumps_rig
-from vhcap.grid import VoxelGrid
-from vhcap.pipeline import ClientFrame, FeaturePredictor, Triangulator, merge_frame, warm_up_parts
-from vhcap.recording import (LOW_DISK_SECONDS, STATUS_COMPLETE, FrameRecord, RecordingFull, RecordingWriter,
-                             estimate_frame_bytes, room_for)
+from vhcap.formats import rle, wire
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.keys import secure_server
+from vhcap.formats.messages import ClientFrame
+from vhcap.formats.recording import (
+    LOW_DISK_SECONDS,
+    STATUS_COMPLETE,
+    FrameRecord,
+    RecordingFull,
+    RecordingWriter,
+    estimate_frame_bytes,
+    room_for,
+)
+from vhcap.server.merge import (
+    FeaturePredictor,
+    Triangulator,
+    merge_frame,
+    warm_up_parts,
+)
 
 log = logging.getLogger(__name__)
 
@@ -157,7 +171,6 @@ class CaptureServer:
         self.session = secrets.token_hex(6)
         self.auth = None
         if keys is not None:
-            from vhcap.keys import secure_server
 
             self.auth = secure_server(self.socket, self.ctx, keys)
         self.socket.bind(settings.bind)
@@ -285,7 +298,7 @@ class CaptureServer:
     def warm_up(self) -> float:
         """Run once every kernel a frame runs on the server (merge and RLE, triangulation, the prediction, and the
         ``on_frame`` hook's own through its ``warm_up(record)``: the live view's decoding, the live fit) on a made-up
-        frame (:func:`vhcap.pipeline.warm_up_parts`), touching nothing of the capture. On a fresh install numba
+        frame (:func:`vhcap.server.merge.warm_up_parts`), touching nothing of the capture. On a fresh install numba
         compiles them on first use, 16-30 s on two cores: inside the capture that stalled the first frame until the
         clients gave up. Returns the seconds it took."""
         t0 = time.perf_counter()

@@ -18,14 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from vhcap import PART_NAMES, rle
+from vhcap import PART_NAMES
 from vhcap.calib import Rig
-from vhcap.grid import VoxelGrid, occupied_centres
-from vhcap.recording import STATUS_COMPLETE, FrameRecord
+from vhcap.formats import rle
+from vhcap.formats.grid import VoxelGrid, occupied_centres
+from vhcap.formats.recording import STATUS_COMPLETE, FrameRecord
+from vhcap.viz import PART_COLOURS, log_rig
 
 log = logging.getLogger(__name__)
 
-_PART_COLOURS = np.array([[255, 210, 60], [60, 220, 255], [255, 120, 40], [120, 255, 120], [255, 80, 200]], np.uint8)
 
 
 def add_rerun_args(parser: argparse.ArgumentParser) -> None:
@@ -78,16 +79,6 @@ def setup_viewer(args: argparse.Namespace, application_id: str):
     return rr
 
 
-def log_rig(rr, rig: Rig) -> None:
-    """Static: each camera as a pinhole at its pose (rerun's transform is camera-to-world)."""
-    rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    for cam in rig.cameras:
-        path = f"world/cameras/{cam.name}"
-        rr.log(path, rr.Transform3D(translation=cam.centre_in_world, mat3x3=cam.R.T), static=True)
-        rr.log(path, rr.Pinhole(image_from_camera=cam.matrix, resolution=list(cam.size), camera_xyz=rr.ViewCoordinates.RDF,
-                                image_plane_distance=0.4), static=True)
-
-
 class LiveView:
     """Logs each recorded frame to the current rerun recording."""
 
@@ -129,11 +120,11 @@ class LiveView:
             p = record.features3d[k]
             if np.all(np.isfinite(p)):
                 self.trails[k].append(p)
-                rr.log(f"world/features/{name}", rr.Points3D([p], radii=0.04, colors=_PART_COLOURS[k], labels=[name]))
+                rr.log(f"world/features/{name}", rr.Points3D([p], radii=0.04, colors=PART_COLOURS[k], labels=[name]))
             else:
                 rr.log(f"world/features/{name}", rr.Clear(recursive=False))
             if len(self.trails[k]) > 1:
-                rr.log(f"world/trails/{name}", rr.LineStrips3D([np.array(self.trails[k])], colors=_PART_COLOURS[k]))
+                rr.log(f"world/trails/{name}", rr.LineStrips3D([np.array(self.trails[k])], colors=PART_COLOURS[k]))
         if record.status != STATUS_COMPLETE:
             missing = [n for n, t in zip(self.rig.names, record.capture_times) if not np.isfinite(t)]
             rr.log("status", rr.TextLog(f"frame {record.frame} incomplete: no data from {', '.join(missing) or '?'}",

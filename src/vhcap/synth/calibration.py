@@ -38,9 +38,17 @@ import numpy.typing as npt
 
 from vhcap.calib import Camera, Rig, save_rig
 from vhcap.calib.board import Board
-from vhcap.files import write_text_atomic
+from vhcap.formats.files import write_text_atomic
 from vhcap.synth.render import Light, trace_room
-from vhcap.synth.studio import BOARD, ROOM_HALF_SIZE, ROOM_HEIGHT, sensor_image, video_writer, studio_albedo, studio_rig
+from vhcap.synth.studio import (
+    BOARD,
+    ROOM_HALF_SIZE,
+    ROOM_HEIGHT,
+    sensor_image,
+    studio_albedo,
+    studio_rig,
+    video_writer,
+)
 
 logger = logging.getLogger(__name__)
 

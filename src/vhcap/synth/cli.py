@@ -8,6 +8,11 @@ import time
 from pathlib import Path
 
 from vhcap import console
+from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_take
+from vhcap.synth.motions import BUILTIN_MOTIONS
+from vhcap.synth.render import Light
+from vhcap.synth.sheet import contact_sheet
+from vhcap.synth.studio import TakeSettings, make_take
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -26,7 +31,6 @@ def _point(text: str) -> tuple[float, float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vhcap.synth.motions import BUILTIN_MOTIONS
 
     p = argparse.ArgumentParser(
         prog="vhcap-synth",
@@ -80,9 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     console.setup_logging(args.verbose)
     from dataclasses import replace
 
-    from vhcap.synth.render import Light
-    from vhcap.synth.sheet import contact_sheet
-    from vhcap.synth.studio import TakeSettings, make_take
 
     try:
         if args.sheet_only is not None:
@@ -92,7 +93,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.frames is not None and args.frames < 1:
             return console.fail(f"--frames must be at least 1, got {args.frames}")
         if args.calibration:
-            from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_take
 
             settings = CalibrationTakeSettings(size=args.size, n_cameras=args.cameras, seed=args.seed,
                                                noise=args.noise, intrinsic_frames=args.frames or 36)

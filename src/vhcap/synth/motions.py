@@ -12,7 +12,16 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.synth.body import BONES, P, POINT_NAMES, BodyShape, directions_of, pose_from_directions, sole_height
+from vhcap.formats import bvh as bvh_io
+from vhcap.synth.body import (
+    BONES,
+    POINT_NAMES,
+    BodyShape,
+    P,
+    directions_of,
+    pose_from_directions,
+    sole_height,
+)
 
 log = logging.getLogger(__name__)
 
@@ -231,12 +240,11 @@ def motion_from_bvh(
 ) -> npt.NDArray[np.float64]:
     """Retarget a BVH clip onto ``shape`` by bone directions, resampled to ``fps``.
 
-    Units and up axis come from the file (:func:`vhcap.bvh.detect_units`, :func:`vhcap.bvh.detect_up_axis`) unless
+    Units and up axis come from the file (:func:`vhcap.formats.bvh.detect_units`, :func:`vhcap.formats.bvh.detect_up_axis`) unless
     ``unit`` is given. The clip is turned about z so that the person faces the front cameras on average, centred on the
     capture volume, its horizontal travel shrunk to at most ``max_travel`` metres (feet then slide a little) and put on
     the floor (lowest sole over the clip at the floor; jumps stay jumps).
     """
-    from vhcap import bvh as bvh_io
 
     clip = bvh_io.read_bvh(path)
     world = bvh_io.world_positions(clip, unit=unit)  # (F, J, 3) metres, z up

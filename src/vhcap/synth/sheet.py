@@ -9,8 +9,8 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_EDGES, JOINT_NAMES
-from vhcap.take import Take
-from vhcap.video import read_video
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 _LEFT, _RIGHT, _MID = (60, 220, 255), (255, 120, 40), (80, 255, 80)  # BGR: person's left yellow, right blue

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,11 +20,20 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import JOINT_NAMES, PART_NAMES, take as take_io
+from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.calib import Camera, Rig, save_rig
+from vhcap.formats import take as take_io
 from vhcap.synth import motions
 from vhcap.synth.body import POINT_NAMES, BodyShape, dress
-from vhcap.synth.render import LABEL_CLOTHES, LABEL_SHADOW, LABEL_SKIN0, Light, RoomView, render_body, trace_room
+from vhcap.synth.render import (
+    LABEL_CLOTHES,
+    LABEL_SHADOW,
+    LABEL_SKIN0,
+    Light,
+    RoomView,
+    render_body,
+    trace_room,
+)
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +185,7 @@ def make_take(
     out_dir: str | Path, settings: TakeSettings = TakeSettings(), *, shape: BodyShape = BodyShape(),
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
-    """Render a take folder (see :mod:`vhcap.take` for its layout) and return its path."""
+    """Render a take folder (see :mod:`vhcap.formats.take` for its layout) and return its path."""
     out = Path(out_dir)
     w, h = settings.size
     if w < 32 or h < 24 or w % 8:
@@ -240,14 +250,14 @@ def make_take(
         silhouettes=silhouettes, part_masks=part_masks, part_names=np.array(PART_NAMES), part_centres=part_centres,
         shadows=shadows, capsules=capsules, capsule_part=prims0.capsule_part, ellipsoids=ellipsoids,
         ellipsoid_part=prims0.ellipsoid_part, points=poses, point_names=np.array(POINT_NAMES),
-        settings=np.array(json.dumps(_settings_dict(settings))), body_shape=np.array(json.dumps(asdict(shape))),
+        settings=np.array(json.dumps(settings_dict(settings))), body_shape=np.array(json.dumps(asdict(shape))),
         background_frames=np.int64(settings.background_frames),
     )
     log.info("rendered %d frames x %d cameras at %dx%d in %.1f s", n_frames, n_cams, w, h, time.perf_counter() - t0)
     return out
 
 
-def _settings_dict(settings: TakeSettings) -> dict:
+def settings_dict(settings: TakeSettings) -> dict:
     d = asdict(settings)
     d["size"] = list(settings.size)
     return d
@@ -263,8 +273,14 @@ def studio_version() -> str:
     return h.hexdigest()[:12]
 
 
-def cached_take(settings: TakeSettings, directory: str | Path) -> Path:
-    """Render a take into ``directory`` once and reuse it, keyed by ``settings`` and :func:`studio_version`.
+def user_cache() -> Path:
+    """Where rendered takes are kept by default: ``$VHCAP_CACHE/takes``, else ``~/.cache/vhcap/takes``."""
+    return Path(os.environ.get("VHCAP_CACHE", Path.home() / ".cache" / "vhcap")) / "takes"
+
+
+def cached_take(settings: TakeSettings, directory: str | Path | None = None) -> Path:
+    """Render a take into ``directory`` (default :func:`user_cache`) once and reuse it, keyed by ``settings`` and
+    :func:`studio_version`.
 
     The take is rendered beside its final name and renamed when whole, so an interrupted render is never reused.
     """
@@ -272,7 +288,7 @@ def cached_take(settings: TakeSettings, directory: str | Path) -> Path:
     import shutil
 
     key = hashlib.sha256(json.dumps(asdict(settings), sort_keys=True, default=str).encode()).hexdigest()[:12]
-    out = Path(directory) / f"{settings.motion.replace('/', '_')}-{settings.size[0]}x{settings.size[1]}-" \
+    out = Path(directory if directory is not None else user_cache()) / f"{settings.motion.replace('/', '_')}-{settings.size[0]}x{settings.size[1]}-" \
                             f"{studio_version()}-{key}"
     if not (out / "truth.npz").is_file():
         tmp = out.with_name(out.name + ".partial")

@@ -11,9 +11,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vhcap import JOINT_NAMES
+from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.console import Row
-from vhcap.take import Take
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.take import Take
+from vhcap.stages.carve import Carver, build_projection_tables
+from vhcap.stages.segment import segment_take
+from vhcap.synth.body import inside_body
+from vhcap.tools.score_features import score_features as score_feature_take
+from vhcap.tools.score_fit import score_fit as fit_rows
+from vhcap.tools.score_fit import score_fit_tracked as fit_tracked_rows
 
 #: Joints that always lie inside the drawn body, so must project inside the true silhouette (METHOD.md's features).
 FEATURE_JOINTS = ("head", "l_wrist", "r_wrist", "l_ankle", "r_ankle")
@@ -87,9 +94,7 @@ def hull_counts(take: Take, masks_by_frame: Iterable[tuple[int, np.ndarray]], *,
                 sampling: str = "bilinear") -> HullCounts:
     """Carve each frame's masks ((C, H, W), rig camera order) and count against the true body; other frames skipped.
 
-    ``sampling`` is :mod:`vhcap.carve`'s rule for a voxel centre between mask pixels."""
-    from vhcap.carve import Carver, build_projection_tables
-    from vhcap.grid import VoxelGrid
+    ``sampling`` is :mod:`vhcap.stages.carve`'s rule for a voxel centre between mask pixels."""
 
     truth = take.truth
     if tuple(take.rig.names) != truth.camera_names:
@@ -119,7 +124,6 @@ def hull_counts(take: Take, masks_by_frame: Iterable[tuple[int, np.ndarray]], *,
 
 def _true_body(truth, frame: int, grid) -> np.ndarray:
     """Voxels of ``grid`` whose centre lies inside the true body of ``frame`` (tested only in the body's box)."""
-    from vhcap.synth.body import inside_body
 
     capsules, ellipsoids = truth["capsules"][frame], truth["ellipsoids"][frame]
     radii = np.concatenate([capsules[:, 6], capsules[:, 6], ellipsoids[:, 12:15].max(axis=1)])[:, None]
@@ -141,11 +145,6 @@ def _true_mask_frames(take: Take, frames: Sequence[int]) -> Iterator[tuple[int, 
 
 
 def _segmented_frames(take: Take, params=None) -> Iterator[tuple[int, np.ndarray]]:
-    try:
-        from vhcap.segment import segment_take
-    except ImportError as exc:
-        raise HullScoreError(f"hull_body_voxels_kept needs vhcap.segment.segment_take (the silhouette stage), "
-                             f"which cannot be imported: {exc}") from None
     return segment_take(take, params=params)
 
 
@@ -178,7 +177,7 @@ def score_hull(take: Take) -> list[Row]:
     where = f"{HULL_RESOLUTION}^3 voxels over the studio box, {true.frames} frames"
     return [
         Row("hull_body_voxels_kept_true_masks", true.kept_fraction, "fraction", f"true silhouettes; {where}"),
-        Row("hull_body_voxels_kept", ours.kept_fraction, "fraction", f"our silhouettes (vhcap.segment); {where}"),
+        Row("hull_body_voxels_kept", ours.kept_fraction, "fraction", f"our silhouettes (vhcap.stages.segment); {where}"),
         Row("hull_excess_volume_ratio", true.excess_ratio, "ratio", "(hull - body) / body voxels, true silhouettes"),
         Row("hull_excess_volume_ratio_segmented", ours.excess_ratio, "ratio", "the same with our silhouettes"),
         Row("hull_body_voxels_kept_true_masks_nearest", nearest.kept_fraction, "fraction",
@@ -238,8 +237,7 @@ class SilhouetteTally:
 
 
 def score_silhouettes(take: Take) -> list[Row]:
-    """Our silhouettes (vhcap.segment, default parameters) against the true ones, every frame and camera."""
-    from vhcap.segment import segment_take
+    """Our silhouettes (vhcap.stages.segment, default parameters) against the true ones, every frame and camera."""
 
     truth = take.truth
     if tuple(take.rig.names) != truth.camera_names:
@@ -256,17 +254,14 @@ def score_silhouettes(take: Take) -> list[Row]:
 
 def score_fit(take: Take) -> list[Row]:
     """The two-layer skeleton fitted to hulls of the true silhouettes and the truth's features with noise and losses
-    (see :mod:`vhcap.fitter.score`): per-joint errors, with and without the layer-2 twist, and the body estimate;
-    then the ``*_tracked`` rows: the fit on vhcap.segment's masks, their hulls and the real tracker's features."""
-    from vhcap.fitter.score import score_take, score_take_tracked
-
-    return score_take(take) + score_take_tracked(take)
+    (see :mod:`vhcap.tools.score_fit`): per-joint errors, with and without the layer-2 twist, and the body estimate;
+    then the ``*_tracked`` rows: the fit on vhcap.stages.segment's masks, their hulls and the real tracker's features."""
+    return fit_rows(take) + fit_tracked_rows(take)
 
 
 def score_features(take: Take) -> list[Row]:
-    """Head, hands and feet (issue 5, see :func:`vhcap.features.score_take`): GVD labels on the init frames, 2D
+    """Head, hands and feet (issue 5, see :func:`vhcap.tools.score_features.score_features`): GVD labels on the init frames, 2D
     tracking in the front views, 3D parts against ``part_centres`` with and without side views and the filter, joints."""
-    from vhcap.features import score_take as score_feature_take
 
     return score_feature_take(take)
 
@@ -283,7 +278,6 @@ def evaluate(take: Take) -> list[Row]:
 
 def score_recording(recording, take: Take, *, max_frames: int = HULL_MAX_FRAMES) -> list[Row]:
     """A live recording of a synthetic take against the take's truth: hull and 3D features, frame by frame."""
-    from vhcap import PART_NAMES
 
     truth = take.truth
     grid = recording.grid()

@@ -5,7 +5,7 @@ While capturing, frames are appended to a journal directory beside the target (`
 
     b"VHJ1" | u32 n_parts | (u32 length | bytes) * n_parts | u32 crc32 of everything after the magic
 
-where the parts are one :mod:`vhcap.wire` message (JSON header + buffers). Every record is written to the OS as it is
+where the parts are one :mod:`vhcap.formats.wire` message (JSON header + buffers). Every record is written to the OS as it is
 appended, so a server killed with SIGKILL loses at most the record it was writing; :func:`recover` packs every complete
 record into a valid ``recording.npz``. A clean stop packs the journal the same way and removes it.
 
@@ -38,8 +38,11 @@ from typing import Any, BinaryIO, Iterator
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import PART_NAMES, wire
-from vhcap.files import atomic_path, load_npz, write_text_atomic
+from vhcap import PART_NAMES
+from vhcap.calib import RigError, loads_rig
+from vhcap.formats import rle, wire
+from vhcap.formats.files import atomic_path, load_npz, write_text_atomic
+from vhcap.formats.grid import VoxelGrid
 
 log = logging.getLogger(__name__)
 
@@ -221,7 +224,6 @@ def estimate_frame_bytes(grid_shape: tuple[int, int, int], grid_lo: npt.ArrayLik
     before any frame is recorded: the fixed part (header and per-view arrays, measured on an empty frame) plus the
     run-length hull of a person: :data:`_RUNS_PER_COLUMN` runs in every (x, y) voxel column through a floor area of
     :data:`_PERSON_FOOTPRINT_M2`, each run a varint as long as a whole column's length needs."""
-    from vhcap.rle import HEADER_SIZE  # rle imports numba; reading and writing recordings does not need it
 
     nx, ny, nz = (int(v) for v in grid_shape)
     extent = np.asarray(grid_hi, np.float64) - np.asarray(grid_lo, np.float64)
@@ -233,7 +235,7 @@ def estimate_frame_bytes(grid_shape: tuple[int, int, int], grid_lo: npt.ArrayLik
                         features3d=np.zeros((n_parts, 3)), confidence3d=np.zeros(n_parts),
                         features2d=np.zeros((n_views, n_parts, 2), np.float32),
                         confidence2d=np.zeros((n_views, n_parts), np.float32), capture_times=np.zeros(n_views))
-    return len(_encode_record(empty)) + HEADER_SIZE + columns * _RUNS_PER_COLUMN * varint_bytes
+    return len(_encode_record(empty)) + rle.HEADER_SIZE + columns * _RUNS_PER_COLUMN * varint_bytes
 
 
 def room_for(path: str | Path, frame_bytes: float, *, fps: float) -> tuple[int, float]:
@@ -443,9 +445,8 @@ class Recording:
         o = self.arrays["hull_offsets"]
         return self.arrays["hull_data"][o[f]: o[f + 1]].tobytes()
 
-    def grid(self):  # -> vhcap.grid.VoxelGrid
+    def grid(self):  # -> vhcap.formats.grid.VoxelGrid
         """The voxel grid the hulls were carved on."""
-        from vhcap.grid import VoxelGrid
 
         try:
             return VoxelGrid(lower=self.arrays["grid_lo"], upper=self.arrays["grid_hi"],
@@ -455,7 +456,6 @@ class Recording:
 
     def hull(self, f: int, grid, *, out: np.ndarray | None = None) -> np.ndarray | None:
         """Frame ``f``'s merged hull (bool of ``grid.shape``), None where no hull was made."""
-        from vhcap import rle
 
         data = self.hull_rle(f)
         try:
@@ -469,7 +469,6 @@ class Recording:
         return _settings(self.arrays, self.path)
 
     def rig(self):  # -> vhcap.calib.Rig
-        from vhcap.calib import RigError, loads_rig
 
         try:
             return loads_rig(str(self.arrays["rig_toml"]), source=f"{self.path}:rig_toml")

@@ -33,10 +33,12 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from vhcap import wire
+from vhcap import console
 from vhcap.console import Row
-from vhcap.live import LiveRun, _env, free_port
-from vhcap.recording import RecordingError, journal_dir, read_recording
+from vhcap.formats import wire
+from vhcap.formats.recording import RecordingError, journal_dir, read_recording
+from vhcap.synth.studio import TakeSettings, cached_take
+from vhcap.tools.live import LiveRun, free_port, process_env
 
 CLIENTS = (("soak_a", ("cam_0", "cam_1")), ("soak_b", ("cam_2", "cam_3")))
 
@@ -251,8 +253,6 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
 
     ``take``: the take the clients play (default: the built-in ``mix`` motion at ``settings.size``, rendered once
     into the user's cache); ``progress(done, total)`` is called about once a second with seconds run."""
-    from vhcap.live import cached_take
-    from vhcap.synth.studio import TakeSettings
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -345,7 +345,7 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
                     faults.server_kills += 1
                     faults.note(now(), "killed the server")
                     rec = subprocess.run([sys.executable, "-m", "vhcap.server.cli", "--recover", str(records[0])],
-                                         capture_output=True, text=True, env=_env(), timeout=120)
+                                         capture_output=True, text=True, env=process_env(), timeout=120)
                     faults.note(now(), f"recovered: {(rec.stdout or rec.stderr).strip()}")
                     run.record = records[1]
                     sampler.pid = run.start_server(*server_args).pid
@@ -371,7 +371,6 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
 
 def main_soak(args) -> int:
     """``vhcap soak``: run, print the table (or JSON rows), exit 1 when a frame was lost or a recording is bad."""
-    from vhcap import console
 
     settings = SoakSettings(seconds=args.seconds, seed=args.seed, fps=args.fps)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else console.say

@@ -7,7 +7,7 @@ Conventions:
 - voxel ``(ix, iy, iz)`` has its centre at ``lower + (index + 0.5) * voxel_size``;
 - an occupancy is an ``ndarray of shape (nx, ny, nz)`` of bool indexed ``[ix, iy, iz]``; its *voxel order* is NumPy's
   C order of that array: flat index ``(ix * ny + iy) * nz + iz``, z fastest. Projection tables, the carving kernels and
-  the run-length wire format (:mod:`vhcap.rle`) all use this order.
+  the run-length wire format (:mod:`vhcap.formats.rle`) all use this order.
 
 The studio's default box is x, y in [-1.2, 1.2] m and z in [0, 2.2] m (floor at z = 0, volume centred on the origin).
 """

@@ -51,10 +51,15 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.background import BackgroundError, BackgroundModel, background_from_video
+from vhcap.formats.video import iter_frames
+from vhcap.stages.background import (
+    BackgroundError,
+    BackgroundModel,
+    background_from_video,
+)
 
 if TYPE_CHECKING:
-    from vhcap.take import Take
+    from vhcap.formats.take import Take
 
 log = logging.getLogger(__name__)
 
@@ -337,9 +342,8 @@ def segment_take(take: "Take", *, params: SegmentParams | None = None,
     ``cameras`` picks a subset (still yielded in rig order). Every yielded ``masks`` is a new array. If the videos
     differ in length, iteration stops at the shortest and logs a warning naming the cameras.
     """
-    from vhcap.video import iter_frames
 
-    names = _camera_order(take, cameras)
+    names = camera_order(take, cameras)
     segmenters = [Segmenter(background_from_video(take.background_path(n), camera=n), params) for n in names]
     h, w = segmenters[0].shape
     for n, s in zip(names, segmenters):
@@ -369,7 +373,7 @@ def segment_take(take: "Take", *, params: SegmentParams | None = None,
             s.close()
 
 
-def _camera_order(take: "Take", cameras: Sequence[str] | None) -> list[str]:
+def camera_order(take: "Take", cameras: Sequence[str] | None) -> list[str]:
     rig_names = list(take.rig.names)
     if cameras is None:
         return rig_names

@@ -1,12 +1,12 @@
 """Voxel visual hull by silhouette carving (METHOD.md step 6): projection tables, dense and hierarchical kernels.
 
 A voxel is occupied when its *centre* falls inside the silhouette in every view given. A client passes its own views
-(two in the paper) and gets its partial hull; the server ANDs the partial hulls (:func:`vhcap.rle.merge`), which equals
+(two in the paper) and gets its partial hull; the server ANDs the partial hulls (:func:`vhcap.formats.rle.merge`), which equals
 carving with all views at once because the rule is a per-view AND.
 
 Conventions:
 
-- voxel order and occupancy layout are :mod:`vhcap.grid`'s (``(nx, ny, nz)`` bool, z fastest);
+- voxel order and occupancy layout are :mod:`vhcap.formats.grid`'s (``(nx, ny, nz)`` bool, z fastest);
 - (u, v) is a centre's distorted projection by :meth:`vhcap.calib.Camera.project`, pixel centres at integer (u, v);
   a centre is *in the image* when ``-0.5 <= u < width - 0.5`` and ``-0.5 <= v < height - 0.5`` and it lies in front
   of the camera;
@@ -56,7 +56,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap.calib.camera import Camera
-from vhcap.grid import VoxelGrid
+from vhcap.formats.grid import VoxelGrid
 
 logger = logging.getLogger(__name__)
 

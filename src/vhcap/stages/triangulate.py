@@ -26,7 +26,10 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap.calib import Camera
-from vhcap.calib.camera import _UNDISTORT_MAX_ITERATIONS, _UNDISTORT_TOLERANCE  # Camera.undistort's, kept in step
+from vhcap.calib.camera import (  # Camera.undistort's, kept in step
+    UNDISTORT_MAX_ITERATIONS,
+    UNDISTORT_TOLERANCE,
+)
 
 
 class TriangulationError(ValueError):
@@ -211,7 +214,7 @@ def _undistort_kernel(pixels_uv, parameters):
             target_x = (pixels_uv[c, n, 0] - cx - skew * target_y) / fx
             x, y = target_x, target_y
             if distorted:
-                for _ in range(_UNDISTORT_MAX_ITERATIONS):
+                for _ in range(UNDISTORT_MAX_ITERATIONS):
                     r2 = x * x + y * y
                     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
                     radial_slope = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
@@ -225,7 +228,7 @@ def _undistort_kernel(pixels_uv, parameters):
                     step_y = (dxd_dx * residual_y - cross * residual_x) / determinant
                     x -= step_x
                     y -= step_y
-                    if not abs(step_x) > _UNDISTORT_TOLERANCE and not abs(step_y) > _UNDISTORT_TOLERANCE:
+                    if not abs(step_x) > UNDISTORT_TOLERANCE and not abs(step_y) > UNDISTORT_TOLERANCE:
                         break  # nan steps, where the model folds over, count as done (as in Camera.undistort)
             out[c, n, 0] = x
             out[c, n, 1] = y

@@ -1,7 +1,7 @@
 """Tracking head, hands and feet in one camera view: one CamShift tracker per part (METHOD.md step 4; paper 3.3).
 
 Each frame, :class:`ViewTracker` computes the skin probability image of the background-subtracted frame
-(:meth:`vhcap.skin.SkinModel.probability`, only inside the silhouette's bounding box) and runs OpenCV's continuously
+(:meth:`vhcap.stages.skin.SkinModel.probability`, only inside the silhouette's bounding box) and runs OpenCV's continuously
 adaptive mean shift (Bradski's CamShift) for each part, started from the part's predicted position: the last position
 plus the last velocity, or a position handed in (the projection of the 3D prediction, for views without a GVD
 initialisation). The part's position is the centroid of the probability inside the converged window. A part seen in
@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import PART_NAMES
-from vhcap.skin import SkinModel
+from vhcap.stages.skin import SkinModel
 
 log = logging.getLogger(__name__)
 

@@ -17,6 +17,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+from vhcap.console import Row
+from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
+from vhcap.formats.keys import make_keys
+from vhcap.formats.take import Take
+from vhcap.server.merge import default_client_views
+from vhcap.synth.studio import TakeSettings, cached_take
+
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
@@ -25,7 +32,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _env(extra: dict[str, str] | None = None) -> dict[str, str]:
+def process_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     env = {**os.environ, **(extra or {})}
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
@@ -54,7 +61,7 @@ class LiveRun:
         if not any(a in args for a in ("--save", "--connect", "--serve", "--stdout")):
             cmd.append("--headless")
         self.server = subprocess.Popen(cmd, stdout=open(self.logs / "server.log", "ab"), stderr=subprocess.STDOUT,
-                                       env=_env(self.env))
+                                       env=process_env(self.env))
         return self.server
 
     def start_client(self, views: Sequence[str], *args: str, name: str | None = None) -> subprocess.Popen:
@@ -62,7 +69,7 @@ class LiveRun:
         cmd = [sys.executable, "-m", "vhcap.clients.cli", "--take", str(self.take), "--views", ",".join(views),
                "--server", self.address, "--name", name, *args]
         log = open(self.logs / f"client-{name}.log", "ab")
-        self.clients[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=_env(self.env))
+        self.clients[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=process_env(self.env))
         return self.clients[name]
 
     def wait_server(self, timeout: float) -> int:
@@ -103,8 +110,6 @@ def capture_take(take: str | Path, record: str | Path, *, client_views: Sequence
                  env: dict[str, str] | None = None) -> dict:
     """Capture a take with a real server and clients on 127.0.0.1; returns the server's summary (``env``: added to
     the processes' environment)."""
-    from vhcap.pipeline import default_client_views
-    from vhcap.take import Take
 
     take = Path(take)
     views = [list(v) for v in (client_views or default_client_views(Take(take).rig))]
@@ -120,14 +125,6 @@ def capture_take(take: str | Path, record: str | Path, *, client_views: Sequence
     return run.summary()
 
 
-def cached_take(settings, *, root: str | Path | None = None) -> Path:
-    """A synthetic take rendered once and kept in the user's cache (``$VHCAP_CACHE``, default ~/.cache/vhcap)."""
-    from vhcap.synth.studio import cached_take as render_once
-
-    base = Path(root or os.environ.get("VHCAP_CACHE", Path.home() / ".cache" / "vhcap"))
-    return render_once(settings, base / "takes")
-
-
 #: Client stages (their own timings) and server stages, in pipeline order, for the latency rows.
 CLIENT_STAGES = ("decode", "segment", "carve", "track", "encode")
 SERVER_STAGES = ("merge", "record", "view")
@@ -138,9 +135,6 @@ def bench_capture(*, frames: int = 150) -> list:
     latency, at 320x240 / 64^3 and 640x480 / 128^3, the live view saving an .rrd as a user's would."""
     import tempfile
 
-    from vhcap.console import Row
-    from vhcap.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
-    from vhcap.synth.studio import TakeSettings
 
     bounds = ",".join(str(v) for v in (*STUDIO_BOX_LOWER, *STUDIO_BOX_UPPER))
     rows = []
@@ -162,7 +156,6 @@ def bench_capture(*, frames: int = 150) -> list:
             rows.append(Row(f"latency_ms_transport{suffix}", max(0.0, lat["round_trip"] - client_ms), "ms",
                             "trigger to result, less the client's own work"))
         if n == 64:  # the same capture authenticated and encrypted (vhcap keys): what CURVE costs
-            from vhcap.keys import make_keys
 
             with tempfile.TemporaryDirectory() as tmp:
                 make_keys(Path(tmp) / "keys", 2)

@@ -1,16 +1,16 @@
 """A ``recording.npz`` made from a synthetic take's truth, for developing and scoring the fitter.
 
-Hulls are carved (:mod:`vhcap.carve`) from the take's *true* silhouettes with its own cameras, on the grid the server
+Hulls are carved (:mod:`vhcap.stages.carve`) from the take's *true* silhouettes with its own cameras, on the grid the server
 would use (:func:`vhcap.server.cli.floor_box`, 64^3 by default). Features stand for what tracking reports: the head
 centre (``truth.joints[:, 0]``) and the centroids of the hands' and feet's skin (``truth['part_centres']``), which are
 not the wrists and ankles; optionally with Gaussian noise and simulated losses (bursts of frames where a part is
 NaN with confidence 0). Or pass ``features``/``confidence`` from the real feature pipeline instead::
 
-    from vhcap.features import track_take
-    tf = track_take(take, masks)                     # masks: (frame, (C, H, W)) from vhcap.segment or the truth
+    from vhcap.stages.features import track_take
+    tf = track_take(take, masks)                     # masks: (frame, (C, H, W)) from vhcap.stages.segment or the truth
     recording_from_take(take, path, features=tf.points, confidence=tf.confidence)
 
-``masks`` (per frame, (C, H, W) in rig order, e.g. from :func:`vhcap.segment.segment_take`) carve the hulls from
+``masks`` (per frame, (C, H, W) in rig order, e.g. from :func:`vhcap.stages.segment.segment_take`) carve the hulls from
 those silhouettes instead of the true ones.
 
 The recording's ``settings`` say where it came from and hold ``init_frames`` and ``fps``, which the fitter reads.
@@ -18,25 +18,34 @@ The recording's ``settings`` say where it came from and hold ``init_frames`` and
 
 from __future__ import annotations
 
+import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import PART_NAMES, rle
+from vhcap import PART_NAMES, console
 from vhcap.calib import dumps_rig
-from vhcap.carve import Carver, build_projection_tables
-from vhcap.grid import VoxelGrid
-from vhcap.recording import STATUS_COMPLETE, FrameRecord, RecordingWriter, journal_dir
+from vhcap.formats import rle
+from vhcap.formats.grid import VoxelGrid, floor_box
+from vhcap.formats.recording import (
+    STATUS_COMPLETE,
+    FrameRecord,
+    RecordingWriter,
+    journal_dir,
+)
+from vhcap.formats.take import Take
+from vhcap.stages.carve import Carver, build_projection_tables
+from vhcap.synth.body import dress, inside_body
 
 log = logging.getLogger(__name__)
 
 
 def take_grid(take, resolution: int = 64) -> VoxelGrid:
     """The grid the capture server uses for this take's rig: the floor box every camera sees, 2.2 m high."""
-    from vhcap.grid import floor_box
 
     lo, hi = floor_box(take.rig)
     return VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=resolution)
@@ -47,7 +56,6 @@ def body_frames(poses: npt.NDArray[np.float64], shape, grid: VoxelGrid
     """The exact occupancy of ``grid`` by the synthetic body (:class:`vhcap.synth.body.BodyShape` ``shape``) in each
     of ``poses`` (F, J, 3), and its features as tracking reports them: the head joint, then the hands' and feet's
     part centres; returns (F occupancies of ``grid.shape``, features (F, 5, 3))."""
-    from vhcap.synth.body import dress, inside_body
 
     centres = grid.centres()
     occupancies, features = [], []
@@ -92,7 +100,7 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
                         noise_m: float = 0.0, loss_rate: float = 0.0, seed: int = 0, n_frames: int | None = None,
                         masks: Sequence[npt.ArrayLike] | None = None,
                         progress: Callable[[int, int], None] | None = None) -> Path:
-    """Write ``path`` (recording.npz) for ``take`` (a :class:`vhcap.take.Take` with truth); see the module docstring.
+    """Write ``path`` (recording.npz) for ``take`` (a :class:`vhcap.formats.take.Take` with truth); see the module docstring.
 
     ``features`` (F, 5, 3) and ``confidence`` (F, 5) replace the truth's features (then ``noise_m``/``loss_rate``
     are not used). ``masks[f]`` (C, H, W), for every frame written, replace the true silhouettes."""
@@ -123,7 +131,7 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
         shutil.rmtree(journal_dir(path))
     meta = {"rig_toml": dumps_rig(rig), "grid_lo": grid.lower.tolist(), "grid_hi": grid.upper.tolist(),
             "grid_shape": list(grid.shape), "views": list(rig.names),
-            "settings": {"source": "vhcap.fitter.synthetic (" + ("given" if masks is not None else "true")
+            "settings": {"source": "vhcap.tools.synthetic (" + ("given" if masks is not None else "true")
                          + " silhouettes)", "take": str(take.root),
                          "fps": truth.fps, "init_frames": truth.init_frames, **source}}
     carver = Carver(build_projection_tables(rig.cameras, grid))
@@ -146,3 +154,23 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
     log.info("wrote %s: %d frames of %s, hulls carved from the %s silhouettes", path, count, take.root,
              "given" if masks is not None else "true")
     return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m vhcap.tools.synthetic TAKE OUT.npz [--noise M]``: the recording of a synthetic take made from its
+    truth (what ``vhcap-fit --from-take`` runs, so that the fitter does not import the tools)."""
+    p = argparse.ArgumentParser(prog="python -m vhcap.tools.synthetic", description=main.__doc__)
+    p.add_argument("take", type=Path, help="a synthetic take folder (with truth.npz)")
+    p.add_argument("out", type=Path, help="recording.npz to write")
+    p.add_argument("--noise", type=float, default=0.0, help="feature noise, metres per axis")
+    args = p.parse_args(argv)
+    console.setup_logging()
+    try:
+        recording_from_take(Take(args.take), args.out, noise_m=args.noise, progress=console.Progress("carving hulls"))
+    except ValueError as exc:
+        return console.fail(str(exc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -30,7 +30,8 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_NAMES
-from vhcap.files import atomic_path, load_npz
+from vhcap.calib import load_rig
+from vhcap.formats.files import atomic_path, load_npz
 
 TRUTH_FORMAT_VERSION = 1
 _REQUIRED = ("joints", "joint_names", "fps", "init_frames", "camera_names", "image_size", "silhouettes",
@@ -132,7 +133,6 @@ class Take:
 
     @cached_property
     def rig(self):  # -> vhcap.calib.Rig
-        from vhcap.calib import load_rig
 
         return load_rig(self.root / "rig.toml")
 

@@ -10,17 +10,21 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from vhcap import console
+from vhcap import JOINT_NAMES, console
+from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
+from vhcap.formats.recording import read_recording
+from vhcap.formats.take import Take, TakeError
+from vhcap.synth.studio import TakeSettings, make_take, settings_dict, studio_version
+from vhcap.tools.evaluate import score_recording
+from vhcap.tools.live import capture_take
 
 log = logging.getLogger(__name__)
 
 
 def ensure_take(path: Path, settings) -> Path:
     """Reuse the take at ``path`` if it was rendered with ``settings`` by today's studio code, else render it."""
-    from vhcap.synth.studio import _settings_dict, make_take, studio_version
-    from vhcap.take import Take, TakeError
 
-    wanted = _settings_dict(settings)
+    wanted = settings_dict(settings)
     marker = path / "studio_version.txt"  # the studio code the take was rendered with
     try:
         have = json.loads(str(Take(path).truth["settings"]))
@@ -40,11 +44,6 @@ def ensure_take(path: Path, settings) -> Path:
 
 def run_demo(out: Path, *, motion: str = "mix", size: tuple[int, int] = (320, 240), grid: int = 64,
              frames: int | None = None, rerun_save: bool = True) -> list[console.Row]:
-    from vhcap.evaluate import score_recording
-    from vhcap.live import capture_take
-    from vhcap.recording import read_recording
-    from vhcap.synth.studio import TakeSettings
-    from vhcap.take import Take
 
     out.mkdir(parents=True, exist_ok=True)
     take = ensure_take(out / "take", TakeSettings(motion=motion, size=size, frames=frames))
@@ -52,7 +51,6 @@ def run_demo(out: Path, *, motion: str = "mix", size: tuple[int, int] = (320, 24
     for stale in (record, Path(str(record) + ".journal")):
         if stale.is_file():
             stale.unlink()
-    from vhcap.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
 
     # the box vhcap eval scores hulls in, so that the live and offline figures compare
     server_args = ["--grid", str(grid), "--fit",
@@ -87,7 +85,6 @@ def score_joints(joints_npz: Path, take) -> list[console.Row]:
     """Fitted joints (``joints.npz`` of vhcap-fit) against the truth, after the init pose, valid joints only."""
     import numpy as np
 
-    from vhcap import JOINT_NAMES
 
     with np.load(joints_npz) as npz:
         joints, valid = npz["joints"], npz["valid"]

@@ -12,15 +12,42 @@ from typing import Callable
 import numpy as np
 
 from vhcap.console import Row
-from vhcap.timing import best_ms
+from vhcap.formats import rle
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
+from vhcap.stages.background import background_from_video
+from vhcap.stages.carve import (
+    HIERARCHICAL_VOXELS_PER_PIXEL,
+    Carver,
+    build_projection_tables,
+    choose_method,
+    projection_table,
+)
+from vhcap.stages.features import FeatureParams, FeatureTracker
+from vhcap.stages.gvd import decompose
+from vhcap.stages.segment import Segmenter
+from vhcap.stages.triangulate import triangulate
+from vhcap.synth.body import BodyShape, dress
+from vhcap.synth.motions import procedural_motion, with_init
+from vhcap.synth.render import LABEL_CLOTHES, Light, render_body, trace_room
+from vhcap.synth.studio import (
+    ROOM_HALF_SIZE,
+    ROOM_HEIGHT,
+    TakeSettings,
+    make_take,
+    studio_albedo,
+    studio_rig,
+    trace_studio,
+)
+from vhcap.tools.evaluate import SilhouetteTally
+from vhcap.tools.live import bench_capture as run
+from vhcap.tools.score_fit import bench_rows
+from vhcap.tools.timing import best_ms
 
 
 def bench_synth() -> list[Row]:
     """Rendering one camera's frame of the synthetic studio (body + shadows; the room is traced once per take)."""
-    from vhcap.synth.body import BodyShape, dress
-    from vhcap.synth.motions import procedural_motion
-    from vhcap.synth.render import Light, render_body
-    from vhcap.synth.studio import studio_rig, trace_studio
 
     rows = []
     shape, light = BodyShape(), Light()
@@ -45,7 +72,6 @@ def bench_calib() -> list[Row]:
     """Projecting points through a distorted camera: ours against cv2.projectPoints on the same points."""
     import cv2
 
-    from vhcap.synth.studio import studio_rig
 
     cam = studio_rig((640, 480), 4)[0]
     rng = np.random.default_rng(0)
@@ -70,11 +96,6 @@ def bench_hull() -> list[Row]:
     """Carving, dense and hierarchical, at several grids, view counts and image sizes on one set of masks and
     cameras; the run-length wire format; and, on the same grid, masks and cameras, a vectorised NumPy carve and
     Open3D's ``VoxelGrid.carve_silhouette``."""
-    from vhcap import rle
-    from vhcap.carve import HIERARCHICAL_VOXELS_PER_PIXEL, Carver, build_projection_tables, choose_method
-    from vhcap.carve import projection_table
-    from vhcap.grid import VoxelGrid
-    from vhcap.synth.studio import studio_rig
 
     rows: list[Row] = []
     keep: dict[str, object] = {}
@@ -152,10 +173,6 @@ def bench_hull() -> list[Row]:
 
 def _hull_bench_masks(rig) -> np.ndarray:
     """True silhouettes (C, H, W) bool of one mid-motion pose, by casting each pixel centre's ray (no room shading)."""
-    from vhcap.synth.body import BodyShape, dress
-    from vhcap.synth.motions import procedural_motion
-    from vhcap.synth.render import LABEL_CLOTHES, Light, render_body, trace_room
-    from vhcap.synth.studio import ROOM_HALF_SIZE, ROOM_HEIGHT, studio_albedo
 
     shape, light = BodyShape(), Light()
     prims = dress(procedural_motion("wave", 30.0, 20, shape)[10], shape)
@@ -171,7 +188,7 @@ def _hull_bench_masks(rig) -> np.ndarray:
 
 
 def _hull_numpy_carve(masks: np.ndarray, tables) -> np.ndarray:
-    """vhcap.carve's rule (bilinear samples, then one gather per view) in plain vectorised NumPy: the baseline."""
+    """vhcap.stages.carve's rule (bilinear samples, then one gather per view) in plain vectorised NumPy: the baseline."""
     occupancy = np.ones(tables.grid.n_voxels, bool)
     for view in range(len(masks)):
         padded = np.pad(masks[view], 1)
@@ -224,13 +241,12 @@ def _hull_open3d_rows(masks: np.ndarray, rig, carve_ms: float) -> list[Row]:
 
 def bench_fit() -> list[Row]:
     """The skeleton fitter per frame: layer 1, layer 2 (256 samples, 15 steps), the torso search, the whole fit."""
-    from vhcap.fitter.score import bench_rows
 
     return bench_rows()
 
 
 def bench_segment() -> list[Row]:
-    """Silhouettes: ours (vhcap.segment, defaults) against OpenCV's MOG2 with shadow detection, on the same frames.
+    """Silhouettes: ours (vhcap.stages.segment, defaults) against OpenCV's MOG2 with shadow detection, on the same frames.
 
     The frames are a small synthetic take rendered here (two cameras, 12 poses of the built-in mix, MJPG like every
     take), at 320x240 and 640x480. MOG2 first learns from the same 30 empty-studio frames our model is built from.
@@ -242,12 +258,6 @@ def bench_segment() -> list[Row]:
 
     import cv2
 
-    from vhcap.background import background_from_video
-    from vhcap.evaluate import SilhouetteTally
-    from vhcap.segment import Segmenter
-    from vhcap.synth.studio import TakeSettings, make_take
-    from vhcap.take import Take
-    from vhcap.video import read_video
 
     rows: list[Row] = []
     threads = cv2.getNumThreads()
@@ -316,17 +326,59 @@ def bench_segment() -> list[Row]:
     return rows
 
 
-def bench_track() -> list[Row]:
-    """Tracking head, hands and feet in both front views, per frame, and the init-pose GVD decomposition (see
-    :func:`vhcap.features.benchmark`), on frames rendered here at 320x240 and 640x480."""
-    from vhcap.features import benchmark
+def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[Row]:
+    """``vhcap bench track``: 2D tracking of the five parts in both front views per frame, and the GVD
+    decomposition, on frames of the synthetic studio rendered here (waving after the init pose)."""
 
-    return benchmark(best_ms)
+    shape, light = BodyShape(), Light()
+    fps = 30.0
+    poses, n_init = with_init(procedural_motion("wave", fps, 60, shape), fps, shape, init_seconds=0.1,
+                              blend_seconds=0.5)
+    picked = [0] + list(range(n_init + 15, n_init + 15 + n_frames))
+    rng = np.random.default_rng(0)
+    rows = []
+    for w, h in sizes:
+        rig = studio_rig((w, h), 2)
+        views = trace_studio(rig, light)
+        frames = np.zeros((len(picked), 2, h, w, 3), np.uint8)
+        masks = np.zeros((len(picked), 2, h, w), np.uint8)
+        image, label = np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.uint8)
+        for i, f in enumerate(picked):
+            prims = dress(poses[f], shape)
+            for c, view in enumerate(views):
+                render_body(view, prims.capsules, prims.capsule_albedo, prims.capsule_part, prims.ellipsoids,
+                            prims.ellipsoid_albedo, prims.ellipsoid_part, light, out_image=image, out_label=label)
+                noisy = image * 255.0 + rng.normal(0.0, 1.5, image.shape)
+                frames[i, c] = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+                masks[i, c] = label >= LABEL_CLOTHES
+        rows.append(Row(f"gvd_ms_{w}x{h}" if (w, h) != (320, 240) else "gvd_ms",
+                        best_ms(lambda: decompose(masks[0, 0], camera=rig.names[0]), repeat=3, min_time=0.1), "ms",
+                        f"one front view's init silhouette at {w}x{h}"))
+        tracker = FeatureTracker(list(rig.cameras), fps=fps, params=FeatureParams(use_side_views=False))
+        tracker.initialise([list(frames[0])], [list(masks[0])])
+        view_trackers = [t for t in tracker.trackers if t is not None]
+        # Forth and back through the frames, so that the motion stays continuous between rounds.
+        order = list(range(1, len(picked))) + list(range(len(picked) - 2, 0, -1))
+        state = {"i": 0}
+
+        def one_frame() -> None:
+            f = order[state["i"] % len(order)]
+            state["i"] += 1
+            for c, vt in enumerate(view_trackers):
+                vt.update(frames[f, c], masks[f, c])
+
+        rows.append(Row(f"track_ms_{w}x{h}", best_ms(one_frame, repeat=5, min_time=0.2), "ms",
+                        "five parts in both front views: probability image + CamShift + loss checks"))
+        pixels = np.stack([tracker.init.decompositions[0].part_centroids_uv,
+                           tracker.init.decompositions[1].part_centroids_uv])
+        cams = [rig.cameras[0], rig.cameras[1]]
+        rows.append(Row(f"triangulate_ms_{w}x{h}", best_ms(lambda: triangulate(pixels, cams), repeat=3, min_time=0.1),
+                        "ms", "five parts from two views, DLT + Gauss-Newton"))
+    return rows
 
 
 def bench_capture() -> list[Row]:
-    """The whole live system as processes on this machine (see :func:`vhcap.live.bench_capture`)."""
-    from vhcap.live import bench_capture as run
+    """The whole live system as processes on this machine (see :func:`vhcap.tools.live.bench_capture`)."""
 
     return run()
 

@@ -1,4 +1,4 @@
-"""Show what the segmenter does, to tune its thresholds by eye: ``python -m vhcap.segment_view TAKE``.
+"""Show what the segmenter does, to tune its thresholds by eye: ``python -m vhcap.tools.segment_view TAKE``.
 
 One row per camera: the frame; the three-way labels of the classification (background black, shadow green,
 foreground white); the cleaned silhouette over the frame; and, for a synthetic take, its errors against the truth
@@ -19,6 +19,16 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import console
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
+from vhcap.stages.background import background_from_video
+from vhcap.stages.segment import (
+    LABEL_NAMES,
+    Segmenter,
+    SegmentParams,
+    camera_order,
+    load_params,
+)
 
 log = logging.getLogger(__name__)
 
@@ -53,11 +63,8 @@ def error_image(mask: npt.NDArray[np.uint8], true_mask: npt.NDArray[np.bool_],
 
 def view_rows(take, frame_index: int, params, cameras: list[str] | None = None) -> list[dict[str, np.ndarray]]:
     """Per camera (rig order): ``frame``, ``labels``, ``mask``, and ``truth`` / ``shadow`` for synthetic takes."""
-    from vhcap.background import background_from_video
-    from vhcap.segment import Segmenter, _camera_order
-    from vhcap.video import read_video
 
-    names = _camera_order(take, cameras)
+    names = camera_order(take, cameras)
     truth = take.truth if take.has_truth else None
     rows = []
     for c, name in enumerate(take.rig.names):
@@ -103,7 +110,6 @@ def contact_picture(rows: list[dict[str, np.ndarray]], *, title: str = "", scale
 def log_to_rerun(rows: list[dict[str, np.ndarray]], frame_index: int) -> None:
     import rerun as rr
 
-    from vhcap.segment import LABEL_NAMES
 
     rr.log("/", rr.AnnotationContext([(k, name, tuple(int(v) for v in LABEL_COLOURS_BGR[k][::-1]))
                                       for k, name in enumerate(LABEL_NAMES)]), static=True)
@@ -118,10 +124,9 @@ def log_to_rerun(rows: list[dict[str, np.ndarray]], frame_index: int) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vhcap.segment import SegmentParams
 
     p = argparse.ArgumentParser(
-        prog="python -m vhcap.segment_view",
+        prog="python -m vhcap.tools.segment_view",
         description="Show the segmenter's three-way labels (background / shadow / foreground) beside the frame, the "
                     "cleaned silhouette and, for synthetic takes, its errors, so thresholds can be tuned by eye.",
     )
@@ -162,8 +167,6 @@ def _boolean(text: str) -> bool:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging()
-    from vhcap.segment import SegmentParams, load_params
-    from vhcap.take import Take
 
     try:
         params = load_params(args.params) if args.params is not None else SegmentParams()

@@ -23,7 +23,7 @@ offset bytes  field
 92     4      crc32 (zlib) of header bytes 0..91 followed by the payload
 ====== ====== ====================================================================================
 
-The payload is ``n_runs`` run lengths as unsigned LEB128 varints, counting voxels in :mod:`vhcap.grid`'s voxel order
+The payload is ``n_runs`` run lengths as unsigned LEB128 varints, counting voxels in :mod:`vhcap.formats.grid`'s voxel order
 (C order of ``(nx, ny, nz)``, z fastest); runs alternate empty, occupied, empty, ..., starting with an empty run that
 may be 0 long; every later run is at least 1 long, and the runs add up to ``n_voxels``.
 """
@@ -41,7 +41,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.grid import VoxelGrid
+from vhcap.formats.grid import VoxelGrid
 
 logger = logging.getLogger(__name__)
 

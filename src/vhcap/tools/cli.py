@@ -8,10 +8,15 @@ import sys
 from pathlib import Path
 
 from vhcap import __version__, console
+from vhcap.formats.keys import make_keys
+from vhcap.formats.take import Take
+from vhcap.tools.bench import STAGES
+from vhcap.tools.demo import run_demo
+from vhcap.tools.evaluate import evaluate
+from vhcap.tools.soak import main_soak
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vhcap.bench import STAGES
 
     p = argparse.ArgumentParser(
         prog="vhcap",
@@ -65,7 +70,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging()
     if args.command == "demo":
-        from vhcap.demo import run_demo
 
         try:
             w, h = (int(v) for v in args.size.lower().split("x"))
@@ -75,7 +79,6 @@ def main(argv: list[str] | None = None) -> int:
         console.print_rows(rows, as_json=args.json, title=f"vhcap demo: figures against the truth ({args.out})")
         return 0
     if args.command == "keys":
-        from vhcap.keys import make_keys
 
         try:
             written = make_keys(args.dir, args.clients)
@@ -86,8 +89,6 @@ def main(argv: list[str] | None = None) -> int:
                     f"client_<i>.key_secret to each client PC)")
         return 0
     if args.command == "eval":
-        from vhcap.evaluate import evaluate
-        from vhcap.take import Take
 
         try:
             rows = evaluate(Take(args.take))
@@ -96,13 +97,11 @@ def main(argv: list[str] | None = None) -> int:
         console.print_rows(rows, as_json=args.json, title=f"vhcap eval {args.take}")
         return 0
     if args.command == "soak":
-        from vhcap.soak import main_soak
 
         if args.seconds < 10:
             return console.fail(f"--seconds must be at least 10 (one of each fault), got {args.seconds:g}")
         return main_soak(args)
     if args.command == "bench":
-        from vhcap.bench import STAGES
 
         rows = STAGES[args.stage]()
         title = f"vhcap bench {args.stage} on {platform.node()} ({platform.processor() or platform.machine()})"

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.files import write_text_atomic
+from vhcap.formats.files import write_text_atomic
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 The paper names a dynamic motion model as future work; vhcap ships this one, switchable (``FeatureParams.use_filter``).
 State per part: position and velocity in world metres (6), white-noise acceleration of standard deviation
 ``acceleration_sigma`` (m/s^2) as the process noise. Measurements are triangulated points with their covariance
-(:attr:`vhcap.triangulate.Triangulation.covariance`, for one pixel of noise, scaled by ``pixel_sigma`` squared): a
+(:attr:`vhcap.stages.triangulate.Triangulation.covariance`, for one pixel of noise, scaled by ``pixel_sigma`` squared): a
 front-pair point is trusted laterally and much less in depth.
 
 Each frame and part the filter reports one status:

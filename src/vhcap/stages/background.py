@@ -5,7 +5,7 @@ source), and saved to / loaded from a small ``.npz`` file so a camera client can
 
 The model stores the raw standard deviation. The floor on sigma (so a pixel that never changed, e.g. a saturated
 one, does not make every later change foreground) is a threshold choice and lives with the other thresholds in
-:class:`vhcap.segment.SegmentParams`, so a saved model stays valid when the floor is tuned.
+:class:`vhcap.stages.segment.SegmentParams`, so a saved model stays valid when the floor is tuned.
 
 File layout (``format_version`` 1): ``camera`` (str), ``mean`` and ``sigma`` ``(H, W, 3)`` float32 BGR in 8-bit units,
 ``n_frames`` (int), ``source`` (str, where the frames came from).
@@ -22,7 +22,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from vhcap.files import atomic_path, load_npz
+from vhcap.formats.files import atomic_path, load_npz
+from vhcap.formats.video import VideoError, iter_frames
 
 log = logging.getLogger(__name__)
 
@@ -151,7 +152,6 @@ def background_from_video(
 
     ``camera`` defaults to the file's stem (a take names its videos after the cameras).
     """
-    from vhcap.video import VideoError, iter_frames
 
     path = Path(path)
     camera = camera if camera is not None else path.stem

@@ -1,10 +1,10 @@
 """The fitter's figures: ``vhcap eval`` rows on a synthetic take, ``vhcap bench fit`` rows.
 
-Eval inputs of :func:`score_take`: hulls carved from the take's true silhouettes and the truth's features (head
+Eval inputs of :func:`score_fit`: hulls carved from the take's true silhouettes and the truth's features (head
 centre, hand and foot skin centroids) with :data:`EVAL_NOISE_M` of noise per axis and :data:`EVAL_LOSS_RATE` of each
-part's frames lost in bursts (:mod:`vhcap.fitter.synthetic`): the fitter's own figures, apart from the stages before
-it. :func:`score_take_tracked` fits the real pipeline's inputs instead: :mod:`vhcap.segment`'s masks, the features
-:func:`vhcap.features.track_take` finds on them, and hulls carved from the same masks (rows ``*_tracked``).
+part's frames lost in bursts (:mod:`vhcap.tools.synthetic`): the fitter's own figures, apart from the stages before
+it. :func:`score_fit_tracked` fits the real pipeline's inputs instead: :mod:`vhcap.stages.segment`'s masks, the features
+:func:`vhcap.stages.features.track_take` finds on them, and hulls carved from the same masks (rows ``*_tracked``).
 
 Errors are over the frames after the init pose and the joints the fit marks valid.
 """
@@ -19,8 +19,22 @@ from pathlib import Path
 
 import numpy as np
 
-from vhcap import JOINT_NAMES
+from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.console import Row
+from vhcap.fitter.body import BodyDims
+from vhcap.fitter.fit import REST_BEND, REST_DIR, FitParams, Fitter
+from vhcap.fitter.layer2 import SEARCH_LOCAL, Layer2Params, fit_limbs
+from vhcap.fitter.run import fit_recording
+from vhcap.fitter.torso import fit_torso
+from vhcap.formats.grid import VoxelGrid, floor_box
+from vhcap.formats.recording import read_recording
+from vhcap.stages.features import track_take
+from vhcap.stages.segment import segment_take
+from vhcap.synth.body import BodyShape
+from vhcap.synth.motions import procedural_motion
+from vhcap.synth.studio import studio_rig
+from vhcap.tools.synthetic import body_frames, recording_from_take
+from vhcap.tools.timing import best_ms
 
 EVAL_NOISE_M = 0.01
 EVAL_LOSS_RATE = 0.02
@@ -42,12 +56,8 @@ def _mean(err: np.ndarray, valid: np.ndarray, joints=None) -> float:
     return float(err[valid].mean() * 100) if valid.any() else float("nan")
 
 
-def score_take(take, *, features=None, confidence=None, noise_m: float = EVAL_NOISE_M,
+def score_fit(take, *, features=None, confidence=None, noise_m: float = EVAL_NOISE_M,
                loss_rate: float = EVAL_LOSS_RATE) -> list[Row]:
-    from vhcap.fitter.fit import FitParams
-    from vhcap.fitter.run import fit_recording
-    from vhcap.fitter.synthetic import recording_from_take
-    from vhcap.recording import read_recording
 
     truth = take.truth
     d = FitParams()
@@ -110,21 +120,14 @@ TRACKED_ROWS = ("mpjpe_cm_tracked", "elbow_knee_err_cm_tracked", "mpjpe_cm_track
                 "elbow_knee_err_cm_tracked_true_hulls", "fit_valid_fraction_tracked")
 
 
-def score_take_tracked(take) -> list[Row]:
-    """The fit on the real pipeline's inputs: :func:`vhcap.segment.segment_take`'s masks, the features
-    :func:`vhcap.features.track_take` finds on them (5 init frames, as its own scorer), and hulls carved from the same
+def score_fit_tracked(take) -> list[Row]:
+    """The fit on the real pipeline's inputs: :func:`vhcap.stages.segment.segment_take`'s masks, the features
+    :func:`vhcap.stages.features.track_take` finds on them (5 init frames, as its own scorer), and hulls carved from the same
     masks; the body is estimated from those inputs too. Also the same features on hulls of the true silhouettes, to
     tell the segmentation's share from the tracker's. NaN rows, saying why, when a stage refuses the take."""
-    from vhcap import PART_NAMES
-    from vhcap.fitter.fit import FitParams
-    from vhcap.fitter.run import fit_recording
-    from vhcap.fitter.synthetic import recording_from_take
-    from vhcap.recording import read_recording
 
     truth = take.truth
     try:
-        from vhcap.features import track_take
-        from vhcap.segment import segment_take
 
         packed = [np.packbits(m.astype(bool), axis=-1) for _, m in segment_take(take)]
         masks = _UnpackedMasks(packed, truth.image_size[0])
@@ -146,8 +149,8 @@ def score_take_tracked(take) -> list[Row]:
     err, valid = _errors(fit, truth)
     e2, v2 = _errors(fit_true_hulls, truth)
     return [
-        Row("mpjpe_cm_tracked", _mean(err, valid), "cm", "all 15 joints; vhcap.segment masks, their hulls and "
-            "vhcap.features.track_take's features; the body estimated from them"),
+        Row("mpjpe_cm_tracked", _mean(err, valid), "cm", "all 15 joints; vhcap.stages.segment masks, their hulls and "
+            "vhcap.stages.features.track_take's features; the body estimated from them"),
         Row("elbow_knee_err_cm_tracked", _mean(err, valid, ELBOWS_KNEES), "cm", "the same, elbows and knees"),
         Row("mpjpe_cm_tracked_true_hulls", _mean(e2, v2), "cm", "tracked features, hulls of the true silhouettes"),
         Row("elbow_knee_err_cm_tracked_true_hulls", _mean(e2, v2, ELBOWS_KNEES), "cm"),
@@ -177,17 +180,6 @@ def _body_rows(body, truth) -> list[Row]:
 
 def bench_rows() -> list[Row]:
     """Per-frame fitting times on the true occupancy of a waving body (64^3 over the server's box)."""
-    from vhcap.timing import best_ms
-    from vhcap.fitter.body import BodyDims
-    from vhcap.fitter.fit import FitParams, Fitter
-    from vhcap.fitter.layer2 import SEARCH_LOCAL, Layer2Params, fit_limbs
-    from vhcap.fitter.torso import fit_torso
-    from vhcap.grid import VoxelGrid
-    from vhcap.grid import floor_box
-    from vhcap.fitter.synthetic import body_frames
-    from vhcap.synth.body import BodyShape
-    from vhcap.synth.motions import procedural_motion
-    from vhcap.synth.studio import studio_rig
 
     lo, hi = floor_box(studio_rig())
     grid = VoxelGrid(np.array(lo), np.array(hi), 64)
@@ -216,10 +208,9 @@ def bench_rows() -> list[Row]:
     r_torso, l1 = fitter.layer1(features[0][0], np.zeros(3))
     roots = np.stack([l1[n] for n in ("l_shoulder", "r_shoulder", "l_hip", "r_hip")])
     parts = np.stack([features[0][k] for k in (1, 2, 3, 4)])
-    from vhcap.fitter.fit import _REST_BEND, _REST_DIR
 
     kwargs = dict(roots=roots, parts=parts, side_ref=np.tile(r_torso[:, 0], (4, 1)), part_offsets=fitter.part_offsets,
-                  lengths=fitter.lengths, rest_dir=_REST_DIR, rest_bend=_REST_BEND, theta_prev=np.zeros(4),
+                  lengths=fitter.lengths, rest_dir=REST_DIR, rest_bend=REST_BEND, theta_prev=np.zeros(4),
                   search=np.full(4, SEARCH_LOCAL, np.int8), was_bent=np.ones(4, bool), samples=fitter.samples,
                   params=p2, torso=(l1["pelvis"], l1["neck"], 0.1))
     layer2_ms = best_ms(lambda: fit_limbs(occupancies[0], grid, **kwargs))

@@ -3,15 +3,15 @@
 :class:`FeatureTracker` is the per-frame object a live client or the offline tools drive:
 
 1. :meth:`FeatureTracker.initialise` on init-pose frames: GVD decomposition of the two front views' silhouettes
-   (:mod:`vhcap.gvd`), a skin model per front view from the five terminal regions (:mod:`vhcap.skin`), the parts'
+   (:mod:`vhcap.stages.gvd`), a skin model per front view from the five terminal regions (:mod:`vhcap.stages.skin`), the parts'
    init 3D positions by triangulation (the two views must agree on every label), and -- with ``use_side_views`` -- a
    skin model and trackers for every other view, taken at the projections of those 3D positions;
-2. :meth:`FeatureTracker.update` per frame: CamShift per part per view (:mod:`vhcap.track`; the front views predict
+2. :meth:`FeatureTracker.update` per frame: CamShift per part per view (:mod:`vhcap.stages.track`; the front views predict
    from their own last positions, the other views from the projection of the 3D prediction), triangulation from the
-   largest set of agreeing views (:func:`vhcap.triangulate.triangulate_consistent`), the constant-velocity filter
-   (:mod:`vhcap.motion_filter`, switchable), and the joints: head = root, wrists and ankles estimated from the parts.
+   largest set of agreeing views (:func:`vhcap.stages.triangulate.triangulate_consistent`), the constant-velocity filter
+   (:mod:`vhcap.stages.motion_filter`, switchable), and the joints: head = root, wrists and ankles estimated from the parts.
 
-The masks come in from outside (``vhcap.segment`` or a take's truth), so any silhouette source plugs in.
+The masks come in from outside (``vhcap.stages.segment`` or a take's truth), so any silhouette source plugs in.
 
 **Depth from the other views.** Two front cameras 0.7 m apart at 4 m turn one pixel of disparity into about 8 cm of
 depth. The other views track too, but they only follow the 3D prediction (they know no labels): a part found there
@@ -57,12 +57,13 @@ import numpy.typing as npt
 
 from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.calib import Camera
-from vhcap.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
-from vhcap.motion_filter import BRIDGED, FRESH, LOST, FilterParams, TrackFilters
-from vhcap.skin import SkinError, SkinModel, SkinParams, fit_skin_model
-from vhcap.track import LOST as LOST_2D
-from vhcap.track import TrackParams, ViewObservation, ViewTracker
-from vhcap.triangulate import Triangulation, triangulate, triangulate_consistent
+from vhcap.formats.video import iter_frames
+from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
+from vhcap.stages.motion_filter import BRIDGED, FRESH, LOST, FilterParams, TrackFilters
+from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
+from vhcap.stages.track import LOST as LOST_2D
+from vhcap.stages.track import TrackParams, ViewObservation, ViewTracker
+from vhcap.stages.triangulate import Triangulation, triangulate, triangulate_consistent
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +169,7 @@ class FrameFeatures:
     reprojection_px: npt.NDArray[np.float64]  # (5,)
     points_visible: npt.NDArray[np.float64]  # (5, 3) filtered (or measured) visible-skin points, nan where lost
     points: npt.NDArray[np.float64]  # (5, 3) the output: the parts' centres (visible_offset applied)
-    status: npt.NDArray[np.int8]  # (5,) FRESH / BRIDGED / LOST (vhcap.motion_filter)
+    status: npt.NDArray[np.int8]  # (5,) FRESH / BRIDGED / LOST (vhcap.stages.motion_filter)
     confidence: npt.NDArray[np.float64]  # (5,) 0..1
     joints: npt.NDArray[np.float64]  # (5, 3) PART_JOINTS, nan where lost
 
@@ -210,7 +211,7 @@ class FeatureTracker:
         """Start from init-pose frames: ``frames[i][c]`` is frame i of camera c (BGR), ``masks[i][c]`` its silhouette.
 
         The first frame whose two front views both decompose into the five parts is used for the positions; all the
-        given frames feed the skin colour. Raises :class:`~vhcap.gvd.GvdError`, :class:`~vhcap.skin.SkinError` or
+        given frames feed the skin colour. Raises :class:`~vhcap.stages.gvd.GvdError`, :class:`~vhcap.stages.skin.SkinError` or
         :class:`FeatureError` with what was found and what was expected.
         """
         p = self.params
@@ -297,7 +298,7 @@ class FeatureTracker:
         cam = self.cameras[c]
         return view_from_projections(cam, points, [fs[c] for fs in frames], [ms[c] for ms in masks],
                                      params=self.params, prior=prior,
-                                     person_left_is_image_right=self._person_left_is_image_right(cam))
+                                     person_left_is_image_right=self._personleft_is_image_right(cam))
 
     def _forward_direction(self) -> np.ndarray:
         """The person's forward direction: horizontal, towards the front cameras (from the capture volume's centre)."""
@@ -307,7 +308,7 @@ class FeatureTracker:
         n = np.linalg.norm(forward)
         return forward / n if n > 0 else np.array([0.0, -1.0, 0.0])
 
-    def _person_left_is_image_right(self, cam: Camera) -> bool:
+    def _personleft_is_image_right(self, cam: Camera) -> bool:
         """Whether the person's left (forward x up) appears on the image's right in ``cam``, for views the person
         roughly faces; for side views it only decides re-acquisition preferences."""
         left = np.cross(np.array([0.0, 0.0, 1.0]), self._forward)
@@ -659,7 +660,7 @@ def view_from_projections(cam: Camera, points_in_world: npt.NDArray[np.float64],
     silhouette pixels within ``part_radius_m`` of each part's projection, the clothes the silhouette beyond twice
     that; ``prior`` (another view's model) keeps only skin-like samples. The trackers follow the 3D prediction:
     no blob splitting, no left/right order of the feet, ``side_max_jump_fraction``. Raises :class:`FeatureError`
-    when a part does not project into the image, :class:`~vhcap.skin.SkinError` when the samples hold no skin colour.
+    when a part does not project into the image, :class:`~vhcap.stages.skin.SkinError` when the samples hold no skin colour.
     """
     p = params
     w, h = cam.size
@@ -724,7 +725,7 @@ class TakeFeatures:
     camera_names: tuple[str, ...]
     init: InitResult
     centres_uv: npt.NDArray[np.float64]  # (F, V, 5, 2), nan where lost or the view is not tracked
-    status_2d: npt.NDArray[np.int8]  # (F, V, 5) vhcap.track codes, -1 for views not tracked
+    status_2d: npt.NDArray[np.int8]  # (F, V, 5) vhcap.stages.track codes, -1 for views not tracked
     points_measured: npt.NDArray[np.float64]  # (F, 5, 3)
     views_used: npt.NDArray[np.bool_]  # (F, V, 5)
     points_visible: npt.NDArray[np.float64]  # (F, 5, 3)
@@ -737,8 +738,7 @@ class TakeFeatures:
 def track_take(take, masks: Iterator[tuple[int, np.ndarray]], *, params: FeatureParams | None = None,
                init_frames: int = 5, frames: Iterator | None = None) -> TakeFeatures:
     """Run the feature pipeline over a take. ``masks`` yields (frame_index, masks (C, H, W)) in rig order, like
-    :func:`vhcap.segment.segment_take`; the first ``init_frames`` frames are the init pose."""
-    from vhcap.video import iter_frames
+    :func:`vhcap.stages.segment.segment_take`; the first ``init_frames`` frames are the init pose."""
 
     rig = take.rig
     cameras = list(rig.cameras)
@@ -817,326 +817,7 @@ def joint_indices() -> list[int]:
     return [JOINT_NAMES.index(n) for n in PART_JOINTS]
 
 
-# --- scoring against a synthetic take's truth (vhcap eval) -----------------------------------------------------------
-
-def part_labelled_correctly(dec: Decomposition, true_masks: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
-    """Per part (5,): the decomposition's region for the part is at the true part: its centroid lies within
-    max(3 px, 0.75 x the true part's larger extent) of the true centroid, and no other true part's centroid is nearer.
-
-    true_masks: ndarray of shape (5, H, W), the truth's visible skin per part. A part with no visible pixels counts as
-    wrong (the init pose shows all five in both front views).
-    """
-    true_centres = np.full((len(PART_NAMES), 2), np.nan)
-    extent = np.zeros(len(PART_NAMES))
-    for k in range(len(PART_NAMES)):
-        rows, cols = np.nonzero(true_masks[k])
-        if len(rows):
-            true_centres[k] = cols.mean(), rows.mean()
-            extent[k] = max(np.ptp(rows), np.ptp(cols)) + 1
-    found = dec.part_centroids_uv
-    ok = np.zeros(len(PART_NAMES), bool)
-    for k in range(len(PART_NAMES)):
-        if not np.isfinite(true_centres[k]).all():
-            continue
-        d = np.hypot(*(true_centres - found[k]).T)
-        ok[k] = d[k] <= max(3.0, 0.75 * extent[k]) and np.nanargmin(d) == k
-    return ok
-
-
-def score_take(take, *, masks: str = "segmentation", params: FeatureParams | None = None) -> list:
-    """The feature rows of ``vhcap eval`` for a synthetic take (see :mod:`vhcap.evaluate`).
-
-    ``masks``: ``"segmentation"`` (vhcap.segment, the default and what the figures are for) or ``"truth"``.
-    """
-    from vhcap.console import Row
-
-    truth = take.truth
-    names = take.rig.names
-    n_frames = truth.n_frames
-    p = params if params is not None else FeatureParams()
-    a, b = 0, 1
-    if masks == "segmentation":
-        try:
-            from vhcap.segment import segment_take
-        except ImportError:
-            segment_take = None
-        if segment_take is None:
-            log.warning("vhcap.segment is not available: scoring features on the TRUE silhouettes")
-            masks = "truth"
-    if masks == "segmentation":
-        packed = [np.packbits(m.astype(bool), axis=-1) for _, m in segment_take(take)]
-        width = truth.image_size[0]
-
-        def mask_set(f):
-            return np.unpackbits(packed[f], axis=-1, count=width)
-
-        source = "masks: vhcap.segment"
-        n_frames = min(n_frames, len(packed))
-    elif masks == "truth":
-        true_sil = truth.silhouettes()
-
-        def mask_set(f):
-            return true_sil[f].astype(np.uint8)
-
-        source = "masks: TRUTH silhouettes, not vhcap.segment"
-    else:
-        raise FeatureError(f"score_take: masks must be 'segmentation' or 'truth', got {masks!r}")
-
-    # GVD labelling on every init frame of both front views.
-    n_init = min(truth.init_frames, n_frames)
-    part_masks_init = truth.part_masks(slice(0, n_init))
-    right = 0
-    gvd_ms = []
-    import time
-
-    for f in range(n_init):
-        ms = mask_set(f)
-        for c in (a, b):
-            try:
-                t0 = time.perf_counter()
-                dec = decompose(ms[c], camera=names[c], params=p.gvd)
-                gvd_ms.append((time.perf_counter() - t0) * 1e3)
-            except GvdError as exc:
-                log.info("init frame %d: %s", f, exc)
-                continue
-            right += bool(part_labelled_correctly(dec, part_masks_init[f, c]).all())
-    rows = [Row("gvd_parts_labelled", right / max(2 * n_init, 1), "fraction",
-                f"front-view init frames with all five parts found and labelled; {source}")]
-
-    def run(params: FeatureParams) -> TakeFeatures:
-        return track_take(take, ((f, mask_set(f)) for f in range(n_frames)), params=params,
-                          init_frames=min(5, n_init))
-
-    try:
-        shipped = run(p)
-    except ValueError as exc:
-        # The pipeline refuses this take (it says why): the other scorers' rows still count.
-        log.warning("%s: no feature tracks: %s", take.root, exc)
-        failed = ("track2d_err_px_median", "feature_err_cm_median", "feature_err_cm_p95",
-                  "feature_joint_err_cm_median", "feature_lost_fraction")
-        return rows + [Row(name, float("nan"), "", f"failed: {exc}") for name in failed]
-    n = len(shipped.points)
-    centres_true = truth["part_centres"][:n]
-    joints_true = truth.joints[:n][:, joint_indices()]
-
-    # 2D: front views, where the true part shows at least 30% of its init-pose area (and 4 px); a sliver's centroid
-    # is not the part's centroid, so hidden parts are left out of the error and counted apart.
-    part_masks = truth.part_masks(slice(0, n))
-    errors_2d, lost_visible, visible_total = [], 0, 0
-    for c in (a, b):
-        area = part_masks[:, c].sum(axis=(2, 3))  # (n, 5)
-        reference = np.median(area[:n_init], axis=0)
-        for f in range(n):
-            for k in range(len(PART_NAMES)):
-                if area[f, k] < max(4.0, 0.3 * reference[k]):
-                    continue
-                visible_total += 1
-                if shipped.status_2d[f, c, k] == LOST_2D:
-                    lost_visible += 1
-                    continue
-                rr, cc = np.nonzero(part_masks[f, c, k])
-                errors_2d.append(np.hypot(cc.mean() - shipped.centres_uv[f, c, k, 0],
-                                          rr.mean() - shipped.centres_uv[f, c, k, 1]))
-    errors_2d = np.asarray(errors_2d)
-    w, h = truth.image_size
-    rows += [
-        Row("track2d_err_px_median", float(np.median(errors_2d)) if len(errors_2d) else float("nan"), "px",
-            f"front views at {w}x{h}, tracked centroid vs true visible part centroid"),
-        Row("track2d_err_px_p95", float(np.percentile(errors_2d, 95)) if len(errors_2d) else float("nan"), "px"),
-        Row("track2d_lost_fraction", lost_visible / max(visible_total, 1), "fraction",
-            "front-view parts visible in the truth but lost by the tracker"),
-    ]
-
-    def errors(points: np.ndarray, target: np.ndarray) -> np.ndarray:
-        e = np.linalg.norm(points - target, axis=-1) * 100.0
-        return e[np.isfinite(e)]
-
-    def stats(prefix: str, result: TakeFeatures, suffix: str, note: str) -> list:
-        e = errors(result.points, centres_true)
-        lost = result.status == LOST
-        out = [Row(f"{prefix}_err_cm_median{suffix}", float(np.median(e)), "cm", note),
-               Row(f"{prefix}_err_cm_p95{suffix}", float(np.percentile(e, 95)), "cm"),
-               Row(f"{prefix}_lost_fraction{suffix}", float(lost.mean()), "fraction", "frames x parts with no 3D")]
-        return out
-
-    rows += stats("feature", shipped, "", f"vs true part_centres; all views, Kalman filter; {source}")
-    lost = shipped.status == LOST
-    rows.append(Row("feature_lost_frames", float(lost.any(axis=1).sum()), "frames",
-                    f"frames with at least one part lost, of {n}"))
-    rows.append(Row("feature_bridged_fraction", float((shipped.status == BRIDGED).mean()), "fraction",
-                    "frames x parts bridged by the filter's prediction"))
-    je = errors(shipped.joints, joints_true)
-    rows.append(Row("feature_joint_err_cm_median", float(np.median(je)), "cm",
-                    "head, wrists, ankles estimated from the parts, vs true joints"))
-    rows.append(Row("feature_joint_err_cm_p95", float(np.percentile(je, 95)), "cm"))
-    paper_joint = errors(shipped.points_visible, joints_true)
-    rows.append(Row("feature_joint_err_cm_median_centroid", float(np.median(paper_joint)), "cm",
-                    "the paper's choice: visible part centroid = joint"))
-
-    variants = (
-        ("_front_only", replace(p, use_side_views=False), "front pair only, Kalman filter"),
-        ("_no_filter", replace(p, use_filter=False), "all views, no filter"),
-        ("_paper", replace(p, use_side_views=False, use_filter=False, visible_offset=((0.0, 0.0),) * len(PART_NAMES)),
-         "the paper: front pair only, no filter, visible centroids as the parts' centres"),
-    )
-    for suffix, params_v, note in variants:
-        rows += stats("feature", run(params_v), suffix, note)
-    return rows
-
-
-# --- speed (vhcap bench track) ---------------------------------------------------------------------------------------
-
-def benchmark(best_ms, *, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list:
-    """Rows of ``vhcap bench track``: 2D tracking of the five parts in both front views per frame, and the GVD
-    decomposition, on frames of the synthetic studio rendered here (waving after the init pose)."""
-    from vhcap.console import Row
-    from vhcap.synth.body import BodyShape, dress
-    from vhcap.synth.motions import procedural_motion, with_init
-    from vhcap.synth.render import LABEL_CLOTHES, Light, render_body
-    from vhcap.synth.studio import studio_rig, trace_studio
-
-    shape, light = BodyShape(), Light()
-    fps = 30.0
-    poses, n_init = with_init(procedural_motion("wave", fps, 60, shape), fps, shape, init_seconds=0.1,
-                              blend_seconds=0.5)
-    picked = [0] + list(range(n_init + 15, n_init + 15 + n_frames))
-    rng = np.random.default_rng(0)
-    rows = []
-    for w, h in sizes:
-        rig = studio_rig((w, h), 2)
-        views = trace_studio(rig, light)
-        frames = np.zeros((len(picked), 2, h, w, 3), np.uint8)
-        masks = np.zeros((len(picked), 2, h, w), np.uint8)
-        image, label = np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.uint8)
-        for i, f in enumerate(picked):
-            prims = dress(poses[f], shape)
-            for c, view in enumerate(views):
-                render_body(view, prims.capsules, prims.capsule_albedo, prims.capsule_part, prims.ellipsoids,
-                            prims.ellipsoid_albedo, prims.ellipsoid_part, light, out_image=image, out_label=label)
-                noisy = image * 255.0 + rng.normal(0.0, 1.5, image.shape)
-                frames[i, c] = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
-                masks[i, c] = label >= LABEL_CLOTHES
-        rows.append(Row(f"gvd_ms_{w}x{h}" if (w, h) != (320, 240) else "gvd_ms",
-                        best_ms(lambda: decompose(masks[0, 0], camera=rig.names[0]), repeat=3, min_time=0.1), "ms",
-                        f"one front view's init silhouette at {w}x{h}"))
-        tracker = FeatureTracker(list(rig.cameras), fps=fps, params=FeatureParams(use_side_views=False))
-        tracker.initialise([list(frames[0])], [list(masks[0])])
-        view_trackers = [t for t in tracker.trackers if t is not None]
-        # Forth and back through the frames, so that the motion stays continuous between rounds.
-        order = list(range(1, len(picked))) + list(range(len(picked) - 2, 0, -1))
-        state = {"i": 0}
-
-        def one_frame() -> None:
-            f = order[state["i"] % len(order)]
-            state["i"] += 1
-            for c, vt in enumerate(view_trackers):
-                vt.update(frames[f, c], masks[f, c])
-
-        rows.append(Row(f"track_ms_{w}x{h}", best_ms(one_frame, repeat=5, min_time=0.2), "ms",
-                        "five parts in both front views: probability image + CamShift + loss checks"))
-        pixels = np.stack([tracker.init.decompositions[0].part_centroids_uv,
-                           tracker.init.decompositions[1].part_centroids_uv])
-        cams = [rig.cameras[0], rig.cameras[1]]
-        rows.append(Row(f"triangulate_ms_{w}x{h}", best_ms(lambda: triangulate(pixels, cams), repeat=3, min_time=0.1),
-                        "ms", "five parts from two views, DLT + Gauss-Newton"))
-    return rows
-
-
-# --- the live clients' 2D trackers (vhcap.pipeline's TrackerFactory) -------------------------------------------------
-
-class ClientFeatureTracker:
-    """2D tracking in one capture client's views (METHOD.md step 4), for :class:`vhcap.pipeline.ClientPipeline`.
-
-    A view that decomposes into the five parts on one of the first ``init_attempts`` frames (the init pose; the front
-    views) gets its skin model and trackers from the decomposition. The server sends with each trigger its 3D
-    prediction of the parts for that frame (``predicted_in_world``, see :class:`vhcap.pipeline.FeaturePredictor`):
-    a view the decomposition cannot label (the side views) starts from the projections of that prediction once it
-    holds all five parts (:func:`view_from_projections`, as :class:`FeatureTracker` starts its other views), and
-    every view is handed the projections as the parts' identities and, where its own trackers hold nothing (the
-    views started from 3D: always), as where to search -- as in :meth:`FeatureTracker.update`, with the prediction
-    alone for guide (this client does not see the other client's views of the frame). Without a prediction (an older
-    server, or none yet) the views track as before and the side views report nothing.
-
-    ``update`` returns ``features2d`` (V, 5, 2) float32 (u, v), NaN where lost, and ``confidence2d`` (V, 5): 1 tracked,
-    0.7 re-acquired, 0 lost or not tracked.
-    """
-
-    def __init__(self, cameras: Sequence[Camera], *, params: FeatureParams | None = None,
-                 init_attempts: int = 5, start_retry_frames: int = 5) -> None:
-        self.cameras = tuple(cameras)
-        self.params = params if params is not None else FeatureParams()
-        self.init_attempts = int(init_attempts)
-        #: A view whose start from the 3D prediction failed (no skin colour found) tries again after this many frames.
-        self.start_retry_frames = int(start_retry_frames)
-        self.trackers: list[ViewTracker | None] = [None] * len(self.cameras)
-        #: Per view: started from the 3D prediction (it follows the prediction) rather than from the decomposition.
-        self.from_3d = [False] * len(self.cameras)
-        self._tries = 0
-        self._next_start = [0] * len(self.cameras)
-
-    def update(self, frame_index: int, frames: Sequence[npt.NDArray[np.uint8]], masks: Sequence[npt.NDArray], *,
-               predicted_in_world: npt.ArrayLike | None = None
-               ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """One frame of this client's views. ``predicted_in_world``: ndarray of shape (5, 3), the server's 3D
-        prediction of the parts for this frame (world metres, PART_NAMES order), NaN where it has none."""
-        p = self.params
-        n_views, n_parts = len(self.cameras), len(PART_NAMES)
-        features = np.full((n_views, n_parts, 2), np.nan, np.float32)
-        confidence = np.zeros((n_views, n_parts), np.float32)
-        predicted = None
-        if predicted_in_world is not None:
-            predicted = np.array(predicted_in_world, np.float64).reshape(n_parts, 3)
-            if not np.isfinite(predicted).any():
-                predicted = None
-        if self._tries < self.init_attempts:
-            self._tries += 1
-            for c, cam in enumerate(self.cameras):
-                if self.trackers[c] is not None:
-                    continue
-                try:
-                    dec = decompose(masks[c], camera=cam.name, params=p.gvd)
-                    skin = fit_skin_model([frames[c]], [np.stack([dec.labels == k for k in range(n_parts)])],
-                                          [dec.labels == LABEL_BODY], camera=cam.name, params=p.skin)
-                except (GvdError, SkinError) as exc:
-                    log.info("frame %d: camera %r is not tracked yet: %s", frame_index, cam.name, exc)
-                    continue
-                self.trackers[c] = ViewTracker(cam.name, skin, dec.part_boxes, person_height_px=dec.height_px,
-                                               image_size=cam.size, params=p.track)
-        if predicted is not None and np.isfinite(predicted).all():
-            for c in range(n_views):
-                if self.trackers[c] is None and frame_index >= self._next_start[c]:
-                    self._start_from_3d(c, frame_index, frames[c], masks[c], predicted)
-        for c, tracker in enumerate(self.trackers):
-            if tracker is None:
-                continue
-            pred_uv = ident_uv = None
-            if predicted is not None:
-                uv = _projections(self.cameras[c], predicted)
-                ident_uv = uv.copy() if p.identity_from_3d else None
-                if not self.from_3d[c]:
-                    # A view started from its own decomposition keeps its own 2D prediction while it holds a part.
-                    uv[tracker.frames_since_seen == 0] = np.nan
-                pred_uv = uv
-            ob = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv, identity_uv=ident_uv)
-            features[c] = ob.centres_uv
-            confidence[c] = np.where(ob.status == LOST_2D, 0.0, np.where(ob.status == 2, 0.7, 1.0))
-        return features, confidence
-
-    def _start_from_3d(self, c: int, frame_index: int, frame: npt.NDArray[np.uint8], mask: npt.NDArray,
-                       predicted: npt.NDArray[np.float64]) -> None:
-        cam = self.cameras[c]
-        try:
-            _, tracker = view_from_projections(cam, predicted, [frame], [np.asarray(mask)], params=self.params,
-                                               person_left_is_image_right=_left_is_image_right(cam, predicted))
-        except (SkinError, FeatureError) as exc:
-            log.info("frame %d: camera %r does not start from the 3D prediction yet: %s", frame_index, cam.name, exc)
-            self._next_start[c] = frame_index + max(self.start_retry_frames, 1)
-            return
-        log.info("frame %d: camera %r tracks from the 3D prediction", frame_index, cam.name)
-        self.trackers[c], self.from_3d[c] = tracker, True
-
-
-def _projections(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+def projections(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """(5, 2) pixels (u, v) of the parts ``points_in_world`` (5, 3), NaN where a point is unknown or behind the
     camera."""
     uv = np.full((len(points_in_world), 2), np.nan)
@@ -1148,43 +829,10 @@ def _projections(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.N
     return uv
 
 
-def _left_is_image_right(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> bool:
+def left_is_image_right(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> bool:
     """Whether the person's left appears on the image's right in ``cam``, with the person's left taken from the
     hands (level with the shoulders in the init pose); for views started from 3D it only decides re-acquisition
     preferences."""
     left = points_in_world[_L_HAND] - points_in_world[_R_HAND]
     left[2] = 0.0
     return bool(left @ cam.R[0] >= 0)
-
-
-def tracker_factory(params: FeatureParams | None = None):
-    """The ``tracker_factory`` of :class:`vhcap.pipeline.ClientPipeline`: cameras -> :class:`ClientFeatureTracker`."""
-    def make(cameras: Sequence[Camera]) -> ClientFeatureTracker:
-        return ClientFeatureTracker(cameras, params=params)
-
-    return make
-
-
-#: Pixel coordinates beyond this (either axis) are no observation for :func:`triangulate_features`.
-MAX_PIXEL = 1e5
-
-
-def triangulate_features(cameras: Sequence[Camera], features2d: npt.ArrayLike, confidence2d: npt.ArrayLike, *,
-                         gate_px: float = 3.0, anchors: Sequence[int] = (0, 1)
-                         ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """The server's ``Triangulator`` (:data:`vhcap.pipeline.Triangulator`): features2d (V, 5, 2) and confidence2d
-    (V, 5) of the rig's views -> features3d (5, 3) (NaN where fewer than two agreeing views, one of them an anchor
-    view) and confidence3d (5,) 0..1."""
-    pixels = np.array(features2d, np.float64)
-    conf = np.clip(np.nan_to_num(np.asarray(confidence2d, np.float64), nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-    # The clients' pixels come from the network: a point far off every image is no observation (and huge finite
-    # values would break the SVD of the triangulation).
-    with np.errstate(invalid="ignore"):
-        off = ~(np.abs(pixels) <= MAX_PIXEL).all(axis=-1)
-    pixels[(conf <= 0) | off] = np.nan
-    tri = triangulate_consistent(pixels, list(cameras), gate_px=gate_px,
-                                 anchors=[a for a in anchors if a < len(cameras)])
-    used_conf = np.where(tri.used, conf, 0.0).sum(axis=0) / max(len(cameras), 1)
-    err = np.nan_to_num(tri.reprojection_px, nan=np.inf)
-    confidence = np.clip(used_conf * np.exp(-(err / gate_px) ** 2), 0.0, 1.0)
-    return tri.points_in_world, confidence
