@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 BOARD_KINDS = ("checkerboard", "charuco")
 
@@ -200,7 +200,7 @@ def _detect_checkerboard(grey: npt.NDArray[np.uint8], board: Board, scales: tupl
                 _last_scale.append(scale)
                 break
             found = False
-            logger.debug("checkerboard found at scale %d, but its squares do not alternate: rejected", scale)
+            log.debug("checkerboard found at scale %d, but its squares do not alternate: rejected", scale)
     if not found:
         return None
     ids = np.arange(columns * rows, dtype=np.int64)

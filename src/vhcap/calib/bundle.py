@@ -19,7 +19,7 @@ from scipy.optimize import least_squares
 
 from vhcap.calib.camera import distort_normalised
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 #: Lens parameters per camera, in this order.
 LENS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
@@ -136,13 +136,13 @@ def adjust(
                                  x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=100)
         x = solution.x
         evaluations += solution.nfev
-        logger.debug("least_squares: %s after %d evaluations", solution.message, solution.nfev)
+        log.debug("least_squares: %s after %d evaluations", solution.message, solution.nfev)
         lens_, camera_, views_ = unpack(x)
         all_residuals = project(lens_, camera_, views_, obs) - obs.pixels_uv
         error = np.linalg.norm(all_residuals, axis=1)
         rms = float(np.sqrt(np.mean(error[inliers] ** 2)))
         new_inliers = error <= max(outlier_px, 5.0 * rms)
-        logger.info("bundle adjustment round %d: %d corners, RMS %.3f px, %d beyond the outlier limit", round_ + 1,
+        log.info("bundle adjustment round %d: %d corners, RMS %.3f px, %d beyond the outlier limit", round_ + 1,
                     len(kept), rms, int((~new_inliers).sum()))
         if np.array_equal(new_inliers, inliers):
             break

@@ -33,7 +33,7 @@ from vhcap.calib.intrinsics import Intrinsics, calibrate_intrinsics
 from vhcap.calib.rig import Rig
 from vhcap.formats.video import VideoError
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -278,7 +278,7 @@ def calibrate(
             if rms > FLOOR_VIEW_MAX_RMS_PX:
                 message = (f"camera {name!r}: floor frame {index}: the board's corners fit its pose only to "
                            f"{rms:.2f} px (misdetected, or the intrinsics are of another camera); frame not used")
-                logger.warning("%s", message)
+                log.warning("%s", message)
                 warnings.append(message)
                 continue
             views[index] = FloorView(name, index, detection, camera_from_board, rms)

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 

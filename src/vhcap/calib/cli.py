@@ -19,7 +19,7 @@ from vhcap.calib.report import compare_rigs, summary_rows, write_report
 from vhcap.calib.rig import load_rig, save_rig
 from vhcap.formats.video import VideoError
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 _BOARD_KEYS = ("kind", "corners", "square", "marker", "dictionary")
 

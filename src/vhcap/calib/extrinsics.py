@@ -19,7 +19,7 @@ import numpy.typing as npt
 from vhcap.calib.board import Board, Detection
 from vhcap.calib.errors import CalibrationError
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 Transform = npt.NDArray[np.float64]  # (4, 4), rigid, "a_from_b" maps points in b to points in a
 
@@ -112,7 +112,7 @@ def chain_poses(
                 frame = min(shared, key=lambda f: views[name][f].rms_px)
                 camera_from_world[name] = views[name][frame].camera_from_board @ invert(world_from_board[frame])
                 how[name] = f"chained through floor frame {frame}"
-                logger.info("%s: does not see the reference floor board; placed through frame %d", name, frame)
+                log.info("%s: does not see the reference floor board; placed through frame %d", name, frame)
                 changed = True
     missing = [name for name in cameras if name not in camera_from_world]
     if missing:

@@ -21,7 +21,7 @@ from vhcap.calib.camera import Camera
 from vhcap.calib.rig import Rig, RigError, load_rig
 from vhcap.formats.files import atomic_path, write_text_atomic
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 
 class ImportError_(RigError):  # noqa: N801 - ImportError is a builtin

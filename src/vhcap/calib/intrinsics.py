@@ -18,7 +18,7 @@ import numpy.typing as npt
 from vhcap.calib.board import Board, Detection
 from vhcap.calib.errors import CalibrationError
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 #: Image cells (columns, rows) for coverage: the fraction of cells holding a used corner.
 COVERAGE_GRID = (8, 6)
@@ -140,9 +140,9 @@ def calibrate_intrinsics(
         raise CalibrationError(f"{where}: only {len(chosen)} usable frames; at least {min_frames} are needed")
     cover = coverage(size, [d.pixels_uv for d in detections])
     if cover < 0.5:
-        logger.warning("%s: the board covered only %.0f %% of the image: the lens is poorly known near the edges; "
+        log.warning("%s: the board covered only %.0f %% of the image: the lens is poorly known near the edges; "
                        "move the board into the corners too", where, 100 * cover)
-    logger.info("%s: intrinsics from %d frames (of %d with the board), RMS %.3f px, coverage %.0f %%", where,
+    log.info("%s: intrinsics from %d frames (of %d with the board), RMS %.3f px, coverage %.0f %%", where,
                 len(chosen), len(usable), rms, 100 * cover)
     return Intrinsics(
         camera=camera, size=tuple(size), matrix=matrix, distortions=np.pad(distortions[:5], (0, 5 - len(distortions[:5]))),

@@ -24,7 +24,7 @@ from vhcap.calib.rig import Rig
 from vhcap.console import Row
 from vhcap.formats.files import atomic_path, write_text_atomic
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 AXIS_LENGTH_M = 0.5
 

@@ -31,7 +31,7 @@ import numpy as np
 from vhcap.calib.camera import Camera
 from vhcap.formats.files import write_text_atomic
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 #: Metres per unit, by the (lower-case) names accepted for the translation unit.
 UNIT_SCALES: dict[str, float] = {
@@ -135,7 +135,7 @@ def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: s
             looks_like_camera = table_name.lower().startswith("cam") or (isinstance(table, dict) and "matrix" in table)
             if looks_like_camera:
                 raise RigError(f"{path}: [{table_name}]: camera tables must be named cam_<number>, e.g. [cam_0]")
-            logger.warning("%s: ignoring [%s], which is neither a camera table nor [metadata]", path, table_name)
+            log.warning("%s: ignoring [%s], which is neither a camera table nor [metadata]", path, table_name)
             continue
         if not isinstance(table, dict):
             raise RigError(f"{path}: {table_name}: expected a [{table_name}] table, got {_describe(table)}")
@@ -172,7 +172,7 @@ def _read_camera(path: str | os.PathLike[str], table_name: str, table: dict[str,
             raise error(key, "missing key")
     ignored = sorted(set(table) - set(_CAMERA_KEYS))
     if ignored:
-        logger.debug("%s: [%s]: ignoring keys %s", path, table_name, ignored)
+        log.debug("%s: [%s]: ignoring keys %s", path, table_name, ignored)
 
     name = table["name"]
     if not isinstance(name, str):
@@ -230,7 +230,7 @@ def _metadata_scale(path: str | os.PathLike[str], metadata: dict[str, Any]) -> f
     if len(set(scales.values())) > 1:
         raise RigError(f"{path}: [metadata] {', '.join(stated)}: the unit keys disagree: {stated}")
     if not scales and "charuco_square_size" in metadata:
-        logger.warning(
+        log.warning(
             "%s: FreeMoCap-style rig without a unit key: reading translations as metres; FreeMoCap "
             "measures the board in millimetres, so pass unit='mm' if that is what it was",
             path,
@@ -261,7 +261,7 @@ def save_rig(rig: Rig, path: str | os.PathLike[str], *, metadata: Mapping[str, A
     written with repr(), so the file reads back to exactly the same cameras.
     """
     write_text_atomic(Path(path), dumps_rig(rig, metadata=metadata))
-    logger.info("wrote rig with %d cameras to %s", len(rig.cameras), path)
+    log.info("wrote rig with %d cameras to %s", len(rig.cameras), path)
 
 
 def dumps_rig(rig: Rig, *, metadata: Mapping[str, Any] | None = None) -> str:

@@ -13,6 +13,7 @@ from collections import deque
 
 import numpy as np
 
+from vhcap import CAMERA_FPS
 from vhcap.fitter import FitParams, Fitter
 from vhcap.fitter.body import BodyDims, BodyError, estimate_body
 from vhcap.formats import rle
@@ -27,7 +28,7 @@ log = logging.getLogger(__name__)
 class LiveFit:
     """An ``on_frame`` hook: fits every frame and logs the skeleton (``rr`` is the rerun module, or None)."""
 
-    def __init__(self, grid: VoxelGrid, *, body=None, rr=None, init_frames: int = 30, fps: float = 30.0) -> None:
+    def __init__(self, grid: VoxelGrid, *, body=None, rr=None, init_frames: int = 30, fps: float = CAMERA_FPS) -> None:
 
         self.grid, self.rr = grid, rr
         self._params = FitParams(fps=fps)

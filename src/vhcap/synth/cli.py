@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from vhcap import console
+from vhcap import CAMERA_FPS, console
 from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_take
 from vhcap.synth.motions import BUILTIN_MOTIONS
 from vhcap.synth.render import Light
@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"built-in motion ({', '.join(BUILTIN_MOTIONS)}) or a BVH file (default: mix)")
     p.add_argument("--out", type=Path, default=Path("take"), help="take folder to write (default: take)")
     p.add_argument("--size", type=_size, default=(320, 240), metavar="WxH", help="image size (default: 320x240)")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate (default: 30)")
+    p.add_argument("--fps", type=float, default=CAMERA_FPS, help=f"frame rate (default: {CAMERA_FPS:g})")
     p.add_argument("--frames", type=int, default=None,
                    help="motion frames after the init pose (default: the whole clip; 9 s for built-ins)")
     p.add_argument("--cameras", type=int, default=4, choices=(2, 3, 4), help="number of cameras (default: 4)")

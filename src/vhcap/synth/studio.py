@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import JOINT_NAMES, PART_NAMES
+from vhcap import CAMERA_FPS, JOINT_NAMES, PART_NAMES
 from vhcap.calib import Camera, Rig, save_rig
 from vhcap.formats import take as take_io
 from vhcap.synth import motions
@@ -138,7 +138,7 @@ class TakeSettings:
 
     motion: str = "mix"  # a built-in motion name or a .bvh path
     size: tuple[int, int] = (320, 240)
-    fps: float = 30.0
+    fps: float = CAMERA_FPS
     frames: int | None = None  # motion frames after the init pose (default: the clip's length, 9 s for built-ins)
     n_cameras: int = 4
     seed: int = 0

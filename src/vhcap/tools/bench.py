@@ -11,6 +11,7 @@ from typing import Callable
 
 import numpy as np
 
+from vhcap import CAMERA_FPS
 from vhcap.console import Row
 from vhcap.formats import rle
 from vhcap.formats.grid import VoxelGrid
@@ -51,7 +52,7 @@ def bench_synth() -> list[Row]:
 
     rows = []
     shape, light = BodyShape(), Light()
-    pose = procedural_motion("wave", 30.0, 20, shape)[10]
+    pose = procedural_motion("wave", CAMERA_FPS, 20, shape)[10]
     prims = dress(pose, shape)
     for w, h in ((320, 240), (640, 480)):
         t0 = time.perf_counter()
@@ -175,7 +176,7 @@ def _hull_bench_masks(rig) -> np.ndarray:
     """True silhouettes (C, H, W) bool of one mid-motion pose, by casting each pixel centre's ray (no room shading)."""
 
     shape, light = BodyShape(), Light()
-    prims = dress(procedural_motion("wave", 30.0, 20, shape)[10], shape)
+    prims = dress(procedural_motion("wave", CAMERA_FPS, 20, shape)[10], shape)
     masks = []
     for camera in rig.cameras:
         view = trace_room(camera, ROOM_HALF_SIZE, ROOM_HEIGHT, studio_albedo, light, offsets=np.zeros((1, 2)))
@@ -331,7 +332,7 @@ def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[R
     decomposition, on frames of the synthetic studio rendered here (waving after the init pose)."""
 
     shape, light = BodyShape(), Light()
-    fps = 30.0
+    fps = CAMERA_FPS
     poses, n_init = with_init(procedural_motion("wave", fps, 60, shape), fps, shape, init_seconds=0.1,
                               blend_seconds=0.5)
     picked = [0] + list(range(n_init + 15, n_init + 15 + n_frames))

@@ -14,6 +14,7 @@ import numpy as np
 from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.console import Row
 from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.recording import STATUS_COMPLETE
 from vhcap.formats.take import Take
 from vhcap.stages.carve import Carver, build_projection_tables
 from vhcap.stages.segment import segment_take
@@ -295,7 +296,7 @@ def score_recording(recording, take: Take, *, max_frames: int = HULL_MAX_FRAMES)
         body_total += int(body.sum())
         kept += int((occupancy & body).sum())
         hull_total += int(occupancy.sum())
-    complete = float(np.mean(recording["status"] == 0))
+    complete = float(np.mean(recording["status"] == STATUS_COMPLETE))
     rows = [
         Row("live_frames_complete", complete, "fraction", f"{len(frames)} frames recorded"),
         Row("live_hull_body_voxels_kept", kept / max(body_total, 1), "fraction",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Iterator
 
+from vhcap import CAMERA_FPS
 from vhcap.clients.pipeline import ClientPipeline, TrackerFactory
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.recording import FrameRecord
@@ -46,7 +47,7 @@ def process_take(take, grid: VoxelGrid, *, client_views: list[list[str]] | None 
                 return
             predicted = predictor.predicted() if predictor is not None else None
             parts = [p.process(frame, [frames[v] for v in p.views], predicted_in_world=predicted) for p in pipelines]
-            record = merge_frame(rig, grid, frame, frame / 30.0, parts, {}, triangulate=triangulate)
+            record = merge_frame(rig, grid, frame, frame / CAMERA_FPS, parts, {}, triangulate=triangulate)
             if predictor is not None:
                 predictor.update(record.features3d, record.confidence3d)
             yield record

@@ -36,7 +36,12 @@ import zmq
 from vhcap import console
 from vhcap.console import Row
 from vhcap.formats import wire
-from vhcap.formats.recording import RecordingError, journal_dir, read_recording
+from vhcap.formats.recording import (
+    STATUS_COMPLETE,
+    RecordingError,
+    journal_dir,
+    read_recording,
+)
 from vhcap.synth.studio import TakeSettings, cached_take
 from vhcap.tools.live import LiveRun, free_port, process_env
 
@@ -229,11 +234,11 @@ def _session_report(record: Path, sent: dict[str, set[tuple[str, int]]], killed:
     session = settings.get("session")
     frames = rec["frame_index"].astype(int)
     status = rec["status"]
-    out.update(valid=True, session=session, recorded=int(rec.n_frames), complete=int((status == 0).sum()),
-               incomplete=int((status != 0).sum()))
+    out.update(valid=True, session=session, recorded=int(rec.n_frames), complete=int((status == STATUS_COMPLETE).sum()),
+               incomplete=int((status != STATUS_COMPLETE).sum()))
     if len(frames):
         out["gaps"] = int(frames.max() + 1 - len(set(frames.tolist())))
-    out["longest_incomplete_s"] = _longest_run(rec["trigger_time"], status != 0)
+    out["longest_incomplete_s"] = _longest_run(rec["trigger_time"], status != STATUS_COMPLETE)
     by_client = [{f for s, f in results if s == session} for results in sent.values()]
     out["results_sent"] = sum(len(b) for b in by_client)
     everyone = set.intersection(*by_client) if by_client else set()
