@@ -6,7 +6,9 @@ on the same data, since these machines are shared and noisy: compare ratios, not
 
 from __future__ import annotations
 
+import tempfile
 import time
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -14,7 +16,8 @@ import numpy as np
 from vhcap import CAMERA_FPS
 from vhcap.console import Row
 from vhcap.formats import rle
-from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER, VoxelGrid
+from vhcap.formats.keys import make_keys
 from vhcap.formats.take import Take
 from vhcap.formats.video import read_video
 from vhcap.stages.background import background_from_video
@@ -36,13 +39,14 @@ from vhcap.synth.studio import (
     ROOM_HALF_SIZE,
     ROOM_HEIGHT,
     TakeSettings,
+    cached_take,
     make_take,
     studio_albedo,
     studio_rig,
     trace_studio,
 )
 from vhcap.tools.evaluate import SilhouetteTally
-from vhcap.tools.live import bench_capture as run
+from vhcap.tools.live import capture_take
 from vhcap.tools.score_fit import bench_rows
 from vhcap.tools.timing import best_ms
 
@@ -254,7 +258,6 @@ def bench_segment() -> list[Row]:
     Times are per frame per camera on one thread (numba's kernels are serial; cv2 and MOG2 are set to one thread),
     plus MOG2 and our full pipeline on all threads; quality is scored as ``vhcap eval`` does.
     """
-    import tempfile
     from pathlib import Path
 
     import cv2
@@ -378,10 +381,48 @@ def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[R
     return rows
 
 
-def bench_capture() -> list[Row]:
-    """The whole live system as processes on this machine (see :func:`vhcap.tools.live.bench_capture`)."""
+#: Client stages (their own timings) and server stages, in pipeline order, for the latency rows.
+CLIENT_STAGES = ("decode", "segment", "carve", "track", "encode")
+SERVER_STAGES = ("merge", "record", "view")
 
-    return run()
+
+def bench_capture(*, frames: int = 150) -> list[Row]:
+    """Sustained fps of the whole live system (server + two clients, four views from video files) and per-stage
+    latency, at 320x240 / 64^3 and 640x480 / 128^3, the live view saving an .rrd as a user's would."""
+
+
+    bounds = ",".join(str(v) for v in (*STUDIO_BOX_LOWER, *STUDIO_BOX_UPPER))
+    rows = []
+    for (w, h), n in (((320, 240), 64), ((640, 480), 128)):
+        take = cached_take(TakeSettings(motion="mix", size=(w, h), frames=frames))
+        with tempfile.TemporaryDirectory() as tmp:
+            summary = capture_take(take, Path(tmp) / "rec.npz", client_args=["--track"],
+                                   server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd"])
+        suffix = "" if n == 64 else f"_{w}x{h}"
+        rows.append(Row(f"capture_fps_{w}x{h}_{n}", summary["fps"], "fps",
+                        f"{summary['frames']} frames, {summary['complete']} complete"))
+        lat = summary["latency_ms"]
+        client_ms = sum(lat.get(s, 0.0) for s in CLIENT_STAGES)
+        for stage in CLIENT_STAGES + SERVER_STAGES:
+            if stage in lat:
+                rows.append(Row(f"latency_ms_{stage}{suffix}", lat[stage], "ms", "median per frame" +
+                                (" per client" if stage in CLIENT_STAGES else "")))
+        if "round_trip" in lat:
+            rows.append(Row(f"latency_ms_transport{suffix}", max(0.0, lat["round_trip"] - client_ms), "ms",
+                            "trigger to result, less the client's own work"))
+        if n == 64:  # the same capture authenticated and encrypted (vhcap keys): what CURVE costs
+
+            with tempfile.TemporaryDirectory() as tmp:
+                make_keys(Path(tmp) / "keys", 2)
+                keys = str(Path(tmp) / "keys")
+                curve = capture_take(take, Path(tmp) / "rec.npz", client_views=[["cam_0", "cam_1"], ["cam_2", "cam_3"]],
+                                     client_args=["--track", "--keys", keys], per_client_args=[
+                                         ["--key-name", "client_0"], ["--key-name", "client_1"]],
+                                     server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd",
+                                                  "--keys", keys])
+            rows.append(Row(f"capture_fps_{w}x{h}_{n}_curve", curve["fps"], "fps",
+                            f"the same with --keys (CURVE); {curve['complete']} of {curve['frames']} complete"))
+    return rows
 
 
 STAGES: dict[str, Callable[[], list[Row]]] = {"synth": bench_synth, "calib": bench_calib, "segment": bench_segment,

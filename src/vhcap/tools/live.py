@@ -17,12 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-from vhcap.console import Row
-from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
-from vhcap.formats.keys import make_keys
 from vhcap.formats.take import Take
 from vhcap.server.merge import default_client_views
-from vhcap.synth.studio import TakeSettings, cached_take
 
 
 def free_port() -> int:
@@ -123,48 +119,3 @@ def capture_take(take: str | Path, record: str | Path, *, client_views: Sequence
         if code != 0:
             raise RuntimeError(f"vhcap-server exited with {code}:\n{run.log_text()[-3000:]}")
     return run.summary()
-
-
-#: Client stages (their own timings) and server stages, in pipeline order, for the latency rows.
-CLIENT_STAGES = ("decode", "segment", "carve", "track", "encode")
-SERVER_STAGES = ("merge", "record", "view")
-
-
-def bench_capture(*, frames: int = 150) -> list:
-    """Sustained fps of the whole live system (server + two clients, four views from video files) and per-stage
-    latency, at 320x240 / 64^3 and 640x480 / 128^3, the live view saving an .rrd as a user's would."""
-    import tempfile
-
-
-    bounds = ",".join(str(v) for v in (*STUDIO_BOX_LOWER, *STUDIO_BOX_UPPER))
-    rows = []
-    for (w, h), n in (((320, 240), 64), ((640, 480), 128)):
-        take = cached_take(TakeSettings(motion="mix", size=(w, h), frames=frames))
-        with tempfile.TemporaryDirectory() as tmp:
-            summary = capture_take(take, Path(tmp) / "rec.npz", client_args=["--track"],
-                                   server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd"])
-        suffix = "" if n == 64 else f"_{w}x{h}"
-        rows.append(Row(f"capture_fps_{w}x{h}_{n}", summary["fps"], "fps",
-                        f"{summary['frames']} frames, {summary['complete']} complete"))
-        lat = summary["latency_ms"]
-        client_ms = sum(lat.get(s, 0.0) for s in CLIENT_STAGES)
-        for stage in CLIENT_STAGES + SERVER_STAGES:
-            if stage in lat:
-                rows.append(Row(f"latency_ms_{stage}{suffix}", lat[stage], "ms", "median per frame" +
-                                (" per client" if stage in CLIENT_STAGES else "")))
-        if "round_trip" in lat:
-            rows.append(Row(f"latency_ms_transport{suffix}", max(0.0, lat["round_trip"] - client_ms), "ms",
-                            "trigger to result, less the client's own work"))
-        if n == 64:  # the same capture authenticated and encrypted (vhcap keys): what CURVE costs
-
-            with tempfile.TemporaryDirectory() as tmp:
-                make_keys(Path(tmp) / "keys", 2)
-                keys = str(Path(tmp) / "keys")
-                curve = capture_take(take, Path(tmp) / "rec.npz", client_views=[["cam_0", "cam_1"], ["cam_2", "cam_3"]],
-                                     client_args=["--track", "--keys", keys], per_client_args=[
-                                         ["--key-name", "client_0"], ["--key-name", "client_1"]],
-                                     server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd",
-                                                  "--keys", keys])
-            rows.append(Row(f"capture_fps_{w}x{h}_{n}_curve", curve["fps"], "fps",
-                            f"the same with --keys (CURVE); {curve['complete']} of {curve['frames']} complete"))
-    return rows
