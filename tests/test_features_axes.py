@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from vhcap import PART_NAMES
+from vhcap import MEASURED, PART_NAMES
 from vhcap.stages.features import FeatureParams, FeatureTracker
-from vhcap.stages.track import TRACKED, ViewObservation
+from vhcap.stages.track import ViewObservation
 from vhcap.synth.studio import studio_rig
 
 _L_FOOT = 3
@@ -23,7 +23,7 @@ def _observations(cams, centre, axis):
         d = ends[1] - ends[0]
         uv = np.tile(cam.project(centre[None])[0], (n, 1))
         axis_uv = np.tile(d / np.linalg.norm(d), (n, 1))
-        out.append(ViewObservation(camera=cam.name, centres_uv=uv, status=np.full(n, TRACKED, np.int8),
+        out.append(ViewObservation(camera=cam.name, centres_uv=uv, status=np.full(n, MEASURED, np.int8),
                                    windows=np.tile([0, 0, 8, 8], (n, 1)).astype(np.int64), mass_px=np.full(n, 30.0),
                                    axis_uv=axis_uv, elongation=np.full(n, 2.0), length_px=np.full(n, 8.0)))
     return out

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vhcap import PART_NAMES
+from vhcap import MEASURED, PART_NAMES, PREDICTED
 from vhcap.stages.features import FeatureParams, FeatureTracker
-from vhcap.stages.motion_filter import BRIDGED, FRESH, FilterParams, TrackFilters
-from vhcap.stages.track import TRACKED, ViewObservation
+from vhcap.stages.motion_filter import FilterParams, TrackFilters
+from vhcap.stages.track import ViewObservation
 from vhcap.synth.studio import studio_rig
 
 _L_FOOT = 3
@@ -31,7 +31,7 @@ class _Recorder:
         self.predicted_uv.append(None if predicted_uv is None else np.array(predicted_uv))
         n = len(PART_NAMES)
         return ViewObservation(camera=self.camera.name, centres_uv=self.camera.project(self.truth),
-                               status=np.full(n, TRACKED, np.int8), windows=np.tile([0, 0, 8, 8], (n, 1)),
+                               status=np.full(n, MEASURED, np.int8), windows=np.tile([0, 0, 8, 8], (n, 1)),
                                mass_px=np.full(n, 30.0), axis_uv=np.tile([1.0, 0.0], (n, 1)),
                                elongation=np.ones(n), length_px=np.full(n, 8.0))
 
@@ -94,7 +94,7 @@ def test_preview_is_the_update_without_advancing():
     np.testing.assert_array_equal(filters.state, state)  # nothing moved
     np.testing.assert_array_equal(filters.cov, cov)
     points, status, accepted = filters.step(z)
-    assert accepted[0] and status[0] == FRESH
+    assert accepted[0] and status[0] == MEASURED
     np.testing.assert_allclose(preview, points, atol=1e-12)
 
 
@@ -114,7 +114,7 @@ def test_a_trusted_point_passes_the_gate(trusted):
     # 20 cm in a frame from a standing start: far outside the gate (a kick outruns the motion model).
     points, status, accepted = filters.step(np.array([[0.2, 0.0, 1.0]]), trusted=np.array([trusted]))
     assert bool(accepted[0]) == trusted
-    assert status[0] == (FRESH if trusted else BRIDGED)
+    assert status[0] == (MEASURED if trusted else PREDICTED)
     if trusted:
         assert points[0, 0] > 0.1  # the filter went most of the way (a Kalman update, not a restart)
 

@@ -6,10 +6,9 @@ from __future__ import annotations
 import numpy as np
 from test_track import START, disc_centre, draw, make_tracker
 
-from vhcap import PART_NAMES
+from vhcap import LOST, MEASURED, PART_NAMES
 from vhcap.stages.features import FeatureParams, FeatureTracker, _swap_observation
-from vhcap.stages.track import LOST as LOST_2D
-from vhcap.stages.track import TRACKED, ViewObservation
+from vhcap.stages.track import ViewObservation
 from vhcap.synth.studio import studio_rig
 
 _L_HAND, _R_HAND, _L_FOOT, _R_FOOT = 1, 2, 3, 4
@@ -29,7 +28,7 @@ def test_crossed_feet_keep_their_labels_with_3d_identities():
         centres = crossing_feet(f)
         # A 3D track's prediction, projected: where each part is (a pixel off, as predictions are).
         ob = tracker.update(*draw(centres), identity_uv=centres + 1.0)
-        assert (ob.status[[_L_FOOT, _R_FOOT]] == TRACKED).all(), f
+        assert (ob.status[[_L_FOOT, _R_FOOT]] == MEASURED).all(), f
         for k in (_L_FOOT, _R_FOOT):
             assert np.hypot(*(ob.centres_uv[k] - disc_centre(centres[k]))) < 1.5, (f, PART_NAMES[k])  # a swap: >= 10
     assert centres[_L_FOOT, 0] < centres[_R_FOOT, 0] - 2 * 5  # the left foot ended on the image's left
@@ -68,7 +67,7 @@ class _Stub:
 
 def _observation(camera: str, uv: np.ndarray) -> ViewObservation:
     n = len(PART_NAMES)
-    return ViewObservation(camera=camera, centres_uv=uv.copy(), status=np.full(n, TRACKED, np.int8),
+    return ViewObservation(camera=camera, centres_uv=uv.copy(), status=np.full(n, MEASURED, np.int8),
                            windows=np.tile([0, 0, 8, 8], (n, 1)).astype(np.int64), mass_px=np.full(n, 30.0),
                            axis_uv=np.tile([1.0, 0.0], (n, 1)), elongation=np.ones(n), length_px=np.full(n, 8.0))
 
@@ -117,8 +116,8 @@ def test_a_pair_close_together_is_not_swapped_on_noise():
 def test_swap_observation_exchanges_every_field():
     uv = np.arange(10.0).reshape(5, 2)
     ob = _observation("cam_0", uv)
-    ob = ViewObservation(**{**ob.__dict__, "status": np.array([1, 1, LOST_2D, 1, 1], np.int8)})
+    ob = ViewObservation(**{**ob.__dict__, "status": np.array([MEASURED, MEASURED, LOST, MEASURED, MEASURED], np.int8)})
     swapped = _swap_observation(ob, _L_HAND, _R_HAND)
     np.testing.assert_array_equal(swapped.centres_uv[[1, 2]], uv[[2, 1]])
-    assert swapped.status[_L_HAND] == LOST_2D and swapped.status[_R_HAND] == 1
+    assert swapped.status[_L_HAND] == LOST and swapped.status[_R_HAND] == MEASURED
     np.testing.assert_array_equal(ob.centres_uv, uv)  # the original is left alone

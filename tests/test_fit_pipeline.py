@@ -1,34 +1,107 @@
-"""The fit end to end: the feature filter, the live per-frame API, accuracy on the true body's occupancy (with and
-without the layer-2 twist), and vhcap-fit on the committed tiny take."""
+"""The fit end to end: the fitter's configuration of the motion filter, the live per-frame API, accuracy on the true
+body's occupancy (with and without the layer-2 twist), and vhcap-fit on the committed tiny take."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from vhcap import JOINT_NAMES
+from vhcap import JOINT_NAMES, LOST, MEASURED, PREDICTED
 from vhcap.fitter.body import BodyDims, estimate_body, read_body
-from vhcap.fitter.filter import FRESH, LOST, PREDICTED, FeatureFilter, FilterParams
 from vhcap.fitter.fit import FitParams, Fitter
 from vhcap.formats.grid import VoxelGrid
+from vhcap.stages.motion_filter import FilterParams, TrackFilters
 
 ELBOWS_KNEES = [JOINT_NAMES.index(n) for n in ("l_elbow", "r_elbow", "l_knee", "r_knee")]
 
 
 def test_filter_tracks_predicts_then_holds():
-    f = FeatureFilter(1, 30.0, FilterParams(max_predict=3))
+    f = TrackFilters(1, 30.0, FilterParams.for_fitter(max_bridge_frames=3))
     for t in range(30):
-        out, status = f.update(np.array([[0.5 * t / 30, 0.0, 1.0]]), np.ones(1))
-    assert status[0] == FRESH and abs(out[0, 0] - 0.5 * 29 / 30) < 0.01  # constant velocity: hardly any lag
+        out, status, _ = f.step(np.array([[0.5 * t / 30, 0.0, 1.0]]), confidence=np.ones(1))
+    assert status[0] == MEASURED and abs(out[0, 0] - 0.5 * 29 / 30) < 0.01  # constant velocity: hardly any lag
     seen = []
     for t in range(30, 36):
-        out, status = f.update(np.full((1, 3), np.nan))
+        out, status, _ = f.step(np.full((1, 3), np.nan))
         seen.append((int(status[0]), float(out[0, 0])))
     assert [s for s, _ in seen] == [PREDICTED] * 3 + [LOST] * 3
     assert abs(seen[2][1] - 0.5 * 32 / 30) < 0.02  # predicted along the track
     assert seen[3][1] == seen[4][1] == seen[5][1]  # then held
-    out, status = f.update(np.array([[2.0, 0.0, 1.0]]), np.array([0.01]))  # below min_confidence: not a measurement
+    # below min_confidence: not a measurement
+    out, status, _ = f.step(np.array([[2.0, 0.0, 1.0]]), confidence=np.array([0.01]))
     assert status[0] == LOST
+
+
+def _per_axis_reference(features, confidence, fps, *, accel_sigma, measurement_sigma, max_predict, min_confidence,
+                        gate_sigmas, enabled=True):
+    """The fitter's filter written out as it reads in its own terms: each axis of each part an independent
+    (position, velocity) Kalman filter, one 2x2 covariance shared by the three axes, a gate in predicted sigmas only
+    right after a measured frame, the last accepted position held when lost. Returns (positions (F, P, 3),
+    status (F, P))."""
+    n_frames, n = features.shape[:2]
+    dt = 1.0 / fps
+    f = np.array([[1.0, dt], [0.0, 1.0]])
+    q = accel_sigma ** 2 * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+    r = measurement_sigma ** 2
+    x, p = np.full((n, 2, 3), np.nan), np.zeros((n, 2, 2))
+    missed, last = np.full(n, 10 ** 9), np.full((n, 3), np.nan)
+    out, status = np.empty((n_frames, n, 3)), np.empty((n_frames, n), np.int8)
+    for t in range(n_frames):
+        for k in range(n):
+            z = features[t, k]
+            seen = bool(np.isfinite(z).all() and confidence[t, k] >= min_confidence)
+            started = bool(np.isfinite(x[k, 0]).all())
+            if started and enabled:
+                x[k], p[k] = f @ x[k], f @ p[k] @ f.T + q
+            if seen:
+                if not started or not enabled or missed[k] > max_predict:
+                    x[k, 0], x[k, 1], p[k] = z, 0.0, np.diag([r, 1.0])
+                else:
+                    s = p[k, 0, 0] + r
+                    innovation = z - x[k, 0]
+                    if np.linalg.norm(innovation) > gate_sigmas * np.sqrt(s) and missed[k] == 0:
+                        seen = False  # an outlier
+                    else:
+                        gain = p[k, :, 0] / s
+                        x[k] += gain[:, None] * innovation[None, :]
+                        p[k] = p[k] - np.outer(gain, p[k, 0, :])
+            if seen:
+                missed[k] = 0
+                out[t, k] = last[k] = x[k, 0] if enabled else z
+                status[t, k] = MEASURED
+            else:
+                missed[k] += 1
+                if started and enabled and missed[k] <= max_predict:
+                    out[t, k], status[t, k] = x[k, 0], PREDICTED
+                else:
+                    out[t, k], status[t, k] = last[k], LOST
+    return out, status
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_fitter_filter_is_the_per_axis_filter(enabled):
+    """FilterParams.for_fitter() is the per-axis filter the fitter was written with (the same numbers up to round-off):
+    random walks with gaps, low confidences and jumps to another blob."""
+    rng = np.random.default_rng(7)
+    n_frames, n = 240, 5
+    fps = 30.0
+    velocity = np.cumsum(rng.normal(0.0, 0.05, (n_frames, n, 3)), axis=0)
+    features = 0.3 * rng.normal(size=(1, n, 3)) + np.cumsum(velocity, axis=0) / fps
+    features += rng.normal(0.0, 0.01, features.shape)
+    jumps = rng.random((n_frames, n)) < 0.04
+    features[jumps] += rng.choice([-0.4, 0.4], size=(int(jumps.sum()), 3))
+    gaps = rng.random((n_frames, n)) < 0.08
+    gaps[60:70, 2] = True  # longer than the prediction: lost, held, restarted
+    features[gaps] = np.nan
+    confidence = np.where(rng.random((n_frames, n)) < 0.05, 0.01, rng.uniform(0.2, 1.0, (n_frames, n)))
+    params = FilterParams.for_fitter(enabled=enabled)
+    want, want_status = _per_axis_reference(features, confidence, fps, accel_sigma=12.0, measurement_sigma=0.012,
+                                            max_predict=6, min_confidence=0.05, gate_sigmas=6.0, enabled=enabled)
+    filters = TrackFilters(n, fps, params)
+    got = [filters.step(features[t], confidence=confidence[t]) for t in range(n_frames)]
+    np.testing.assert_array_equal(np.stack([g[1] for g in got]), want_status)
+    np.testing.assert_allclose(np.stack([g[0] for g in got]), want, rtol=0, atol=1e-12)
+    assert set(want_status.ravel()) == ({MEASURED, PREDICTED, LOST} if enabled else {MEASURED, LOST})
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +153,7 @@ def test_fit_on_the_true_body_is_accurate_and_the_twist_matters(true_body_motion
 
 def test_live_fitter_marks_lost_parts_invalid_and_holds_the_pose(true_body_motion):
     grid, occupancies, features, joints, n_init, shape = true_body_motion
-    fitter = Fitter(BodyDims(), grid, FitParams(fps=15.0, filter=FilterParams(max_predict=2)))
+    fitter = Fitter(BodyDims(), grid, FitParams(fps=15.0, filter=FilterParams.for_fitter(max_bridge_frames=2)))
     for o, f in zip(occupancies[:n_init + 3], features[:n_init + 3]):
         last = fitter.fit_frame(o, f)
     lost_hand = features[n_init + 3].copy()

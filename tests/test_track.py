@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from vhcap import LOST, MEASURED, REACQUIRED
 from vhcap.formats.take import Take
 from vhcap.formats.video import read_video
 from vhcap.stages.features import (
@@ -18,10 +19,8 @@ from vhcap.stages.features import (
     track_take,
 )
 from vhcap.stages.gvd import GvdError
-from vhcap.stages.motion_filter import FRESH, LOST
 from vhcap.stages.skin import SkinError, fit_skin_model
-from vhcap.stages.track import LOST as LOST_2D
-from vhcap.stages.track import REACQUIRED, TRACKED, TrackParams, ViewTracker
+from vhcap.stages.track import TrackParams, ViewTracker
 from vhcap.tools.score_features import score_features
 
 H, W = 140, 200
@@ -76,7 +75,7 @@ def test_moving_parts_are_followed_to_their_centroids():
     for f in range(12):
         centres = START + f * velocity
         ob = tracker.update(*draw(centres))
-        assert (ob.status == TRACKED).all(), f
+        assert (ob.status == MEASURED).all(), f
         truth = np.array([disc_centre(c) for c in centres])
         assert np.abs(ob.centres_uv - truth).max() < 0.6, f
 
@@ -88,11 +87,11 @@ def test_a_hidden_part_is_lost_then_found_again_never_stale():
         centres[1] += (1.0, 0.5)
         ob = tracker.update(*draw(centres, hidden=(1,) if 3 <= f < 6 else ()))
         if 3 <= f < 6:
-            assert ob.status[1] == LOST_2D and np.isnan(ob.centres_uv[1]).all()
+            assert ob.status[1] == LOST and np.isnan(ob.centres_uv[1]).all()
         else:
-            assert ob.status[1] in (TRACKED, REACQUIRED)
+            assert ob.status[1] in (MEASURED, REACQUIRED)
             assert np.hypot(*(ob.centres_uv[1] - disc_centre(centres[1]))) < 0.8
-        assert (ob.status[[0, 2, 3, 4]] == TRACKED).all()
+        assert (ob.status[[0, 2, 3, 4]] == MEASURED).all()
 
 
 def test_two_hands_on_one_blob_lose_one_of_them():
@@ -107,9 +106,9 @@ def test_two_hands_on_one_blob_lose_one_of_them():
         both = np.isfinite(ob.centres_uv[[1, 2]]).all(axis=1)
         if both.all():  # two reported positions are two different blobs
             assert np.hypot(*(ob.centres_uv[1] - ob.centres_uv[2])) > RADIUS
-    assert (np.array(statuses[-3:]) == LOST_2D).any(axis=1).all()
+    assert (np.array(statuses[-3:]) == LOST).any(axis=1).all()
     # The one still reported is where the merged blob is.
-    kept = 1 if ob.status[1] != LOST_2D else 2
+    kept = 1 if ob.status[1] != LOST else 2
     assert np.hypot(*(ob.centres_uv[kept] - disc_centre(START[1]))) < 1.5
 
 
@@ -121,13 +120,13 @@ def test_feet_together_share_their_blob():
         centres[4, 0] = START[4, 0] + min(f, 8) * 1.2
         ob = tracker.update(*draw(centres))
     assert centres[3, 0] - centres[4, 0] < 2 * RADIUS  # ... so their discs overlap
-    assert (ob.status[[3, 4]] != LOST_2D).all()
+    assert (ob.status[[3, 4]] != LOST).all()
     assert ob.centres_uv[3, 0] > ob.centres_uv[4, 0]  # left foot on the image's right
     assert np.abs(ob.centres_uv[3, 0] - centres[3, 0]) < 2.0 and np.abs(ob.centres_uv[4, 0] - centres[4, 0]) < 2.0
     split_off = make_tracker(split_pairs=())
     for f in range(10):
         ob = split_off.update(*draw(np.vstack([START[:3], [[104, 125], [96, 125]]])))
-    assert (ob.status[[3, 4]] == LOST_2D).any()
+    assert (ob.status[[3, 4]] == LOST).any()
 
 
 def test_a_jump_is_lost_until_the_part_is_reacquired():
@@ -136,10 +135,10 @@ def test_a_jump_is_lost_until_the_part_is_reacquired():
     centres = START.copy()
     centres[0] = (40, 15)  # the head's blob leaps 60 px: implausible for one frame
     ob = tracker.update(*draw(centres))
-    assert ob.status[0] == LOST_2D and np.isnan(ob.centres_uv[0]).all()
+    assert ob.status[0] == LOST and np.isnan(ob.centres_uv[0]).all()
     for _ in range(4):
         ob = tracker.update(*draw(centres))
-    assert ob.status[0] in (TRACKED, REACQUIRED)
+    assert ob.status[0] in (MEASURED, REACQUIRED)
     assert np.hypot(*(ob.centres_uv[0] - disc_centre(centres[0]))) < 0.8
 
 
@@ -165,7 +164,7 @@ def test_tiny_take_features(tiny_take):
     n = truth.n_frames
     # 160 x 120 is below what the tracker is for: a hand is 2 px thick, and MJPG's chroma subsampling leaves it
     # hardly any skin colour (cam_1 loses the right hand until it turns). The head and feet must be there throughout.
-    assert result.points.shape == (n, 5, 3) and (result.status[:, [0, 3, 4]] == FRESH).all()
+    assert result.points.shape == (n, 5, 3) and (result.status[:, [0, 3, 4]] == MEASURED).all()
     assert (result.status != LOST).mean() > 0.8
     error = np.linalg.norm(result.points - truth["part_centres"], axis=-1)
     # A pixel is 1.4 cm across at 4 m, and the front pair's depth 16 cm per pixel of disparity.
@@ -195,7 +194,7 @@ def test_features_on_a_rendered_take(take_factory):
     for f in range(truth.n_frames):
         for k in range(5):
             rows, cols = np.nonzero(masks[f, 0, k])
-            if len(rows) >= 8 and shipped.status_2d[f, 0, k] != LOST_2D:
+            if len(rows) >= 8 and shipped.status_2d[f, 0, k] != LOST:
                 err_2d.append(np.hypot(cols.mean() - shipped.centres_uv[f, 0, k, 0],
                                        rows.mean() - shipped.centres_uv[f, 0, k, 1]))
     assert np.median(err_2d) < 1.5
@@ -284,10 +283,10 @@ def test_a_part_that_stops_dead_is_found_where_it_stopped(retry_frames):
     for f, down in enumerate((0.0, 5.0, 15.0, 30.0, 50.0)):  # speeding up to 20 px per frame
         centres[1] = START[1] + (0.0, down)
         ob = tracker.update(*draw(centres))
-        assert ob.status[1] == TRACKED, f
+        assert ob.status[1] == MEASURED, f
     ob = tracker.update(*draw(centres))  # stopped
     if retry_frames >= 0:
-        assert ob.status[1] == TRACKED
+        assert ob.status[1] == MEASURED
         assert np.hypot(*(ob.centres_uv[1] - disc_centre(centres[1]))) < 0.6
     else:
-        assert ob.status[1] == LOST_2D
+        assert ob.status[1] == LOST

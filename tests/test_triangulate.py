@@ -6,14 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from vhcap.stages.motion_filter import (
-    BRIDGED,
-    FRESH,
-    LOST,
-    FilterError,
-    FilterParams,
-    TrackFilters,
-)
+from vhcap import LOST, MEASURED, PREDICTED
+from vhcap.stages.motion_filter import FilterError, FilterParams, TrackFilters
 from vhcap.stages.triangulate import (
     TriangulationError,
     triangulate,
@@ -148,7 +142,7 @@ def test_filter_smooths_noise_and_bridges_a_short_gap():
     for f in range(n):
         positions, st, _ = filters.step(measured[f][None], None)
         out[f], status[f] = positions[0], st[0]
-    assert (status[60:63] == BRIDGED).all() and (status[:60] == FRESH).all() and (status[63:] == FRESH).all()
+    assert (status[60:63] == PREDICTED).all() and (status[:60] == MEASURED).all() and (status[63:] == MEASURED).all()
     raw = np.linalg.norm(measured[20:60] - truth[20:60], axis=1).mean()
     filtered = np.linalg.norm(out[20:60] - truth[20:60], axis=1).mean()
     assert filtered < 0.8 * raw
@@ -164,10 +158,10 @@ def test_filter_loses_a_track_after_the_bridge_and_never_reports_stale_positions
         positions, status, _ = filters.step(np.full((2, 3), np.nan))
         seen.append(status.copy())
         assert np.isnan(positions[1]).all() and status[1] == LOST  # never measured
-    assert [s[0] for s in seen] == [BRIDGED, BRIDGED, LOST, LOST]
+    assert [s[0] for s in seen] == [PREDICTED, PREDICTED, LOST, LOST]
     assert np.isnan(filters.predicted()[0]).all()
     positions, status, accepted = filters.step(np.array([[1.0, 1.0, 1.0], [np.nan] * 3]))
-    assert status[0] == FRESH and accepted[0]
+    assert status[0] == MEASURED and accepted[0]
     np.testing.assert_allclose(positions[0], [1.0, 1.0, 1.0])  # a new track starts at the measurement
 
 
@@ -177,7 +171,7 @@ def test_filter_rejects_a_spike_and_follows_a_real_jump():
     for _ in range(20):
         filters.step(np.array([[0.0, 0.0, 1.0]]))
     positions, status, accepted = filters.step(np.array([[0.5, 0.0, 1.0]]))  # a wrong blob, once
-    assert not accepted[0] and status[0] == BRIDGED and np.linalg.norm(positions[0] - [0, 0, 1]) < 0.01
+    assert not accepted[0] and status[0] == PREDICTED and np.linalg.norm(positions[0] - [0, 0, 1]) < 0.01
     filters.step(np.array([[0.0, 0.0, 1.0]]))
     for i in range(3):  # it really moved
         positions, status, accepted = filters.step(np.array([[0.5, 0.0, 1.0]]))

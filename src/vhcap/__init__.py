@@ -42,3 +42,15 @@ JOINT_EDGES: tuple[tuple[str, str], ...] = (
 #: A camera's frame rate, frames per second: what the live system assumes where nothing says otherwise (a server that
 #: triggers as fast as its clients answer, a recording without trigger times, the synthetic studio's default).
 CAMERA_FPS = 30.0
+
+#: What became of a tracked part in a frame: the int8 codes of every per-part status array, for a view's 2D tracker
+#: (:attr:`vhcap.stages.track.ViewObservation.status`) and for the 3D motion filter (:mod:`vhcap.stages.motion_filter`,
+#: the feature tracker's, the server's predictor's and the fitter's). Only arrays in memory carry them: no file or
+#: message vhcap writes stores a status (recording.npz's ``status`` is a frame's completeness, not these).
+LOST = 0  #: not found this frame: 2D and 3D positions NaN (the fitter's filter holds the last accepted position)
+MEASURED = 1  #: measured this frame: 2D tracked on from the last frame; 3D a measurement the filter accepted
+PREDICTED = 2  #: 3D only: no measurement accepted; the position is the filter's prediction, not a measurement
+REACQUIRED = 3  #: 2D only: found again by a search after being lost; measured this frame, but trusted less
+UNTRACKED = -1  #: 2D only: the view has no tracker (yet): no observation at all
+STATUS_NAMES: dict[int, str] = {UNTRACKED: "untracked", LOST: "lost", MEASURED: "measured", PREDICTED: "predicted",
+                                REACQUIRED: "reacquired"}

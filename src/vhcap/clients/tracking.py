@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import PART_NAMES
+from vhcap import LOST, PART_NAMES, REACQUIRED
 from vhcap.calib import Camera
 from vhcap.stages.features import (
     FeatureError,
@@ -25,7 +25,6 @@ from vhcap.stages.features import (
 )
 from vhcap.stages.gvd import LABEL_BODY, GvdError, decompose
 from vhcap.stages.skin import SkinError, fit_skin_model
-from vhcap.stages.track import LOST as LOST_2D
 from vhcap.stages.track import ViewTracker
 
 log = logging.getLogger(__name__)
@@ -106,7 +105,8 @@ class ClientFeatureTracker:
                 pred_uv = uv
             ob = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv, identity_uv=ident_uv)
             features[c] = ob.centres_uv
-            confidence[c] = np.where(ob.status == LOST_2D, 0.0, np.where(ob.status == 2, 0.7, 1.0))
+            # A part found again by a search is less sure than one tracked on: it counts less in the 3D confidence.
+            confidence[c] = np.where(ob.status == LOST, 0.0, np.where(ob.status == REACQUIRED, 0.7, 1.0))
         return features, confidence
 
     def _start_from_3d(self, c: int, frame_index: int, frame: npt.NDArray[np.uint8], mask: npt.NDArray,

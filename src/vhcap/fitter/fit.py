@@ -4,8 +4,8 @@
 twist theta and whether it was bent), so :meth:`Fitter.fit_frame` runs live, frame by frame, as well as offline.
 Each frame:
 
-1. the features go through the causal filter (:mod:`vhcap.fitter.filter`): lost parts are predicted for a few frames,
-   then held;
+1. the features go through the causal motion filter (:mod:`vhcap.stages.motion_filter`, configured by
+   :meth:`~vhcap.stages.motion_filter.FilterParams.for_fitter`): lost parts are predicted for a few frames, then held;
 2. layer 1: the root is put at the head; the torso's yaw, pitch and roll are searched in the hull about their last
    values (:mod:`vhcap.fitter.torso`; ``TorsoParams(fit=False)`` keeps it upright, the paper's assumption), which
    places neck, pelvis, shoulders and hips as a rigid body hanging from the head; each shoulder-to-wrist and
@@ -17,9 +17,9 @@ Each frame:
 4. the global bone rotations of the output skeleton (:mod:`vhcap.fitter.skeleton`) and, by forward kinematics from
    them, the 15 joints: ``joints.npz`` and ``pose.bvh`` therefore agree exactly.
 
-A joint is *valid* when every feature it depends on was measured in this frame (the head for all joints; the hand or
-foot for its limb's middle and end joints). A limb whose part is lost beyond the filter's prediction holds its last
-pose relative to the torso.
+A joint is *valid* when every feature it depends on was measured in this frame (the filter's status
+:data:`vhcap.MEASURED`; the head for all joints, the hand or foot for its limb's middle and end joints). A limb whose
+part is lost beyond the filter's prediction (:data:`vhcap.LOST`) holds its last pose relative to the torso.
 """
 
 from __future__ import annotations
@@ -31,9 +31,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import JOINT_NAMES, PART_NAMES
+from vhcap import JOINT_NAMES, LOST, MEASURED, PART_NAMES
 from vhcap.fitter.body import BodyDims
-from vhcap.fitter.filter import FRESH, LOST, FeatureFilter, FilterParams
 from vhcap.fitter.layer2 import (
     SEARCH_GLOBAL,
     SEARCH_LOCAL,
@@ -55,6 +54,7 @@ from vhcap.fitter.skeleton import (
 )
 from vhcap.fitter.torso import TorsoParams, fit_torso, torso_rotations, torso_samples
 from vhcap.formats.grid import VoxelGrid
+from vhcap.stages.motion_filter import FilterParams, TrackFilters
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,9 @@ _TORSO_JOINTS = [J[n] for n in ("head", "neck", "pelvis", "l_shoulder", "r_shoul
 class FitParams:
     layer2: Layer2Params = field(default_factory=Layer2Params)
     torso: TorsoParams = field(default_factory=TorsoParams)
-    filter: FilterParams = field(default_factory=FilterParams)
+    #: The fitter's configuration of the motion filter (see :meth:`FilterParams.for_fitter` for why it differs from
+    #: the feature tracker's).
+    filter: FilterParams = field(default_factory=FilterParams.for_fitter)
     #: False: no twist search (theta stays at its rest-bend prior): "without layer 2" in ``vhcap eval``.
     twist_search: bool = True
     #: Layer-2 samples inside a capsule along the torso of this fraction of its half-width count for nothing.
@@ -99,7 +101,7 @@ class FitResult:
     torso_angles: npt.NDArray[np.float64]  # (3,) yaw, pitch, roll, radians
     filled: npt.NDArray[np.float64]  # (4,) fraction of each limb's samples in the hull
     features: npt.NDArray[np.float64]  # (5, 3) the filtered features used
-    feature_status: npt.NDArray[np.int8]  # (5,) FRESH / PREDICTED / LOST (vhcap.fitter.filter)
+    feature_status: npt.NDArray[np.int8]  # (5,) vhcap.MEASURED / PREDICTED / LOST (the motion filter's)
 
     @property
     def local_rotations(self) -> npt.NDArray[np.float64]:
@@ -123,7 +125,7 @@ class Fitter:
         self.torso_samples = np.ascontiguousarray(torso_samples(body, self.params.torso))
         self.lengths = np.array([[b.upper_arm, b.forearm]] * 2 + [[b.thigh, b.shin]] * 2)
         self.part_offsets = np.array([[b.hand_offset, 0.0]] * 2 + [[b.foot_offset_down, b.foot_offset_forward]] * 2)
-        self.filter = FeatureFilter(len(PART_NAMES), self.params.fps, self.params.filter)
+        self.filter = TrackFilters(len(PART_NAMES), self.params.fps, self.params.filter)
         mode = SEARCH_NONE
         if self.params.twist_search:
             mode = SEARCH_GLOBAL if lp.global_steps > 0 else SEARCH_LOCAL
@@ -132,7 +134,7 @@ class Fitter:
 
     def reset(self) -> None:
         """Forget the motion so far (the next frame starts from the init pose)."""
-        self.filter = FeatureFilter(len(PART_NAMES), self.params.fps, self.params.filter)
+        self.filter = TrackFilters(len(PART_NAMES), self.params.fps, self.params.filter)
         self.torso_angles = np.zeros(3)
         self.theta = np.zeros(4)
         self.was_bent = np.zeros(4, bool)
@@ -174,7 +176,7 @@ class Fitter:
         if have_hull:
             occupancy = self.grid.check_occupancy(occupancy, "fit_frame: occupancy")
             have_hull = bool(occupancy.any())
-        parts, status = self.filter.update(features, confidence3d)
+        parts, status, _ = self.filter.step(features, confidence=confidence3d)
         self.frames += 1
         prev = self.previous
         if status[_PART["head"]] == LOST:
@@ -244,10 +246,10 @@ class Fitter:
         world_from_bone = forward_kinematics(self.rest, local_from_global(rotations)[None], layer1["pelvis"][None])[0]
         joints = world_from_bone[JOINT_BONES, :3, 3]
         valid = np.ones(len(JOINT_NAMES), bool)
-        if status[_PART["head"]] != FRESH:
+        if status[_PART["head"]] != MEASURED:
             valid[:] = False
         for k, limb in enumerate(_LIMBS):
-            if status[_PART[limb[0]]] != FRESH:
+            if status[_PART[limb[0]]] != MEASURED:
                 valid[[J[limb[2]], J[limb[3]]]] = False
         features_used = parts.copy()
         for k, limb in enumerate(_LIMBS):

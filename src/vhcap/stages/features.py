@@ -55,13 +55,12 @@ from typing import Iterator, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import JOINT_NAMES, PART_NAMES
+from vhcap import JOINT_NAMES, LOST, MEASURED, PART_NAMES, PREDICTED, UNTRACKED
 from vhcap.calib import Camera
 from vhcap.formats.video import iter_frames
 from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
-from vhcap.stages.motion_filter import BRIDGED, FRESH, LOST, FilterParams, TrackFilters
+from vhcap.stages.motion_filter import FilterParams, TrackFilters
 from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
-from vhcap.stages.track import LOST as LOST_2D
 from vhcap.stages.track import TrackParams, ViewObservation, ViewTracker
 from vhcap.stages.triangulate import Triangulation, triangulate, triangulate_consistent
 
@@ -169,7 +168,7 @@ class FrameFeatures:
     reprojection_px: npt.NDArray[np.float64]  # (5,)
     points_visible: npt.NDArray[np.float64]  # (5, 3) filtered (or measured) visible-skin points, nan where lost
     points: npt.NDArray[np.float64]  # (5, 3) the output: the parts' centres (visible_offset applied)
-    status: npt.NDArray[np.int8]  # (5,) FRESH / BRIDGED / LOST (vhcap.stages.motion_filter)
+    status: npt.NDArray[np.int8]  # (5,) vhcap.MEASURED / PREDICTED / LOST (the motion filter's)
     confidence: npt.NDArray[np.float64]  # (5,) 0..1
     joints: npt.NDArray[np.float64]  # (5, 3) PART_JOINTS, nan where lost
 
@@ -381,11 +380,11 @@ class FeatureTracker:
             points, status, accepted = self.filters.step(measured, tri.covariance, trusted=trusted)
         else:
             points = measured.copy()
-            status = np.where(np.isfinite(measured).all(axis=1), FRESH, LOST).astype(np.int8)
+            status = np.where(np.isfinite(measured).all(axis=1), MEASURED, LOST).astype(np.int8)
         self._feedback(observations, tri.used, points, status)
         self._restart_duplicates(observations, duplicates, measured, predicted)
         for c, k in zip(*np.nonzero(hidden)):
-            if self.trackers[c] is not None and observations[c] is not None and observations[c].status[k] != LOST_2D:
+            if self.trackers[c] is not None and observations[c] is not None and observations[c].status[k] != LOST:
                 self.trackers[c].restart_part(int(k), self.cameras[c].project(points[k])
                                               if np.isfinite(points[k]).all() else None)
         self._last_points = np.where(np.isfinite(points), points, self._last_points)
@@ -471,7 +470,7 @@ class FeatureTracker:
             target = np.where(np.isfinite(target), target, predicted[[pa, pb]])
             for c in views:
                 ob = out[c]
-                if ob.status[pa] == LOST_2D or ob.status[pb] == LOST_2D:
+                if ob.status[pa] == LOST or ob.status[pb] == LOST:
                     continue
                 uv = cams[c].project(target)
                 here = ob.centres_uv[[pa, pb]]
@@ -535,7 +534,7 @@ class FeatureTracker:
             return
         for k in np.flatnonzero(duplicates):
             for c, (tracker, ob) in enumerate(zip(self.trackers, observations)):
-                if tracker is None or ob is None or ob.status[k] == LOST_2D:
+                if tracker is None or ob is None or ob.status[k] == LOST:
                     continue
                 uv = self.cameras[c].project(predicted[k]) if np.isfinite(predicted[k]).all() else None
                 tracker.restart_part(int(k), uv)
@@ -547,7 +546,7 @@ class FeatureTracker:
             if tracker is None or ob is None:
                 continue
             for k in range(len(PART_NAMES)):
-                if status[k] != FRESH or used[c, k] or ob.status[k] == LOST_2D:
+                if status[k] != MEASURED or used[c, k] or ob.status[k] == LOST:
                     continue
                 uv = self.cameras[c].project(points[k])
                 tracker.centres[k] = uv
@@ -560,7 +559,7 @@ class FeatureTracker:
         used = tri.used.sum(axis=0)
         err = np.nan_to_num(tri.reprojection_px, nan=np.inf)
         conf = (used / max(n_views, 1)) * np.exp(-((err / max(self.params.gate_px, 1e-6)) ** 2))
-        conf = np.where(status == FRESH, conf, np.where(status == BRIDGED, 0.25 * conf.clip(0, 1), 0.0))
+        conf = np.where(status == MEASURED, conf, np.where(status == PREDICTED, 0.25 * conf.clip(0, 1), 0.0))
         return np.clip(np.nan_to_num(conf), 0.0, 1.0)
 
     # -- joints -----------------------------------------------------------------------------------------------------
@@ -625,7 +624,7 @@ class FeatureTracker:
             normals.append(np.cross(np.array([0.0, 0.0, 1.0]), self._forward))
             weights.append(p.foot_sagittal_weight)
         for c, ob in enumerate(observations):
-            if ob is None or ob.status[k] == LOST_2D or ob.elongation[k] < self.params.min_elongation:
+            if ob is None or ob.status[k] == LOST or ob.elongation[k] < self.params.min_elongation:
                 continue
             if not used[c] or (k in _FEET and c in self.front and not p.foot_axis_front_views):
                 continue
@@ -725,12 +724,12 @@ class TakeFeatures:
     camera_names: tuple[str, ...]
     init: InitResult
     centres_uv: npt.NDArray[np.float64]  # (F, V, 5, 2), nan where lost or the view is not tracked
-    status_2d: npt.NDArray[np.int8]  # (F, V, 5) vhcap.stages.track codes, -1 for views not tracked
+    status_2d: npt.NDArray[np.int8]  # (F, V, 5) vhcap.LOST / MEASURED / REACQUIRED, UNTRACKED for views not tracked
     points_measured: npt.NDArray[np.float64]  # (F, 5, 3)
     views_used: npt.NDArray[np.bool_]  # (F, V, 5)
     points_visible: npt.NDArray[np.float64]  # (F, 5, 3)
     points: npt.NDArray[np.float64]  # (F, 5, 3) part centres
-    status: npt.NDArray[np.int8]  # (F, 5)
+    status: npt.NDArray[np.int8]  # (F, 5) vhcap.MEASURED / PREDICTED / LOST
     confidence: npt.NDArray[np.float64]  # (F, 5)
     joints: npt.NDArray[np.float64]  # (F, 5, 3) PART_JOINTS
 
@@ -784,7 +783,7 @@ def track_take(take, masks: Iterator[tuple[int, np.ndarray]], *, params: Feature
         raise FeatureError(f"{take.root}: no frames to track")
     n_views = len(cameras)
     centres = np.full((len(results), n_views, len(PART_NAMES), 2), np.nan)
-    status_2d = np.full((len(results), n_views, len(PART_NAMES)), -1, np.int8)
+    status_2d = np.full((len(results), n_views, len(PART_NAMES)), UNTRACKED, np.int8)
     for i, r in enumerate(results):
         for c, ob in enumerate(r.observations):
             if ob is not None:

@@ -19,7 +19,9 @@ A part is **lost** for the frame, and reported as NaN, never as its last positio
 Lost parts are re-acquired each frame from the skin blobs that no tracker holds, preferring blobs at the silhouette's
 extremities in the part's place: the head's blob in the silhouette's top part, the feet's in the bottom part, hands
 left or right of the head by the person's side; a part with a recent position takes the nearest such blob. Such a
-position is fresh (measured in this frame) and flagged :data:`REACQUIRED`.
+position is fresh (measured in this frame) and flagged :data:`vhcap.REACQUIRED`; a part tracked on from its last
+position is :data:`vhcap.MEASURED`, a lost one :data:`vhcap.LOST` (the status codes are vhcap's, shared with the 3D
+motion filter).
 
 **Which part is which.** Left and right by the image side only hold while the person faces the camera; a person who
 turns, crosses the legs or puts a hand on the head breaks them. A caller with a 3D track hands in ``identity_uv``, the
@@ -39,14 +41,10 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import PART_NAMES
+from vhcap import LOST, MEASURED, PART_NAMES, REACQUIRED
 from vhcap.stages.skin import SkinModel
 
 log = logging.getLogger(__name__)
-
-#: Per-part status codes in :attr:`ViewObservation.status`.
-LOST, TRACKED, REACQUIRED = 0, 1, 2
-STATUS_NAMES = ("lost", "tracked", "reacquired")
 
 _HEAD, _L_HAND, _R_HAND, _L_FOOT, _R_FOOT = range(len(PART_NAMES))
 
@@ -116,7 +114,7 @@ class ViewObservation:
 
     camera: str
     centres_uv: npt.NDArray[np.float64]  # (5, 2), nan where lost
-    status: npt.NDArray[np.int8]  # (5,) LOST / TRACKED / REACQUIRED
+    status: npt.NDArray[np.int8]  # (5,) vhcap.LOST / MEASURED / REACQUIRED
     windows: npt.NDArray[np.int64]  # (5, 4) x, y, w, h of the converged window (the last one where lost)
     mass_px: npt.NDArray[np.float64]  # (5,) skin pixels in the window
     axis_uv: npt.NDArray[np.float64]  # (5, 2) unit direction of the blob's major axis (sign arbitrary)
@@ -201,7 +199,7 @@ class ViewTracker:
         else:
             ident = np.full((n, 2), np.nan)
         centres = np.full((n, 2), np.nan)
-        status = np.zeros(n, np.int8)
+        status = np.full(n, LOST, np.int8)
         windows = self.windows.copy()
         mass = np.zeros(n)
         axis = np.tile([1.0, 0.0], (n, 1))
@@ -222,7 +220,7 @@ class ViewTracker:
                     found = self._camshift(prob, last, self.windows[k, 2:], limit, max_jump)
             if found is not None:
                 win, m = found
-                centres[k], status[k], windows[k], mass[k] = m[1:3], TRACKED, win, m[0]
+                centres[k], status[k], windows[k], mass[k] = m[1:3], MEASURED, win, m[0]
                 axis[k], elong[k], length[k] = m[3:5], m[5], m[6]
 
         self._split_now = np.zeros(n, bool)
@@ -255,7 +253,7 @@ class ViewTracker:
         self.windows = np.where(found[:, None], windows, self.windows)
         self.frames_since_seen = np.where(found, 0, self.frames_since_seen + 1)
         self.was_found = found
-        alone = (status == TRACKED) & (mass > 0) & ~self._split_now
+        alone = (status == MEASURED) & (mass > 0) & ~self._split_now
         first = alone & ~self._mass_seen
         self.reference_mass = np.where(first, mass, np.where(alone, 0.9 * self.reference_mass + 0.1 * mass,
                                                              self.reference_mass))

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import PART_NAMES
+from vhcap import LOST, PART_NAMES, PREDICTED
 from vhcap.console import Row
 from vhcap.stages.features import (
     FeatureError,
@@ -19,9 +19,7 @@ from vhcap.stages.features import (
     track_take,
 )
 from vhcap.stages.gvd import Decomposition, GvdError, decompose
-from vhcap.stages.motion_filter import BRIDGED, LOST
 from vhcap.stages.segment import segment_take
-from vhcap.stages.track import LOST as LOST_2D
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +127,7 @@ def score_features(take, *, masks: str = "segmentation", params: FeatureParams |
                 if area[f, k] < max(4.0, 0.3 * reference[k]):
                     continue
                 visible_total += 1
-                if shipped.status_2d[f, c, k] == LOST_2D:
+                if shipped.status_2d[f, c, k] == LOST:
                     lost_visible += 1
                     continue
                 rr, cc = np.nonzero(part_masks[f, c, k])
@@ -161,7 +159,7 @@ def score_features(take, *, masks: str = "segmentation", params: FeatureParams |
     lost = shipped.status == LOST
     rows.append(Row("feature_lost_frames", float(lost.any(axis=1).sum()), "frames",
                     f"frames with at least one part lost, of {n}"))
-    rows.append(Row("feature_bridged_fraction", float((shipped.status == BRIDGED).mean()), "fraction",
+    rows.append(Row("feature_bridged_fraction", float((shipped.status == PREDICTED).mean()), "fraction",
                     "frames x parts bridged by the filter's prediction"))
     je = errors(shipped.joints, joints_true)
     rows.append(Row("feature_joint_err_cm_median", float(np.median(je)), "cm",
