@@ -182,10 +182,10 @@ def test_previews_decode_to_the_views_image_and_silhouette(tiny_take):
     take = Take(tiny_take)
     frame = read_video(take.video_path("cam_0"), frames=[3])[0]
     mask = take.truth.silhouettes(3)[0].astype(np.uint8)
-    out = previews([frame], mask[None])
-    image = cv2.imdecode(out["preview_jpeg_0"], cv2.IMREAD_COLOR)
+    jpeg, png = previews([frame], mask[None])[0]
+    image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert image.shape == frame.shape and np.abs(image.astype(int) - frame).mean() < 6  # JPEG, not exact
-    np.testing.assert_array_equal(cv2.imdecode(out["silhouette_png_0"], cv2.IMREAD_GRAYSCALE), mask)  # PNG: exact
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE), mask)  # exact
 
 
 def test_curve_keys_let_known_clients_in_and_keep_strangers_out(tiny_take, tmp_path):

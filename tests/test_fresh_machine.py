@@ -16,6 +16,8 @@ import pytest
 import zmq
 
 from vhcap.formats import wire
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.messages import Bye, Trigger, Welcome
 from vhcap.formats.recording import STATUS_COMPLETE, read_recording
 from vhcap.tools.live import LiveRun, capture_take, free_port
 
@@ -162,8 +164,6 @@ def _fake_server(ctx, *, silent_for: float, then: str):
     """A ROUTER that welcomes one client, stays silent for ``silent_for`` seconds with the client's ready unanswered
     (a server busy compiling), then either triggers frame 0 and says bye (``then="trigger"``) or closes its socket
     (``then="vanish"``). Returns (endpoint, thread, what it received)."""
-    from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER
-
     router = ctx.socket(zmq.ROUTER)
     router.setsockopt(zmq.LINGER, 0)
     router.bind("tcp://127.0.0.1:*")
@@ -174,18 +174,16 @@ def _fake_server(ctx, *, silent_for: float, then: str):
         try:
             identity, *parts = router.recv_multipart()
             got.append(wire.unpack(parts).kind)
-            router.send_multipart([identity, *wire.pack("welcome", {
-                "grid_lo": list(STUDIO_BOX_LOWER), "grid_hi": list(STUDIO_BOX_UPPER), "grid_shape": [8, 8, 8],
-                "session": "fake"})])
+            router.send_multipart([identity, *Welcome(grid=VoxelGrid.studio(8), session="fake").pack()])
             time.sleep(silent_for)
             if then == "vanish":
                 return
-            router.send_multipart([identity, *wire.pack("trigger", {"frame": 0, "time": 0.0})])
+            router.send_multipart([identity, *Trigger(frame=0, time=0.0).pack()])
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and "result" not in got:
                 if router.poll(100):
                     got.append(wire.unpack(router.recv_multipart()[1:]).kind)
-            router.send_multipart([identity, *wire.pack("bye", {})])
+            router.send_multipart([identity, *Bye().pack()])
             time.sleep(0.2)
         finally:
             router.close(linger=0)

@@ -1,5 +1,5 @@
-"""Fuzzing every decoder that reads outside input: the wire parser (and the server that acts on what it parsed), the
-RLE decoder, the rig TOML loader, the BVH reader, the recording reader and the journal recovery.
+"""Fuzzing every decoder that reads outside input: the wire parser, the messages' readers (and the server that acts on
+what it parsed), the RLE decoder, the rig TOML loader, the BVH reader, the recording reader and the journal recovery.
 
 Each case starts from a valid input and mutates it (bytes flipped, set to edge values, inserted, deleted, duplicated,
 truncated) or rebuilds it with fields of the wrong type or shape. The property is the same for every decoder: it
@@ -30,7 +30,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vhcap.calib import RigError, dumps_rig, load_rig
-from vhcap.formats import rle, wire
+from vhcap.formats import messages, rle, wire
 from vhcap.formats.bvh import BvhError, forward_kinematics, read_bvh
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.recording import (
@@ -135,6 +135,74 @@ _JSON = st.recursive(st.none() | st.booleans() | st.integers(-2**63, 2**64) | st
 def test_wire_parser_refuses_headers_of_any_shape(header, buffers):
     head = json.dumps(header).encode()
     refuses_only(wire.WireError, wire.unpack, [head, *buffers])
+
+
+# -- the messages' readers (vhcap.formats.messages) ------------------------------------------------------------------
+
+MSG_GRID = VoxelGrid(lower=(-1.2, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=(8, 8, 8))
+MSG_VIEWS = ("cam_0", "cam_1")
+
+
+def _message_seeds() -> dict[str, list[bytes]]:
+    rng = np.random.default_rng(4)
+    occupancy = rng.random(MSG_GRID.shape) < 0.3
+    records = [
+        messages.Hello(client="a", views=MSG_VIEWS, sizes=((160, 120), (160, 120)), track=True, instance="i"),
+        messages.Welcome(grid=MSG_GRID, fps=30.0, views=MSG_VIEWS, session="s"), messages.Refuse(reason="no"),
+        messages.Warming(client="a"), messages.Ready(client="a"), messages.Bye(client="a"),
+        messages.Trigger(frame=3, time=1.0, predicted3d=rng.normal(size=(5, 3))),
+        messages.Result(client="a", frame=7, views=MSG_VIEWS, capture_times=(1.0, 1.0),
+                        hull_rle=rle.encode(occupancy, MSG_GRID),
+                        features2d=rng.normal(size=(2, 5, 2)).astype(np.float32),
+                        confidence2d=rng.uniform(size=(2, 5)).astype(np.float32), timings_ms={"carve": 1.0},
+                        previews={0: (b"jpeg", b"png")}),
+    ]
+    return {r.KIND: [bytes(f) for f in r.pack()] for r in records}
+
+
+MESSAGE_SEEDS = _message_seeds()
+_RECORDS = {"hello": messages.Hello, "welcome": messages.Welcome, "refuse": messages.Refuse,
+            "warming": messages.Warming, "ready": messages.Ready, "bye": messages.Bye, "trigger": messages.Trigger,
+            "result": messages.Result}
+
+
+def _read_message(frames):
+    """What a receiver does: unpack, then its record's reader (a result against the views and grid it expects)."""
+    msg = wire.unpack(frames)
+    record = _RECORDS[msg.kind]
+    if record is messages.Result:
+        return record.from_message(msg, views=MSG_VIEWS, grid=MSG_GRID)
+    return record.from_message(msg)
+
+
+@FUZZ
+@given(st.sampled_from(sorted(MESSAGE_SEEDS)), st.data())
+def test_message_readers_refuse_mutated_messages(kind, data):
+    frames = list(MESSAGE_SEEDS[kind])
+    for _ in range(data.draw(st.integers(1, 3))):
+        k = data.draw(st.integers(0, len(frames) - 1))
+        frames[k] = data.draw(mutated(frames[k]))
+    refuses_only(wire.WireError, _read_message, frames)
+
+
+_MESSAGE_FIELDS = ["client", "views", "sizes", "track", "instance", "grid_lo", "grid_hi", "grid_shape", "fps",
+                   "session", "reason", "frame", "time", "capture_times", "eof", "timings_ms"]
+
+
+@FUZZ
+@given(st.sampled_from(sorted(_RECORDS)),
+       st.dictionaries(st.sampled_from(_MESSAGE_FIELDS),
+                       _JSON | st.sampled_from([["cam_0", "cam_1"], [[160, 120], [160, 120]], [8, 8, 8], [0, 0, 0],
+                                                [1.0, 1.0, 1.0], [1.0, 1.0], 0, 7, "a"]), max_size=8),
+       st.dictionaries(st.sampled_from(["hull", "features2d", "confidence2d", "predicted3d", "preview_jpeg_0",
+                                        "silhouette_png_0"]),
+                       st.sampled_from([np.zeros(0, np.uint8), np.zeros((2, 5, 2), np.float32),
+                                        np.zeros((2, 5), np.float64), np.zeros((5, 3)), np.arange(7, dtype=np.uint8),
+                                        np.zeros((5, 3), np.int64)]), max_size=6))
+def test_message_readers_refuse_fields_of_any_content(kind, header, arrays):
+    frames = wire.pack(kind, {}, arrays)
+    full = {**json.loads(bytes(frames[0])), **header, "kind": kind, "version": wire.PROTOCOL_VERSION}
+    refuses_only(wire.WireError, _read_message, [json.dumps(full).encode(), *(bytes(f) for f in frames[1:])])
 
 
 def test_wire_shapes_whose_product_would_wrap_around_are_refused():

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import json
+import struct
+import zlib
+
 import numpy as np
 import pytest
 
 from vhcap.calib import dumps_rig, loads_rig
+from vhcap.formats import wire
 from vhcap.formats.recording import (
+    JOURNAL_KIND,
     STATUS_COMPLETE,
     STATUS_INCOMPLETE,
     FrameRecord,
     RecordingError,
     RecordingWriter,
+    _encode_record,
     journal_dir,
     read_recording,
     recover,
@@ -85,6 +92,58 @@ def test_a_corrupt_record_is_skipped_and_the_records_after_it_are_kept(tmp_path)
     recover(path)
     kept = read_recording(path)["frame_index"].tolist()
     assert len(kept) == 5 and set(kept) < set(range(6)) and kept == sorted(kept)
+
+
+def _old_journal_record(r: FrameRecord) -> bytes:
+    """A journal record exactly as the previous release wrote it, by hand: the wire message of kind ``result`` (the
+    client's message's kind) with frame/status/trigger_time and the six buffers, in the VHJ1 framing."""
+    head = json.dumps({"frame": r.frame, "status": r.status, "trigger_time": r.trigger_time, "kind": "result",
+                       "version": 1, "buffers": [
+                           {"name": "hull", "dtype": "uint8", "shape": [len(r.hull_rle)]},
+                           {"name": "features3d", "dtype": "float64", "shape": [5, 3]},
+                           {"name": "confidence3d", "dtype": "float64", "shape": [5]},
+                           {"name": "features2d", "dtype": "float32", "shape": [len(VIEWS), 5, 2]},
+                           {"name": "confidence2d", "dtype": "float32", "shape": [len(VIEWS), 5]},
+                           {"name": "capture_times", "dtype": "float64", "shape": [len(VIEWS)]}]},
+                      separators=(",", ":")).encode()
+    parts = [head, r.hull_rle, r.features3d.astype("<f8").tobytes(), r.confidence3d.astype("<f8").tobytes(),
+             r.features2d.astype("<f4").tobytes(), r.confidence2d.astype("<f4").tobytes(),
+             r.capture_times.astype("<f8").tobytes()]
+    body = struct.pack("<I", len(parts)) + b"".join(struct.pack("<I", len(p)) + p for p in parts)
+    return b"VHJ1" + body + struct.pack("<I", zlib.crc32(body))
+
+
+def test_a_journal_of_the_previous_release_is_recovered(tmp_path):
+    """Its records are of kind ``result``; today's are of the journal's own kind ``frame``: both are read, also
+    mixed in one journal (a capture recovered by a newer server than the one that wrote it)."""
+    path = tmp_path / "rec.npz"
+    records = [_record(f, STATUS_INCOMPLETE if f == 1 else STATUS_COMPLETE) for f in range(4)]
+    journal = journal_dir(path)
+    journal.mkdir()
+    (journal / "meta.json").write_text(json.dumps({"format_version": 1, **_meta()}))
+    (journal / "frames.log").write_bytes(b"".join(_old_journal_record(r) for r in records[:3]))
+    with open(journal / "frames.log", "ab") as log:
+        log.write(_encode_record(records[3]))
+    recover(path)
+    rec = read_recording(path)
+    assert rec["frame_index"].tolist() == [0, 1, 2, 3] and rec["status"].tolist() == [0, 1, 0, 0]
+    for f, r in enumerate(records):
+        assert rec.hull_rle(f) == r.hull_rle and rec["trigger_time"][f] == r.trigger_time
+        for key in ("features3d", "confidence3d", "features2d", "confidence2d", "capture_times"):
+            np.testing.assert_array_equal(rec[key][f], getattr(r, key))
+
+
+def test_journal_records_are_of_their_own_kind_and_round_trip():
+    r = _record(5)
+    frames = r.pack()
+    assert json.loads(bytes(frames[0]))["kind"] == JOURNAL_KIND == "frame"
+    got = FrameRecord.unpack([bytes(p) for p in frames], n_views=len(VIEWS))
+    assert (got.frame, got.status, got.trigger_time, got.hull_rle) == (r.frame, r.status, r.trigger_time, r.hull_rle)
+    np.testing.assert_array_equal(got.features2d, r.features2d)
+    with pytest.raises(wire.WireError, match="buffer 'features2d'"):
+        FrameRecord.unpack([bytes(p) for p in frames], n_views=3)
+    with pytest.raises(wire.WireError, match="unexpected 'trigger'"):
+        FrameRecord.unpack([bytes(p) for p in wire.pack("trigger", {"frame": 1, "time": 0.0})], n_views=4)
 
 
 def test_an_unfinished_journal_is_not_overwritten(tmp_path):

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import time
 
+import numpy as np
 import pytest
 import zmq
 
-from vhcap.formats import wire
+from vhcap.formats import rle, wire
 from vhcap.formats.grid import VoxelGrid
-from vhcap.server.server import CaptureServer, ServerSettings
+from vhcap.formats.messages import Refuse, Result, Trigger, Welcome
+from vhcap.server.cli import build_parser
+from vhcap.server.server import DEFAULT_WAIT_CLIENTS_S, CaptureServer, ServerSettings
 from vhcap.synth.studio import studio_rig
 
 
@@ -65,3 +69,78 @@ def test_a_hello_from_a_restarted_client_registers_it_afresh(server_and_client):
     assert not client.ready and client.frames == 0 and client.instance == "process-2"
     _say(server, dealer, "ready")
     assert server.clients["front"].ready
+
+
+def _refusal(dealer) -> str:
+    msg = wire.unpack(dealer.recv_multipart())
+    return Refuse.from_message(msg).reason
+
+
+@pytest.mark.parametrize("header, field", [
+    ({"views": "cam_0"}, "'views'"),
+    ({"views": ["cam_0", "cam_1"], "sizes": [[160, 120]]}, "'sizes'"),
+    ({"views": ["cam_0"], "sizes": [[160, 120]], "instance": 3}, "'instance'"),
+])
+def test_a_malformed_hello_is_refused_naming_the_field(server_and_client, header, field):
+    server, dealer = server_and_client
+    _say(server, dealer, "hello", **header)
+    assert field in _refusal(dealer) and server.stats.refused == 1 and "front" not in server.clients
+
+
+def test_a_hello_the_rig_cannot_take_is_refused_by_the_server_with_its_reason(server_and_client):
+    server, dealer = server_and_client
+    _say(server, dealer, "hello", views=["cam_9"], sizes=[[160, 120]])
+    assert "unknown view 'cam_9'" in _refusal(dealer)
+    _say(server, dealer, "hello", views=["cam_0"], sizes=[[320, 240]])
+    assert "320x240" in _refusal(dealer) and server.stats.refused == 2
+
+
+def test_the_welcome_and_the_trigger_read_as_their_records(server_and_client):
+    server, dealer = server_and_client
+    _say(server, dealer, "hello", views=["cam_0", "cam_1"], sizes=[[160, 120], [160, 120]])
+    welcome = Welcome.from_message(wire.unpack(dealer.recv_multipart()))
+    assert welcome.grid == server.grid and welcome.session == server.session and welcome.views == server.rig.names
+    _say(server, dealer, "ready")
+    server.settings = ServerSettings(bind="tcp://127.0.0.1:*", clients=1, timeout=0.05, first_frame_timeout=0.05)
+    server.capture_frame(0)
+    trigger = Trigger.from_message(wire.unpack(dealer.recv_multipart()))
+    assert trigger.frame == 0 and trigger.predicted3d is None  # no triangulator: no prediction
+
+
+def _registered(server, dealer):
+    _hello(server, dealer, "p")
+    _say(server, dealer, "ready")
+    server.settings = ServerSettings(bind="tcp://127.0.0.1:*", clients=1, timeout=0.5, first_frame_timeout=0.5)
+
+
+def _answer(dealer, server, frame, **changes):
+    occupancy = np.ones(server.grid.shape, bool)
+    result = Result(client="front", frame=frame, views=("cam_0", "cam_1"), capture_times=(1.0, 1.0),
+                    hull_rle=rle.encode(occupancy, server.grid), features2d=np.zeros((2, 5, 2), np.float32),
+                    confidence2d=np.ones((2, 5), np.float32), timings_ms={"carve": 2.0})
+    frames = result.pack()
+    if changes:
+        header = {**json.loads(bytes(frames[0])), **changes}
+        frames = [json.dumps(header).encode(), *frames[1:]]
+    dealer.send_multipart(frames)
+
+
+def test_results_in_time_late_and_malformed(server_and_client, caplog):
+    server, dealer = server_and_client
+    _registered(server, dealer)
+    _answer(dealer, server, 0)
+    record = server.capture_frame(0)
+    assert record.hull_rle and np.isfinite(record.capture_times[:2]).all() and server.stats.bad_messages == 0
+    assert server.clients["front"].frames == 1 and list(server.stats.latency_ms["carve"]) == [2.0]
+    _answer(dealer, server, 0)  # frame 0 again, while the server collects frame 1: late
+    server.capture_frame(1)
+    assert server.stats.late_results == 1 and server.stats.bad_messages == 0
+    with caplog.at_level("WARNING", logger="vhcap.server.server"):
+        _answer(dealer, server, 2, views=["cam_1", "cam_0"])
+        record = server.capture_frame(2)
+    assert server.stats.bad_messages == 1 and not record.hull_rle
+    assert "field 'views'" in caplog.text
+
+
+def test_the_default_wait_for_clients_is_the_command_lines():
+    assert ServerSettings().wait_clients == DEFAULT_WAIT_CLIENTS_S == build_parser().parse_args([]).wait_clients

@@ -1,16 +1,8 @@
 """A camera client: handshake with the server, then on every trigger grab, segment, carve, track and send.
 
-Protocol (all messages :mod:`vhcap.formats.wire`, over a DEALER socket to the server's ROUTER):
-
-- client -> ``hello`` {client, views, sizes, track}; server -> ``welcome`` {grid_lo, grid_hi, grid_shape, ...} or
-  ``refuse`` {reason}, which the client prints before it exits; the client builds its tables, warms up its kernels
-  (saying ``warming`` {client} every few seconds meanwhile: on a fresh install compiling takes a minute or more),
-  then sends ``ready`` {client}: only then does the server trigger it;
-- server -> ``trigger`` {frame, time}, with the buffer ``predicted3d`` (5, 3) float64 (the parts' predicted 3D
-  positions for the frame, NaN where unknown) from a server that triangulates; client -> ``result`` {client, frame, views, capture_times, timings_ms, eof}
-  with buffers ``hull`` (the RLE partial hull), ``features2d`` (V, 5, 2) and ``confidence2d`` (V, 5), and every
-  few frames ``preview_jpeg_<k>`` / ``silhouette_png_<k>`` for the live view;
-- server -> ``bye``: the capture is over.
+The messages are :mod:`vhcap.formats.messages` (their records, and the protocol), over a DEALER socket to the
+server's ROUTER: hello, welcome (or refuse), warming while the kernels compile, ready; then a result for every trigger,
+until bye.
 """
 
 from __future__ import annotations
@@ -23,16 +15,28 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import numpy as np
 import zmq
 
-from vhcap import PART_NAMES
 from vhcap.calib import Rig
 from vhcap.clients.pipeline import ClientPipeline, TrackerFactory
 from vhcap.formats import wire
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.keys import secure_client
-from vhcap.formats.messages import MAX_RANGE_M
+from vhcap.formats.messages import (
+    FROM_SERVER,
+    Bye,
+    Hello,
+    Ready,
+    Refuse,
+    Result,
+    ServerMessage,
+    Trigger,
+    Warming,
+    Welcome,
+    from_server,
+)
 from vhcap.formats.video import FrameSource, grab_all
 from vhcap.stages.background import BackgroundModel
 from vhcap.stages.segment import SegmentParams
@@ -86,11 +90,12 @@ def warm_up_in_touch(socket: zmq.Socket, pipeline: ClientPipeline, name: str) ->
 
     thread = threading.Thread(target=work, name="vhcap-client-warm-up", daemon=True)
     thread.start()
+    warming = Warming(client=name).pack()
     while True:
         thread.join(WARMING_EVERY_S)
         if not thread.is_alive():
             break
-        socket.send_multipart(wire.pack("warming", {"client": name}), copy=False)
+        socket.send_multipart(warming, copy=False)
     if "error" in result:
         raise result["error"]  # type: ignore[misc]
     return float(result["seconds"])  # type: ignore[arg-type]
@@ -146,212 +151,251 @@ class ServerLink:
         self._monitor.close(linger=0)
 
 
-def _hello(socket: zmq.Socket, hello: list, settings: ClientSettings, link: ServerLink) -> wire.Message:
-    """Send the hello and wait for the welcome; gives up only when the server has been unreachable for
-    ``settings.wait`` seconds (a client may start before its server), saying every few seconds that it waits."""
-    socket.send_multipart(hello, copy=False)
-    connections = link.connections
-    last_report = time.monotonic()
-    while True:
-        if socket.poll(200):
-            msg = wire.unpack(socket.recv_multipart(copy=False), expect={"welcome", "refuse", "trigger", "bye"})
-            if msg.kind in ("welcome", "refuse"):
-                break
-            # A client restarted under the same name can receive triggers meant for its predecessor until the
-            # server has read this hello: they are not for us yet.
-            continue
-        away = link.unreachable_for()
-        if link.connections > max(connections, 1):
-            # Reconnected (a server restarted while we waited): what was queued for the old connection is lost.
-            socket.send_multipart(hello, copy=False)
-        connections = link.connections
-        if link.failure is not None and link.auth_failed:
-            # The server's authenticator turned our key down: waiting will not change that.
-            raise Refused(f"server {settings.server} refused client {settings.name}: {link.failure}")
-        if away > settings.wait:
-            why = f"; {link.failure}" if link.failure else " (is vhcap-server running there, and the address right?)"
-            raise TimeoutError(f"client {settings.name}: no server at {settings.server} for {settings.wait:g} s{why}")
-        if time.monotonic() - last_report >= WAIT_REPORT_S:
-            last_report = time.monotonic()
-            if link.connected:
-                log.info("client %s: connected to %s, waiting for its welcome (the server is busy)", settings.name,
-                         settings.server)
-            else:
-                log.info("client %s: waiting for the server at %s (%.0f s of %g s)%s", settings.name,
-                         settings.server, away, settings.wait, f": {link.failure}" if link.failure else "")
-    if msg.kind == "refuse":
-        raise Refused(f"server {settings.server} refused client {settings.name}: {msg.header.get('reason')}")
-    return msg
+def _receive(socket: zmq.Socket) -> ServerMessage:
+    """The next message from the server, as its record (:class:`vhcap.formats.wire.WireError` if it is none)."""
+    return from_server(wire.unpack(socket.recv_multipart(copy=False), expect=FROM_SERVER))
 
 
-def _newest(socket: zmq.Socket, pending: deque[wire.Message]) -> wire.Message:
+def _newest(socket: zmq.Socket, pending: deque[ServerMessage]) -> ServerMessage:
     """The next message, but if triggers queued up while this client was busy, only the newest of them: a late
     frame is worth nothing to the server, and answering stale triggers would keep the client behind for good. A
     message of another kind behind a trigger (the welcome answering a hello again) waits in ``pending`` until the
     trigger is answered: neither is dropped."""
-    msg = pending.popleft() if pending else wire.unpack(socket.recv_multipart(copy=False), expect=_FROM_SERVER)
-    while msg.kind == "trigger" and socket.poll(0):
-        newer = wire.unpack(socket.recv_multipart(copy=False), expect=_FROM_SERVER)
-        if newer.kind != "trigger":
+    msg = pending.popleft() if pending else _receive(socket)
+    while isinstance(msg, Trigger) and socket.poll(0):
+        try:
+            newer = _receive(socket)
+        except wire.WireError as exc:  # answer the trigger in hand rather than lose it to garbage behind it
+            log.warning("dropped a bad message from the server: %s", exc)
+            break
+        if not isinstance(newer, Trigger):
             pending.append(newer)
             break
-        log.debug("skipping trigger %s: a newer one is waiting", msg.header.get("frame"))
+        log.debug("skipping trigger %d: a newer one is waiting", msg.frame)
         msg = newer
     return msg
 
 
-_FROM_SERVER = frozenset({"trigger", "bye", "refuse", "welcome"})
-
-
-def previews(frames: Sequence[np.ndarray], masks: np.ndarray) -> dict[str, np.ndarray]:
-    """Each view's frame as JPEG and silhouette as PNG bytes (``preview_jpeg_<k>``, ``silhouette_png_<k>``), for
-    the server's live view: a few kB a view, sent every few frames."""
-    import cv2
-
+def previews(frames: Sequence[np.ndarray], masks: np.ndarray) -> dict[int, tuple[bytes, bytes]]:
+    """Each view's frame as JPEG and silhouette as PNG bytes, by view index (:attr:`Result.previews`), for the
+    server's live view: a few kB a view, sent every few frames."""
     out = {}
     for k, (frame, mask) in enumerate(zip(frames, masks)):
         ok_j, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 70])
         ok_p, png = cv2.imencode(".png", mask)
         if ok_j and ok_p:
-            out[f"preview_jpeg_{k}"] = jpeg.reshape(-1)
-            out[f"silhouette_png_{k}"] = png.reshape(-1)
+            out[k] = (jpeg.tobytes(), png.tobytes())
     return out
 
 
 def prediction_from_trigger(msg: wire.Message) -> np.ndarray | None:
-    """The trigger's 3D prediction (5, 3) float64 world metres, NaN where unknown (or beyond the range the server's
-    predictor measures in); None when it brings none (an older server, or no features yet) or a malformed one
-    (logged)."""
-
-    array = msg.arrays.get("predicted3d")
-    if array is None:
-        return None
-    if array.dtype.kind != "f" or array.shape != (len(PART_NAMES), 3):
-        log.warning("trigger %s: ignored a predicted3d buffer of %s %s (expected float (%d, 3))",
-                    msg.header.get("frame"), array.dtype, list(array.shape), len(PART_NAMES))
-        return None
-    points = np.array(array, np.float64)
-    with np.errstate(invalid="ignore"):
-        bad = ~(np.abs(points) <= MAX_RANGE_M).all(axis=1)  # NaN and inf too
-    points[bad] = np.nan
-    return points if np.isfinite(points).any() else None
-
-
-def grid_from_welcome(msg: wire.Message) -> VoxelGrid:
+    """The trigger's 3D prediction (:attr:`Trigger.predicted3d`), or None when it brings none, or a malformed one
+    (logged): for callers that want only the prediction of a message; the client reads whole triggers."""
     try:
-        return VoxelGrid(lower=np.asarray(msg.header["grid_lo"], float), upper=np.asarray(msg.header["grid_hi"], float),
-                         shape=tuple(int(v) for v in msg.header["grid_shape"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise wire.WireError(f"welcome: bad grid ({exc})") from None
+        return Trigger.from_message(msg).predicted3d
+    except wire.WireError as exc:
+        log.warning("ignored the prediction of a trigger: %s", exc)
+        return None
+
+
+class CaptureClient:
+    """One capture PC's client for ``views`` of ``rig``, reading ``sources`` against ``backgrounds``: :meth:`run`
+    says hello to the server, builds and warms up its pipeline on the grid it is welcomed with, and answers every
+    trigger with the frame's result, until the server says bye."""
+
+    def __init__(self, rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
+                 backgrounds: Sequence[BackgroundModel], settings: ClientSettings, *,
+                 params: SegmentParams | None = None, tracker_factory: TrackerFactory | None = None,
+                 context: zmq.Context | None = None) -> None:
+        self.settings = settings
+        self.views = tuple(views)
+        self.cameras = [rig[v] for v in self.views]
+        self.sources = list(sources)
+        self.backgrounds = list(backgrounds)
+        self.params, self.tracker_factory = params, tracker_factory
+        self._context = context
+        # ``instance`` tells the server a hello again from this process (keep me as I am) from a restarted one.
+        self.hello = Hello(client=settings.name, views=self.views,
+                           sizes=tuple((int(c.size[0]), int(c.size[1])) for c in self.cameras),
+                           track=tracker_factory is not None, instance=secrets.token_hex(6))
+        self.sent = 0  # results sent (not counting end-of-file notices)
+        self.session = ""
+        self.grid: VoxelGrid | None = None
+        self.pipeline: ClientPipeline | None = None
+        self._period: int | None = None  # frames in the files, once --loop has seen their end
+        self._pending: deque[ServerMessage] = deque()  # messages read behind a trigger, handled after it
+        self._socket: zmq.Socket | None = None
+        self._link: ServerLink | None = None
+        self._sent_log = None
+
+    def run(self) -> int:
+        """Serve triggers until the server says bye or is gone (returns the number of frames sent)."""
+        self._connect()
+        try:
+            self._start(self._handshake())
+            return self._serve()
+        finally:
+            self._close()
+
+    # -- the connection ----------------------------------------------------------------------------------------------
+
+    def _connect(self) -> None:
+        socket = (self._context or zmq.Context.instance()).socket(zmq.DEALER)
+        socket.setsockopt(zmq.IDENTITY, self.settings.name.encode())
+        socket.setsockopt(zmq.MAXMSGSIZE, CLIENT_MAX_MESSAGE)
+        socket.setsockopt(zmq.LINGER, 1000)
+        if self.settings.keys is not None:
+            secure_client(socket, self.settings.keys, name=self.settings.key_name)
+        self._socket, self._link = socket, ServerLink(socket)
+        socket.connect(self.settings.server)
+
+    def _close(self) -> None:
+        if self._sent_log is not None:
+            self._sent_log.close()
+        if self._link is not None:
+            self._link.close()
+        if self._socket is not None:
+            self._socket.close(linger=500)
+        for s in self.sources:
+            s.close()
+
+    def _send(self, frames: list) -> None:
+        self._socket.send_multipart(frames, copy=False)  # type: ignore[union-attr]
+
+    # -- the handshake -----------------------------------------------------------------------------------------------
+
+    def _handshake(self) -> Welcome:
+        """Send the hello and wait for the welcome; gives up only when the server has been unreachable for
+        ``settings.wait`` seconds (a client may start before its server), saying every few seconds that it waits."""
+        s, socket, link = self.settings, self._socket, self._link
+        hello = self.hello.pack()
+        socket.send_multipart(hello, copy=False)
+        connections = link.connections
+        last_report = time.monotonic()
+        while True:
+            if socket.poll(200):
+                msg = wire.unpack(socket.recv_multipart(copy=False), expect=FROM_SERVER)
+                if msg.kind == Welcome.KIND:
+                    return Welcome.from_message(msg)
+                if msg.kind == Refuse.KIND:
+                    raise Refused(f"server {s.server} refused client {s.name}: {Refuse.from_message(msg).reason}")
+                # A client restarted under the same name can receive triggers (and a bye) meant for its predecessor
+                # until the server has read this hello: they are not for us yet.
+                continue
+            away = link.unreachable_for()
+            if link.connections > max(connections, 1):
+                # Reconnected (a server restarted while we waited): what was queued for the old connection is lost.
+                socket.send_multipart(hello, copy=False)
+            connections = link.connections
+            if link.failure is not None and link.auth_failed:
+                # The server's authenticator turned our key down: waiting will not change that.
+                raise Refused(f"server {s.server} refused client {s.name}: {link.failure}")
+            if away > s.wait:
+                why = (f"; {link.failure}" if link.failure
+                       else " (is vhcap-server running there, and the address right?)")
+                raise TimeoutError(f"client {s.name}: no server at {s.server} for {s.wait:g} s{why}")
+            if time.monotonic() - last_report >= WAIT_REPORT_S:
+                last_report = time.monotonic()
+                if link.connected:
+                    log.info("client %s: connected to %s, waiting for its welcome (the server is busy)", s.name,
+                             s.server)
+                else:
+                    log.info("client %s: waiting for the server at %s (%.0f s of %g s)%s", s.name, s.server, away,
+                             s.wait, f": {link.failure}" if link.failure else "")
+
+    def _start(self, welcome: Welcome) -> None:
+        """The first welcome: build and warm up the pipeline, then say ready."""
+        grid = welcome.grid
+        log.info("client %s: welcomed by %s; grid %s over %s..%s", self.settings.name, self.settings.server,
+                 grid.shape, grid.lower.tolist(), grid.upper.tolist())
+        self._build(grid)
+        self._send(Ready(client=self.settings.name).pack())
+        self.session = welcome.session
+        if self.settings.sent_log:
+            self._sent_log = open(self.settings.sent_log, "a", encoding="utf-8")
+
+    def _build(self, grid: VoxelGrid) -> None:
+        self.grid = grid
+        self.pipeline = ClientPipeline(self.cameras, self.backgrounds, grid, params=self.params,
+                                       tracker_factory=self.tracker_factory)
+        seconds = warm_up_in_touch(self._socket, self.pipeline, self.settings.name)
+        log.info("client %s: kernels ready in %.2f s", self.settings.name, seconds)
+
+    def _welcome(self, welcome: Welcome) -> None:
+        """The answer to a hello again: (re)registered, perhaps by a new server, perhaps on another grid."""
+        if welcome.grid != self.grid:
+            self._build(welcome.grid)
+        if welcome.session != self.session:
+            self.session = welcome.session
+            log.info("client %s: joined server session %s", self.settings.name, self.session)
+        self._send(Ready(client=self.settings.name).pack())
+
+    # -- the capture -------------------------------------------------------------------------------------------------
+
+    def _serve(self) -> int:
+        s, socket = self.settings, self._socket
+        last_trigger = last_hello = time.monotonic()
+        while True:
+            if not self._pending and not socket.poll(500):
+                now = time.monotonic()
+                away = self._link.unreachable_for()
+                if away > s.idle_timeout:
+                    log.warning("client %s: the server has been unreachable for %.0f s; it is gone, stopping",
+                                s.name, away)
+                    return self.sent
+                if now - max(last_trigger, last_hello) > s.rehello_after:
+                    # Quiet for a while: the server may have restarted and not know us. Saying hello again is
+                    # harmless to a server that does (it answers welcome, and we say ready again).
+                    log.info("client %s: no trigger for %.0f s; saying hello again", s.name, now - last_trigger)
+                    self._send(self.hello.pack())
+                    last_hello = now
+                continue
+            try:
+                msg = _newest(socket, self._pending)
+            except wire.WireError as exc:
+                log.warning("client %s: dropped a bad message from the server: %s", s.name, exc)
+                continue
+            if isinstance(msg, Bye):
+                log.info("client %s: the server ended the capture after %d frames", s.name, self.sent)
+                return self.sent
+            if isinstance(msg, Refuse):
+                raise Refused(f"server refused client {s.name}: {msg.reason}")
+            if isinstance(msg, Welcome):
+                self._welcome(msg)
+                continue
+            last_trigger = time.monotonic()
+            self._trigger(msg)
+
+    def _trigger(self, trigger: Trigger) -> None:
+        """Grab, process and send the triggered frame (an end-of-file notice when the files have ended)."""
+        s, frame = self.settings, trigger.frame
+        t0 = time.perf_counter()
+        frames, capture_times = grab_all(self.sources, frame % self._period if self._period else frame)
+        if s.loop and self._period is None and frame > 0 and any(f is None for f in frames):
+            # The files' length, not this frame's number: a client restarted mid-capture first reads past the
+            # end at whatever frame the server has reached.
+            counts = [n for n in (src.frame_count() for src in self.sources) if n]
+            self._period = min(counts) if len(counts) == len(self.sources) else frame
+            log.info("client %s: the files hold %d frames; playing them again", s.name, self._period)
+            frames, capture_times = grab_all(self.sources, frame % self._period)
+        decode_ms = (time.perf_counter() - t0) * 1e3
+        if any(f is None for f in frames):
+            self._send(Result.end_of_files(s.name, frame, self.views, capture_times).pack())
+            return
+        part = self.pipeline.process(frame, frames, predicted_in_world=trigger.predicted3d)
+        shown = previews(frames, self.pipeline.masks) if s.preview_every and frame % s.preview_every == 0 else None
+        self._send(Result.of_part(s.name, frame, capture_times, part,
+                                  timings_ms={"decode": decode_ms, **part.timings_ms}, previews=shown).pack())
+        self.sent += 1
+        if self._sent_log is not None:
+            self._sent_log.write(f"{self.session} {frame}\n")
+            self._sent_log.flush()
 
 
 def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],
                backgrounds: Sequence[BackgroundModel], settings: ClientSettings, *,
                params: SegmentParams | None = None, tracker_factory: TrackerFactory | None = None,
                context: zmq.Context | None = None) -> int:
-    """Serve triggers until the server says bye (returns the number of frames sent)."""
-    ctx = context or zmq.Context.instance()
-    socket = ctx.socket(zmq.DEALER)
-    socket.setsockopt(zmq.IDENTITY, settings.name.encode())
-    socket.setsockopt(zmq.MAXMSGSIZE, CLIENT_MAX_MESSAGE)
-    socket.setsockopt(zmq.LINGER, 1000)
-    if settings.keys is not None:
-
-        secure_client(socket, settings.keys, name=settings.key_name)
-    link = ServerLink(socket)
-    socket.connect(settings.server)
-    cameras = [rig[v] for v in views]
-    sent_log = None
-    # ``instance`` tells the server a hello again from this process (keep me as I am) from a restarted one.
-    hello = wire.pack("hello", {"client": settings.name, "views": list(views), "sizes": [list(c.size) for c in cameras],
-                                "track": tracker_factory is not None, "instance": secrets.token_hex(6)})
-    try:
-        welcome = _hello(socket, hello, settings, link)
-        grid = grid_from_welcome(welcome)
-        log.info("client %s: welcomed by %s; grid %s over %s..%s", settings.name, settings.server, grid.shape,
-                 grid.lower.tolist(), grid.upper.tolist())
-        pipeline = ClientPipeline(cameras, backgrounds, grid, params=params, tracker_factory=tracker_factory)
-        log.info("client %s: kernels ready in %.2f s", settings.name, warm_up_in_touch(socket, pipeline, settings.name))
-        socket.send_multipart(wire.pack("ready", {"client": settings.name}), copy=False)
-        session = str(welcome.header.get("session", ""))
-        sent_log = open(settings.sent_log, "a", encoding="utf-8") if settings.sent_log else None
-        sent = 0
-        period: int | None = None  # frames in the files, once --loop has seen their end
-        last_trigger = last_hello = time.monotonic()
-        pending: deque[wire.Message] = deque()  # messages read behind a trigger, handled after it
-        while True:
-            if not pending and not socket.poll(500):
-                now = time.monotonic()
-                away = link.unreachable_for()
-                if away > settings.idle_timeout:
-                    log.warning("client %s: the server has been unreachable for %.0f s; it is gone, stopping",
-                                settings.name, away)
-                    return sent
-                if now - max(last_trigger, last_hello) > settings.rehello_after:
-                    # Quiet for a while: the server may have restarted and not know us. Saying hello again is
-                    # harmless to a server that does (it answers welcome, and we say ready again).
-                    log.info("client %s: no trigger for %.0f s; saying hello again", settings.name,
-                             now - last_trigger)
-                    socket.send_multipart(hello, copy=False)
-                    last_hello = now
-                continue
-            try:
-                msg = _newest(socket, pending)
-            except wire.WireError as exc:
-                log.warning("client %s: dropped a bad message from the server: %s", settings.name, exc)
-                continue
-            if msg.kind == "bye":
-                log.info("client %s: the server ended the capture after %d frames", settings.name, sent)
-                return sent
-            if msg.kind == "refuse":
-                raise Refused(f"server refused client {settings.name}: {msg.header.get('reason')}")
-            if msg.kind == "welcome":  # the answer to a hello again: (re)registered, perhaps by a new server
-                new_grid = grid_from_welcome(msg)
-                if new_grid != grid:
-                    grid = new_grid
-                    pipeline = ClientPipeline(cameras, backgrounds, grid, params=params,
-                                              tracker_factory=tracker_factory)
-                    warm_up_in_touch(socket, pipeline, settings.name)
-                if str(msg.header.get("session", "")) != session:
-                    session = str(msg.header.get("session", ""))
-                    log.info("client %s: joined server session %s", settings.name, session)
-                socket.send_multipart(wire.pack("ready", {"client": settings.name}), copy=False)
-                continue
-            last_trigger = time.monotonic()
-            frame = int(wire.field_of(msg, "frame", int))
-            if frame < 0:
-                raise wire.WireError(f"trigger for frame {frame}")
-            t0 = time.perf_counter()
-            frames, capture_times = grab_all(list(sources), frame % period if period else frame)
-            if settings.loop and period is None and frame > 0 and any(f is None for f in frames):
-                # The files' length, not this frame's number: a client restarted mid-capture first reads past the
-                # end at whatever frame the server has reached.
-                counts = [n for n in (s.frame_count() for s in sources) if n]
-                period = min(counts) if len(counts) == len(sources) else frame
-                log.info("client %s: the files hold %d frames; playing them again", settings.name, period)
-                frames, capture_times = grab_all(list(sources), frame % period)
-            decode_ms = (time.perf_counter() - t0) * 1e3
-            header = {"client": settings.name, "frame": frame, "views": list(views),
-                      "capture_times": capture_times, "eof": False}
-            if any(f is None for f in frames):
-                header["eof"] = True
-                socket.send_multipart(wire.pack("result", header), copy=False)
-                continue
-            result = pipeline.process(frame, frames, predicted_in_world=prediction_from_trigger(msg))
-            header["timings_ms"] = {"decode": decode_ms, **result.timings_ms}
-            buffers = {"hull": np.frombuffer(result.hull_rle, np.uint8), "features2d": result.features2d,
-                       "confidence2d": result.confidence2d}
-            if settings.preview_every and frame % settings.preview_every == 0:
-                buffers.update(previews(frames, pipeline.masks))
-            socket.send_multipart(wire.pack("result", header, buffers), copy=False)
-            sent += 1
-            if sent_log is not None:
-                sent_log.write(f"{session} {frame}\n")
-                sent_log.flush()
-    finally:
-        if sent_log is not None:
-            sent_log.close()
-        link.close()
-        socket.close(linger=500)
-        for s in sources:
-            s.close()
+    """Serve triggers until the server says bye (returns the number of frames sent): :meth:`CaptureClient.run`."""
+    return CaptureClient(rig, views, sources, backgrounds, settings, params=params, tracker_factory=tracker_factory,
+                         context=context).run()

@@ -5,9 +5,12 @@ While capturing, frames are appended to a journal directory beside the target (`
 
     b"VHJ1" | u32 n_parts | (u32 length | bytes) * n_parts | u32 crc32 of everything after the magic
 
-where the parts are one :mod:`vhcap.formats.wire` message (JSON header + buffers). Every record is written to the OS as it is
-appended, so a server killed with SIGKILL loses at most the record it was writing; :func:`recover` packs every complete
-record into a valid ``recording.npz``. A clean stop packs the journal the same way and removes it.
+where the parts are one :mod:`vhcap.formats.wire` message of kind ``frame`` (:meth:`FrameRecord.pack`): the header
+{frame, status, trigger_time} and the buffers ``hull``, ``features3d``, ``confidence3d``, ``features2d``,
+``confidence2d``, ``capture_times`` (see below). Journals of the previous release hold the same message under the
+kind ``result``; they are read as well. Every record is written to the OS as it is appended, so a server killed with
+SIGKILL loses at most the record it was writing; :func:`recover` packs every complete record into a valid
+``recording.npz``. A clean stop packs the journal the same way and removes it.
 
 When the volume fills up (or writing fails otherwise), :meth:`RecordingWriter.append` cuts the torn record off, syncs
 the journal and raises :class:`RecordingFull`; the journal is then left for :func:`recover` with ``out`` on another
@@ -33,7 +36,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, Iterator
+from typing import Any, BinaryIO, Iterator, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -49,6 +52,8 @@ log = logging.getLogger(__name__)
 RECORDING_FORMAT_VERSION = 1
 STATUS_COMPLETE, STATUS_INCOMPLETE = 0, 1
 _MAGIC = b"VHJ1"
+#: The wire kind of a journal record; the previous release wrote them as ``result`` (the client's message's kind).
+JOURNAL_KIND, _OLD_JOURNAL_KIND = "frame", "result"
 _MAX_RECORD = 256 * 1024 * 1024
 #: The server carves at most 512 voxels per axis; a recording claiming more is refused before a hull is decoded.
 MAX_GRID_AXIS = 1024
@@ -97,28 +102,42 @@ class FrameRecord:
     confidence2d: npt.NDArray[np.float32]  # (V, 5)
     capture_times: npt.NDArray[np.float64]  # (V,)
 
-    def to_wire(self) -> list[bytes | memoryview]:
-        return wire.pack("result", {"frame": self.frame, "status": self.status, "trigger_time": self.trigger_time},
+    def pack(self) -> list[bytes | memoryview]:
+        """The journal record's parts: one wire message of kind :data:`JOURNAL_KIND`."""
+        return wire.pack(JOURNAL_KIND, {"frame": self.frame, "status": self.status, "trigger_time": self.trigger_time},
                          {"hull": np.frombuffer(self.hull_rle, np.uint8), "features3d": self.features3d,
                           "confidence3d": self.confidence3d, "features2d": self.features2d,
                           "confidence2d": self.confidence2d, "capture_times": self.capture_times})
 
-    @staticmethod
-    def from_wire(parts: list[bytes]) -> FrameRecord:
-        msg = wire.unpack(parts, max_buffer_bytes=_MAX_RECORD, expect={"result"})
+    @classmethod
+    def unpack(cls, parts: Sequence[bytes], *, n_views: int) -> FrameRecord:
+        """A record from its parts (of kind ``frame``, or ``result`` as the previous release wrote them), every
+        field and shape checked against the journal's ``n_views``; :class:`vhcap.formats.wire.WireError` names
+        what is wrong."""
+        msg = wire.unpack(parts, max_buffer_bytes=_MAX_RECORD, expect={JOURNAL_KIND, _OLD_JOURNAL_KIND})
+        frame = wire.field_of(msg, "frame", int)
+        status = wire.field_of(msg, "status", int)
+        if status not in (STATUS_COMPLETE, STATUS_INCOMPLETE):
+            raise wire.WireError(f"{msg.kind}: frame {frame}: field 'status' is {status}, expected "
+                                 f"{STATUS_COMPLETE} or {STATUS_INCOMPLETE}")
+        trigger_time = float(wire.field_of(msg, "trigger_time", (int, float)))
         a = msg.arrays
-        missing = [k for k in ("hull", "features3d", "confidence3d", "features2d", "confidence2d", "capture_times")
-                   if k not in a]
-        if missing:
-            raise wire.WireError(f"result: no {', '.join(missing)}")
-        if a["hull"].dtype != np.uint8 or a["hull"].ndim != 1:
-            raise wire.WireError(f"result: hull is {a['hull'].dtype} {a['hull'].shape}, expected bytes")
-        return FrameRecord(
-            frame=int(wire.field_of(msg, "frame", int)), status=int(wire.field_of(msg, "status", int)),
-            trigger_time=float(wire.field_of(msg, "trigger_time", (int, float))), hull_rle=a["hull"].tobytes(),
-            features3d=a["features3d"], confidence3d=a["confidence3d"], features2d=a["features2d"],
-            confidence2d=a["confidence2d"], capture_times=a["capture_times"],
-        )
+        hull = a.get("hull")
+        if hull is None or hull.dtype != np.uint8 or hull.ndim != 1:
+            got = "missing" if hull is None else f"{hull.dtype} {list(hull.shape)}"
+            raise wire.WireError(f"{msg.kind}: frame {frame}: buffer 'hull' is {got}, expected bytes")
+        shapes = {"features3d": (len(PART_NAMES), 3), "confidence3d": (len(PART_NAMES),),
+                  "features2d": (n_views, len(PART_NAMES), 2), "confidence2d": (n_views, len(PART_NAMES)),
+                  "capture_times": (n_views,)}
+        for key, shape in shapes.items():
+            got = a.get(key)
+            if got is None or got.shape != shape or got.dtype.kind != "f":
+                what = "missing" if got is None else f"{got.dtype} {list(got.shape)}"
+                raise wire.WireError(f"{msg.kind}: frame {frame}: buffer {key!r} is {what}, expected floats "
+                                     f"{list(shape)}")
+        return cls(frame=frame, status=status, trigger_time=trigger_time, hull_rle=hull.tobytes(),
+                   features3d=a["features3d"], confidence3d=a["confidence3d"], features2d=a["features2d"],
+                   confidence2d=a["confidence2d"], capture_times=a["capture_times"])
 
 
 class RecordingWriter:
@@ -213,7 +232,7 @@ class RecordingWriter:
 
 def _encode_record(record: FrameRecord) -> bytes:
     """One journal record (see the module's docstring)."""
-    parts = [bytes(p) for p in record.to_wire()]
+    parts = [bytes(p) for p in record.pack()]
     body = struct.pack("<I", len(parts)) + b"".join(struct.pack("<I", len(p)) + p for p in parts)
     return _MAGIC + body + struct.pack("<I", zlib.crc32(body))
 
@@ -322,17 +341,7 @@ def _record_at(data: bytes, start: int, n_views: int) -> tuple[FrameRecord, int]
     end = stream.tell()
     if zlib.crc32(data[start + 4: end - 4]) != crc:
         raise ValueError("checksum mismatch")
-    record = FrameRecord.from_wire(parts)
-    shapes = {"features3d": (len(PART_NAMES), 3), "confidence3d": (len(PART_NAMES),),
-              "features2d": (n_views, len(PART_NAMES), 2), "confidence2d": (n_views, len(PART_NAMES)),
-              "capture_times": (n_views,)}
-    for key, shape in shapes.items():
-        got = getattr(record, key)
-        if got.shape != shape or got.dtype.kind != "f":
-            raise ValueError(f"frame {record.frame}: {key} is {got.dtype} {got.shape}, expected floats {shape}")
-    if record.status not in (STATUS_COMPLETE, STATUS_INCOMPLETE):
-        raise ValueError(f"frame {record.frame}: status {record.status}")
-    return record, end
+    return FrameRecord.unpack(parts, n_views=n_views), end
 
 
 def _read(stream: io.BytesIO, n: int) -> bytes:

@@ -23,7 +23,9 @@ PROTOCOL_VERSION = 1
 MAX_HEADER_BYTES = 64 * 1024
 MAX_BUFFER_BYTES = 64 * 1024 * 1024
 MAX_BUFFERS = 64
-KINDS = frozenset({"hello", "welcome", "refuse", "warming", "ready", "trigger", "result", "bye"})
+#: The client/server messages (:mod:`vhcap.formats.messages`) and the recording journal's ``frame``
+#: (:mod:`vhcap.formats.recording`).
+KINDS = frozenset({"hello", "welcome", "refuse", "warming", "ready", "trigger", "result", "bye", "frame"})
 DTYPES = frozenset({"uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float32", "float64", "bool"})
 
 

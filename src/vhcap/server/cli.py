@@ -9,14 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from vhcap import console
+from vhcap import CAMERA_FPS, console
 from vhcap.calib import RigError, load_rig
 from vhcap.fitter.body import BodyError, read_body
 from vhcap.formats.grid import VoxelGrid, floor_box
 from vhcap.formats.recording import RecordingError, journal_dir, read_recording, recover
 from vhcap.server.livefit import LiveFit, chain
 from vhcap.server.merge import triangulate_features
-from vhcap.server.server import CaptureServer, ServerSettings, summary_json
+from vhcap.server.server import DEFAULT_WAIT_CLIENTS_S, CaptureServer, ServerSettings, summary_json
 from vhcap.server.view import LiveView, add_rerun_args, setup_viewer
 
 log = logging.getLogger("vhcap.server")
@@ -65,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="address to listen on (default: tcp://127.0.0.1:5555, this machine only; binding another "
                         "address is an explicit choice)")
     p.add_argument("--clients", type=int, default=2, help="clients to wait for before the first frame (default: 2)")
-    p.add_argument("--wait-clients", type=float, default=60.0, help="seconds to wait for them (default: 60)")
+    p.add_argument("--wait-clients", type=float, default=DEFAULT_WAIT_CLIENTS_S,
+                   help=f"seconds to wait for them (default: {DEFAULT_WAIT_CLIENTS_S:g})")
     p.add_argument("--fps", type=float, default=0.0, help="trigger rate; 0 = as fast as the clients answer (default)")
     p.add_argument("--frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--timeout", type=float, default=1.0,
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             body = read_body(args.body) if args.body is not None else None
         except BodyError as exc:
             return console.fail(str(exc))
-        fit = LiveFit(grid, body=body, rr=rr, fps=args.fps or 30.0)
+        fit = LiveFit(grid, body=body, rr=rr, fps=args.fps or CAMERA_FPS)
 
     on_frame = chain(view, fit)
     settings = ServerSettings(bind=args.bind, clients=args.clients, wait_clients=args.wait_clients, fps=args.fps,

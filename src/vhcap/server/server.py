@@ -1,6 +1,6 @@
 """The capture server: registers clients, triggers frames, assembles and merges them, records and shows them.
 
-One ROUTER socket serves every client (see :mod:`vhcap.clients.client` for the messages). Each frame: send the trigger
+One ROUTER socket serves every client (the messages are :mod:`vhcap.formats.messages`). Each frame: send the trigger
 to every active client, collect their results until all have answered or ``timeout`` passes, then merge what came
 (:func:`vhcap.server.merge.merge_frame`), record it and show it. A result for an older frame is late: it is logged and
 dropped, never mixed into another frame. A client that misses ``drop_after`` frames in a row is no longer waited for
@@ -29,11 +29,24 @@ from typing import Callable, Sequence
 import numpy as np
 import zmq
 
+from vhcap import CAMERA_FPS
 from vhcap.calib import Rig, dumps_rig
 from vhcap.formats import rle, wire
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.keys import secure_server
-from vhcap.formats.messages import ClientFrame
+from vhcap.formats.messages import (
+    FROM_CLIENT,
+    Bye,
+    ClientFrame,
+    Hello,
+    Ready,
+    Refuse,
+    Result,
+    Trigger,
+    Warming,
+    Welcome,
+    sender,
+)
 from vhcap.formats.recording import (
     LOW_DISK_SECONDS,
     STATUS_COMPLETE,
@@ -61,13 +74,18 @@ RECEIVE_QUEUE = 256
 #: A client that joined and is still compiling its kernels says ``warming`` every couple of seconds; while one has
 #: been heard from within this many seconds, the server waits for it beyond ``wait_clients``.
 WARMING_GRACE_S = 10.0
+#: Seconds the server waits for its clients to get ready (``vhcap-server --wait-clients``).
+DEFAULT_WAIT_CLIENTS_S = 60.0
+#: Once this many frames are recorded (about a second in, at a camera's rate), the free space is checked again at
+#: their measured size.
+_MEASURED_AFTER_FRAMES = int(CAMERA_FPS)
 
 
 @dataclass(frozen=True)
 class ServerSettings:
     bind: str = "tcp://127.0.0.1:5555"
     clients: int = 2  # wait for this many clients before the first trigger
-    wait_clients: float = 30.0  # seconds
+    wait_clients: float = DEFAULT_WAIT_CLIENTS_S  # seconds
     fps: float = 0.0  # trigger rate; 0 = as fast as the clients answer
     frames: int | None = None  # stop after this many frames
     timeout: float = 1.0  # seconds to wait for a frame's results
@@ -151,10 +169,11 @@ class CaptureServer:
         self.rig, self.grid, self.settings = rig, grid, settings
         self.triangulate, self.on_frame, self.on_preview = triangulate, on_frame, on_preview
         #: The 3D prediction sent with every trigger (``predict``; default: when there is a triangulator). Its motion
-        #: model runs at the trigger rate (30 fps, a camera's, when the server triggers as fast as the clients answer).
+        #: model runs at the trigger rate (a camera's, CAMERA_FPS, when the server triggers as fast as the clients
+        #: answer).
         if predict is None:
             predict = triangulate is not None
-        self._predict_fps = settings.fps if settings.fps > 0 else 30.0
+        self._predict_fps = settings.fps if settings.fps > 0 else CAMERA_FPS
         self.predictor = FeaturePredictor(fps=self._predict_fps) if predict else None
         self.ctx = context or zmq.Context.instance()
         self.socket = self.ctx.socket(zmq.ROUTER)
@@ -200,41 +219,48 @@ class CaptureServer:
         identity = parts[0].bytes
         try:
             return identity, wire.unpack(parts[1:], max_buffer_bytes=max(SERVER_MAX_MESSAGE_FLOOR, 2 * self.grid.n_voxels),
-                                         expect={"hello", "warming", "ready", "result", "bye"})
+                                         expect=FROM_CLIENT)
         except wire.WireError as exc:
             self.stats.bad_messages += 1
             log.warning("dropped a bad message from %r: %s", identity[:40], exc)
             return identity, None  # type: ignore[return-value]
 
     def _handshake(self, identity: bytes, msg: wire.Message) -> None:
-        if msg.kind == "hello":
+        if msg.kind == Hello.KIND:
             self._hello(identity, msg)
             return
-        name = msg.header.get("client")
-        client = self.clients.get(name) if isinstance(name, str) else None
+        try:
+            note = Warming.from_message(msg) if msg.kind == Warming.KIND else Ready.from_message(msg)
+        except wire.WireError as exc:
+            self.stats.bad_messages += 1
+            log.warning("dropped a bad %s: %s", msg.kind, exc)
+            return
+        name = note.client
+        client = self.clients.get(name)
         if client is None or client.identity != identity:
             self.stats.bad_messages += 1
-            log.warning("dropped a %s from an unknown client %r", msg.kind, str(name)[:40])
+            log.warning("dropped a %s from an unknown client %r", msg.kind, name[:40])
             return
         client.heard = time.monotonic()
-        if msg.kind == "warming":
+        if isinstance(note, Warming):
             log.debug("client %s is still warming up", name)
             return
         client.ready = True
-        log.info("client %s is ready", msg.header.get("client"))
+        log.info("client %s is ready", name)
 
     def _hello(self, identity: bytes, msg: wire.Message) -> None:
-        reason = self._check_hello(msg)
-        if reason is not None:
-            self.stats.refused += 1
-            log.warning("refused client %r: %s", msg.header.get("client"), reason)
-            self._send(identity, wire.pack("refuse", {"reason": reason}))
+        try:
+            hello = Hello.from_message(msg)
+        except wire.WireError as exc:
+            self._refuse(identity, str(msg.header.get("client"))[:40], str(exc))
             return
-        name = msg.header["client"]
-        views = tuple(msg.header["views"])
-        instance = msg.header.get("instance")
+        reason = self._check_hello(hello)
+        if reason is not None:
+            self._refuse(identity, hello.client, reason)
+            return
+        name, views, instance = hello.client, hello.views, hello.instance
         known = self.clients.get(name)
-        if (known is not None and isinstance(instance, str) and instance and known.instance == instance
+        if (known is not None and instance and known.instance == instance
                 and known.identity == identity and known.views == views):
             # The same running client saying hello again (it heard no trigger for a while, e.g. while the server
             # waited for the others): welcome it, and keep it as it is, ready and counted.
@@ -243,27 +269,25 @@ class CaptureServer:
             for other in [n for n, c in self.clients.items() if n != name and set(c.views) & set(views)]:
                 log.info("client %s takes over view(s) of client %s, which is gone", name, other)
                 del self.clients[other]  # inactive (else the hello was refused): forget it, so names do not pile up
-            self.clients[name] = _Client(identity=identity, views=views, heard=time.monotonic(),
-                                         instance=instance if isinstance(instance, str) else None)
+            self.clients[name] = _Client(identity=identity, views=views, heard=time.monotonic(), instance=instance)
             log.info("client %s %s with views %s", name, "rejoined" if known is not None else "joined",
                      ", ".join(views))
-        self._send(identity, wire.pack("welcome", {
-            "grid_lo": self.grid.lower.tolist(), "grid_hi": self.grid.upper.tolist(), "grid_shape": list(self.grid.shape),
-            "fps": self.settings.fps, "views": list(self.rig.names), "session": self.session}))
+        self._send(identity, Welcome(grid=self.grid, fps=self.settings.fps, views=tuple(self.rig.names),
+                                     session=self.session).pack())
 
-    def _check_hello(self, msg: wire.Message) -> str | None:
-        name, views, sizes = msg.header.get("client"), msg.header.get("views"), msg.header.get("sizes")
-        if not isinstance(name, str) or not name:
-            return "hello has no client name"
-        if not isinstance(views, list) or not views or not all(isinstance(v, str) for v in views):
-            return "hello lists no views"
-        if (not isinstance(sizes, list) or len(sizes) != len(views)
-                or not all(isinstance(s, list) and len(s) == 2 and all(type(v) is int for v in s) for s in sizes)):
-            return "hello gives no image size (width, height) per view"
-        for view, size in zip(views, sizes):
+    def _refuse(self, identity: bytes, name: str, reason: str) -> None:
+        self.stats.refused += 1
+        log.warning("refused client %r: %s", name, reason)
+        self._send(identity, Refuse(reason=reason).pack())
+
+    def _check_hello(self, hello: Hello) -> str | None:
+        """Why this server cannot take a well-formed hello (views its rig does not have or sees at other sizes,
+        views an active client holds), or None."""
+        name, views = hello.client, hello.views
+        for view, size in zip(views, hello.sizes):
             if view not in self.rig.names:
                 return f"unknown view {view!r}: the server's rig has {', '.join(self.rig.names)}"
-            if list(size) != list(self.rig[view].size):
+            if tuple(size) != tuple(self.rig[view].size):
                 return (f"view {view} sends {size[0]}x{size[1]} images, the rig says "
                         f"{self.rig[view].size[0]}x{self.rig[view].size[1]}")
         for other, client in self.clients.items():
@@ -359,7 +383,7 @@ class CaptureServer:
             return None
         # Dropped clients still get triggers (a slow one can catch up), but only active ones are waited for; with
         # none active, the whole timeout is theirs to come back in, which also paces the loop.
-        trigger = wire.pack("trigger", {"frame": frame, "time": trigger_time}, self._prediction())
+        trigger = Trigger(frame=frame, time=trigger_time, predicted3d=self._prediction()).pack()
         for name in targets:
             self._send(self.clients[name].identity, trigger)
         waiting = {n for n in targets if self.clients[n].active}
@@ -388,17 +412,18 @@ class CaptureServer:
             identity, msg = got
             if msg is None:
                 continue
-            name, part = self._handle(identity, msg, frame=frame, t_trigger=t_trigger)
+            name, result = self._handle(identity, msg, frame=frame, t_trigger=t_trigger)
             if name is None:
                 continue
             waiting.discard(name)
             behind.discard(name)
-            if part is None:  # a bye
+            if result is None:  # a bye
                 continue
             idle = False
-            if part is not True:
+            part = result.part
+            if part is not None:  # else the end of its files
                 parts.append(part)
-                capture_times.update(zip(part.views, msg.header["capture_times"]))
+                capture_times.update(zip(result.views, result.capture_times))
         for name in waiting:  # active clients that did not answer in time
             client = self.clients[name]
             client.missed += 1
@@ -421,11 +446,11 @@ class CaptureServer:
         self._lap("merge", t_merge)
         return record
 
-    def _prediction(self) -> dict[str, np.ndarray]:
-        """The trigger's buffers: the parts' predicted 3D positions for the frame (none without a predictor)."""
+    def _prediction(self) -> np.ndarray | None:
+        """The parts' predicted 3D positions for the frame, (5, 3) world metres (None without a predictor)."""
         if self.predictor is None:
-            return {}
-        return {"predicted3d": np.ascontiguousarray(self.predictor.predicted(), np.float64)}
+            return None
+        return np.ascontiguousarray(self.predictor.predicted(), np.float64)
 
     def _handle(self, identity: bytes, msg: wire.Message, *, frame: int, t_trigger: float):
         """:meth:`_dispatch`, but a bug in handling one message must not end hours of capture: it is logged with its
@@ -437,67 +462,56 @@ class CaptureServer:
             log.exception("a %s message from %r could not be handled; dropped it", msg.kind, identity[:40])
             return None, None
 
-    def _dispatch(self, identity: bytes, msg: wire.Message, frame: int, t_trigger: float):
-        """Act on one message while frame ``frame`` is being collected: (client name, its part) for a result of this
-        frame (the part is True for an end-of-file notice), (name, None) for a bye, (None, None) otherwise."""
-        if msg.kind in ("hello", "warming", "ready"):
+    def _dispatch(self, identity: bytes, msg: wire.Message, frame: int,
+                  t_trigger: float) -> tuple[str | None, Result | None]:
+        """Act on one message while frame ``frame`` is being collected: (client name, its result) for a result of
+        this frame (perhaps the end of its files), (name, None) for a bye, (None, None) otherwise."""
+        if msg.kind in (Hello.KIND, Warming.KIND, Ready.KIND):
             self._handshake(identity, msg)
             return None, None
-        name = msg.header.get("client")
-        client = self.clients.get(name) if isinstance(name, str) else None
+        try:
+            name = Bye.from_message(msg).client if msg.kind == Bye.KIND else sender(msg)
+        except wire.WireError as exc:
+            self.stats.bad_messages += 1
+            log.warning("dropped a %s that names no client: %s", msg.kind, exc)
+            return None, None
+        client = self.clients.get(name) if name is not None else None
         if client is None or client.identity != identity:
             self.stats.bad_messages += 1
             log.warning("dropped a %s from an unregistered client %r", msg.kind, str(name)[:40])
             return None, None
-        if msg.kind == "bye":
+        if msg.kind == Bye.KIND:
             client.active = False
             return name, None
-        part = self._result(name, client, msg, frame, t_trigger)
-        return (name, part) if part is not None else (None, None)
+        result = self._result(name, client, msg, frame, t_trigger)
+        return (name, result) if result is not None else (None, None)
 
-    def _result(self, name: str, client: _Client, msg: wire.Message, frame: int, t_trigger: float):
-        """A ClientFrame for this frame, True for an end-of-file notice, None for a late or malformed result."""
-        got = msg.header.get("frame")
+    def _result(self, name: str, client: _Client, msg: wire.Message, frame: int, t_trigger: float) -> Result | None:
+        """The client's result of this frame (checked against its views and the grid, its hull too: here, inside
+        the guarded handler, a bad hull must not reach the merge, outside it); None for a late or malformed one."""
         client.heard = time.monotonic()
-        if got != frame:
+        try:
+            result = Result.from_message(msg, views=client.views, grid=self.grid)
+        except wire.WireError as exc:
+            self.stats.bad_messages += 1
+            log.warning("dropped a malformed result from %s (now at frame %d): %s", name, frame, exc)
+            return None
+        if result.frame != frame:
             self.stats.late_results += 1
-            log.info("late result of frame %s from %s (now at frame %d): dropped", got, name, frame)
+            log.info("late result of frame %d from %s (now at frame %d): dropped", result.frame, name, frame)
             return None
         client.missed, client.active = 0, True
-        if msg.header.get("eof"):
+        if result.eof:
             client.eof = True
-            return True
-        views = msg.header.get("views")
-        times = msg.header.get("capture_times", [])
-        a = msg.arrays
-        n = len(client.views)
-        if (views != list(client.views) or "hull" not in a or a["hull"].dtype != np.uint8 or a["hull"].ndim != 1
-                or a.get("features2d", np.empty(0)).shape != (n, 5, 2)
-                or a.get("confidence2d", np.empty(0)).shape != (n, 5)
-                or not isinstance(times, list) or len(times) != n
-                or not all(isinstance(t, (int, float)) and not isinstance(t, bool) for t in times)):
-            self.stats.bad_messages += 1
-            log.warning("dropped a malformed result of frame %d from %s", frame, name)
-            return None
-        try:  # here, inside the guarded handler: a bad hull must not reach the merge, outside it
-            rle.check(a["hull"], self.grid)
-        except rle.RLEError as exc:
-            self.stats.bad_messages += 1
-            log.warning("dropped the result of frame %d from %s: its hull is no hull of this grid: %s", frame, name,
-                        exc)
-            return None
+            return result
         client.frames += 1
         if self.on_preview is not None:
-            for k, view in enumerate(client.views):
-                jpeg, png = a.get(f"preview_jpeg_{k}"), a.get(f"silhouette_png_{k}")
-                if jpeg is not None and png is not None and jpeg.ndim == 1 and png.ndim == 1:
-                    self.on_preview(frame, view, jpeg.tobytes(), png.tobytes())
-        timings = msg.header.get("timings_ms")
-        for stage, ms in (timings.items() if isinstance(timings, dict) else ()):
-            if isinstance(ms, (int, float)) and not isinstance(ms, bool):
-                self.stats.note(stage, float(ms))
+            for k, (jpeg, png) in result.previews.items():
+                self.on_preview(frame, client.views[k], jpeg, png)
+        for stage, ms in result.timings_ms.items():
+            self.stats.note(stage, ms)
         self._lap("round_trip", t_trigger)
-        return ClientFrame(tuple(views), a["hull"].tobytes(), a["features2d"], a["confidence2d"])
+        return result
 
     def _lap(self, stage: str, t0: float) -> None:
         self.stats.note(stage, (time.perf_counter() - t0) * 1e3)
@@ -526,7 +540,7 @@ class CaptureServer:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
             for client in self.clients.values():
-                self._send(client.identity, wire.pack("bye", {}))
+                self._send(client.identity, Bye().pack())
             if self.writer is not None:
                 self.writer.close()
             self.socket.close(linger=500)
@@ -535,10 +549,10 @@ class CaptureServer:
         return self.stats
 
     def check_disk(self, frame_bytes: float | None = None) -> float | None:
-        """Warn when the recording's volume holds less than LOW_DISK_SECONDS of capture at the trigger rate (30 fps,
-        a camera's, when triggering as fast as the clients answer), saying how long it lasts. ``frame_bytes``: as
-        measured on the frames recorded so far, else a generous estimate from the grid. Returns the seconds the free
-        space holds (None without a recording)."""
+        """Warn when the recording's volume holds less than LOW_DISK_SECONDS of capture at the trigger rate (a
+        camera's, CAMERA_FPS, when triggering as fast as the clients answer), saying how long it lasts.
+        ``frame_bytes``: as measured on the frames recorded so far, else a generous estimate from the grid. Returns the
+        seconds the free space holds (None without a recording)."""
         if self.writer is None:
             return None
         how = "measured" if frame_bytes is not None else "estimated from the grid"
@@ -576,7 +590,7 @@ class CaptureServer:
                 self._stop = True
             else:
                 self._lap("record", t)
-                if self.writer.n_frames == 30:  # a second in: the free space again, at the frames' measured size
+                if self.writer.n_frames == _MEASURED_AFTER_FRAMES:
                     self.check_disk(self.writer.n_bytes / self.writer.n_frames)
         if self.on_frame is not None:
             t = time.perf_counter()
