@@ -53,6 +53,39 @@ def reference_carve(silhouettes, cameras, grid, *, keep_outside=False, sampling=
     return occupancy
 
 
+# The projection tables' kernel (carve._project_kernel) and Camera.project round differently, by some 1e-13 px here
+# (EPS times the pixel coordinates, the focal length and the lens's growth of relative errors: pixel_rounding in
+# test_triangulate_kernel.py derives it), and which way is up to the CPU and its libraries. A voxel centre that
+# projects within BORDER_PX of a sampling edge (an integer u or v for bilinear sampling, a half-integer for nearest
+# and for the image's bounds) may fall on either side; everywhere else the kernels must agree with the reference
+# exactly. 1e-9 px is four orders of magnitude above the rounding, and holds a centre once in some 1e8 projections.
+BORDER_PX = 1e-9
+
+
+def near_a_border(cameras, grid, margin_px=BORDER_PX):
+    """(nx, ny, nz) bool: the voxels whose centre (computed as reference_carve does) projects within ``margin_px``
+    of a sampling edge of one of the cameras' images (far outside an image no edge is near), or lies within a
+    nanometre of a camera's plane."""
+    index = np.stack(np.meshgrid(*(np.arange(n) for n in grid.shape), indexing="ij"), axis=-1).reshape(-1, 3)
+    centres = grid.lower + (index + 0.5) * (grid.upper - grid.lower) / grid.shape
+    border = np.zeros(len(centres), bool)
+    for camera in cameras:
+        with np.errstate(invalid="ignore"):
+            uv = camera.project(centres)
+            on_an_edge = np.abs(2 * uv - np.round(2 * uv)) < 2 * margin_px
+            border |= np.any(on_an_edge & (uv >= -1.0) & (uv <= np.array(camera.size, float)), axis=1)
+        border |= np.abs(camera.depth(centres)) < 1e-9
+    return border.reshape(grid.shape)
+
+
+def assert_equal_off_the_borders(hull, expected, cameras, grid, what=""):
+    """hull == expected except, possibly, at voxels on a sampling edge (:data:`BORDER_PX`), which must be rare."""
+    border = near_a_border(cameras, grid)
+    assert border.mean() < 1e-3, f"{border.sum()} voxels on a sampling edge: move the case off them"
+    differ = hull != expected
+    assert not (differ & ~border).any(), f"{what}: {np.count_nonzero(differ & ~border)} voxels differ off the edges"
+
+
 def sphere_masks(cameras, centres, radii):
     """Silhouettes of a union of spheres, by casting a ray through every pixel centre: (C, H, W) bool."""
     width, height = cameras[0].size
@@ -155,7 +188,7 @@ def test_kernels_equal_the_plain_loop_on_random_grids_and_cameras(seed, inside, 
     for method in KERNELS:
         hull = carve(masks, tables, method=method, keep_outside=keep_outside)
         assert hull.shape == grid.shape
-        assert np.array_equal(hull, expected), f"{method}: {np.count_nonzero(hull != expected)} voxels differ"
+        assert_equal_off_the_borders(hull, expected, cameras, grid, method)
 
 
 @pytest.mark.parametrize("method", KERNELS)
@@ -175,8 +208,8 @@ def test_empty_full_and_unseen_edges(method):
     assert (tables_with_away.sample_index[1] == OUTSIDE).all()
     with_away = np.stack([masks[0], np.ones_like(masks[0])])
     assert not carve(with_away, tables_with_away, method=method).any()
-    assert np.array_equal(carve(with_away, tables_with_away, method=method, keep_outside=True),
-                          reference_carve(masks[:1], cameras[:1], grid, keep_outside=True))
+    assert_equal_off_the_borders(carve(with_away, tables_with_away, method=method, keep_outside=True),
+                                 reference_carve(masks[:1], cameras[:1], grid, keep_outside=True), cameras[:1], grid)
 
 
 def test_uint8_masks_of_any_nonzero_value_match_bool_masks():
@@ -196,7 +229,7 @@ def test_carver_writes_into_out_and_checks_its_inputs():
         carver = Carver(tables, method=method)
         out = np.ones(grid.shape, bool)
         assert carver(masks, out=out) is out
-        assert np.array_equal(out, reference_carve(masks, cameras, grid))
+        assert_equal_off_the_borders(out, reference_carve(masks, cameras, grid), cameras, grid, method)
         with pytest.raises(CarveError, match="out must be"):
             carver(masks, out=np.zeros(grid.shape, np.uint8))
         with pytest.raises(CarveError, match="silhouettes must have shape"):

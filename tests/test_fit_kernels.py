@@ -22,6 +22,20 @@ REST_BEND = np.array([[0, 1.0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, -1.0, 0]])
 
 
 # -- the slow reference of METHOD.md steps 9 and 10 --------------------------------------------------------------
+# The kernels and the references compute sample points with their own arithmetic (numpy's matmul and floor of a
+# division against numba's loops and a multiplication by the inverse), so a point's coordinates differ in the last
+# bits, some 1e-15 m, and which way is up to the CPU and its libraries. A count decides on a voxel's faces, the torso
+# capsule's surface and the bent ratio: a point within MARGIN (in voxels, or relative) of one may fall either way.
+# 1e-9 is five orders of magnitude above the rounding; the cases below are built off those thresholds (checked), so
+# the counts agree exactly and so do the twists that follow from them.
+MARGIN = 1e-9
+
+
+def voxel_margin(grid, points):
+    """(n,) how far each point is from the nearest face between voxels (or of the grid), in voxels; inf outside."""
+    f = (np.asarray(points) - grid.lower) / grid.voxel_size
+    inside = np.all((f > -0.5) & (f < np.array(grid.shape) + 0.5), axis=-1)
+    return np.where(inside, np.abs(f - np.round(f)).min(axis=-1), np.inf)
 
 
 def _unit(v):
@@ -36,7 +50,11 @@ def _shortest_rotation(a, b):
 
 
 def _reference_limb(occ, root, part, side_ref, along, side, a, b, rest_dir, rest_bend, theta_prev, mode, was_bent,
-                    samples, p: Layer2Params, capsule):
+                    samples, p: Layer2Params, capsule, margins=None):
+    """One limb, plainly: (theta, middle, end, bent, filled). Appends to ``margins`` how far each decision it took
+    was from its threshold (see MARGIN)."""
+    margins = [] if margins is None else margins
+
     def chain(end, theta):
         v = end - root
         vh = _unit(v)
@@ -60,8 +78,11 @@ def _reference_limb(occ, root, part, side_ref, along, side, a, b, rest_dir, rest
             point = base + s * length * u + q * np.cross(hinge, u) + r * hinge
             ab = capsule[1] - capsule[0]
             t = np.clip((point - capsule[0]) @ ab / (ab @ ab), 0, 1)
-            if np.linalg.norm(point - capsule[0] - t * ab) < capsule[2]:
+            distance = np.linalg.norm(point - capsule[0] - t * ab)
+            margins.append(abs(distance - capsule[2]) / capsule[2])
+            if distance < capsule[2]:
                 continue
+            margins.append(float(voxel_margin(GRID, point[None])[0]))
             n += int(occupancy_at(GRID, occ, point[None])[0])
         return n
 
@@ -69,6 +90,7 @@ def _reference_limb(occ, root, part, side_ref, along, side, a, b, rest_dir, rest
     theta = theta_prev
     end = end_from(_unit(part - chain(end, theta)[0]))
     bent = np.linalg.norm(end - root) < p.bent_ratio * (a + b)
+    margins.append(abs(np.linalg.norm(end - root) - p.bent_ratio * (a + b)) / (a + b))
     if bent and mode == SEARCH_GLOBAL and not was_bent:
         counts = [count(end, 2 * math.pi * i / p.global_steps) for i in range(p.global_steps)]
         theta = 2 * math.pi * int(np.argmax(counts)) / p.global_steps
@@ -147,10 +169,14 @@ def test_layer2_kernel_matches_the_slow_reference(seed):
                     rest_dir=REST_DIR, rest_bend=REST_BEND, theta_prev=theta_prev, search=search, was_bent=was_bent,
                     samples=samples, params=p, torso=capsule)
     for k in range(4):
+        margins = []
         theta, middle, end, bent, filled = _reference_limb(
             occ, roots[k], parts[k], side_ref[k], *offsets[k], *lengths[k], REST_DIR[k], REST_BEND[k],
-            theta_prev[k], search[k], was_bent[k], samples[k], p, capsule)
+            theta_prev[k], search[k], was_bent[k], samples[k], p, capsule, margins)
+        assert min(margins) > MARGIN, f"limb {k}: a sample on a threshold ({min(margins)}): move the case off it"
         assert got.bent[k] == bent
+        # With the same counts, the twist, the joints and the fill follow by a few dozen operations on numbers of
+        # size one (acos and sqrt near the reach limit amplify by up to 1e4): 1e-15 to 1e-12, and 1e-9 is far above.
         assert got.theta[k] == pytest.approx(theta, abs=1e-9)
         np.testing.assert_allclose(got.middle[k], middle, atol=1e-9)
         np.testing.assert_allclose(got.end[k], end, atol=1e-9)
@@ -243,4 +269,8 @@ def test_torso_counts_match_the_slow_reference():
                   np.ascontiguousarray(rotations), origin, samples, out)
     for k in range(7):
         points = origin + samples @ rotations[k].T
-        assert out[k] == occupancy_at(GRID, occ, points).sum()
+        # A sample on a voxel's face may be counted in either voxel (see MARGIN): the counts may differ by those
+        # (none, in this case).
+        on_a_face = voxel_margin(GRID, points) <= MARGIN
+        assert on_a_face.mean() < 0.02
+        assert abs(out[k] - occupancy_at(GRID, occ, points).sum()) <= on_a_face.sum()

@@ -229,6 +229,29 @@ def slow_anchors(mask, near_r, near_c, clearance, min_separation, ratio):
     return out
 
 
+# The anchor test compares a neighbour's separation, sqrt of an integer (np.hypot here, ** 0.5 in the kernel, each
+# within an ulp), with max(min_separation, ratio 2 clearance), which numpy computes in float32 (a Python float times a
+# float32 stays float32) and the kernel in float64: the two needs differ by up to 6e-8, relative. A pixel whose
+# largest separation is within ANCHOR_MARGIN of its need may be an anchor in one and not the other; 1e-6 is twenty
+# times that, and the masks below have no such pixel (checked), so the anchors agree exactly.
+ANCHOR_MARGIN = 1e-6
+
+
+def anchor_threshold_gap(mask, near_r, near_c, clearance, min_separation, ratio):
+    """The smallest relative distance, over foreground pixels with a foreground neighbour, between the largest
+    separation and the need (inf if there is none)."""
+    gap = np.inf
+    h, w = mask.shape
+    for r, c in zip(*np.nonzero(mask)):
+        seps = [np.hypot(near_r[r, c] - near_r[rr, cc], near_c[r, c] - near_c[rr, cc])
+                for rr in range(r - 1, r + 2) for cc in range(c - 1, c + 2)
+                if (rr, cc) != (r, c) and 0 <= rr < h and 0 <= cc < w and mask[rr, cc]]
+        if seps:
+            need = max(min_separation, ratio * 2.0 * float(clearance[r, c]))
+            gap = min(gap, abs(max(seps) - need) / need)
+    return gap
+
+
 def slow_thin(skel, order, keep, lut, end_lut):
     skel = skel.copy()
     h, w = skel.shape
@@ -260,6 +283,7 @@ def test_kernels_match_slow_references(seed):
     near_r, near_c = near_r.astype(np.int32), near_c.astype(np.int32)
     anchors = np.zeros_like(mask)
     gvd._anchors_kernel(mask, near_r, near_c, clearance, 3.5, 0.55, anchors)
+    assert anchor_threshold_gap(mask, near_r, near_c, clearance, 3.5, 0.55) > ANCHOR_MARGIN  # off the threshold
     np.testing.assert_array_equal(anchors, slow_anchors(mask, near_r, near_c, clearance, 3.5, 0.55))
     order = np.argsort(clearance.ravel(), kind="stable").astype(np.int64)
     order = order[mask.ravel()[order] != 0]

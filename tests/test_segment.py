@@ -49,6 +49,46 @@ def reference_labels(frame, mean, sigma, p: SegmentParams):
     return np.where(background, 0, np.where(beyond_upper | hue_changed | not_a_shadow, 2, 1)).astype(np.uint8)
 
 
+# The range tests (|I - mu| < tau sigma, on integers and float32 means) are single correctly rounded operations in
+# both the kernel and the reference, so they agree bit for bit on any IEEE CPU. The hue and brightness tests are not:
+# the kernel compares dot^2 with cos^2(tau) |I|^2 |M|^2, |I|^2 |M|^2 - dot^2 with hue_min^2 |M|^2 and dot with alpha
+# |M|^2 in float64, the reference goes through arccos, sin and a division. Each rounds by a few EPS (2.2e-16) of
+# |I|^2 |M|^2 (or |M|^2 for the brightness): the products and sums by EPS each; arccos moves the angle by 2 EPS /
+# sin(angle), and sin(angle)^2 by 4 EPS, relative to |I|^2 (the hue threshold is 3 degrees or more, where arccos is
+# well conditioned). A pixel whose test lies within HUE_MARGIN of that scale from its threshold may be labelled either
+# way; 1e-12 is some 4500 EPS, a thousand times the rounding, and holds a pixel about once in 1e12.
+HUE_MARGIN = 1e-12
+
+
+def undecided_pixels(frame, mean, sigma, p: SegmentParams, margin=HUE_MARGIN):
+    """(H, W) bool: the in-between pixels (neither background nor beyond tau_upper) whose hue or brightness test lies
+    within ``margin`` (relative) of its threshold, where reference_labels may say shadow and the kernel foreground or
+    the other way round."""
+    image = frame.astype(np.float64)
+    mu = mean.astype(np.float64)
+    s = np.maximum(sigma, np.float32(p.sigma_floor)).astype(np.float64)
+    diff = np.abs(image - mu)
+    between = ~np.all(diff < p.tau_lower * s, axis=-1) & ~np.any(diff > p.tau_upper * s, axis=-1)
+    dot = (image * mu).sum(axis=-1)
+    ni2, nb2 = (image ** 2).sum(axis=-1), (mu ** 2).sum(axis=-1)
+    scale = ni2 * nb2 + 1.0
+    near = np.abs(dot ** 2 - math.cos(math.radians(p.tau_hue_deg)) ** 2 * ni2 * nb2) <= margin * scale
+    near |= np.abs(ni2 * nb2 - dot ** 2 - p.hue_min_levels ** 2 * nb2) <= margin * scale
+    if p.shadow_brightness is not None:
+        for alpha in p.shadow_brightness:
+            near |= np.abs(dot - alpha * nb2) <= margin * (nb2 + 1.0)
+    # A black pixel or mean has no hue and no brightness ratio in either: exact zeros, decided.
+    return between & near & (ni2 > 0) & (nb2 > 0)
+
+
+def assert_labels_agree(labels, expected, undecided):
+    """The kernel's labels are the reference's, except that an undecided pixel may be shadow or foreground (and
+    such pixels are rare)."""
+    assert undecided.mean() < 1e-3, f"{undecided.sum()} pixels on a hue or brightness threshold: move the case off them"
+    np.testing.assert_array_equal(labels[~undecided], expected[~undecided])
+    assert np.isin(labels[undecided], (LABEL_SHADOW, LABEL_FOREGROUND)).all()
+
+
 def reference_ranges(mean, sigma, tau, strict):
     """(lo, width) of {I in 0..255 : |I - mu| < t (or <=)} by trying every value."""
     values = np.arange(256, dtype=np.float64)
@@ -99,8 +139,8 @@ def test_labels_agree_exactly_with_the_reference(params, seed):
     expected = reference_labels(frame, model.mean, model.sigma, params)
     counts = np.bincount(expected.ravel(), minlength=3)
     assert np.all(counts > 0.05 * expected.size), f"the scene must exercise every class, got {counts}"
-    np.testing.assert_array_equal(labels, expected)
-    np.testing.assert_array_equal(mask, (expected == LABEL_FOREGROUND).astype(np.uint8))
+    assert_labels_agree(labels, expected, undecided_pixels(frame, model.mean, model.sigma, params))
+    np.testing.assert_array_equal(mask, (labels == LABEL_FOREGROUND).astype(np.uint8))
     # without labels the kernel takes another path to the mask
     np.testing.assert_array_equal(seg.classify(frame, update=False), mask)
 
@@ -148,16 +188,22 @@ def test_drift_update_agrees_with_the_reference():
     expected = model.mean.copy()
     rows = np.zeros(frame.shape[:2], bool)
     rows[1::3] = True
-    update = rows & (labels0 == LABEL_BACKGROUND)
+    update = rows & (labels0 == LABEL_BACKGROUND)  # background is decided by the range tests: exact
     moved = model.mean + d * (frame.astype(np.float32) - model.mean)
     expected[update] = moved[update]
-    np.testing.assert_array_equal(seg.mean, expected)
+    # The pixels not updated keep their mean bit for bit. The updated ones are mean + d (frame - mean) in float32,
+    # each operation correctly rounded on any IEEE CPU; a compiler that fuses the multiply-add (numba with fastmath,
+    # or a target that contracts by default) rounds once instead of twice, and with d <= 1/2 the product is no larger
+    # than the result: the two differ by at most one ulp.
+    np.testing.assert_array_equal(seg.mean[~update], model.mean[~update])
+    np.testing.assert_array_max_ulp(seg.mean[update], expected[update], maxulp=1)
     assert np.count_nonzero(seg.mean != model.mean) > 100
     # the next frame is classified against the moved mean: the kernel's recomputed ranges must agree
     _, frame2 = random_scene(6)
     labels = np.empty(frame.shape[:2], np.uint8)
     seg.classify(frame2, labels=labels, update=False)
-    np.testing.assert_array_equal(labels, reference_labels(frame2, expected, model.sigma, params))
+    assert_labels_agree(labels, reference_labels(frame2, seg.mean, model.sigma, params),
+                        undecided_pixels(frame2, seg.mean, model.sigma, params))
     seg.reset()
     np.testing.assert_array_equal(seg.mean, model.mean)
 

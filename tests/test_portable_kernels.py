@@ -1,0 +1,84 @@
+"""The kernel-versus-reference tests once more, in a fresh process, as another machine would run them (issue 13).
+
+With ``NUMBA_CPU_NAME=generic`` numba compiles every kernel for a baseline CPU of this architecture (on x86-64: no
+AVX, no FMA, other vector widths) into an empty ``NUMBA_CACHE_DIR``, so nothing compiled for this machine is reused;
+with ``NUMBA_DISABLE_JIT=1`` the kernels run as the Python they are written in, on numpy scalars. The tests promise
+decisions away from their thresholds and numbers within tolerances derived from each problem's conditioning, not
+bits (see tests/test_triangulate_kernel.py), so they must pass either way.
+
+In the default run (some 50 s on a quiet 2-core machine): the triangulation kernel tests for the generic CPU (about
+40 s, half of it compiling) and the cheaper kernel tests as plain Python (about 10 s). Marked slow (one to one and a
+half minutes): the other kernels for the generic CPU, and the rest as plain Python. The pure-Python runs use smaller
+inputs (``VHCAP_SMALL_KERNEL_TESTS=1``), and leave out the RLE kernels, whose uint8 arithmetic wraps in numba and
+raises in numpy, and the tests on rendered takes.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+TRIANGULATION = ["tests/test_triangulate_kernel.py"]
+# The other kernel-versus-reference tests (those that need no rendered take), by kernel.
+CARVE = [f"tests/test_carve.py::{name}" for name in (
+    "test_projection_table_follows_the_rule_of_camera_project",
+    "test_kernels_equal_the_plain_loop_on_random_grids_and_cameras", "test_empty_full_and_unseen_edges",
+    "test_carver_writes_into_out_and_checks_its_inputs", "test_uint8_masks_of_any_nonzero_value_match_bool_masks")]
+SEGMENT = [f"tests/test_segment.py::{name}" for name in (
+    "test_labels_agree_exactly_with_the_reference", "test_range_ends_are_exact_on_ties",
+    "test_ranges_match_trying_every_value", "test_drift_update_agrees_with_the_reference",
+    "test_component_filter_agrees_with_scipy")]
+GVD = [f"tests/test_gvd.py::{name}" for name in (
+    "test_simple_point_table_matches_the_definition", "test_kernels_match_slow_references")]
+FITTER = ["tests/test_fit_kernels.py"]
+RLE = ["tests/test_rle.py"]
+RENDER = ["tests/test_synth.py::test_render_labels_match_a_sphere_tracing_reference"]
+
+
+def run_pytest(tmp_path: Path, tests: list[str], *, jit: bool, extra: tuple[str, ...] = ()) -> str:
+    """Run ``tests`` in a fresh interpreter, for the generic CPU (``jit``) or as plain Python; assert that they pass,
+    showing their output if not. Returns the output."""
+    env = {key: value for key, value in os.environ.items()
+           if key not in ("NUMBA_CPU_NAME", "NUMBA_CPU_FEATURES", "NUMBA_DISABLE_JIT", "VHCAP_SMALL_KERNEL_TESTS")}
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "numba-cache")
+    if jit:
+        env["NUMBA_CPU_NAME"] = "generic"
+    else:
+        env["NUMBA_DISABLE_JIT"] = "1"
+        env["VHCAP_SMALL_KERNEL_TESTS"] = "1"
+    command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra, *tests]
+    done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=900, check=False)
+    output = done.stdout + done.stderr
+    mode = "NUMBA_CPU_NAME=generic" if jit else "NUMBA_DISABLE_JIT=1"
+    assert done.returncode == 0, f"{mode} {' '.join(command[1:])} exited {done.returncode}:\n{output[-12000:]}"
+    assert " passed" in output and " skipped" not in output, output[-4000:]
+    if jit:  # the kernels were compiled here, for the generic CPU, not loaded from this machine's cache
+        assert any((tmp_path / "numba-cache").rglob("*.nbi")), f"nothing was compiled into the fresh cache:\n{output}"
+    return output
+
+
+def test_triangulation_kernel_tests_pass_for_a_generic_cpu(tmp_path):
+    run_pytest(tmp_path, TRIANGULATION, jit=True)
+
+
+CHEAP_AS_PYTHON = "random_rigs or edges or undistortion or layer2 or torso or slow_references or simple_point"
+
+
+def test_cheap_kernel_tests_pass_as_plain_python(tmp_path):
+    run_pytest(tmp_path, TRIANGULATION + FITTER + GVD, jit=False, extra=("-k", CHEAP_AS_PYTHON))
+
+
+@pytest.mark.slow
+def test_the_other_kernel_tests_pass_for_a_generic_cpu(tmp_path):
+    run_pytest(tmp_path, CARVE + SEGMENT + GVD + FITTER + RLE + RENDER, jit=True)
+
+
+@pytest.mark.slow
+def test_the_other_kernel_tests_pass_as_plain_python(tmp_path):
+    run_pytest(tmp_path, TRIANGULATION + FITTER + CARVE + SEGMENT, jit=False, extra=("-k", f"not ({CHEAP_AS_PYTHON})"))
