@@ -22,12 +22,12 @@ def test_recording_from_given_masks_carves_those_masks(tiny_take, tmp_path):
                                               masks=[truth.silhouettes(f) for f in range(4)]))
     empty = read_recording(recording_from_take(take, tmp_path / "c.npz", n_frames=4,
                                                masks=np.zeros((4,) + truth.silhouettes(0).shape, np.uint8)))
-    grid = default.grid()
+    default.grid  # a valid grid
     for f in range(4):
-        hull = default.hull(f, grid)
+        hull = default.hull(f)
         assert hull.any()
-        np.testing.assert_array_equal(same.hull(f, grid), hull)
-        assert empty.hull(f, grid) is None or not empty.hull(f, grid).any()
+        np.testing.assert_array_equal(same.hull(f), hull)
+        assert empty.hull(f) is None or not empty.hull(f).any()
 
 
 def test_tracked_rows_fit_the_trackers_features_on_the_segmentation(tiny_take, monkeypatch):

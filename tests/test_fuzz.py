@@ -501,9 +501,9 @@ class _Seed(tuple):
 def _consume(path: Path):
     """Everything a reader of a recording does with it: the checks, the grid, every hull, the rig."""
     rec = read_recording(path)
-    grid = rec.grid()
+    rec.grid  # checks the grid, raising RecordingError
     for f in range(rec.n_frames):
-        rec.hull(f, grid)
+        rec.hull(f)
     rec.rig()
     return rec
 

@@ -78,7 +78,7 @@ def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int 
     scratch = np.empty(grid.shape, bool)
     hulls = []
     for f in range(init_frames):
-        h = recording.hull(f, grid, out=scratch)
+        h = recording.hull(f, out=scratch)
         if h is not None:
             hulls.append(h.copy())
     return estimate_body(feats[:init_frames], hulls, grid), init_frames
@@ -88,7 +88,7 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
                   init_frames: int | None = None, progress: Callable[[int, int], None] | None = None,
                   frames: slice | None = None) -> FitOutput:
     """Fit every frame of ``recording`` (or ``frames``); the body is estimated from the init pose unless given."""
-    grid = recording.grid()
+    grid = recording.grid
     fps = recording_fps(recording)
     if body is None:
         body, init_frames = body_from_recording(recording, grid, init_frames)
@@ -107,7 +107,7 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
     scratch = np.empty(grid.shape, bool)
     feats, conf = recording["features3d"], recording["confidence3d"]
     for i, f in enumerate(indices):
-        occ = recording.hull(f, grid, out=scratch)
+        occ = recording.hull(f, out=scratch)
         results.append(fitter.fit_frame(occ, feats[f], conf[f]))
         if progress is not None:
             progress(i + 1, len(indices))

@@ -23,7 +23,7 @@ def write_rrd(path, recording, fit) -> None:
     stream = rr.RecordingStream("vhcap-fit")
     stream.save(str(path))
     r = Stream(rr, stream)
-    grid = recording.grid()
+    grid = recording.grid
     try:
         log_rig(r, recording.rig())
     except ValueError:
@@ -32,7 +32,7 @@ def write_rrd(path, recording, fit) -> None:
     radius = float(grid.voxel_size.min() * 0.45)
     for i, f in enumerate(fit.frame_index):
         r.set_time("frame", sequence=int(f))
-        occ = recording.hull(int(f), grid, out=scratch) if int(f) < recording.n_frames else None
+        occ = recording.hull(int(f), out=scratch) if int(f) < recording.n_frames else None
         if occ is not None:
             r.log("world/hull", rr.Points3D(occupied_centres(grid, occ), radii=radius, colors=[150, 170, 200]))
         else:

@@ -27,6 +27,7 @@ where lost, ``confidence3d`` (F, 5), ``features2d`` (F, V, 5, 2) pixels (u, v) w
 from __future__ import annotations
 
 import errno
+import functools
 import io
 import json
 import logging
@@ -454,21 +455,20 @@ class Recording:
         o = self.arrays["hull_offsets"]
         return self.arrays["hull_data"][o[f]: o[f + 1]].tobytes()
 
-    def grid(self):  # -> vhcap.formats.grid.VoxelGrid
+    @functools.cached_property
+    def grid(self) -> VoxelGrid:
         """The voxel grid the hulls were carved on."""
-
         try:
             return VoxelGrid(lower=self.arrays["grid_lo"], upper=self.arrays["grid_hi"],
                              shape=tuple(int(v) for v in self.arrays["grid_shape"]))
         except ValueError as exc:
             raise RecordingError(f"{self.path}: grid_lo/grid_hi/grid_shape: {exc}") from None
 
-    def hull(self, f: int, grid, *, out: np.ndarray | None = None) -> np.ndarray | None:
-        """Frame ``f``'s merged hull (bool of ``grid.shape``), None where no hull was made."""
-
+    def hull(self, f: int, *, out: np.ndarray | None = None) -> np.ndarray | None:
+        """Frame ``f``'s merged hull (bool of ``self.grid.shape``), None where no hull was made."""
         data = self.hull_rle(f)
         try:
-            return rle.decode(data, grid, out=out) if data else None
+            return rle.decode(data, self.grid, out=out) if data else None
         except rle.RLEError as exc:
             raise RecordingError(f"{self.path}: frame {f}'s hull: {exc}") from None
 

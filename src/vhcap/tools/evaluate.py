@@ -281,7 +281,7 @@ def score_recording(recording, take: Take, *, max_frames: int = HULL_MAX_FRAMES)
     """A live recording of a synthetic take against the take's truth: hull and 3D features, frame by frame."""
 
     truth = take.truth
-    grid = recording.grid()
+    grid = recording.grid
     frames = [int(f) for f in recording["frame_index"]]
     if not frames or max(frames) >= truth.n_frames:
         raise HullScoreError(f"{recording.path}: frames {frames[:1]}..{frames[-1:]} do not fit the take's "
@@ -290,7 +290,7 @@ def score_recording(recording, take: Take, *, max_frames: int = HULL_MAX_FRAMES)
     occupancy = np.empty(grid.shape, bool)
     body_total = kept = hull_total = 0
     for i in scored:
-        if recording.hull(i, grid, out=occupancy) is None:
+        if recording.hull(i, out=occupancy) is None:
             continue
         body = _true_body(truth, frames[i], grid)
         body_total += int(body.sum())

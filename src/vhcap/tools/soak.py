@@ -224,9 +224,9 @@ def _session_report(record: Path, sent: dict[str, set[tuple[str, int]]], killed:
            "longest_incomplete_s": 0.0}
     try:
         rec = read_recording(record)
-        grid = rec.grid()
+        rec.grid  # checks the grid, raising RecordingError
         for f in range(rec.n_frames):
-            rec.hull(f, grid)
+            rec.hull(f)
         settings = rec.settings
     except (RecordingError, ValueError) as exc:
         out["error"] = str(exc)
