@@ -19,6 +19,7 @@ from vhcap.formats import wire
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.messages import Bye, Trigger, Welcome
 from vhcap.formats.recording import STATUS_COMPLETE, read_recording
+from vhcap.clients.client import WAIT_REPORT_S
 from vhcap.tools.live import LiveRun, capture_take, free_port
 
 GRID = 32
@@ -58,7 +59,7 @@ def test_a_client_started_before_its_server_joins_and_every_frame_is_complete(ti
     run = LiveRun(take=tiny_take, record=tmp_path / "rec.npz", port=free_port(), logs=tmp_path)
     with run:
         run.start_client(["cam_0", "cam_1"], name="early")
-        time.sleep(5.0)
+        time.sleep(WAIT_REPORT_S + 0.5)  # long enough for its first "waiting for the server" line
         assert run.clients["early"].poll() is None, run.log_text("early")
         run.start_server("--clients", "2", "--grid", str(GRID))
         run.start_client(["cam_2", "cam_3"], name="late")

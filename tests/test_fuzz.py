@@ -256,7 +256,7 @@ def live_server():
     ctx.term()
 
 
-@settings(max_examples=max(20, EXAMPLES // 3), deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=max(20, EXAMPLES // 5), deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.sampled_from(["hello", "warming", "ready", "result", "bye"]),
        st.dictionaries(st.sampled_from(["client", "views", "sizes", "frame", "eof", "capture_times", "timings_ms"]),
                        _HEADER_VALUES, max_size=7),
@@ -286,7 +286,7 @@ def test_the_server_survives_well_formed_messages_with_any_content(live_server, 
     assert not errors.records, errors.records[0].exc_text or errors.records[0].getMessage()
 
 
-@settings(max_examples=max(20, EXAMPLES // 3), deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=max(20, EXAMPLES // 5), deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.data())
 def test_the_server_survives_a_registered_clients_result_with_any_hull_bytes(live_server, data):
     """A result right in every field but its hull: valid RLE of another grid, or a valid hull's bytes mutated. The

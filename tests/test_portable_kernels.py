@@ -41,7 +41,8 @@ RLE = ["tests/test_rle.py"]
 RENDER = ["tests/test_synth.py::test_render_labels_match_a_sphere_tracing_reference"]
 
 
-def run_pytest(tmp_path: Path, tests: list[str], *, jit: bool, extra: tuple[str, ...] = ()) -> str:
+def run_pytest(tmp_path: Path, tests: list[str], *, jit: bool, extra: tuple[str, ...] = (), small: bool = False
+               ) -> str:
     """Run ``tests`` in a fresh interpreter, for the generic CPU (``jit``) or as plain Python; assert that they pass,
     showing their output if not. Returns the output."""
     env = {key: value for key, value in os.environ.items()
@@ -49,6 +50,8 @@ def run_pytest(tmp_path: Path, tests: list[str], *, jit: bool, extra: tuple[str,
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "numba-cache")
     if jit:
         env["NUMBA_CPU_NAME"] = "generic"
+        if small:  # the default run: every case, on smaller inputs (compiling is the half that cannot shrink)
+            env["VHCAP_SMALL_KERNEL_TESTS"] = "1"
     else:
         env["NUMBA_DISABLE_JIT"] = "1"
         env["VHCAP_SMALL_KERNEL_TESTS"] = "1"
@@ -64,6 +67,11 @@ def run_pytest(tmp_path: Path, tests: list[str], *, jit: bool, extra: tuple[str,
 
 
 def test_triangulation_kernel_tests_pass_for_a_generic_cpu(tmp_path):
+    run_pytest(tmp_path, TRIANGULATION, jit=True, small=True)
+
+
+@pytest.mark.slow
+def test_triangulation_kernel_tests_pass_for_a_generic_cpu_at_full_size(tmp_path):
     run_pytest(tmp_path, TRIANGULATION, jit=True)
 
 

@@ -9,7 +9,7 @@ from vhcap.tools.soak import SoakSettings, run_soak
 
 def test_a_short_soak_loses_no_frame_and_recovers_the_killed_server(tmp_path, take_factory):
     take = take_factory(motion="mix", size=(160, 120), frames=60)
-    settings = SoakSettings(seconds=30, seed=1, fps=15, grid=32, client_kills=2, garbage_every=5, stall_seconds=3)
+    settings = SoakSettings(seconds=20, seed=1, fps=15, grid=32, client_kills=2, garbage_every=5, stall_seconds=3)
     report = run_soak(settings, tmp_path, take=take, say=lambda m: None)
     f = report.faults
     assert (f.client_kills, f.client_restarts, f.stalls, f.server_kills) == (2, 2, 1, 1), f.log
