@@ -89,3 +89,14 @@ def registered_server(ctx, name: str, *, triangulate=None, **settings):
     dealer.send_multipart(wire.pack("ready", {"client": name}))
     server.wait_for_clients()
     return server, dealer
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    """Poll ``predicate`` every 50 ms until it holds; fail the test naming ``what`` after ``timeout`` seconds."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)

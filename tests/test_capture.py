@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import zmq
+from conftest import wait_for
 
 from vhcap.formats import wire
 from vhcap.formats.grid import VoxelGrid, floor_box
@@ -25,17 +26,10 @@ def _grid(take: Take) -> VoxelGrid:
     return VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=GRID)
 
 
-def _wait_for(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
-
-
 def test_recording_equals_the_single_process_pipeline(tiny_take, tmp_path):
     record = tmp_path / "rec.npz"
-    summary = capture_take(tiny_take, record, server_args=["--grid", str(GRID)], timeout=180)
+    # The timeouts in these tests are hang guards: a cold numba cache on a loaded 2-core machine takes minutes.
+    summary = capture_take(tiny_take, record, server_args=["--grid", str(GRID)], timeout=900)
     rec = read_recording(record)
     take = Take(tiny_take)
     reference = list(process_take(take, _grid(take)))
@@ -62,11 +56,11 @@ def test_a_client_with_an_unknown_view_is_refused_with_the_reason(tiny_take, tmp
             [sys.executable, "-m", "vhcap.clients.cli", "--cams", str(tiny_take / "videos" / "cam_3.avi"),
              "--views", "cam_9", "--calib", str(rig_file), "--background", str(tiny_take / "background" / "cam_3.avi"),
              "--server", run.address, "--name", "intruder"],
-            capture_output=True, text=True, timeout=120)
+            capture_output=True, text=True, timeout=600)
         assert bad.returncode != 0
         assert "refused" in bad.stderr and "unknown view 'cam_9'" in bad.stderr
         run.start_client(["cam_0", "cam_1"])
-        assert run.wait_server(120) == 0
+        assert run.wait_server(900) == 0
     assert read_recording(tmp_path / "rec.npz").n_frames == 16
     assert "refused client 'intruder'" in run.log_text()
     assert run.summary()["missing_clients"] == [
@@ -92,7 +86,7 @@ def test_garbage_truncated_oversized_and_wrong_version_messages_are_dropped(tiny
         run.start_client(["cam_2", "cam_3"])
         time.sleep(0.5)
         rogue.send_multipart([b"{}", b"\x00" * (64 * 1024 * 1024)])  # oversized: ZeroMQ drops the peer
-        assert run.wait_server(180) == 0
+        assert run.wait_server(900) == 0
         rogue.close()
         ctx.term()
     summary = run.summary()
@@ -108,13 +102,13 @@ def test_a_killed_client_leaves_incomplete_frames_and_rejoins(tiny_take, tmp_pat
                          "--min-complete", "0")  # incomplete frames are what this test makes
         run.start_client(["cam_0", "cam_1"], name="front")
         side = run.start_client(["cam_2", "cam_3"], name="side")
-        _wait_for(lambda: run.log_text().count("is ready") >= 2, 60, "clients ready")
+        wait_for(lambda: run.log_text().count("is ready") >= 2, 600, "clients ready")
         time.sleep(1.0)
         side.kill()
         side.wait()
         time.sleep(1.0)
         run.start_client(["cam_2", "cam_3"], name="side")  # takes a few seconds to start and warm up
-        assert run.wait_server(180) == 0
+        assert run.wait_server(900) == 0
     rec = read_recording(tmp_path / "rec.npz")
     status = rec["status"].tolist()
     assert rec.n_frames == 16, status  # the server went on through the whole take
@@ -137,7 +131,7 @@ def test_sigint_finishes_the_recording_and_sigkill_leaves_a_recoverable_journal(
             run.start_server("--clients", "2", "--grid", str(GRID), "--fps", "4")
             run.start_client(["cam_0", "cam_1"])
             run.start_client(["cam_2", "cam_3"])
-            _wait_for(lambda: (journal_dir(record) / "frames.log").is_file()
+            wait_for(lambda: (journal_dir(record) / "frames.log").is_file()
                       and (journal_dir(record) / "frames.log").stat().st_size > 0, 90, "recorded frames")
             time.sleep(1.0)
             run.server.send_signal(sig)
@@ -203,11 +197,11 @@ def test_curve_keys_let_known_clients_in_and_keep_strangers_out(tiny_take, tmp_p
         stranger = subprocess.run(
             [sys.executable, "-m", "vhcap.clients.cli", "--take", str(tiny_take), "--views", "cam_0,cam_1",
              "--server", run.address, "--name", "stranger", "--keys", str(tmp_path / "other")],
-            capture_output=True, text=True, timeout=120)
+            capture_output=True, text=True, timeout=600)
         assert stranger.returncode != 0 and "authentication" in stranger.stderr
         run.start_client(["cam_0", "cam_1"], "--keys", str(tmp_path / "keys"), "--key-name", "client_0")
         run.start_client(["cam_2", "cam_3"], "--keys", str(tmp_path / "keys"), "--key-name", "client_1")
-        assert run.wait_server(180) == 0
+        assert run.wait_server(900) == 0
     rec = read_recording(tmp_path / "rec.npz")
     assert rec.n_frames == 16 and np.all(rec["status"] == STATUS_COMPLETE)
     assert "refused a client at the CURVE handshake" in run.log_text()

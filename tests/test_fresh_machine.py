@@ -14,23 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
+from conftest import wait_for
 
+from vhcap.clients.client import WAIT_REPORT_S
 from vhcap.formats import wire
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.messages import Bye, Trigger, Welcome
 from vhcap.formats.recording import STATUS_COMPLETE, read_recording
-from vhcap.clients.client import WAIT_REPORT_S
 from vhcap.tools.live import LiveRun, capture_take, free_port
 
 GRID = 32
-
-
-def _wait_for(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 @pytest.mark.slow
@@ -75,13 +68,13 @@ def test_a_capture_whose_clients_all_die_ends_loudly(tiny_take, tmp_path):
         run.start_server("--clients", "2", "--grid", str(GRID), "--fps", "5", "--frames", "12", "--timeout", "0.2")
         front = run.start_client(["cam_0", "cam_1"], name="front")
         side = run.start_client(["cam_2", "cam_3"], name="side")
-        _wait_for(lambda: "server kernels ready" in run.log_text() and run.log_text().count("is ready") >= 2, 300,
+        wait_for(lambda: "server kernels ready" in run.log_text() and run.log_text().count("is ready") >= 2, 300,
                   "the server and both clients to be ready")
         time.sleep(0.6)  # a few frames complete
         for p in (front, side):
             p.kill()
             p.wait()
-        code = run.wait_server(120)
+        code = run.wait_server(900)
     summary = run.summary()
     assert code == 1, run.log_text()
     assert summary["frames"] == 12 and summary["complete"] < 12 and not summary["enough_complete"]
@@ -134,7 +127,7 @@ def test_a_server_without_a_display_spawns_no_viewer_and_opens_only_its_port(tin
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**env, "PYTHONUNBUFFERED": "1"})
     try:
-        _wait_for(lambda: any(p == port for _, p in _listening_ports(proc.pid)), 60, "the server to listen")
+        wait_for(lambda: any(p == port for _, p in _listening_ports(proc.pid)), 60, "the server to listen")
         time.sleep(1.0)  # where a viewer would have been spawned by now
         ports = _listening_ports(proc.pid)
         children = _children(proc.pid)
