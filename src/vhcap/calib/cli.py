@@ -92,7 +92,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _boards(args: argparse.Namespace, board_file: Path | None):
-
     settings: dict[str, dict[str, Any]] = {"intrinsics": {}, "floor": {}}
     if board_file is not None:
         try:
@@ -136,7 +135,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _import(args: argparse.Namespace, truth) -> int:
-
     rig = import_rig(args.import_files, size=args.size)
     rows = compare_rigs(rig, truth) if truth is not None else []
     _exports(args, rig)
@@ -149,7 +147,6 @@ def _import(args: argparse.Namespace, truth) -> int:
 
 
 def _exports(args: argparse.Namespace, rig) -> None:
-
     if args.export_easymocap is not None:
         save_easymocap(rig, args.export_easymocap)
     if args.export_pose2sim is not None:
@@ -157,7 +154,6 @@ def _exports(args: argparse.Namespace, rig) -> None:
 
 
 def _calibrate(args: argparse.Namespace, truth) -> int:
-
     intrinsics_dir, floor_dir = args.intrinsics, args.floor
     board_file = args.boards
     if args.take is not None:

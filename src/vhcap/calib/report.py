@@ -128,7 +128,6 @@ def write_report(calibration, folder: str | Path, *, floor_board: Board, rrd: bo
 
 
 def _floor_image(path: Path, frame: int) -> npt.NDArray[np.uint8] | None:
-
     for index, image in read_frames(path):
         if index == frame:
             return image

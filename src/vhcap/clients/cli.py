@@ -82,7 +82,6 @@ def _default_view(source) -> str:
 
 
 def _background(spec: str | None, source, view: str, n_frames: int):
-
     if spec is None:
         log.warning("camera %s: no --background given; learning the empty studio from its first %d frames "
                     "(keep the studio empty until the capture starts)", view, n_frames)
@@ -103,7 +102,6 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.take is not None:
-
             take = Take(args.take)
             views = args.views or list(take.rig.names)
             calib = args.calib or args.take / "rig.toml"
@@ -137,7 +135,6 @@ def main(argv: list[str] | None = None) -> int:
                                     f"{rig[v].size[0]}x{rig[v].size[1]}")
         tracker_factory = None
         if args.track:
-
             tracker_factory = make_tracker_factory()
         name = args.name or f"{socket.gethostname()}-{'+'.join(views)}"
         sent = run_client(rig, views, frame_sources, models, ClientSettings(

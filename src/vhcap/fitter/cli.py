@@ -16,7 +16,6 @@ from vhcap.formats.recording import read_recording
 
 
 def build_parser() -> argparse.ArgumentParser:
-
     d = FitParams()
     p = argparse.ArgumentParser(
         prog="vhcap-fit",

@@ -145,7 +145,6 @@ def read_joints(path: str | Path) -> dict[str, np.ndarray]:
 def write_outputs(out_dir: str | Path, fit: FitOutput, recording: Recording | None = None, *,
                   bvh_unit: float = 0.01, rerun: bool = True) -> dict[str, Path]:
     """Write pose.bvh, joints.npz, body.toml (and fit.rrd) into ``out_dir``; returns their paths."""
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"bvh": out / "pose.bvh", "joints": out / "joints.npz", "body": out / "body.toml"}
@@ -154,7 +153,6 @@ def write_outputs(out_dir: str | Path, fit: FitOutput, recording: Recording | No
     write_joints(paths["joints"], fit)
     write_body(paths["body"], fit.body, comment=fit.body_source)
     if rerun and recording is not None:
-
         paths["rrd"] = out / "fit.rrd"
         write_rrd(paths["rrd"], recording, fit)
     return paths

@@ -109,7 +109,6 @@ def section_yaw(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, head: npt.NDA
                 angles: npt.NDArray[np.float64], body: BodyDims, params: TorsoParams) -> float:
     """The yaw correction (radians, within +-90 degrees) that turns the torso at ``angles`` onto the major axis of
     the hull's cross-section in the torso's band; 0 when the section is too round to tell."""
-
     rotation = torso_rotations(*angles)
     neck = head - rotation[:, 2] * body.neck_to_head
     local = (occupied_centres(grid, occupancy) - neck) @ rotation  # torso frame: left, back, up (columns)

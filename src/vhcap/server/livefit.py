@@ -71,7 +71,6 @@ class LiveFit:
             log_skeleton(self.rr, result.joints, result.valid)
 
     def _collect(self, record: FrameRecord, occupancy: np.ndarray | None) -> None:
-
         if occupancy is None or not np.isfinite(record.features3d).all():
             return
         self._init_features.append(np.array(record.features3d))

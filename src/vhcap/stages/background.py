@@ -152,7 +152,6 @@ def background_from_video(
 
     ``camera`` defaults to the file's stem (a take names its videos after the cameras).
     """
-
     path = Path(path)
     camera = camera if camera is not None else path.stem
     try:

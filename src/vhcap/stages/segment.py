@@ -342,7 +342,6 @@ def segment_take(take: "Take", *, params: SegmentParams | None = None,
     ``cameras`` picks a subset (still yielded in rig order). Every yielded ``masks`` is a new array. If the videos
     differ in length, iteration stops at the shortest and logs a warning naming the cameras.
     """
-
     names = camera_order(take, cameras)
     segmenters = [Segmenter(background_from_video(take.background_path(n), camera=n), params) for n in names]
     h, w = segmenters[0].shape

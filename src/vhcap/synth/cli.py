@@ -31,7 +31,6 @@ def _point(text: str) -> tuple[float, float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-
     p = argparse.ArgumentParser(
         prog="vhcap-synth",
         description=(
@@ -93,7 +92,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.frames is not None and args.frames < 1:
             return console.fail(f"--frames must be at least 1, got {args.frames}")
         if args.calibration:
-
             settings = CalibrationTakeSettings(size=args.size, n_cameras=args.cameras, seed=args.seed,
                                                noise=args.noise, intrinsic_frames=args.frames or 36)
             t0 = time.perf_counter()

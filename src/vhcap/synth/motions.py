@@ -245,7 +245,6 @@ def motion_from_bvh(
     capture volume, its horizontal travel shrunk to at most ``max_travel`` metres (feet then slide a little) and put on
     the floor (lowest sole over the clip at the floor; jumps stay jumps).
     """
-
     clip = bvh_io.read_bvh(path)
     world = bvh_io.world_positions(clip, unit=unit)  # (F, J, 3) metres, z up
     idx = _source_indices(clip.names, str(path))

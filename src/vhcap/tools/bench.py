@@ -53,7 +53,6 @@ from vhcap.tools.timing import best_ms
 
 def bench_synth() -> list[Row]:
     """Rendering one camera's frame of the synthetic studio (body + shadows; the room is traced once per take)."""
-
     rows = []
     shape, light = BodyShape(), Light()
     pose = procedural_motion("wave", CAMERA_FPS, 20, shape)[10]
@@ -101,7 +100,6 @@ def bench_hull() -> list[Row]:
     """Carving, dense and hierarchical, at several grids, view counts and image sizes on one set of masks and
     cameras; the run-length wire format; and, on the same grid, masks and cameras, a vectorised NumPy carve and
     Open3D's ``VoxelGrid.carve_silhouette``."""
-
     rows: list[Row] = []
     keep: dict[str, object] = {}
     for size in HULL_SIZES:
@@ -178,7 +176,6 @@ def bench_hull() -> list[Row]:
 
 def _hull_bench_masks(rig) -> np.ndarray:
     """True silhouettes (C, H, W) bool of one mid-motion pose, by casting each pixel centre's ray (no room shading)."""
-
     shape, light = BodyShape(), Light()
     prims = dress(procedural_motion("wave", CAMERA_FPS, 20, shape)[10], shape)
     masks = []
@@ -246,7 +243,6 @@ def _hull_open3d_rows(masks: np.ndarray, rig, carve_ms: float) -> list[Row]:
 
 def bench_fit() -> list[Row]:
     """The skeleton fitter per frame: layer 1, layer 2 (256 samples, 15 steps), the torso search, the whole fit."""
-
     return bench_rows()
 
 

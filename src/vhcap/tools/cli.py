@@ -17,7 +17,6 @@ from vhcap.tools.soak import main_soak
 
 
 def build_parser() -> argparse.ArgumentParser:
-
     p = argparse.ArgumentParser(
         prog="vhcap",
         description="vhcap: marker-free motion capture from a few calibrated cameras. Tools: vhcap-synth (synthetic "
@@ -70,7 +69,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging()
     if args.command == "demo":
-
         try:
             w, h = (int(v) for v in args.size.lower().split("x"))
             rows = run_demo(args.out, motion=args.motion, size=(w, h), grid=args.grid, frames=args.frames)
@@ -79,7 +77,6 @@ def main(argv: list[str] | None = None) -> int:
         console.print_rows(rows, as_json=args.json, title=f"vhcap demo: figures against the truth ({args.out})")
         return 0
     if args.command == "keys":
-
         try:
             written = make_keys(args.dir, args.clients)
         except ValueError as exc:
@@ -89,7 +86,6 @@ def main(argv: list[str] | None = None) -> int:
                     f"client_<i>.key_secret to each client PC)")
         return 0
     if args.command == "eval":
-
         try:
             rows = evaluate(Take(args.take))
         except ValueError as exc:
@@ -97,12 +93,10 @@ def main(argv: list[str] | None = None) -> int:
         console.print_rows(rows, as_json=args.json, title=f"vhcap eval {args.take}")
         return 0
     if args.command == "soak":
-
         if args.seconds < 10:
             return console.fail(f"--seconds must be at least 10 (one of each fault), got {args.seconds:g}")
         return main_soak(args)
     if args.command == "bench":
-
         rows = STAGES[args.stage]()
         title = f"vhcap bench {args.stage} on {platform.node()} ({platform.processor() or platform.machine()})"
         console.print_rows(rows, as_json=args.json, title=title)

@@ -23,7 +23,6 @@ log = logging.getLogger(__name__)
 
 def ensure_take(path: Path, settings) -> Path:
     """Reuse the take at ``path`` if it was rendered with ``settings`` by today's studio code, else render it."""
-
     wanted = settings_dict(settings)
     marker = path / "studio_version.txt"  # the studio code the take was rendered with
     try:
@@ -44,7 +43,6 @@ def ensure_take(path: Path, settings) -> Path:
 
 def run_demo(out: Path, *, motion: str = "mix", size: tuple[int, int] = (320, 240), grid: int = 64,
              frames: int | None = None, rerun_save: bool = True) -> list[console.Row]:
-
     out.mkdir(parents=True, exist_ok=True)
     take = ensure_take(out / "take", TakeSettings(motion=motion, size=size, frames=frames))
     record = out / "recording.npz"

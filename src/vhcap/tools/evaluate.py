@@ -125,7 +125,6 @@ def hull_counts(take: Take, masks_by_frame: Iterable[tuple[int, np.ndarray]], *,
 
 def _true_body(truth, frame: int, grid) -> np.ndarray:
     """Voxels of ``grid`` whose centre lies inside the true body of ``frame`` (tested only in the body's box)."""
-
     capsules, ellipsoids = truth["capsules"][frame], truth["ellipsoids"][frame]
     radii = np.concatenate([capsules[:, 6], capsules[:, 6], ellipsoids[:, 12:15].max(axis=1)])[:, None]
     centres = np.concatenate([capsules[:, 0:3], capsules[:, 3:6], ellipsoids[:, 0:3]])
@@ -263,7 +262,6 @@ def score_fit(take: Take) -> list[Row]:
 def score_features(take: Take) -> list[Row]:
     """Head, hands and feet (issue 5, see :func:`vhcap.tools.score_features.score_features`): GVD labels on the init frames, 2D
     tracking in the front views, 3D parts against ``part_centres`` with and without side views and the filter, joints."""
-
     return score_feature_take(take)
 
 
@@ -279,7 +277,6 @@ def evaluate(take: Take) -> list[Row]:
 
 def score_recording(recording, take: Take, *, max_frames: int = HULL_MAX_FRAMES) -> list[Row]:
     """A live recording of a synthetic take against the take's truth: hull and 3D features, frame by frame."""
-
     truth = take.truth
     grid = recording.grid
     frames = [int(f) for f in recording["frame_index"]]

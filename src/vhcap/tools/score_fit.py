@@ -58,7 +58,6 @@ def _mean(err: np.ndarray, valid: np.ndarray, joints=None) -> float:
 
 def score_fit(take, *, features=None, confidence=None, noise_m: float = EVAL_NOISE_M,
                loss_rate: float = EVAL_LOSS_RATE) -> list[Row]:
-
     truth = take.truth
     d = FitParams()
     what = (f"hulls from the true silhouettes; truth features, {noise_m * 100:g} cm noise per axis, "
@@ -125,10 +124,8 @@ def score_fit_tracked(take) -> list[Row]:
     :func:`vhcap.stages.features.track_take` finds on them (5 init frames, as its own scorer), and hulls carved from the same
     masks; the body is estimated from those inputs too. Also the same features on hulls of the true silhouettes, to
     tell the segmentation's share from the tracker's. NaN rows, saying why, when a stage refuses the take."""
-
     truth = take.truth
     try:
-
         packed = [np.packbits(m.astype(bool), axis=-1) for _, m in segment_take(take)]
         masks = _UnpackedMasks(packed, truth.image_size[0])
         tracked = track_take(take, ((f, masks[f]) for f in range(len(masks))),
@@ -180,7 +177,6 @@ def _body_rows(body, truth) -> list[Row]:
 
 def bench_rows() -> list[Row]:
     """Per-frame fitting times on the true occupancy of a waving body (64^3 over the server's box)."""
-
     lo, hi = floor_box(studio_rig())
     grid = VoxelGrid(np.array(lo), np.array(hi), 64)
     shape = BodyShape()

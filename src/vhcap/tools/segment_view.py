@@ -63,7 +63,6 @@ def error_image(mask: npt.NDArray[np.uint8], true_mask: npt.NDArray[np.bool_],
 
 def view_rows(take, frame_index: int, params, cameras: list[str] | None = None) -> list[dict[str, np.ndarray]]:
     """Per camera (rig order): ``frame``, ``labels``, ``mask``, and ``truth`` / ``shadow`` for synthetic takes."""
-
     names = camera_order(take, cameras)
     truth = take.truth if take.has_truth else None
     rows = []
@@ -124,7 +123,6 @@ def log_to_rerun(rows: list[dict[str, np.ndarray]], frame_index: int) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-
     p = argparse.ArgumentParser(
         prog="python -m vhcap.tools.segment_view",
         description="Show the segmenter's three-way labels (background / shadow / foreground) beside the frame, the "

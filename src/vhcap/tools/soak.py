@@ -258,7 +258,6 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
 
     ``take``: the take the clients play (default: the built-in ``mix`` motion at ``settings.size``, rendered once
     into the user's cache); ``progress(done, total)`` is called about once a second with seconds run."""
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if take is None:
@@ -376,7 +375,6 @@ def run_soak(settings: SoakSettings, out: str | Path, *, take: str | Path | None
 
 def main_soak(args) -> int:
     """``vhcap soak``: run, print the table (or JSON rows), exit 1 when a frame was lost or a recording is bad."""
-
     settings = SoakSettings(seconds=args.seconds, seed=args.seed, fps=args.fps)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else console.say
     report = run_soak(settings, args.out, say=say, progress=console.Progress("soak"))

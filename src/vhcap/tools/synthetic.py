@@ -46,7 +46,6 @@ log = logging.getLogger(__name__)
 
 def take_grid(take, resolution: int = 64) -> VoxelGrid:
     """The grid the capture server uses for this take's rig: the floor box every camera sees, 2.2 m high."""
-
     lo, hi = floor_box(take.rig)
     return VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=resolution)
 
@@ -56,7 +55,6 @@ def body_frames(poses: npt.NDArray[np.float64], shape, grid: VoxelGrid
     """The exact occupancy of ``grid`` by the synthetic body (:class:`vhcap.synth.body.BodyShape` ``shape``) in each
     of ``poses`` (F, J, 3), and its features as tracking reports them: the head joint, then the hands' and feet's
     part centres; returns (F occupancies of ``grid.shape``, features (F, 5, 3))."""
-
     centres = grid.centres()
     occupancies, features = [], []
     for pose in poses:
