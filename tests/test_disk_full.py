@@ -363,6 +363,8 @@ class _ServerOnAFullDisk:
         _append_until_full(self.writer)
         self.stats.frames = 4
         self.writer.close()
+        # as CaptureServer.run does: the stats say what the recording's stop left
+        self.stats.disk_full, self.stats.frames_safe = self.writer.stopped.disk_full, self.writer.stopped.frames_safe
         return self.stats
 
 
@@ -415,9 +417,9 @@ def test_the_frame_size_estimate_covers_a_person_sized_hull():
                              features2d=np.zeros((4, 5, 2), np.float32), confidence2d=np.zeros((4, 5), np.float32),
                              capture_times=np.zeros(4))
         measured = len(_encode_record(record))
-        estimate = estimate_frame_bytes(grid.shape, grid.lower, grid.upper, n_views=4)
+        estimate = estimate_frame_bytes(grid, n_views=4)
         assert measured <= estimate <= 4 * measured, (n, measured, estimate)
-    assert estimate_frame_bytes((128,) * 3, (-1.2, -1.2, 0), (1.2, 1.2, 2.2), n_views=8) > estimate
+    assert estimate_frame_bytes(VoxelGrid(lower=(-1.2, -1.2, 0), upper=(1.2, 1.2, 2.2), shape=128), n_views=8) > estimate
 
 
 _Usage = namedtuple("_Usage", "total used free")
@@ -449,7 +451,7 @@ def test_the_server_warns_when_the_free_space_holds_only_minutes(recording_serve
     with caplog.at_level(logging.WARNING, logger="vhcap.server.server"):
         seconds = recording_server.check_disk()
     assert seen == [recording_server.writer.path.absolute().parent]
-    frame_bytes = estimate_frame_bytes((128,) * 3, (-1.2, -1.2, 0), (1.2, 1.2, 2.2), n_views=4)
+    frame_bytes = estimate_frame_bytes(VoxelGrid(lower=(-1.2, -1.2, 0), upper=(1.2, 1.2, 2.2), shape=128), n_views=4)
     assert seconds == pytest.approx(free / (2 * frame_bytes * 30))  # 30 fps: triggering as fast as clients answer
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     if warned:

@@ -18,6 +18,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
 from vhcap.calib import Rig
 from vhcap.clients.pipeline import ClientPipeline, TrackerFactory
@@ -121,12 +122,10 @@ class ServerLink:
         self._lost_since = time.monotonic()
 
     def poll(self) -> None:
-        from zmq.utils.monitor import recv_monitor_message
-
         while self._monitor.poll(0):
             event = recv_monitor_message(self._monitor)["event"]
             if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
-                self.connected, self.failure = True, None
+                self.connected, self.failure, self.auth_failed = True, None, False
                 self.connections += 1
             elif event == zmq.EVENT_DISCONNECTED:
                 if self.connected:
@@ -136,7 +135,7 @@ class ServerLink:
                 self.auth_failed = event == zmq.EVENT_HANDSHAKE_FAILED_AUTH
                 self.failure = "the handshake failed" + (
                     " (authentication: is this client's key in the server's authorized/ folder, and is "
-                    "server.key the server's?)" if event == zmq.EVENT_HANDSHAKE_FAILED_AUTH else "")
+                    "server.key the server's?)" if self.auth_failed else "")
 
     def unreachable_for(self) -> float:
         """Seconds since the server was last reachable (0 while it is)."""
@@ -269,7 +268,7 @@ class CaptureClient:
         ``settings.wait`` seconds (a client may start before its server), saying every few seconds that it waits."""
         s, socket, link = self.settings, self._socket, self._link
         hello = self.hello.pack()
-        socket.send_multipart(hello, copy=False)
+        self._send(hello)
         connections = link.connections
         last_report = time.monotonic()
         while True:
@@ -285,9 +284,9 @@ class CaptureClient:
             away = link.unreachable_for()
             if link.connections > max(connections, 1):
                 # Reconnected (a server restarted while we waited): what was queued for the old connection is lost.
-                socket.send_multipart(hello, copy=False)
+                self._send(hello)
             connections = link.connections
-            if link.failure is not None and link.auth_failed:
+            if link.auth_failed:
                 # The server's authenticator turned our key down: waiting will not change that.
                 raise Refused(f"server {s.server} refused client {s.name}: {link.failure}")
             if away > s.wait:

@@ -41,10 +41,6 @@ from vhcap.formats.grid import GridError, VoxelGrid
 #: measurements: a receiver treats them as unknown.
 MAX_RANGE_M = 100.0
 
-#: The kinds each side sends (what the other passes to :func:`vhcap.formats.wire.unpack` as ``expect``).
-FROM_CLIENT = frozenset({"hello", "warming", "ready", "result", "bye"})
-FROM_SERVER = frozenset({"welcome", "refuse", "trigger", "bye"})
-
 _N_PARTS = len(PART_NAMES)
 
 
@@ -330,7 +326,10 @@ class Bye:
 
 
 ServerMessage = Union[Welcome, Refuse, Trigger, Bye]
-_FROM_SERVER_RECORDS: dict[str, Any] = {"welcome": Welcome, "refuse": Refuse, "trigger": Trigger, "bye": Bye}
+_FROM_SERVER_RECORDS: dict[str, Any] = {record.KIND: record for record in (Welcome, Refuse, Trigger, Bye)}
+#: The kinds each side sends (what the other passes to :func:`vhcap.formats.wire.unpack` as ``expect``).
+FROM_SERVER = frozenset(_FROM_SERVER_RECORDS)
+FROM_CLIENT = frozenset(record.KIND for record in (Hello, Warming, Ready, Result, Bye))
 
 
 def from_server(msg: wire.Message) -> ServerMessage:

@@ -238,16 +238,15 @@ def _encode_record(record: FrameRecord) -> bytes:
     return _MAGIC + body + struct.pack("<I", zlib.crc32(body))
 
 
-def estimate_frame_bytes(grid_shape: tuple[int, int, int], grid_lo: npt.ArrayLike, grid_hi: npt.ArrayLike, *,
-                         n_views: int) -> int:
+def estimate_frame_bytes(grid: VoxelGrid, *, n_views: int) -> int:
     """A generous estimate of the bytes one frame takes in the journal (and about as many in ``recording.npz``),
     before any frame is recorded: the fixed part (header and per-view arrays, measured on an empty frame) plus the
     run-length hull of a person: :data:`_RUNS_PER_COLUMN` runs in every (x, y) voxel column through a floor area of
     :data:`_PERSON_FOOTPRINT_M2`, each run a varint as long as a whole column's length needs."""
 
-    nx, ny, nz = (int(v) for v in grid_shape)
-    extent = np.asarray(grid_hi, np.float64) - np.asarray(grid_lo, np.float64)
-    column_area = float(extent[0] / nx * extent[1] / ny)
+    nx, ny, nz = grid.shape
+    size = grid.voxel_size
+    column_area = float(size[0] * size[1])
     columns = min(nx * ny, int(np.ceil(_PERSON_FOOTPRINT_M2 / column_area))) if column_area > 0 else nx * ny
     varint_bytes = max(1, (nz.bit_length() + 6) // 7)
     n_parts = len(PART_NAMES)

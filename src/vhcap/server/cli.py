@@ -16,7 +16,12 @@ from vhcap.formats.grid import VoxelGrid, floor_box
 from vhcap.formats.recording import RecordingError, journal_dir, read_recording, recover
 from vhcap.server.livefit import LiveFit, chain
 from vhcap.server.merge import triangulate_features
-from vhcap.server.server import DEFAULT_WAIT_CLIENTS_S, CaptureServer, ServerSettings, summary_json
+from vhcap.server.server import (
+    DEFAULT_WAIT_CLIENTS_S,
+    CaptureServer,
+    ServerSettings,
+    summary_json,
+)
 from vhcap.server.view import LiveView, add_rerun_args, setup_viewer
 
 log = logging.getLogger("vhcap.server")
@@ -132,7 +137,6 @@ def main(argv: list[str] | None = None) -> int:
     if rr is not None:
         view = LiveView(rr, rig, grid)
     if args.fit:
-
         try:
             body = read_body(args.body) if args.body is not None else None
         except BodyError as exc:
@@ -159,7 +163,6 @@ def main(argv: list[str] | None = None) -> int:
         stats.latency_ms["fit"] = fit.fit_ms
     stopped = server.writer.stopped if server.writer is not None else None
     if stopped is not None:  # the disk filled up, while capturing or packing: what is safe, and how to recover it
-        stats.disk_full, stats.frames_safe = stopped.disk_full, stopped.frames_safe
         if args.summary is not None:
             try:
                 args.summary.write_text(summary_json(stats, session=server.session))

@@ -31,7 +31,7 @@ import zmq
 
 from vhcap import CAMERA_FPS
 from vhcap.calib import Rig, dumps_rig
-from vhcap.formats import rle, wire
+from vhcap.formats import wire
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.keys import secure_server
 from vhcap.formats.messages import (
@@ -190,7 +190,6 @@ class CaptureServer:
         self.session = secrets.token_hex(6)
         self.auth = None
         if keys is not None:
-
             self.auth = secure_server(self.socket, self.ctx, keys)
         self.socket.bind(settings.bind)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -301,6 +300,13 @@ class CaptureServer:
     def request_stop(self, *_args) -> None:
         self._stop = True
 
+    def _answer_handshakes(self, timeout_ms: int) -> None:
+        """Before the capture: handle one hello, warming or ready arriving within ``timeout_ms`` (others are dropped:
+        nothing has been triggered yet)."""
+        got = self._receive(timeout_ms)
+        if got and got[1] is not None and got[1].kind in (Hello.KIND, Warming.KIND, Ready.KIND):
+            self._handle(*got, frame=-1, t_trigger=0.0)
+
     def wait_for_clients(self) -> None:
         """Until ``clients`` clients are ready. After ``wait_clients`` seconds, start with those that are, or give up
         when none is; but not while a client that joined is still warming up and saying so (its first start on a
@@ -315,9 +321,7 @@ class CaptureServer:
                     raise TimeoutError(f"no client got ready within {self.settings.wait_clients:g} s on {self.endpoint}")
                 log.warning("only %d of %d clients are ready; starting anyway", n_ready, self.settings.clients)
                 return
-            got = self._receive(500)
-            if got and got[1] is not None and got[1].kind in ("hello", "warming", "ready"):
-                self._handle(*got, frame=-1, t_trigger=0.0)
+            self._answer_handshakes(500)
 
     def warm_up(self) -> float:
         """Run once every kernel a frame runs on the server (merge and RLE, triangulation, the prediction, and the
@@ -333,7 +337,6 @@ class CaptureServer:
             for _ in range(3):
                 predictor.update(record.features3d, record.confidence3d)
                 predictor.predicted()
-        rle.decode(record.hull_rle, self.grid)
         hook_warm_up = getattr(self.on_frame, "warm_up", None)
         if hook_warm_up is not None:
             hook_warm_up(record)
@@ -357,9 +360,7 @@ class CaptureServer:
         self.wait_for_clients()
         said = time.monotonic()
         while thread.is_alive() and not self._stop:
-            got = self._receive(200)
-            if got and got[1] is not None and got[1].kind in ("hello", "warming", "ready"):
-                self._handle(*got, frame=-1, t_trigger=0.0)
+            self._answer_handshakes(200)
             if time.monotonic() - said > 5.0:
                 log.info("still compiling the server's kernels (%.0f s so far; once per install, later starts load "
                          "them from numba's cache)", time.monotonic() - t0)
@@ -543,6 +544,9 @@ class CaptureServer:
                 self._send(client.identity, Bye().pack())
             if self.writer is not None:
                 self.writer.close()
+                stopped = self.writer.stopped  # appending or, at the close, packing ran out of room
+                if stopped is not None:
+                    self.stats.disk_full, self.stats.frames_safe = stopped.disk_full, stopped.frames_safe
             self.socket.close(linger=500)
             if self.auth is not None:
                 self.auth.stop()
@@ -557,8 +561,7 @@ class CaptureServer:
             return None
         how = "measured" if frame_bytes is not None else "estimated from the grid"
         if frame_bytes is None:
-            frame_bytes = estimate_frame_bytes(self.grid.shape, self.grid.lower, self.grid.upper,
-                                               n_views=len(self.rig.names))
+            frame_bytes = estimate_frame_bytes(self.grid, n_views=len(self.rig.names))
         try:
             free, seconds = room_for(self.writer.path, frame_bytes, fps=self._predict_fps)
         except OSError as exc:
@@ -584,8 +587,7 @@ class CaptureServer:
             t = time.perf_counter()
             try:
                 self.writer.append(record)
-            except RecordingFull as exc:  # the journal is synced up to the last whole frame; run() closes the rest
-                self.stats.disk_full, self.stats.frames_safe = exc.disk_full, exc.frames_safe
+            except RecordingFull:  # the journal is synced up to the last whole frame; run() closes the rest
                 log.warning("frame %d could not be recorded; stopping the capture", record.frame)
                 self._stop = True
             else:
