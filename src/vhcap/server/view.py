@@ -28,7 +28,6 @@ from vhcap.viz import PART_COLOURS, log_rig
 log = logging.getLogger(__name__)
 
 
-
 def add_rerun_args(parser: argparse.ArgumentParser) -> None:
     import rerun as rr
 
@@ -90,9 +89,14 @@ class LiveView:
 
     def warm_up(self, record: FrameRecord) -> None:
         """The per-frame work that compiles (decoding the hull, its voxel centres), without logging anything."""
-        if record.hull_rle:
-            rle.decode(record.hull_rle, self.grid, out=self.occupancy)
-            occupied_centres(self.grid, self.occupancy)
+        self._hull_centres(record)
+
+    def _hull_centres(self, record: FrameRecord) -> np.ndarray | None:
+        """centres_in_world (M, 3) of the record's hull's occupied voxels; None where no hull was made."""
+        if not record.hull_rle:
+            return None
+        rle.decode(record.hull_rle, self.grid, out=self.occupancy)
+        return occupied_centres(self.grid, self.occupancy)
 
     def preview(self, frame: int, view: str, jpeg: bytes, png: bytes) -> None:
         """A view's current image and silhouette, shown in its camera frustum (sent every few frames)."""
@@ -110,10 +114,10 @@ class LiveView:
         rr = self.rr
         rr.set_time("frame", sequence=record.frame)
         rr.set_time("capture_time", timestamp=record.trigger_time)
-        if record.hull_rle:
-            rle.decode(record.hull_rle, self.grid, out=self.occupancy)
-            rr.log("world/hull", rr.Points3D(occupied_centres(self.grid, self.occupancy),
-                                             radii=float(self.grid.voxel_size.min() * 0.45), colors=[150, 170, 200]))
+        centres = self._hull_centres(record)
+        if centres is not None:
+            rr.log("world/hull", rr.Points3D(centres, radii=float(self.grid.voxel_size.min() * 0.45),
+                                             colors=[150, 170, 200]))
         else:
             rr.log("world/hull", rr.Clear(recursive=False))
         for k, name in enumerate(PART_NAMES):
