@@ -141,27 +141,55 @@ class BodyPrimitives:
     ellipsoid_albedo: npt.NDArray[np.float64]
     ellipsoid_part: npt.NDArray[np.int8]
     part_centres: npt.NDArray[np.float64]  # (5, 3) in PART_NAMES order
+    capsule_stripe_albedo: npt.NDArray[np.float64]  # (Nc, 3) BGR of the second stripe colour (= albedo where plain)
+    capsule_striped: npt.NDArray[np.bool_]  # (Nc,)
+    ellipsoid_stripe_albedo: npt.NDArray[np.float64]
+    ellipsoid_striped: npt.NDArray[np.bool_]
 
 
-def dress(points_in_world: npt.NDArray[np.float64], shape: BodyShape) -> BodyPrimitives:
-    """Primitives of one pose ``(X, 3)``."""
+@dataclass(frozen=True)
+class Clothing:
+    """Colours (linear BGR albedo) and hair of the person; the default is the studio's look.
+
+    ``stripes`` is the second colour of a striped shirt (None: plain). ``hair`` is "none", "short_dark", "long" or
+    "cap", drawn in ``hair_bgr``; :mod:`vhcap.synth.appearance` names the choices.
+    """
+
+    skin: tuple[float, float, float] = SKIN_BGR
+    shirt: tuple[float, float, float] = SHIRT_BGR
+    trousers: tuple[float, float, float] = TROUSERS_BGR
+    stripes: tuple[float, float, float] | None = None
+    hair: str = "none"
+    hair_bgr: tuple[float, float, float] = (0.03, 0.035, 0.045)
+
+
+def dress(points_in_world: npt.NDArray[np.float64], shape: BodyShape,
+          clothing: Clothing = Clothing()) -> BodyPrimitives:
+    """Primitives of one pose ``(X, 3)``.
+
+    Hair and caps are extra clothes-labelled primitives after the body's own (the body's indices do not move), so the
+    head's skin part is what the hair leaves visible while its part centre stays the head centre.
+    """
+    if clothing.hair not in ("none", "short_dark", "long", "cap"):
+        raise ValueError(f"hair must be none, short_dark, long or cap, got {clothing.hair!r}")
+    skin, shirt, trousers = clothing.skin, clothing.shirt, clothing.trousers
     p = {name: points_in_world[i] for name, i in P.items()}
     world_from_torso = torso_frame(points_in_world)
     left = world_from_torso[:, 0]
     caps: list[tuple[np.ndarray, np.ndarray, float, tuple, int]] = []
-    caps.append((p["neck"], p["neck"] + 0.55 * (p["head"] - p["neck"]), shape.neck_radius, SHIRT_BGR, -1))
+    caps.append((p["neck"], p["neck"] + 0.55 * (p["head"] - p["neck"]), shape.neck_radius, shirt, -1))
     part_centres = np.zeros((len(PART_NAMES), 3))
     for side in "lr":
-        caps.append((p[f"{side}_shoulder"], p[f"{side}_elbow"], shape.upper_arm_radius, SHIRT_BGR, -1))
-        caps.append((p[f"{side}_elbow"], p[f"{side}_wrist"], shape.forearm_radius, SHIRT_BGR, -1))
+        caps.append((p[f"{side}_shoulder"], p[f"{side}_elbow"], shape.upper_arm_radius, shirt, -1))
+        caps.append((p[f"{side}_elbow"], p[f"{side}_wrist"], shape.forearm_radius, shirt, -1))
         hand_dir = p[f"{side}_hand_end"] - p[f"{side}_wrist"]
         hand_dir /= np.linalg.norm(hand_dir)
         a = p[f"{side}_wrist"] + 0.2 * shape.hand_radius * hand_dir
         b = p[f"{side}_hand_end"] - shape.hand_radius * hand_dir
-        caps.append((a, b, shape.hand_radius, SKIN_BGR, PART_INDEX[f"{side}_hand"]))
+        caps.append((a, b, shape.hand_radius, skin, PART_INDEX[f"{side}_hand"]))
         part_centres[PART_INDEX[f"{side}_hand"]] = 0.5 * (a + b)
-        caps.append((p[f"{side}_hip"], p[f"{side}_knee"], shape.thigh_radius, TROUSERS_BGR, -1))
-        caps.append((p[f"{side}_knee"], p[f"{side}_ankle"], shape.shin_radius, TROUSERS_BGR, -1))
+        caps.append((p[f"{side}_hip"], p[f"{side}_knee"], shape.thigh_radius, trousers, -1))
+        caps.append((p[f"{side}_knee"], p[f"{side}_ankle"], shape.shin_radius, trousers, -1))
         # Bare foot: heel below and behind the ankle, to the toes.
         shin_dir = p[f"{side}_ankle"] - p[f"{side}_knee"]
         shin_dir /= np.linalg.norm(shin_dir)
@@ -169,25 +197,51 @@ def dress(points_in_world: npt.NDArray[np.float64], shape: BodyShape) -> BodyPri
         toe_dir /= np.linalg.norm(toe_dir)
         heel = p[f"{side}_ankle"] + 0.045 * shin_dir - 0.04 * toe_dir
         toe = p[f"{side}_toe"]
-        caps.append((heel, toe, shape.foot_radius, SKIN_BGR, PART_INDEX[f"{side}_foot"]))
+        caps.append((heel, toe, shape.foot_radius, skin, PART_INDEX[f"{side}_foot"]))
         part_centres[PART_INDEX[f"{side}_foot"]] = 0.5 * (heel + toe)
+    torso_axis = p["neck"] - p["pelvis"]
+    world_from_head = _frame_with_up(p["head"] - p["neck"], left)
+    head_fwd, head_up = world_from_head[:, 1], world_from_head[:, 2]
+    if clothing.hair == "long":
+        # hair falling from the back of the head over the back of the neck, to between the shoulder blades
+        caps.append((p["head"] - 0.035 * head_fwd, p["neck"] + 0.01 * torso_axis - 0.075 * world_from_torso[:, 1],
+                     0.062, clothing.hair_bgr, -1))
     capsules = np.array([np.concatenate([a, b, [r]]) for a, b, r, _, _ in caps])
     cap_albedo = np.array([c for *_, c, _ in caps])
     cap_part = np.array([k for *_, k in caps], np.int8)
 
-    torso_axis = p["neck"] - p["pelvis"]
-    world_from_head = _frame_with_up(p["head"] - p["neck"], left)
     ells = [
-        (p["pelvis"] + 0.68 * torso_axis, world_from_torso, shape.chest_radii, SHIRT_BGR, -1),
-        (p["pelvis"] + 0.20 * torso_axis, world_from_torso, shape.abdomen_radii, TROUSERS_BGR, -1),
-        (p["head"], world_from_head, shape.head_radii, SKIN_BGR, PART_INDEX["head"]),
+        (p["pelvis"] + 0.68 * torso_axis, world_from_torso, shape.chest_radii, shirt, -1),
+        (p["pelvis"] + 0.20 * torso_axis, world_from_torso, shape.abdomen_radii, trousers, -1),
+        (p["head"], world_from_head, shape.head_radii, skin, PART_INDEX["head"]),
     ]
     part_centres[PART_INDEX["head"]] = p["head"]
+    hx, hy, hz = shape.head_radii
+    if clothing.hair != "none":
+        # A shell a little larger than the head, shifted back and up: it covers the crown, the back and the sides
+        # above the ears, and stops at a hairline on the forehead (the face stays skin). A cap sits a little higher.
+        lift = 0.30 if clothing.hair == "cap" else 0.18
+        centre = p["head"] + hz * lift * head_up - 0.16 * hy * head_fwd
+        radii = (1.08 * hx, 1.03 * hy, 0.94 * hz)
+        ells.append((centre, world_from_head, radii, clothing.hair_bgr, -1))
+    if clothing.hair == "cap":
+        brim = p["head"] + 0.55 * hz * head_up + 0.95 * hy * head_fwd
+        ells.append((brim, world_from_head, (0.9 * hx, 0.6 * hy, 0.1 * hz), clothing.hair_bgr, -1))
     ellipsoids = np.array([np.concatenate([c, R.ravel(), r]) for c, R, r, _, _ in ells])
+    ell_albedo = np.array([e[3] for e in ells])
+    # the shirt's primitives: collar, upper arms and forearms (capsules 0, 1, 2, 7, 8) and the chest (ellipsoid 0)
+    cap_striped = np.zeros(len(caps), bool)
+    ell_striped = np.zeros(len(ells), bool)
+    if clothing.stripes is not None:
+        cap_striped[[0, 1, 2, 7, 8]] = True
+        ell_striped[0] = True
+    stripe = np.array(clothing.stripes if clothing.stripes is not None else (0.0, 0.0, 0.0))
     return BodyPrimitives(
         capsules=capsules, capsule_albedo=cap_albedo, capsule_part=cap_part,
-        ellipsoids=ellipsoids, ellipsoid_albedo=np.array([e[3] for e in ells]),
+        ellipsoids=ellipsoids, ellipsoid_albedo=ell_albedo,
         ellipsoid_part=np.array([e[4] for e in ells], np.int8), part_centres=part_centres,
+        capsule_stripe_albedo=np.where(cap_striped[:, None], stripe, cap_albedo), capsule_striped=cap_striped,
+        ellipsoid_stripe_albedo=np.where(ell_striped[:, None], stripe, ell_albedo), ellipsoid_striped=ell_striped,
     )
 
 

@@ -5,9 +5,24 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from vhcap import CAMERA_FPS, console
+from vhcap.synth.appearance import (
+    CAMERA_MODELS,
+    CLOTH_BGR,
+    CODECS,
+    FLOORS,
+    HAIR_STYLES,
+    LAMP_POSITIONS,
+    LIGHT_LEVELS,
+    MATRIX,
+    MATRIX_NOTES,
+    SHIRT_PATTERNS,
+    SKIN_TONES,
+    Appearance,
+)
 from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_take
 from vhcap.synth.motions import BUILTIN_MOTIONS
 from vhcap.synth.render import Light
@@ -30,6 +45,21 @@ def _point(text: str) -> tuple[float, float, float]:
     return x, y, z
 
 
+def _level(text: str) -> float:
+    lo, hi = LIGHT_LEVELS
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in {lo}..{hi}, got {text!r}") from None
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {value:g}")
+    return value
+
+
+def _choices(values) -> str:
+    return ", ".join(values)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vhcap-synth",
@@ -42,7 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog="examples:\n  vhcap-synth --out take --sheet\n"
                "  vhcap-synth --motion ../shared/data/bvh/jumping_jacks.bvh --out jj --size 640x480\n"
-               "  vhcap-synth --sheet-only take",
+               "  vhcap-synth --look charcoal_navy --out dark --sheet\n"
+               "  vhcap-synth --look dim_40 --trousers black --hair cap --camera webcam --out hard\n"
+               "  vhcap-synth --list-looks\n"
+               "  vhcap-synth --sheet-only take\n\n"
+               "appearance: --look picks a variant of the standard matrix (vhcap.synth.appearance.MATRIX; default\n"
+               "studio, the studio as it always was); the other appearance flags change single items on top of it.\n"
+               "--light moves the base lamp; --light-dir other than default replaces that position.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--motion", default="mix", metavar="NAME|FILE.bvh",
@@ -60,6 +96,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--light", type=_point, default=None, metavar="X,Y,Z", help="lamp position in metres")
     p.add_argument("--light-intensity", type=float, default=None, help="direct light (default: 0.7)")
     p.add_argument("--ambient", type=float, default=None, help="ambient light, i.e. how light shadows are (default: 0.28)")
+    look = p.add_argument_group("appearance (applied on top of --look)")
+    look.add_argument("--look", default="studio", metavar="VARIANT",
+                      help="a variant of the appearance matrix (see --list-looks; default: studio)")
+    look.add_argument("--list-looks", action="store_true", help="list the appearance matrix and exit")
+    look.add_argument("--shirt", choices=tuple(CLOTH_BGR), default=None, help="shirt colour")
+    look.add_argument("--trousers", choices=tuple(CLOTH_BGR), default=None, help="trousers colour")
+    look.add_argument("--pattern", choices=SHIRT_PATTERNS, default=None,
+                      help="shirt pattern: stripes are horizontal bands of the shirt colour and --stripe-colour")
+    look.add_argument("--stripe-colour", choices=tuple(CLOTH_BGR), default=None,
+                      help="second colour of a striped shirt (default: white)")
+    look.add_argument("--skin", choices=tuple(SKIN_TONES), default=None,
+                      help="skin tone: studio, or Fitzpatrick type I (very light) .. VI (very dark)")
+    look.add_argument("--hair", choices=HAIR_STYLES, default=None,
+                      help="hair or cap over the top and back of the head (labelled clothes, not skin)")
+    look.add_argument("--light-level", type=_level, default=None, metavar="X",
+                      help=f"scale every lamp and the ambient by X, {LIGHT_LEVELS[0]}..{LIGHT_LEVELS[1]} (default: 1)")
+    look.add_argument("--light-dir", choices=tuple(LAMP_POSITIONS), default=None,
+                      help="where the lamp is (low_side: a low lamp at the side, long shadows)")
+    look.add_argument("--second-lamp", action=argparse.BooleanOptionalAction, default=None,
+                      help="add (or, with --no-second-lamp, remove) a second, weaker lamp: two shadows")
+    look.add_argument("--floor", choices=FLOORS, default=None, help="floor covering; the calibration board stays")
+    look.add_argument("--camera", choices=tuple(CAMERA_MODELS), default=None,
+                      help="camera model: studio (sensor noise + MJPG) or webcam (mains flicker, exposure and white "
+                           "balance jitter, chroma noise, vignetting, inter-frame codec)")
+    look.add_argument("--codec", choices=CODECS, default=None,
+                      help="video codec: mjpg (.avi) or h264 (.mp4; MPEG-4 part 2 where OpenCV has no H.264 encoder)")
     p.add_argument("--background-frames", type=int, default=40, help="frames of the empty studio (default: 40)")
     p.add_argument("--init-seconds", type=float, default=1.0, help="length of the init pose (default: 1 s)")
     p.add_argument("--bvh-unit", default=None, help="override the BVH file's detected unit (m, cm, mm, inch, cmu)")
@@ -81,10 +143,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console.setup_logging(args.verbose)
-    from dataclasses import replace
-
-
     try:
+        if args.list_looks:
+            width = max(map(len, MATRIX))
+            console.say("\n".join(f"{name:<{width}}  {MATRIX_NOTES[name]}" for name in MATRIX))
+            return 0
         if args.sheet_only is not None:
             png = args.sheet if isinstance(args.sheet, str) else args.sheet_only / "sheet.png"
             console.say(f"contact sheet: {contact_sheet(args.sheet_only, png, scale=args.sheet_scale)}")
@@ -109,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             motion=args.motion, size=args.size, fps=args.fps, frames=args.frames, n_cameras=args.cameras,
             seed=args.seed, init_seconds=args.init_seconds, background_frames=args.background_frames,
             noise=args.noise, exposure_drift=args.exposure_drift, light=light, bvh_unit=args.bvh_unit,
+            appearance=appearance_from_args(args),
         )
         t0 = time.perf_counter()
         out = make_take(args.out, settings, progress=console.Progress(f"rendering {args.out}"))
@@ -119,6 +183,27 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, RuntimeError) as exc:
         return console.fail(str(exc))
     return 0
+
+
+def appearance_from_args(args: argparse.Namespace) -> Appearance:
+    """The appearance of ``--look``, changed by the single appearance flags given."""
+    if args.look not in MATRIX:
+        raise ValueError(f"--look: unknown variant {args.look!r}; choose from {_choices(MATRIX)}")
+    appearance = MATRIX[args.look]
+    look_changes = {key: value for key, value in (
+        ("shirt", args.shirt), ("trousers", args.trousers), ("shirt_pattern", args.pattern),
+        ("stripe_colour", args.stripe_colour), ("skin", args.skin), ("hair", args.hair)) if value is not None}
+    light_changes = {key: value for key, value in (
+        ("level", args.light_level), ("direction", args.light_dir), ("second_lamp", args.second_lamp))
+        if value is not None}
+    camera = CAMERA_MODELS[args.camera] if args.camera is not None else appearance.camera
+    if args.codec is not None:
+        camera = replace(camera, codec=args.codec)
+    return replace(
+        appearance, look=replace(appearance.look, **look_changes),
+        lighting=replace(appearance.lighting, **light_changes),
+        floor=args.floor if args.floor is not None else appearance.floor, camera=camera,
+    )
 
 
 if __name__ == "__main__":

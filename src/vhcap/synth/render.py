@@ -1,13 +1,17 @@
-"""Ray-cast renderer of the synthetic studio: a box room, a lamp with soft shadows, the body's primitives.
+"""Ray-cast renderer of the synthetic studio: a box room, one or more lamps with soft shadows, the body's primitives.
 
 The room is static, so what each camera sees of it is traced once (:func:`trace_room`); each frame then only
 intersects the pixel rays with the body and the room points' light paths with the body (:func:`render_body`).
 Each pixel averages ``S`` sub-pixel rays (sample 0 at the pixel centre), which gives the partial-coverage pixels a real
 camera shows along the outline; the truth labels are those of the centre ray.
+
+Several lamps add up: the ambient of the room is the sum of the lamps' ambients, and each lamp's direct light reaches a
+point unless the body hides that lamp. A room point hidden from at least one lamp is labelled shadow.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numba
@@ -21,6 +25,8 @@ SUBPIXEL_OFFSETS = np.array([[0.0, 0.0], [-0.3, -0.3], [0.3, -0.3], [-0.3, 0.3],
 
 LABEL_ROOM, LABEL_SHADOW, LABEL_CLOTHES, LABEL_SKIN0 = 0, 1, 2, 3
 _FAR = 1e30  # fastmath assumes no infinities
+#: Period (metres along the body) of a striped shirt's bands, when render_body is not told otherwise.
+STRIPE_PERIOD = 0.05
 
 
 @dataclass(frozen=True)
@@ -61,7 +67,9 @@ class RoomView:
     rays_in_world: npt.NDArray[np.float32]  # (H, W, S, 3) unit directions
     room_points_in_world: npt.NDArray[np.float32]  # (H, W, S, 3)
     room_lit: npt.NDArray[np.float32]  # (H, W, S, 3) BGR radiance, lamp visible
-    room_dark: npt.NDArray[np.float32]  # (H, W, S, 3) BGR radiance, lamp hidden by the body
+    room_dark: npt.NDArray[np.float32]  # (H, W, S, 3) BGR radiance, every lamp hidden by the body (ambient only)
+    room_direct: npt.NDArray[np.float32]  # (H, W, S, L, 3) BGR radiance each lamp adds where it is not hidden
+    lights: tuple[Light, ...]  # the L lamps the room was lit with; render_body must be given the same
 
     def empty_image(self) -> npt.NDArray[np.float32]:
         """The empty studio, ``(H, W, 3)`` BGR float radiance (0..1)."""
@@ -76,15 +84,24 @@ def pixel_rays(camera: Camera, offsets: npt.NDArray[np.float64] = SUBPIXEL_OFFSE
     return camera.rays(uv)
 
 
+def lamp_tuple(light: Light | Sequence[Light]) -> tuple[Light, ...]:
+    """One lamp or several, as a non-empty tuple."""
+    lights = (light,) if isinstance(light, Light) else tuple(light)
+    if not lights or not all(isinstance(lamp, Light) for lamp in lights):
+        raise ValueError(f"expected a Light or a non-empty sequence of Lights, got {light!r}")
+    return lights
+
+
 def trace_room(
     camera: Camera, room_half_size: tuple[float, float], room_height: float,
-    albedo_at: "callable", light: Light, *, offsets: npt.NDArray[np.float64] = SUBPIXEL_OFFSETS,
+    albedo_at: "callable", light: Light | Sequence[Light], *, offsets: npt.NDArray[np.float64] = SUBPIXEL_OFFSETS,
 ) -> RoomView:
-    """Trace the camera's rays to the walls, floor and ceiling of the box room.
+    """Trace the camera's rays to the walls, floor and ceiling of the box room, lit by one lamp or several.
 
     ``albedo_at(surface, points (N, 3)) -> (N, 3)`` gives the texture; surfaces are 0 floor, 1 ceiling, 2 wall x-,
     3 wall x+, 4 wall y-, 5 wall y+.
     """
+    lights = lamp_tuple(light)
     rays = pixel_rays(camera, offsets)
     origin = camera.centre_in_world
     hx, hy = room_half_size
@@ -108,12 +125,20 @@ def trace_room(
         if sel.any():
             albedo[sel] = albedo_at(s, points[sel])
     n_sub = rays.shape[2]
-    lamp = np.tile(light.sample_positions(n_sub), (rays.shape[0] * rays.shape[1], 1))
-    to_lamp = lamp - points
-    dist = np.sqrt(np.sum(to_lamp**2, axis=1))
-    direct = light.direct(np.sum(normals * to_lamp, axis=1) / dist, dist)
-    lit = albedo * (light.ambient + direct)[:, None]
-    dark = albedo * light.ambient
+    directs = []
+    for lamp_light in lights:
+        lamp = np.tile(lamp_light.sample_positions(n_sub), (rays.shape[0] * rays.shape[1], 1))
+        to_lamp = lamp - points
+        dist = np.sqrt(np.sum(to_lamp**2, axis=1))
+        directs.append(lamp_light.direct(np.sum(normals * to_lamp, axis=1) / dist, dist))
+    ambient = sum(lamp_light.ambient for lamp_light in lights)
+    # summed in this order, one lamp gives exactly the radiance the single-lamp renderer gave
+    total = ambient + directs[0]
+    for direct in directs[1:]:
+        total = total + direct
+    lit = albedo * total[:, None]
+    dark = albedo * ambient
+    direct_each = albedo[:, None, :] * np.stack(directs, axis=1)[:, :, None]
     shape = rays.shape
     return RoomView(
         camera=camera,
@@ -121,6 +146,8 @@ def trace_room(
         room_points_in_world=points.reshape(shape).astype(np.float32),
         room_lit=lit.reshape(shape).astype(np.float32),
         room_dark=dark.reshape(shape).astype(np.float32),
+        room_direct=direct_each.reshape(shape[:3] + (len(lights), 3)).astype(np.float32),
+        lights=lights,
     )
 
 
@@ -143,28 +170,59 @@ def bounding_spheres(capsules: npt.NDArray[np.float64], ellipsoids: npt.NDArray[
 def render_body(
     view: RoomView, capsules: npt.NDArray[np.float64], capsule_albedo: npt.NDArray[np.float64],
     capsule_label: npt.NDArray[np.int8], ellipsoids: npt.NDArray[np.float64],
-    ellipsoid_albedo: npt.NDArray[np.float64], ellipsoid_label: npt.NDArray[np.int8], light: Light,
+    ellipsoid_albedo: npt.NDArray[np.float64], ellipsoid_label: npt.NDArray[np.int8], light: Light | Sequence[Light],
     *, out_image: npt.NDArray[np.float32], out_label: npt.NDArray[np.uint8],
+    capsule_stripe_albedo: npt.NDArray[np.float64] | None = None, capsule_striped: npt.NDArray[np.bool_] | None = None,
+    ellipsoid_stripe_albedo: npt.NDArray[np.float64] | None = None,
+    ellipsoid_striped: npt.NDArray[np.bool_] | None = None, stripe_period: float = STRIPE_PERIOD,
 ) -> None:
     """Render one frame of one camera into ``out_image`` ((H, W, 3) float32 BGR radiance) and ``out_label`` ((H, W)).
 
-    Labels (centre ray): 0 room in light, 1 room in the body's shadow, 2 clothes, 3 + k skin part k (PART_NAMES).
-    Primitive labels: -1 clothes, k >= 0 skin part.
+    Labels (centre ray): 0 room lit by every lamp, 1 room in the body's shadow of at least one lamp, 2 clothes,
+    3 + k skin part k (PART_NAMES). Primitive labels: -1 clothes, k >= 0 skin part. ``light`` must be the lamp (or
+    lamps) ``view`` was traced with.
+
+    Striped primitives (``*_striped``, default none) alternate their albedo with ``*_stripe_albedo`` in bands
+    ``stripe_period`` metres wide along the primitive: along a capsule's axis, along an ellipsoid's local z (up the
+    torso), so the stripes are horizontal on a standing person and move with the body.
     """
     h, w, n_sub, _ = view.rays_in_world.shape
     if out_image.shape != (h, w, 3) or out_label.shape != (h, w):
         raise ValueError(f"output buffers must be ({h}, {w}, 3) and ({h}, {w}), got {out_image.shape}, {out_label.shape}")
+    lights = lamp_tuple(light)
+    if lights != view.lights:
+        raise ValueError(f"render_body was given lamps {lights} but the room was traced with {view.lights}")
+    if not stripe_period > 0:
+        raise ValueError(f"stripe_period must be positive, got {stripe_period}")
+    cap_stripes, cap_striped = _stripes_of(capsule_albedo, capsule_stripe_albedo, capsule_striped, "capsule")
+    ell_stripes, ell_striped = _stripes_of(ellipsoid_albedo, ellipsoid_stripe_albedo, ellipsoid_striped, "ellipsoid")
     cap_bs, ell_bs, body_bs = bounding_spheres(capsules, ellipsoids)
+    lamps = np.stack([lamp.sample_positions(n_sub) for lamp in lights])
     _render_kernel(
         view.rays_in_world, np.ascontiguousarray(view.camera.centre_in_world, np.float64),
-        view.room_points_in_world, view.room_lit, view.room_dark,
+        view.room_points_in_world, view.room_lit, view.room_dark, view.room_direct,
         np.ascontiguousarray(capsules, np.float64), np.ascontiguousarray(capsule_albedo, np.float64),
-        np.ascontiguousarray(capsule_label, np.int64), cap_bs,
+        np.ascontiguousarray(capsule_label, np.int64), cap_bs, cap_stripes, cap_striped,
         np.ascontiguousarray(ellipsoids, np.float64), np.ascontiguousarray(ellipsoid_albedo, np.float64),
-        np.ascontiguousarray(ellipsoid_label, np.int64), ell_bs, body_bs,
-        light.sample_positions(n_sub), light.intensity, light.ambient, light.reference_distance, light.falloff,
-        out_image, out_label,
+        np.ascontiguousarray(ellipsoid_label, np.int64), ell_bs, ell_stripes, ell_striped, body_bs,
+        lamps, np.array([lamp.intensity for lamp in lights]), float(sum(lamp.ambient for lamp in lights)),
+        np.array([lamp.reference_distance for lamp in lights]), np.array([lamp.falloff for lamp in lights]),
+        float(stripe_period), out_image, out_label,
     )
+
+
+def _stripes_of(albedo: npt.NDArray[np.float64], stripe_albedo: npt.NDArray[np.float64] | None,
+                striped: npt.NDArray[np.bool_] | None, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    n = len(albedo)
+    if (stripe_albedo is None) != (striped is None):
+        raise ValueError(f"give both {kind}_stripe_albedo and {kind}_striped, or neither")
+    if stripe_albedo is None:
+        return np.ascontiguousarray(albedo, np.float64), np.zeros(n, np.int64)
+    stripe_albedo, striped = np.asarray(stripe_albedo), np.asarray(striped)
+    if stripe_albedo.shape != (n, 3) or striped.shape != (n,):
+        raise ValueError(f"{kind}_stripe_albedo must be ({n}, 3) and {kind}_striped ({n},), "
+                         f"got {stripe_albedo.shape} and {striped.shape}")
+    return np.ascontiguousarray(stripe_albedo, np.float64), striped.astype(np.int64)
 
 
 # --- kernel ----------------------------------------------------------------------------------------------------------
@@ -271,9 +329,11 @@ def _lamp_hidden(px, py, pz, lx, ly, lz, caps, cap_bs, ells, ell_bs, body_bs):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _render_kernel(rays, origin, room_points, room_lit, room_dark, caps, cap_alb, cap_lab, cap_bs,
-                   ells, ell_alb, ell_lab, ell_bs, body_bs, lamp, intensity, ambient, d0, falloff, out_img, out_label):
+def _render_kernel(rays, origin, room_points, room_lit, room_dark, room_direct, caps, cap_alb, cap_lab, cap_bs,
+                   cap_alb2, cap_str, ells, ell_alb, ell_lab, ell_bs, ell_alb2, ell_str, body_bs,
+                   lamp, intensity, ambient, d0, falloff, period, out_img, out_label):
     h, w, n_sub = rays.shape[0], rays.shape[1], rays.shape[2]
+    n_lamps = lamp.shape[0]
     ox, oy, oz = origin[0], origin[1], origin[2]
     inv = 1.0 / n_sub
     for row in numba.prange(h):
@@ -300,20 +360,36 @@ def _render_kernel(rays, origin, room_points, room_lit, room_dark, caps, cap_alb
                             t = _ellipsoid_hit(ox, oy, oz, dx, dy, dz, ells[i])
                             if t > 0.0 and t < best:
                                 best, kind, idx = t, 1, i
-                lx, ly, lz = lamp[s, 0], lamp[s, 1], lamp[s, 2]
                 if kind < 0:
                     px, py, pz = room_points[row, col, s, 0], room_points[row, col, s, 1], room_points[row, col, s, 2]
-                    hidden = _lamp_hidden(px, py, pz, lx, ly, lz, caps, cap_bs, ells, ell_bs, body_bs)
-                    if hidden:
+                    n_hidden = 0
+                    # direct light of the lamps the body does not hide, for the partly shadowed case
+                    part0 = room_dark[row, col, s, 0]
+                    part1 = room_dark[row, col, s, 1]
+                    part2 = room_dark[row, col, s, 2]
+                    for k in range(n_lamps):
+                        if _lamp_hidden(px, py, pz, lamp[k, s, 0], lamp[k, s, 1], lamp[k, s, 2],
+                                        caps, cap_bs, ells, ell_bs, body_bs):
+                            n_hidden += 1
+                        else:
+                            part0 += room_direct[row, col, s, k, 0]
+                            part1 += room_direct[row, col, s, k, 1]
+                            part2 += room_direct[row, col, s, k, 2]
+                    # fully lit and fully dark take the precomputed sums, as the one-lamp renderer did (same pixels)
+                    if n_hidden == 0:
+                        acc0 += room_lit[row, col, s, 0]
+                        acc1 += room_lit[row, col, s, 1]
+                        acc2 += room_lit[row, col, s, 2]
+                    elif n_hidden == n_lamps:
                         acc0 += room_dark[row, col, s, 0]
                         acc1 += room_dark[row, col, s, 1]
                         acc2 += room_dark[row, col, s, 2]
                     else:
-                        acc0 += room_lit[row, col, s, 0]
-                        acc1 += room_lit[row, col, s, 1]
-                        acc2 += room_lit[row, col, s, 2]
+                        acc0 += part0
+                        acc1 += part1
+                        acc2 += part2
                     if s == 0:
-                        label = 1 if hidden else 0
+                        label = 1 if n_hidden > 0 else 0
                     continue
                 px, py, pz = ox + best * dx, oy + best * dy, oz + best * dz
                 if kind == 0:
@@ -324,6 +400,10 @@ def _render_kernel(rays, origin, room_points, room_lit, room_dark, caps, cap_alb
                     nx, ny, nz = px - (c[0] + u * bax), py - (c[1] + u * bay), pz - (c[2] + u * baz)
                     a0, a1, a2 = cap_alb[idx, 0], cap_alb[idx, 1], cap_alb[idx, 2]
                     part = cap_lab[idx]
+                    if cap_str[idx] != 0:
+                        along = u * np.sqrt(bax * bax + bay * bay + baz * baz)
+                        if int(np.floor(along / period)) % 2 != 0:
+                            a0, a1, a2 = cap_alb2[idx, 0], cap_alb2[idx, 1], cap_alb2[idx, 2]
                 else:
                     e = ells[idx]
                     qx = (e[3] * (px - e[0]) + e[6] * (py - e[1]) + e[9] * (pz - e[2])) / (e[12] * e[12])
@@ -334,16 +414,22 @@ def _render_kernel(rays, origin, room_points, room_lit, room_dark, caps, cap_alb
                     nz = e[9] * qx + e[10] * qy + e[11] * qz
                     a0, a1, a2 = ell_alb[idx, 0], ell_alb[idx, 1], ell_alb[idx, 2]
                     part = ell_lab[idx]
+                    if ell_str[idx] != 0:
+                        up = qz * e[14] * e[14]  # the local z of the hit point, metres
+                        if int(np.floor(up / period)) % 2 != 0:
+                            a0, a1, a2 = ell_alb2[idx, 0], ell_alb2[idx, 1], ell_alb2[idx, 2]
                 nn = np.sqrt(nx * nx + ny * ny + nz * nz)
                 nx, ny, nz = nx / nn, ny / nn, nz / nn
-                tx, ty, tz = lx - px, ly - py, lz - pz
-                d2 = tx * tx + ty * ty + tz * tz
-                cosl = (nx * tx + ny * ty + nz * tz) / np.sqrt(d2)
                 shade = ambient
-                if cosl > 0.0:
-                    qx2, qy2, qz2 = px + 2e-3 * nx, py + 2e-3 * ny, pz + 2e-3 * nz
-                    if not _lamp_hidden(qx2, qy2, qz2, lx, ly, lz, caps, cap_bs, ells, ell_bs, body_bs):
-                        shade += intensity * cosl * (d0 / max(np.sqrt(d2), 1.0)) ** falloff
+                for k in range(n_lamps):
+                    lx, ly, lz = lamp[k, s, 0], lamp[k, s, 1], lamp[k, s, 2]
+                    tx, ty, tz = lx - px, ly - py, lz - pz
+                    d2 = tx * tx + ty * ty + tz * tz
+                    cosl = (nx * tx + ny * ty + nz * tz) / np.sqrt(d2)
+                    if cosl > 0.0:
+                        qx2, qy2, qz2 = px + 2e-3 * nx, py + 2e-3 * ny, pz + 2e-3 * nz
+                        if not _lamp_hidden(qx2, qy2, qz2, lx, ly, lz, caps, cap_bs, ells, ell_bs, body_bs):
+                            shade += intensity[k] * cosl * (d0[k] / max(np.sqrt(d2), 1.0)) ** falloff[k]
                 acc0 += a0 * shade
                 acc1 += a1 * shade
                 acc2 += a2 * shade

@@ -1,13 +1,17 @@
-"""The synthetic capture studio: room, cameras, lamp, and the take writer.
+"""The synthetic capture studio: room, cameras, lamps, floors, the camera model, and the take writer.
 
 World frame: metres, z up, floor at z = 0, the capture volume centred on the origin. The person faces the two front
 cameras (at y ~ -4 m); two side cameras look in from x ~ -3.7 m and x ~ +3.9 m, not exactly symmetric. A calibration
 board lies on the floor beside the person, and the room's walls are papered with posters so that the background has
 structure, as a real studio's does.
+
+What the person wears, the lighting, the floor and the camera model come from the take's
+:class:`~vhcap.synth.appearance.Appearance`; the default is the studio as it always was, pixel for pixel.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -24,12 +28,21 @@ from vhcap import CAMERA_FPS, JOINT_NAMES, PART_NAMES
 from vhcap.calib import Camera, Rig, save_rig
 from vhcap.formats import take as take_io
 from vhcap.synth import motions
-from vhcap.synth.body import POINT_NAMES, BodyShape, dress
+from vhcap.synth.appearance import (
+    CLOTH_BGR,
+    HAIR_BGR,
+    SKIN_TONES,
+    Appearance,
+    CameraModel,
+    Look,
+)
+from vhcap.synth.body import POINT_NAMES, BodyShape, Clothing, dress
 from vhcap.synth.render import (
     LABEL_CLOTHES,
     LABEL_SHADOW,
     LABEL_SKIN0,
     Light,
+    STRIPE_PERIOD,
     RoomView,
     render_body,
     trace_room,
@@ -97,13 +110,38 @@ _POSTERS = {  # surface -> list of (u0, u1, z0, z1, BGR), u along the wall
 _WALL_BASE = {2: (0.62, 0.70, 0.70), 3: (0.66, 0.66, 0.60), 4: (0.58, 0.62, 0.66), 5: (0.72, 0.72, 0.68)}
 
 
-def studio_albedo(surface: int, points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Texture of the room (BGR albedo 0..1) at ``points`` (N, 3) on ``surface`` (see :func:`trace_room`)."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    if surface == 0:  # floor: grey tiles, grout lines every 0.6 m, the calibration board
+def _floor_albedo(floor: str, x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """The floor covering without the board, ``(N, 3)`` BGR albedo."""
+    if floor == "tiles":  # grey tiles, grout lines every 0.6 m
         base = np.array([0.50, 0.54, 0.57]) * (1.0 + 0.07 * _smooth_noise(x, y) + 0.06 * (_grain(x, y, 0.01) - 0.5))[:, None]
         grout = (np.abs(np.mod(x + 0.3, 0.6) - 0.3) > 0.292) | (np.abs(np.mod(y + 0.3, 0.6) - 0.3) > 0.292)
         base[grout] *= 0.75
+        return base
+    if floor == "green":  # a green carpet: fine pile speckle, faint large-scale wear, no lines
+        pile = 0.14 * (_grain(x, y, 0.004) - 0.5) + 0.08 * (_grain(x + 0.37, y, 0.011) - 0.5)
+        return np.array([0.16, 0.36, 0.19]) * (1.0 + 0.05 * _smooth_noise(x, y) + pile)[:, None]
+    if floor == "wood":  # planks 0.14 m wide along x, each its own tone and offset grain, dark joints
+        plank = np.floor(y / 0.14)
+        tone = 0.8 + 0.4 * _grain(plank, plank, 1.0)
+        along = x + 1.7 * _grain(plank, 3.0 * plank, 1.0)  # the grain pattern starts anew on every plank
+        grain = np.sin(55.0 * along + 9.0 * _smooth_noise(0.3 * along, y)) * np.sin(7.0 * along + 3.0 * plank)
+        base = np.array([0.16, 0.30, 0.48]) * (tone * (1.0 + 0.12 * grain + 0.04 * _smooth_noise(x, y)))[:, None]
+        joint = (np.abs(np.mod(y, 0.14) - 0.07) > 0.066) | (np.abs(np.mod(along, 1.2) - 0.6) > 0.596)
+        base[joint] *= 0.55
+        return base
+    if floor == "plain":  # nearly textureless light grey: the hard case for a texture-based background model
+        return np.tile([0.60, 0.61, 0.62], (len(x), 1)) * (1.0 + 0.01 * _smooth_noise(x, y))[:, None]
+    raise ValueError(f"floor must be tiles, green, wood or plain, got {floor!r}")
+
+
+def studio_albedo(surface: int, points: npt.NDArray[np.float64], *, floor: str = "tiles") -> npt.NDArray[np.float64]:
+    """Texture of the room (BGR albedo 0..1) at ``points`` (N, 3) on ``surface`` (see :func:`trace_room`).
+
+    ``floor`` picks the floor covering (:data:`vhcap.synth.appearance.FLOORS`); the calibration board lies on all.
+    """
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    if surface == 0:  # floor: its covering, then the calibration board
+        base = _floor_albedo(floor, x, y)
         bx, by, ncol, nrow, sq = BOARD
         margin = 0.5 * sq
         on_board = (x > bx - margin) & (x < bx + ncol * sq + margin) & (y > by - margin) & (y < by + nrow * sq + margin)
@@ -125,9 +163,10 @@ def studio_albedo(surface: int, points: npt.NDArray[np.float64]) -> npt.NDArray[
     return base
 
 
-def trace_studio(rig: Rig, light: Light) -> list[RoomView]:
-    """The empty studio as each camera of ``rig`` sees it."""
-    return [trace_room(cam, ROOM_HALF_SIZE, ROOM_HEIGHT, studio_albedo, light) for cam in rig.cameras]
+def trace_studio(rig: Rig, light: Light | tuple[Light, ...], *, floor: str = "tiles") -> list[RoomView]:
+    """The empty studio, lit by ``light`` (one lamp or several), as each camera of ``rig`` sees it."""
+    albedo = functools.partial(studio_albedo, floor=floor)
+    return [trace_room(cam, ROOM_HALF_SIZE, ROOM_HEIGHT, albedo, light) for cam in rig.cameras]
 
 
 # --- takes -----------------------------------------------------------------------------------------------------------
@@ -146,8 +185,15 @@ class TakeSettings:
     background_frames: int = 40
     noise: float = 1.0  # sensor noise scale (1 = a decent webcam in good light)
     exposure_drift: float = 0.0  # relative gain change over the take (auto-exposure creep), e.g. 0.05
+    #: The main lamp. ``appearance.lighting`` moves it (unless its direction is "default"), scales it by its level and
+    #: may add a second lamp (see :meth:`~vhcap.synth.appearance.Lighting.lamps`); an explicit lamp here is the base.
     light: Light = field(default_factory=Light)
     bvh_unit: str | None = None
+    appearance: Appearance = field(default_factory=Appearance)
+
+    def lamps(self) -> tuple[Light, ...]:
+        """The lamps the take is lit with."""
+        return self.appearance.lighting.lamps(self.light)
 
 
 def take_poses(settings: TakeSettings, shape: BodyShape) -> tuple[npt.NDArray[np.float64], int]:
@@ -165,20 +211,116 @@ def take_poses(settings: TakeSettings, shape: BodyShape) -> tuple[npt.NDArray[np
     return motions.with_init(motion, settings.fps, shape, init_seconds=settings.init_seconds)
 
 
-def sensor_image(radiance: npt.NDArray[np.float32], gain: float, noise: float, rng: np.random.Generator) -> np.ndarray:
-    """Linear sensor: radiance 0..1 to 8-bit with shot and read noise."""
+def look_clothing(look: Look) -> Clothing:
+    """The body's colours and hair for a named look."""
+    return Clothing(
+        skin=SKIN_TONES[look.skin], shirt=CLOTH_BGR[look.shirt], trousers=CLOTH_BGR[look.trousers],
+        stripes=CLOTH_BGR[look.stripe_colour] if look.shirt_pattern == "stripes" else None,
+        hair=look.hair, hair_bgr=HAIR_BGR.get(look.hair, (0.0, 0.0, 0.0)),
+    )
+
+
+def sensor_image(
+    radiance: npt.NDArray[np.float32], gain: float | npt.NDArray[np.float32], noise: float, rng: np.random.Generator,
+    *, offset_dn: npt.NDArray[np.float32] | None = None,
+) -> np.ndarray:
+    """Linear sensor: radiance 0..1 to 8-bit with shot and read noise.
+
+    ``gain`` is a number or an array broadcasting to the image (per row, per channel); ``offset_dn`` adds levels after
+    the noise (the camera model's chroma noise), ``(H, W, 3)``.
+    """
     dn = radiance * (255.0 * gain)
     if noise > 0:
         sigma = noise * np.sqrt(1.0 + 0.015 * dn)
         dn = dn + sigma * rng.standard_normal(dn.shape, dtype=np.float32)
+    if offset_dn is not None:
+        dn = dn + offset_dn
     return np.clip(dn + 0.5, 0, 255).astype(np.uint8)
 
 
-def video_writer(path: Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), float(fps), size)
+#: Rolling shutter: the rows are read out over this fraction of the frame period. Not a whole number of 100 Hz cycles
+#: per readout at 30 fps (2.7), so the flicker also changes each frame's mean level, as on a real webcam.
+ROLLING_READOUT = 0.8
+MAINS_FLICKER_HZ = 100.0
+
+
+class CameraEffects:
+    """The camera model of one video: static vignetting, per-frame flicker bands, exposure, white balance and chroma
+    noise, drawn from ``rng`` (the take's camera-model stream, not the sensor noise's)."""
+
+    def __init__(self, model: CameraModel, size: tuple[int, int], fps: float, rng: np.random.Generator) -> None:
+        w, h = size
+        self.model, self.fps, self.rng = model, fps, rng
+        self.identity = model == CameraModel(codec=model.codec)
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((u - 0.5 * (w - 1)) ** 2 + (v - 0.5 * (h - 1)) ** 2) / (0.25 * ((w - 1) ** 2 + (h - 1) ** 2))
+        self.vignette = (1.0 - model.vignetting * r2)[..., None].astype(np.float32)  # 1 - vignetting at the corners
+        self.row_time = (ROLLING_READOUT / fps) * np.arange(h, dtype=np.float32) / h
+        self.phase = float(rng.uniform(0.0, 2 * np.pi))  # the camera is not locked to the mains
+        # the chroma noise's coarse grid: blotches about a tenth of the image wide
+        self.grid = (max(2, round(10 * h / w)) + 1, 11)
+
+    def image(self, radiance: npt.NDArray[np.float32], frame: int, gain: float, noise: float,
+              noise_rng: np.random.Generator) -> np.ndarray:
+        """One 8-bit frame of ``radiance`` at frame index ``frame``."""
+        if self.identity:
+            return sensor_image(radiance, gain, noise, noise_rng)
+        m = self.model
+        h, w = radiance.shape[:2]
+        light = np.float32(1.0)
+        if m.flicker > 0:
+            t = frame / self.fps + self.row_time
+            light = (1.0 + m.flicker * np.sin(2 * np.pi * MAINS_FLICKER_HZ * t + self.phase)).astype(np.float32)
+            light = light[:, None, None]
+        exposure = 1.0 + m.exposure_jitter * self.rng.standard_normal()
+        balance = 1.0 + m.white_balance_jitter * self.rng.standard_normal(3)
+        total = (light * self.vignette * np.float32(gain * exposure) * balance.astype(np.float32)).astype(np.float32)
+        offset = None
+        if m.chroma_noise > 0:
+            coarse = self.rng.standard_normal(self.grid + (3,)).astype(np.float32)
+            # bicubic upsampling smooths the cells' variance away; 1.6 brings the sd back to about chroma_noise
+            offset = 1.6 * m.chroma_noise * cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+        return sensor_image(radiance, total, noise, noise_rng, offset_dn=offset)
+
+
+#: H.264 fourccs to try; in an .mp4 OpenCV maps H264 and X264 to avc1 anyway, so one probe answers for all three.
+_H264_FOURCCS = ("avc1",)
+
+
+@functools.cache
+def _inter_frame_fourcc() -> str:
+    """The first H.264 fourcc OpenCV's writer can encode here, else mp4v (MPEG-4 part 2: also inter-frame, with
+    motion-compensated P frames; the pip wheels of OpenCV ship no H.264 encoder)."""
+    import tempfile  # only when a take first asks for an inter-frame codec
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for fourcc in _H264_FOURCCS:
+            writer = cv2.VideoWriter(str(Path(tmp) / "probe.mp4"), cv2.VideoWriter_fourcc(*fourcc), 30.0, (64, 48))
+            ok = writer.isOpened()
+            writer.release()
+            if ok:
+                return fourcc
+    log.info("no H.264 encoder in this OpenCV: inter-frame takes use mp4v (MPEG-4 part 2)")
+    return "mp4v"
+
+
+def video_writer(path: Path, fps: float, size: tuple[int, int], codec: str = "mjpg") -> cv2.VideoWriter:
+    """A writer of ``codec`` ("mjpg": .avi, "h264": .mp4, see :func:`_inter_frame_fourcc`) at ``path``."""
+    if codec not in ("mjpg", "h264"):
+        raise ValueError(f"codec must be mjpg or h264, got {codec!r}")
+    fourcc = "MJPG" if codec == "mjpg" else _inter_frame_fourcc()
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size)
     if not writer.isOpened():
-        raise RuntimeError(f"{path}: OpenCV cannot open an MJPG video writer here")
+        raise RuntimeError(f"{path}: OpenCV cannot open a {fourcc} video writer here")
     return writer
+
+
+def _video_path(folder: Path, camera: str, model: CameraModel) -> Path:
+    """Where a camera's video goes; a stale one in another container is removed, since readers take the first found."""
+    for suffix in (".avi", ".mp4", ".mkv", ".mov"):
+        if suffix != model.suffix:
+            (folder / f"{camera}{suffix}").unlink(missing_ok=True)
+    return folder / f"{camera}{model.suffix}"
 
 
 def make_take(
@@ -195,11 +337,17 @@ def make_take(
     if settings.background_frames < 1:
         raise ValueError("background_frames must be at least 1")
     t0 = time.perf_counter()
+    appearance = settings.appearance
     rig = studio_rig(settings.size, settings.n_cameras)
     poses, n_init = take_poses(settings, shape)
-    views = trace_studio(rig, settings.light)
+    lamps = settings.lamps()
+    views = trace_studio(rig, lamps, floor=appearance.floor)
+    clothing = look_clothing(appearance.look)
     n_frames, n_cams = len(poses), len(rig.cameras)
     rng = np.random.default_rng(settings.seed)
+    # the camera model draws from its own stream, so the sensor noise stays that of the default studio's take
+    effects_rng = np.random.default_rng([settings.seed, 0xCA3E7A])
+    model = appearance.camera
 
     (out / "videos").mkdir(parents=True, exist_ok=True)
     (out / "background").mkdir(parents=True, exist_ok=True)
@@ -207,32 +355,39 @@ def make_take(
 
     for cam, view in zip(rig.cameras, views):
         empty = view.empty_image()
-        writer = video_writer(out / "background" / f"{cam.name}.avi", settings.fps, settings.size)
-        for _ in range(settings.background_frames):
-            writer.write(sensor_image(empty, 1.0, settings.noise, rng))
+        effects = CameraEffects(model, settings.size, settings.fps, effects_rng)
+        writer = video_writer(_video_path(out / "background", cam.name, model), settings.fps, settings.size,
+                              model.codec)
+        for b in range(settings.background_frames):
+            writer.write(effects.image(empty, b, 1.0, settings.noise, rng))
         writer.release()
 
     silhouettes = np.zeros((n_frames, n_cams, h, w // 8), np.uint8)
     shadows = np.zeros_like(silhouettes)
     part_masks = np.zeros((n_frames, n_cams, len(PART_NAMES), h, w // 8), np.uint8)
-    prims0 = dress(poses[0], shape)
+    prims0 = dress(poses[0], shape, clothing)
     capsules = np.zeros((n_frames,) + prims0.capsules.shape)
     ellipsoids = np.zeros((n_frames,) + prims0.ellipsoids.shape)
     part_centres = np.zeros((n_frames, len(PART_NAMES), 3))
     image = np.zeros((h, w, 3), np.float32)
     label = np.zeros((h, w), np.uint8)
-    writers = [video_writer(out / "videos" / f"{cam.name}.avi", settings.fps, settings.size) for cam in rig.cameras]
+    take_effects = [CameraEffects(model, settings.size, settings.fps, effects_rng) for _ in rig.cameras]
+    writers = [video_writer(_video_path(out / "videos", cam.name, model), settings.fps, settings.size, model.codec)
+               for cam in rig.cameras]
     try:
         for f in range(n_frames):
-            prims = dress(poses[f], shape)
+            prims = dress(poses[f], shape, clothing)
             capsules[f], ellipsoids[f], part_centres[f] = prims.capsules, prims.ellipsoids, prims.part_centres
             gain = 1.0 + settings.exposure_drift * f / max(n_frames - 1, 1)
             for c, view in enumerate(views):
                 render_body(
                     view, prims.capsules, prims.capsule_albedo, prims.capsule_part, prims.ellipsoids,
-                    prims.ellipsoid_albedo, prims.ellipsoid_part, settings.light, out_image=image, out_label=label,
+                    prims.ellipsoid_albedo, prims.ellipsoid_part, lamps, out_image=image, out_label=label,
+                    capsule_stripe_albedo=prims.capsule_stripe_albedo, capsule_striped=prims.capsule_striped,
+                    ellipsoid_stripe_albedo=prims.ellipsoid_stripe_albedo, ellipsoid_striped=prims.ellipsoid_striped,
+                    stripe_period=STRIPE_PERIOD,
                 )
-                writers[c].write(sensor_image(image, gain, settings.noise, rng))
+                writers[c].write(take_effects[c].image(image, f, gain, settings.noise, rng))
                 silhouettes[f, c] = np.packbits(label >= LABEL_CLOTHES, axis=-1)
                 shadows[f, c] = np.packbits(label == LABEL_SHADOW, axis=-1)
                 for k in range(len(PART_NAMES)):
@@ -268,7 +423,7 @@ def studio_version() -> str:
     import hashlib
 
     h = hashlib.sha256()
-    for name in ("body.py", "motions.py", "render.py", "studio.py"):
+    for name in ("appearance.py", "body.py", "motions.py", "render.py", "studio.py"):
         h.update((Path(__file__).parent / name).read_bytes())
     return h.hexdigest()[:12]
 
