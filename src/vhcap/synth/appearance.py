@@ -18,7 +18,7 @@ if TYPE_CHECKING:  # studio imports this module, so the reverse import waits for
     from vhcap.synth.studio import TakeSettings
 
 from vhcap.synth.body import SHIRT_BGR, SKIN_BGR, TROUSERS_BGR
-from vhcap.synth.render import STRIPE_PERIOD, Light
+from vhcap.synth.render import Light
 
 #: Cloth colours, linear BGR albedo. ``blue`` and ``green`` are the studio's shirt and trousers; ``beige`` sits close to
 #: the studio skin on purpose (a costume a skin detector has to tell apart by shading and outline, not hue).
@@ -86,7 +86,7 @@ class Look:
 
     shirt: str = "blue"
     trousers: str = "green"
-    shirt_pattern: str = "plain"  # "stripes": horizontal bands of ``shirt`` and ``stripe_colour``, STRIPE_PERIOD wide
+    shirt_pattern: str = "plain"  # "stripes": horizontal bands of ``shirt`` and ``stripe_colour``, render.STRIPE_PERIOD wide
     stripe_colour: str = "white"
     skin: str = "studio"
     hair: str = "none"  # HAIR_STYLES: hair and caps are clothes-labelled primitives over the top and back of the head
@@ -235,7 +235,8 @@ def matrix_settings(
     name: str, *, size: tuple[int, int] = (320, 240), frames: int = 60, motion: str = "mix", seed: int = 0,
 ) -> TakeSettings:
     """Take settings of the matrix variant ``name`` (a :data:`MATRIX` key)."""
-    from vhcap.synth.studio import TakeSettings  # studio imports this module: the import waits until it is needed
+    # studio imports this module, so this import waits until it is needed
+    from vhcap.synth.studio import TakeSettings
 
     if name not in MATRIX:
         raise ValueError(f"unknown appearance variant {name!r}; known: {', '.join(MATRIX)}")

@@ -41,8 +41,8 @@ from vhcap.synth.render import (
     LABEL_CLOTHES,
     LABEL_SHADOW,
     LABEL_SKIN0,
-    Light,
     STRIPE_PERIOD,
+    Light,
     RoomView,
     render_body,
     trace_room,
@@ -107,7 +107,8 @@ _POSTERS = {  # surface -> list of (u0, u1, z0, z1, BGR), u along the wall
     5: [(-3.0, -1.6, 1.0, 2.1, (0.80, 0.50, 0.20)), (-0.7, 0.7, 1.3, 2.4, (0.30, 0.45, 0.75)),
         (1.8, 2.9, 0.0, 2.1, (0.25, 0.35, 0.50)), (3.2, 4.0, 0.9, 1.7, (0.45, 0.75, 0.70))],
 }
-_WALL_BASE = {2: (0.62, 0.70, 0.70), 3: (0.66, 0.66, 0.60), 4: (0.58, 0.62, 0.66), 5: (0.72, 0.72, 0.68)}
+#: Base paint of the four walls (surfaces 2..5), BGR albedo, before noise and posters.
+WALL_BASE = {2: (0.62, 0.70, 0.70), 3: (0.66, 0.66, 0.60), 4: (0.58, 0.62, 0.66), 5: (0.72, 0.72, 0.68)}
 
 
 def _floor_albedo(floor: str, x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -153,7 +154,7 @@ def studio_albedo(surface: int, points: npt.NDArray[np.float64], *, floor: str =
     if surface == 1:
         return np.tile([0.80, 0.80, 0.80], (len(points), 1)) * (1.0 + 0.03 * _smooth_noise(x, y))[:, None]
     u = y if surface in (2, 3) else x
-    base = np.tile(np.array(_WALL_BASE[surface]), (len(points), 1))
+    base = np.tile(np.array(WALL_BASE[surface]), (len(points), 1))
     base *= (1.0 + 0.04 * _smooth_noise(u, z) + 0.05 * (_grain(u, z, 0.02) - 0.5))[:, None]
     for u0, u1, z0, z1, colour in _POSTERS[surface]:
         sel = (u > u0) & (u < u1) & (z > z0) & (z < z1)
