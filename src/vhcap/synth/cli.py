@@ -66,8 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Render a synthetic take of vhcap's four-camera studio: a person of realistic size in clothes of two "
             "colours with skin-coloured head, hands and bare feet, lit by a lamp that casts a shadow on the floor, seen "
-            "by two front and two side cameras with mild lens distortion, sensor noise and MJPG compression. The take "
-            "starts with 1 s of the init pose. Writes OUT/rig.toml, OUT/videos/*.avi, OUT/background/*.avi and "
+            "by two front and two side cameras with mild lens distortion, sensor noise and MJPG compression; --look and the "
+            "appearance flags change the clothes, skin, hair, lamps, floor and camera model. The take "
+            "starts with 1 s of the init pose. Writes OUT/rig.toml, OUT/videos/*.avi (.mp4 with --codec h264), OUT/background/*.avi and "
             "OUT/truth.npz (joints, silhouettes, shadows, skin parts, body primitives)."
         ),
         epilog="examples:\n  vhcap-synth --out take --sheet\n"
