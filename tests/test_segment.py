@@ -245,7 +245,10 @@ def test_a_slow_exposure_drift_does_not_turn_the_frame_foreground(tiny_take):
         return out.mean()
 
     assert last_fraction(SegmentParams()) < 0.01
-    assert last_fraction(SegmentParams(drift_rate=0.0)) > 0.3  # what the update is for
+    # either the drift update or the gain following alone keeps up with a global creep; without both it fails
+    assert last_fraction(SegmentParams(follow_gain=False)) < 0.01
+    assert last_fraction(SegmentParams(drift_rate=0.0)) < 0.01
+    assert last_fraction(SegmentParams(drift_rate=0.0, follow_gain=False)) > 0.3
 
 
 # --- cleanup ---------------------------------------------------------------------------------------------------------
@@ -471,3 +474,64 @@ def test_parameter_checks_name_the_field(tmp_path):
     toml.write_text('[segment]\ntau_lower = [1\n')
     with pytest.raises(SegmentError, match="studio.toml: not valid TOML"):
         load_params(toml)
+
+
+def test_a_lamp_switched_on_is_relearned_not_taken_as_the_person(tiny_take):
+    # The empty studio; at frame 20 the light jumps by 40 % (a lamp switched on). The frame must not become
+    # foreground: the jump is measured on the previous frame's background and the model relearned once.
+    background = read_video(Take(tiny_take).background_path("cam_0"))
+    model = background_from_frames(background, camera="cam_0")
+
+    def fractions(params):
+        seg = Segmenter(model, params)
+        out = np.empty(background.shape[1:3], np.uint8)
+        result = []
+        for i in range(40):
+            gain = 1.0 if i < 20 else 1.4
+            frame = np.clip(background[i % len(background)] * gain + 0.5, 0, 255).astype(np.uint8)
+            seg.segment(frame, out=out)
+            result.append(out.mean())
+        return np.array(result), seg.relearned
+
+    followed, relearned = fractions(SegmentParams())
+    assert relearned == 1
+    assert followed.max() < 0.01
+    # without following the gain the whole frame turns foreground after the jump (what the relearning is for)
+    blind, _ = fractions(SegmentParams(follow_gain=False))
+    assert blind[25:].min() > 0.5
+
+
+def test_gain_samples_kernel_matches_numpy():
+    from vhcap.stages.segment import _gain_samples_kernel
+
+    rng = np.random.default_rng(3)
+    h, w = 31, 43
+    frame = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+    mean = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    codes = rng.integers(0, 3, (h, w)).astype(np.uint8)
+    pixels = rng.choice(h * w, 200, replace=False).astype(np.int64)
+    ratios = np.full((3, len(pixels)), np.nan, np.float32)
+    counts = _gain_samples_kernel(frame, mean, codes, pixels, ratios)
+    for c in range(3):
+        keep = pixels[(codes.reshape(-1)[pixels] == 0) & (mean.reshape(-1, 3)[pixels, c] > 16)]
+        expected = frame.reshape(-1, 3)[keep, c] / mean.reshape(-1, 3)[keep, c]
+        assert counts[c] == len(keep)
+        # float32 division in both: equal to rounding of one operation
+        np.testing.assert_allclose(ratios[c, : counts[c]], expected, rtol=1e-6)
+
+
+def test_the_gain_of_a_jittering_camera_is_followed(tiny_take):
+    # per-frame exposure jitter of 3 % (more than a webcam's): the measured gain follows it to within 1 %
+    background = read_video(Take(tiny_take).background_path("cam_0"))
+    seg = Segmenter(background_from_frames(background, camera="cam_0"))
+    out = np.empty(background.shape[1:3], np.uint8)
+    rng = np.random.default_rng(0)
+    errors = []
+    for i in range(30):
+        gain = 1.0 + 0.03 * rng.standard_normal()
+        frame = np.clip(background[i % len(background)] * gain + 0.5, 0, 255).astype(np.uint8)
+        seg.segment(frame, out=out)
+        if i > 0:
+            errors.append(abs(seg.gain.mean() * np.prod(seg.mean.mean() / seg.model.mean.mean()) - gain))
+        assert out.mean() < 0.01
+    assert np.median(errors) < 0.01

@@ -57,11 +57,16 @@ from vhcap.stages.background import (
     BackgroundModel,
     background_from_video,
 )
+from vhcap.stages.shadow import SHADOW_METHODS, FloorViews, resolve_shadows
 
 if TYPE_CHECKING:
     from vhcap.formats.take import Take
 
 log = logging.getLogger(__name__)
+
+#: A global gain that has crept this far from the background is folded into it (its mean scaled, its ranges
+#: recomputed: ~1 ms at 640x480, so not every frame).
+_FOLD_GAIN = 0.05
 
 #: Codes of the three-way labels (:meth:`Segmenter.segment` with ``labels=``).
 LABEL_BACKGROUND, LABEL_SHADOW, LABEL_FOREGROUND = 0, 1, 2
@@ -108,6 +113,17 @@ class SegmentParams:
     drift_rate: float = 0.01
     #: The drift update visits every ``drift_every``-th row per frame (its rate scaled to match).
     drift_every: int = 32
+    #: How an in-between pixel is told from a cast shadow: "paper" (hue and brightness alone, one camera) or
+    #: "views" (also the floor point behind it as the other cameras see it, :mod:`vhcap.stages.shadow`). A
+    #: :class:`Segmenter` is one camera and applies the paper's test; the multi-camera callers
+    #: (:func:`segment_take`, the capture client) apply "views".
+    shadows: str = "paper"
+    #: Follow the camera's global gain frame by frame (exposure and white-balance jitter, mains flicker): the
+    #: per-channel median ratio of frame to background over pixels that were background in the previous frame.
+    follow_gain: bool = True
+    #: A global change beyond this fraction (a lamp switched on or off, an exposure jump) relearns the background
+    #: (its mean scaled by the measured gain) instead of turning the frame into foreground.
+    relearn_gain: float = 0.12
 
     def __post_init__(self) -> None:
         def bad(field: str, why: str) -> SegmentError:
@@ -141,6 +157,10 @@ class SegmentParams:
             raise bad("drift_rate", "need 0 <= drift_rate < 1")
         if self.drift_every < 1:
             raise bad("drift_every", "must be >= 1")
+        if not 0 < self.relearn_gain < 1:
+            raise bad("relearn_gain", "need 0 < relearn_gain < 1")
+        if self.shadows not in SHADOW_METHODS:
+            raise bad("shadows", f"must be one of {', '.join(SHADOW_METHODS)}")
 
     @classmethod
     def from_dict(cls, table: dict, *, where: str = "segment parameters") -> SegmentParams:
@@ -225,9 +245,21 @@ class Segmenter:
             self._edge_weights = (1.0, 0.0)
         self._smoothed = np.empty((h, w), np.float32)
         self.frames_seen = 0
+        # gain samples: a sparse grid of pixels (every 7th row and column, ~1/49 of the image)
+        rows, cols = np.mgrid[3:h:7, 3:w:7]
+        self._gain_pixels = (rows * w + cols).ravel().astype(np.int64)
+        self._gain_ratios = np.empty((3, len(self._gain_pixels)), np.float32)
+        self._gain_lut = np.empty((1, 256, 3), np.uint8)
+        self._scaled = np.empty((h, w, 3), np.uint8)
+        self._have_codes = False
+        #: Global gain of the last frame against the background, per channel (B, G, R).
+        self.gain = np.ones(3)
+        #: How many times a sudden global change relearned the background.
+        self.relearned = 0
 
     def reset(self) -> None:
-        """Forget the drift: back to the model's mean."""
+        """Forget the drift and any relearning: back to the model's mean."""
+        self._have_codes = False
         self.mean = np.array(self.model.mean, np.float32, order="C")
         _ranges_kernel(self.mean, self.sigma, float(self.params.tau_lower), float(self.params.tau_upper),
                        self.ranges)
@@ -247,9 +279,8 @@ class Segmenter:
                 labels: npt.NDArray[np.uint8] | None = None, update: bool = True) -> npt.NDArray[np.uint8]:
         """The cleaned 0/1 silhouette ``(H, W)`` uint8 of a BGR uint8 frame ``(H, W, 3)``; optionally the
         three-way labels of the classification (before cleanup) into ``labels``."""
-        frame = self._frame_in(frame)
-        out = self._classify(frame, out, labels, update)
-        self._clean(out, frame)
+        out = self._classify(self._frame_in(frame), out, labels, update)
+        self._clean(out, self.frame_used)
         return out
 
     def clean(self, mask: npt.NDArray[np.uint8], frame: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
@@ -299,6 +330,10 @@ class Segmenter:
                   update: bool) -> np.ndarray:
         out = self._out(out, "out")
         codes = self._out(labels, "labels") if labels is not None else self._codes
+        if self.params.follow_gain:
+            frame = self._follow_gain(frame, update)
+        #: The frame the last classification saw (divided by the measured gain): what cleanup compares.
+        self.frame_used = frame
         if self._upper:
             _range_codes_kernel(frame, self.ranges, codes)
         else:
@@ -314,7 +349,45 @@ class Segmenter:
                                   p.drift_every)
         _codes_to_mask(codes, out)
         self.frames_seen += 1
+        if codes is not self._codes:
+            np.copyto(self._codes, codes)
+        self._have_codes = True
         return out
+
+    def _follow_gain(self, frame: np.ndarray, update: bool) -> np.ndarray:
+        """The frame divided by its global gain against the background (or the background relearned if the gain
+        jumped); see ``follow_gain`` and ``relearn_gain``."""
+        if not self._have_codes:
+            return frame
+        counts = _gain_samples_kernel(frame, self.mean, self._codes, self._gain_pixels, self._gain_ratios)
+        if counts.min() < 50:
+            # the person (or a change) fills the view, or it is dark: too little background to measure the gain on
+            return frame
+        gain = np.ones(3)
+        for c in range(3):
+            samples = self._gain_ratios[c, : counts[c]]
+            samples.sort()  # in place: nothing allocated per frame
+            gain[c] = float(samples[counts[c] // 2])
+        sudden = np.abs(gain / self.gain - 1.0).max() > self.params.relearn_gain
+        self.gain = gain
+        if update and (sudden or np.abs(gain - 1.0).max() > _FOLD_GAIN):
+            # fold the gain into the background: at once after a jump, quietly once a creep has added up
+            self.mean *= gain.astype(np.float32)
+            _ranges_kernel(self.mean, self.sigma, float(self.params.tau_lower), float(self.params.tau_upper),
+                           self.ranges)
+            self.gain = np.ones(3)
+            if sudden:
+                self.relearned += 1
+                log.warning("camera %s: the light changed at once (gain %s against the background): background "
+                            "relearned", self.camera, np.round(gain, 3).tolist())
+            return frame
+        if np.abs(gain - 1.0).max() < 0.004:  # less than one level at full scale: nothing to correct
+            return frame
+        levels = np.arange(256, dtype=np.float64)
+        for c in range(3):
+            self._gain_lut[0, :, c] = np.clip(levels / gain[c] + 0.5, 0, 255).astype(np.uint8)
+        cv2.LUT(frame, self._gain_lut, dst=self._scaled)
+        return self._scaled
 
     def _out(self, array: np.ndarray | None, name: str) -> np.ndarray:
         h, w = self.shape
@@ -350,6 +423,10 @@ def segment_take(take: "Take", *, params: SegmentParams | None = None,
             raise BackgroundError(f"camera {n!r}: background is {s.shape[1]}x{s.shape[0]}, camera {names[0]!r}'s is "
                                   f"{w}x{h}; the take's cameras must share one image size")
     streams = [iter_frames(take.video_path(n)) for n in names]
+    views = None
+    if segmenters[0].params.shadows == "views":
+        views = FloorViews.of([take.rig[n] for n in names])
+        labels = np.empty((len(names), h, w), np.uint8)
     index = 0
     try:
         while True:
@@ -363,13 +440,31 @@ def segment_take(take: "Take", *, params: SegmentParams | None = None,
                     raise BackgroundError(f"{take.root}: the take's videos have no frames")
                 return
             masks = np.empty((len(names), h, w), np.uint8)
-            for c, (s, frame) in enumerate(zip(segmenters, frames)):
-                s.segment(frame, out=masks[c])
+            if views is None:
+                for c, (s, frame) in enumerate(zip(segmenters, frames)):
+                    s.segment(frame, out=masks[c])
+            else:
+                segment_views(segmenters, frames, views, out=masks, labels=labels)
             yield index, masks
             index += 1
     finally:
         for s in streams:
             s.close()
+
+
+def segment_views(segmenters: Sequence[Segmenter], frames: Sequence[np.ndarray], views: FloorViews, *,
+                  out: np.ndarray, labels: np.ndarray | None = None, update: bool = True) -> np.ndarray:
+    """Cleaned 0/1 silhouettes ``(C, H, W)`` of one frame of several cameras (``views``' order), cast shadows told
+    from cloth by the other views (:func:`vhcap.stages.shadow.resolve_shadows`): classify each, resolve, clean."""
+    if labels is None:
+        labels = np.empty(out.shape, np.uint8)
+    for c, (s, frame) in enumerate(zip(segmenters, frames)):
+        s.classify(frame, out=out[c], labels=labels[c], update=update)
+    used = [s.frame_used for s in segmenters]
+    resolve_shadows(labels, used, [s.mean for s in segmenters], views, out=out)
+    for s, frame, mask in zip(segmenters, used, out):
+        s.clean(mask, frame)
+    return out
 
 
 def camera_order(take: "Take", cameras: Sequence[str] | None) -> list[str]:
@@ -511,6 +606,26 @@ def _hue_kernel(frame, mean, cos2_hue, hue_min2, alpha_lo, alpha_hi, codes, row_
             brightness = (nb2 > 0.0) & ((dot < alpha_lo * nb2) | (dot > alpha_hi * nb2))
             k = code[p]
             code[p] = k + np.uint8((k == 1) & (hue | brightness))
+
+
+@numba.njit(cache=True)
+def _gain_samples_kernel(frame, mean, codes, pixels, ratios):
+    """ratios[c, :counts[c]] = frame / mean in channel c at the sample ``pixels`` (flat) whose code is background
+    and whose mean is above 16 levels (dark pixels are all noise); returns counts (3,) int64."""
+    f = frame.reshape(-1)
+    m = mean.reshape(-1)
+    code = codes.reshape(-1)
+    counts = np.zeros(3, np.int64)
+    for k in range(pixels.size):
+        p = pixels[k]
+        if code[p] != 0:
+            continue
+        for c in range(3):
+            mu = m[3 * p + c]
+            if mu > 16.0:
+                ratios[c, counts[c]] = np.float32(f[3 * p + c]) / mu
+                counts[c] += 1
+    return counts
 
 
 @numba.njit(cache=True)
