@@ -13,6 +13,7 @@ from vhcap.formats.take import Take
 from vhcap.tools.bench import STAGES
 from vhcap.tools.demo import run_demo
 from vhcap.tools.evaluate import evaluate
+from vhcap.tools.matrix import format_table, matrix_rows, run_matrix
 from vhcap.tools.soak import main_soak
 
 
@@ -36,9 +37,27 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--grid", type=int, default=64, help="voxels per axis (default: 64)")
     de.add_argument("--frames", type=int, default=None, help="motion frames (default: the whole motion)")
     de.add_argument("--json", action="store_true", help="print the figures as JSON rows")
-    ev = sub.add_parser("eval", help="score a take against its truth",
-                        description="Score what the pipeline produces on a synthetic take against truth.npz.")
-    ev.add_argument("take", type=Path, help="take folder (from vhcap-synth)")
+    ev = sub.add_parser("eval", help="score a take against its truth, or the whole appearance matrix",
+                        description="Score what the pipeline produces on a synthetic take against truth.npz. "
+                                    "With --matrix, render (once, into the take cache) every look of the studio's "
+                                    "appearance matrix (vhcap-synth --list-looks: clothes, skin tones, hair, lamps, "
+                                    "floors, a webcam-like camera) and score silhouettes and hulls on each, with the "
+                                    "paper's shadow test and with the test by the other views: one table row per "
+                                    "variant, figures under the targets marked *.",
+                        epilog="examples:\n  vhcap eval take\n  vhcap eval --matrix\n"
+                               "  vhcap eval --matrix --size 160x120 --frames 20 --variants studio,charcoal_navy",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    ev.add_argument("take", type=Path, nargs="?", help="take folder (from vhcap-synth); not with --matrix")
+    ev.add_argument("--matrix", action="store_true", help="score the appearance matrix instead of one take")
+    ev.add_argument("--size", type=console.pair_arg("WIDTHxHEIGHT", "320x240"), default=(320, 240), metavar="WxH",
+                    help="--matrix: image size of the rendered variants (default: 320x240)")
+    ev.add_argument("--frames", type=int, default=60,
+                    help="--matrix: motion frames per variant after the 1 s init pose (default: 60)")
+    ev.add_argument("--variants", default=None, metavar="A,B,...",
+                    help="--matrix: only these variants (default: all)")
+    ev.add_argument("--cache", type=Path, default=None,
+                    help="--matrix: where rendered variants are kept (default: $VHCAP_CACHE/takes or "
+                         "~/.cache/vhcap/takes)")
     ev.add_argument("--json", action="store_true", help="print a JSON list of {name, value, unit} rows")
     ke = sub.add_parser("keys", help="make CURVE keys for an authenticated capture network",
                         description="Make a server key pair and client key pairs for vhcap-server/vhcap-client "
@@ -85,7 +104,31 @@ def main(argv: list[str] | None = None) -> int:
                     f"server.key_secret to the server only), authorized/ (to the server), clients/ (one "
                     f"client_<i>.key_secret to each client PC)")
         return 0
+    if args.command == "eval" and args.matrix:
+        if args.take is not None:
+            return console.fail("give either a take folder or --matrix, not both")
+        if args.frames < 1:
+            return console.fail(f"--frames must be at least 1, got {args.frames}")
+        variants = None if args.variants is None else [v.strip() for v in args.variants.split(",") if v.strip()]
+
+        def progress(name: str, done: int, total: int) -> None:
+            if name:
+                console.say(f"[{done + 1}/{total}] {name}: rendering (if not cached) and scoring")
+
+        try:
+            scores = run_matrix(variants, size=args.size, frames=args.frames, cache=args.cache, progress=progress)
+        except ValueError as exc:
+            return console.fail(str(exc))
+        if args.json:
+            console.print_rows(matrix_rows(scores), as_json=True)
+        else:
+            print(f"vhcap eval --matrix: {len(scores)} variants at {args.size[0]}x{args.size[1]}, "
+                  f"{args.frames} motion frames")
+            print(format_table(scores))
+        return 0
     if args.command == "eval":
+        if args.take is None:
+            return console.fail("give a take folder (from vhcap-synth), or --matrix")
         try:
             rows = evaluate(Take(args.take))
         except ValueError as exc:

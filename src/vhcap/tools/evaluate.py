@@ -139,7 +139,7 @@ def _true_body(truth, frame: int, grid) -> np.ndarray:
     return body
 
 
-def _true_mask_frames(take: Take, frames: Sequence[int]) -> Iterator[tuple[int, np.ndarray]]:
+def true_mask_frames(take: Take, frames: Sequence[int]) -> Iterator[tuple[int, np.ndarray]]:
     for frame in frames:
         yield frame, take.truth.silhouettes(frame)
 
@@ -152,7 +152,7 @@ def hull_body_voxels_kept_true_masks(take: Take, *, resolution: int = HULL_RESOL
                                      frames: Sequence[int] | None = None) -> float:
     """Of the voxels whose centre lies inside the true body, the fraction the hull of the *true* masks keeps."""
     frames = hull_frames(take) if frames is None else frames
-    return hull_counts(take, _true_mask_frames(take, frames), resolution=resolution, frames=frames).kept_fraction
+    return hull_counts(take, true_mask_frames(take, frames), resolution=resolution, frames=frames).kept_fraction
 
 
 def hull_body_voxels_kept(take: Take, *, resolution: int = HULL_RESOLUTION, frames: Sequence[int] | None = None,
@@ -165,14 +165,14 @@ def hull_excess_volume_ratio(take: Take, *, resolution: int = HULL_RESOLUTION,
                              frames: Sequence[int] | None = None) -> float:
     """(hull - true body) / true body in voxels, with the true masks: what the views cannot carve away."""
     frames = hull_frames(take) if frames is None else frames
-    return hull_counts(take, _true_mask_frames(take, frames), resolution=resolution, frames=frames).excess_ratio
+    return hull_counts(take, true_mask_frames(take, frames), resolution=resolution, frames=frames).excess_ratio
 
 
 def score_hull(take: Take) -> list[Row]:
     """The visual hull against the true body: what it keeps with the true and with our masks, and its excess."""
     frames = hull_frames(take)
-    true = hull_counts(take, _true_mask_frames(take, frames), frames=frames)
-    nearest = hull_counts(take, _true_mask_frames(take, frames), frames=frames, sampling="nearest")
+    true = hull_counts(take, true_mask_frames(take, frames), frames=frames)
+    nearest = hull_counts(take, true_mask_frames(take, frames), frames=frames, sampling="nearest")
     ours = hull_counts(take, _segmented_frames(take), frames=frames)
     where = f"{HULL_RESOLUTION}^3 voxels over the studio box, {true.frames} frames"
     return [
