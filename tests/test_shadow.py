@@ -6,7 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vhcap.stages.shadow import NOT_SEEN, FloorViews, ShadowError, ShadowParams, _vote_kernel, resolve_shadows
+from vhcap.stages.shadow import (
+    NOT_SEEN,
+    FloorViews,
+    ShadowError,
+    ShadowParams,
+    _vote_kernel,
+    resolve_shadows,
+)
 from vhcap.synth.studio import studio_rig
 
 

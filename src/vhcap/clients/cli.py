@@ -6,6 +6,7 @@ import argparse
 import logging
 import socket
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from vhcap import console
@@ -17,7 +18,8 @@ from vhcap.formats.video import FrameSource, VideoError, parse_source
 from vhcap.formats.wire import WireError
 from vhcap.stages import background as bg
 from vhcap.stages.background import BackgroundError
-from vhcap.stages.segment import SegmentError, load_params
+from vhcap.stages.segment import SegmentError, SegmentParams, load_params
+from vhcap.stages.shadow import SHADOW_METHODS
 
 log = logging.getLogger("vhcap.client")
 
@@ -62,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CURVE keys from `vhcap keys` (server/server.key and clients/<name>.key_secret)")
     p.add_argument("--key-name", default=None, help="this client's key in DIR/clients (default: the only one)")
     p.add_argument("--segment-config", type=Path, default=None, help="TOML with a [segment] table of thresholds")
+    p.add_argument("--shadows", choices=SHADOW_METHODS, default=None,
+                   help="how a cast shadow is told from dark or grey cloth: 'paper' (hue and brightness) or 'views' "
+                        "(also the floor point behind the pixel as this client's other camera sees it); default: the "
+                        "--segment-config's, else paper")
     p.add_argument("--wait", type=float, default=60.0, metavar="SECONDS",
                    help="give up when the server has been unreachable this long at the start (default: 60; the "
                         "client may start before its server). A server that is reachable but busy is always waited "
@@ -123,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             return console.fail(f"{calib} has no camera {', '.join(unknown)} (it has {', '.join(rig.names)})")
         params = load_params(args.segment_config) if args.segment_config else None
+        if args.shadows is not None:
+            params = replace(params if params is not None else SegmentParams(), shadows=args.shadows)
         models = [_background(backgrounds[i] if backgrounds else None, s, v, args.background_frames)
                   for i, (s, v) in enumerate(zip(sources, views))]
         frame_sources = [FrameSource(s, name=v, size=args.size, fps=args.fps) for s, v in zip(sources, views)]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -20,7 +20,8 @@ from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.messages import ClientFrame
 from vhcap.stages.background import BackgroundModel
 from vhcap.stages.carve import Carver, build_projection_tables
-from vhcap.stages.segment import Segmenter, SegmentParams
+from vhcap.stages.segment import Segmenter, SegmentParams, segment_views
+from vhcap.stages.shadow import FloorViews
 
 log = logging.getLogger(__name__)
 N_PARTS = len(PART_NAMES)
@@ -48,9 +49,12 @@ class ClientPipeline:
         self.views = tuple(c.name for c in cameras)
         self.grid = grid
         self.segmenters = [Segmenter(bg, params) for bg in backgrounds]
+        # the views' shadow test uses the client's own cameras: a client sees the floor from its views only
+        self.floor_views = FloorViews.of(self.cameras) if self.segmenters[0].params.shadows == "views" else None
         self.carver = Carver(build_projection_tables(self.cameras, grid), method=carve_method)
         w, h = cameras[0].size
         self.masks = np.empty((len(cameras), h, w), np.uint8)
+        self._labels = np.empty((len(cameras), h, w), np.uint8)
         self.hull = np.empty(grid.shape, np.bool_)
         self._tracker_factory = tracker_factory
         self.tracker = tracker_factory(self.cameras) if tracker_factory is not None else None
@@ -69,6 +73,12 @@ class ClientPipeline:
             seg.segment(frame, out=self.masks[c], update=False)  # a foreground blob runs the cleanup paths too
             seg.frames_seen = seen
             frames.append(frame)
+        if self.floor_views is not None:
+            seen = [seg.frames_seen for seg in self.segmenters]
+            segment_views(self.segmenters, frames, self.floor_views, out=self.masks, labels=self._labels,
+                          update=False)
+            for seg, n in zip(self.segmenters, seen):
+                seg.frames_seen = n
         self.carver(self.masks, out=self.hull)
         rle.encode(self.hull, self.grid)
         if self._tracker_factory is not None:
@@ -84,8 +94,11 @@ class ClientPipeline:
         for this frame (:class:`FeaturePredictor`), None when the trigger brought none."""
         timings: dict[str, float] = {}
         t = time.perf_counter()
-        for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
-            seg.segment(frame, out=self.masks[c])
+        if self.floor_views is None:
+            for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
+                seg.segment(frame, out=self.masks[c])
+        else:
+            segment_views(self.segmenters, frames, self.floor_views, out=self.masks, labels=self._labels)
         t = _lap(timings, "segment", t)
         self.carver(self.masks, out=self.hull)
         t = _lap(timings, "carve", t)

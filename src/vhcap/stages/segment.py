@@ -42,9 +42,10 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator, Sequence
+from typing import TYPE_CHECKING
 
 import cv2
 import numba
@@ -407,7 +408,7 @@ def segment_frame(frame: npt.NDArray[np.uint8], model: BackgroundModel, *, param
     return Segmenter(model, params).segment(frame, labels=labels, update=False)
 
 
-def segment_take(take: "Take", *, params: SegmentParams | None = None,
+def segment_take(take: Take, *, params: SegmentParams | None = None,
                  cameras: list[str] | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Build each camera's background model from take.background_path(cam) and yield (frame_index, masks) with masks
     of shape (C, H, W) uint8 0/1, cameras in rig order, for every frame of the take's videos.
@@ -467,7 +468,7 @@ def segment_views(segmenters: Sequence[Segmenter], frames: Sequence[np.ndarray],
     return out
 
 
-def camera_order(take: "Take", cameras: Sequence[str] | None) -> list[str]:
+def camera_order(take: Take, cameras: Sequence[str] | None) -> list[str]:
     rig_names = list(take.rig.names)
     if cameras is None:
         return rig_names
