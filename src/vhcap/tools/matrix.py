@@ -21,7 +21,12 @@ from vhcap.stages.segment import SegmentParams, segment_take
 from vhcap.stages.shadow import SHADOW_METHODS
 from vhcap.synth.appearance import MATRIX, MATRIX_NOTES, matrix_settings
 from vhcap.synth.studio import cached_take
-from vhcap.tools.evaluate import SilhouetteTally, hull_counts, hull_frames, true_mask_frames
+from vhcap.tools.evaluate import (
+    SilhouetteTally,
+    hull_counts,
+    hull_frames,
+    true_mask_frames,
+)
 
 #: The figures of one variant and method, in table order: (key, column title).
 COLUMNS = (
