@@ -10,8 +10,8 @@ At 160x120 every IoU is lower than at 320x240 (the outline's pixels are a larger
 from __future__ import annotations
 
 import pytest
-
 from conftest import CACHE
+
 from vhcap.formats.take import Take
 from vhcap.synth.appearance import matrix_settings
 from vhcap.synth.studio import cached_take
