@@ -53,7 +53,9 @@ def reference_labels(frame, mean, sigma, p: SegmentParams):
     with np.errstate(divide="ignore", invalid="ignore"):
         cosine = dot / (norm_i * norm_b)
         angle = np.where((norm_i > 0) & (norm_b > 0), np.arccos(np.clip(cosine, -1.0, 1.0)), 0.0)  # no hue: 0
-        hue_changed = (angle > math.radians(p.tau_hue_deg)) & (norm_i * np.sin(angle) > p.hue_min_levels)
+        noise = np.sqrt(np.mean(s ** 2, axis=-1))  # per pixel, the RMS over channels of the floored sigma
+        hue_min = np.maximum(p.hue_min_levels, p.hue_min_sigma * noise)
+        hue_changed = (angle > math.radians(p.tau_hue_deg)) & (norm_i * np.sin(angle) > hue_min)
         if p.shadow_brightness is None:
             not_a_shadow = np.zeros_like(background)
         else:
@@ -87,7 +89,8 @@ def undecided_pixels(frame, mean, sigma, p: SegmentParams, margin=HUE_MARGIN):
     ni2, nb2 = (image ** 2).sum(axis=-1), (mu ** 2).sum(axis=-1)
     scale = ni2 * nb2 + 1.0
     near = np.abs(dot ** 2 - math.cos(math.radians(p.tau_hue_deg)) ** 2 * ni2 * nb2) <= margin * scale
-    near |= np.abs(ni2 * nb2 - dot ** 2 - p.hue_min_levels ** 2 * nb2) <= margin * scale
+    hue_min = np.maximum(p.hue_min_levels, p.hue_min_sigma * np.sqrt(np.mean(s ** 2, axis=-1)))
+    near |= np.abs(ni2 * nb2 - dot ** 2 - hue_min ** 2 * nb2) <= margin * scale
     if p.shadow_brightness is not None:
         for alpha in p.shadow_brightness:
             near |= np.abs(dot - alpha * nb2) <= margin * (nb2 + 1.0)
@@ -412,10 +415,15 @@ def test_segment_take_on_the_tiny_take(tiny_take):
 
 def test_segment_take_picks_cameras_in_rig_order(tiny_take):
     take = Take(tiny_take)
-    full = next(iter(segment_take(take)))[1]
-    index, some = next(iter(segment_take(take, cameras=["cam_3", "cam_1"])))
+    # one camera's masks do not depend on the others' with the paper's shadow test (with the views' they do: the
+    # other cameras vote)
+    paper = SegmentParams(shadows="paper")
+    full = next(iter(segment_take(take, params=paper)))[1]
+    index, some = next(iter(segment_take(take, cameras=["cam_3", "cam_1"], params=paper)))
     assert index == 0
     np.testing.assert_array_equal(some, full[[1, 3]])
+    views = next(iter(segment_take(take, cameras=["cam_3", "cam_1"])))[1]
+    assert views.shape == some.shape
     with pytest.raises(SegmentError, match="no camera 'cam_9' in the rig"):
         next(iter(segment_take(take, cameras=["cam_9"])))
 

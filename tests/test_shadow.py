@@ -61,34 +61,110 @@ def test_a_ray_that_meets_no_floor_within_reach_is_far(views):
     assert fv.far[0, (h // 2) * w + w // 2] == 1
 
 
-def _reference_votes(labels, lit, floor_pixel, far, textured):
-    n, n_pixels = labels.shape
-    out = np.zeros_like(labels)
+def _ratio(frame, mean, r, c):
+    """Brightness ratio over the 3x3 around (r, c), edges clamped (the kernel's rule, written plainly)."""
+    h, w = frame.shape[:2]
+    rows = np.clip(np.arange(r - 1, r + 2), 0, h - 1)
+    cols = np.clip(np.arange(c - 1, c + 2), 0, w - 1)
+    f = frame[np.ix_(rows, cols)].astype(np.float64)
+    m = mean[np.ix_(rows, cols)].astype(np.float64)
+    nb2 = (m * m).sum()
+    return (f * m).sum() / nb2 if nb2 > 0 else 0.0
+
+
+def _ncc(frame, mean, r, c, half):
+    """(ncc, background variance) of brightness over the window, cut at the edges."""
+    h, w = frame.shape[:2]
+    weights = np.array([0.114, 0.587, 0.299])
+    win = (slice(max(r - half, 0), min(r + half + 1, h)), slice(max(c - half, 0), min(c + half + 1, w)))
+    lf = (frame[win].astype(np.float64) * weights).sum(-1).ravel()
+    lb = (mean[win].astype(np.float64) * weights).sum(-1).ravel()
+    var_f, var_b = lf.var(), lb.var()
+    cov = ((lf - lf.mean()) * (lb - lb.mean())).mean()
+    return cov / np.sqrt(var_f * var_b) if var_f * var_b > 0 else 0.0, var_b
+
+
+def _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p: ShadowParams):
+    """The vote of every pixel, and where a float comparison lies within 1e-9 of its threshold (either is right)."""
+    n, h, w = labels.shape
+    out = np.zeros((n, h * w), np.uint8)
+    undecided = np.zeros((n, h * w), bool)
     for a in range(n):
-        for p in range(n_pixels):
-            if labels[a, p] == 2:
-                out[a, p] = 1
-            elif labels[a, p] == 1:
-                others_see_lit = any(floor_pixel[a, b, p] >= 0 and lit[b, floor_pixel[a, b, p]]
-                                     for b in range(n))
-                out[a, p] = int(others_see_lit or (far[a, p] and not textured[a, p]))
-    return out
+        for q_a in range(h * w):
+            code = labels[a].ravel()[q_a]
+            if code != 1:
+                out[a, q_a] = code == 2
+                continue
+            r, c = divmod(q_a, w)
+            seen = [(b, floor_pixel[a, b, q_a]) for b in range(n) if floor_pixel[a, b, q_a] >= 0]
+            if any(lit[b].ravel()[q] for b, q in seen):
+                out[a, q_a] = 1
+                continue
+            wide_between = [(b, q) for b, q in seen if wide[a, b, q_a] and labels[b].ravel()[q] == 1]
+            ratio_a = _ratio(frames[a], means[a], r, c)
+            diffs = [abs(_ratio(frames[b], means[b], *divmod(q, w)) - ratio_a) for b, q in wide_between]
+            if not far[a, q_a]:
+                if p.near_tolerance > 0:
+                    agree = sum(d <= p.near_tolerance for d in diffs)
+                    out[a, q_a] = (len(diffs) - agree) > agree
+                    undecided[a, q_a] = any(abs(d - p.near_tolerance) < 1e-9 for d in diffs)
+                continue
+            ncc, var_b = _ncc(frames[a], means[a], r, c, p.texture_window // 2)
+            textured = var_b >= p.texture_min_var and ncc > p.texture_min_ncc
+            undecided[a, q_a] = abs(ncc - p.texture_min_ncc) < 1e-9 or abs(var_b - p.texture_min_var) < 1e-9
+            if textured:
+                continue
+            out[a, q_a] = not any(d <= p.ratio_tolerance for d in diffs)
+            undecided[a, q_a] |= any(abs(d - p.ratio_tolerance) < 1e-9 for d in diffs)
+    return out, undecided
 
 
 @pytest.mark.parametrize("seed", range(4))
 def test_vote_kernel_matches_the_plain_loop(seed):
     rng = np.random.default_rng(seed)
-    n, n_pixels = 3, 97
-    labels = rng.integers(0, 3, (n, n_pixels)).astype(np.uint8)
-    lit = rng.integers(0, 2, (n, n_pixels)).astype(np.uint8)
-    floor_pixel = rng.integers(-1, n_pixels, (n, n, n_pixels)).astype(np.int32)
+    n, h, w = 3, 9, 11
+    p = ShadowParams(texture_window=3, texture_min_var=50.0, ratio_tolerance=0.15)
+    labels = rng.integers(0, 3, (n, h, w)).astype(np.uint8)
+    lit = (rng.random((n, h, w)) < 0.2).astype(np.uint8)
+    floor_pixel = rng.integers(-1, h * w, (n, n, h * w)).astype(np.int32)
     for a in range(n):
         floor_pixel[a, a] = NOT_SEEN
-    far = (rng.random((n, n_pixels)) < 0.3).astype(np.uint8)
-    textured = (rng.random((n, n_pixels)) < 0.5).astype(np.uint8)
-    out = np.empty_like(labels)
-    _vote_kernel(labels, lit, floor_pixel, far, textured, out)
-    np.testing.assert_array_equal(out, _reference_votes(labels, lit, floor_pixel, far, textured))
+    far = (rng.random((n, h * w)) < 0.5).astype(np.uint8)
+    wide = (rng.random((n, n, h * w)) < 0.7).astype(np.uint8)
+    means = rng.uniform(40, 200, (n, h, w, 3)).astype(np.float32)
+    # frames: the background darkened by a smooth factor (shadow-like) plus noise, so that all rules fire
+    frames = np.clip(means * rng.uniform(0.3, 1.1, (n, h, w, 1)) + rng.normal(0, 15, (n, h, w, 3)), 0, 255)
+    frames = frames.astype(np.uint8)
+    out = np.empty((n, h * w), np.uint8)
+    _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), floor_pixel, far, wide, frames.reshape(n, -1),
+                 means.reshape(n, -1), w, p.ratio_tolerance, True, p.near_tolerance, p.texture_window // 2,
+                 p.texture_min_ncc, p.texture_min_var, out)
+    expected, undecided = _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p)
+    assert undecided.mean() < 0.01
+    np.testing.assert_array_equal(out[~undecided], expected[~undecided])
+    # the case exercises every rule: some in-between pixels end as shadow, some as body, near and far
+    between = labels.reshape(n, -1) == 1
+    for where in (far == 1, far == 0):
+        assert 0 < expected[between & where].mean() < 1
+
+
+def test_kernel_texture_test_is_the_whole_image_one_away_from_edges():
+    from vhcap.stages.shadow import _keeps_texture_at, keeps_texture
+
+    rng = np.random.default_rng(7)
+    h, w = 20, 24
+    mean = rng.uniform(30, 220, (h, w, 3)).astype(np.float32)
+    frame = np.clip(mean * 0.5 + rng.normal(0, 8, (h, w, 3)), 0, 255).astype(np.uint8)
+    frame[:, w // 2:] = 90  # cloth: flat, no texture kept
+    p = ShadowParams()
+    whole = keeps_texture(frame, mean, p)
+    half = p.texture_window // 2
+    for r in range(half, h - half):
+        for c in range(half, w - half):
+            at = _keeps_texture_at(frame.reshape(-1), mean.reshape(-1), r * w + c, w, half, p.texture_min_ncc,
+                                   p.texture_min_var)
+            assert at == bool(whole[r, c]), (r, c)
+    assert whole[half:-half, half: w // 2 - half].all() and not whole[:, w // 2 + half:].any()
 
 
 def test_edges_no_in_between_pixels_and_nothing_seen(views):
@@ -101,11 +177,13 @@ def test_edges_no_in_between_pixels_and_nothing_seen(views):
     labels[:, 10:20, 10:20] = 2
     out = resolve_shadows(labels, frames, means, fv)
     np.testing.assert_array_equal(out, labels // 2)
-    # every pixel in between and no camera showing lit floor: nothing near is foreground, far pixels with no
-    # texture to keep are
+    # every pixel in between, darkened alike everywhere, no camera showing lit floor: every pixel is shadow, except
+    # far ones (no texture to keep here) that no wide-angle view sees
     labels[:] = 1
     out = resolve_shadows(labels, frames, means, fv)
-    np.testing.assert_array_equal(out.reshape(n, -1), fv.far)
+    confirmable = ((fv.floor_pixel >= 0) & (fv.wide > 0)).any(axis=1)
+    np.testing.assert_array_equal(out.reshape(n, -1), fv.far & ~confirmable)
+    assert (fv.far & ~confirmable).any() and (fv.far & confirmable).any()
 
 
 def test_bad_inputs_are_refused(views):

@@ -92,6 +92,9 @@ class SegmentParams:
     tau_hue_deg: float = 6.0
     #: The hue test also needs |I| sin(angle) > hue_min_levels (in the dark a few levels of noise are a large angle).
     hue_min_levels: float = 0.0
+    #: ... and > hue_min_sigma times the pixel's noise (the RMS over channels of the floored sigma): the threshold
+    #: follows each camera's measured noise, so chroma noise in dim light is not taken for a change of hue (0: off).
+    hue_min_sigma: float = 3.0
     #: Floor on sigma: MJPG and sensor noise of a static pixel is rarely below 2 levels.
     sigma_floor: float = 2.0
     #: A shadow darkens by a factor in this range (the studio's umbra is ~0.3 of lit); None: no such condition.
@@ -115,10 +118,10 @@ class SegmentParams:
     #: The drift update visits every ``drift_every``-th row per frame (its rate scaled to match).
     drift_every: int = 32
     #: How an in-between pixel is told from a cast shadow: "paper" (hue and brightness alone, one camera) or
-    #: "views" (also the floor point behind it as the other cameras see it, :mod:`vhcap.stages.shadow`). A
-    #: :class:`Segmenter` is one camera and applies the paper's test; the multi-camera callers
-    #: (:func:`segment_take`, the capture client) apply "views".
-    shadows: str = "paper"
+    #: "views" (also the floor point behind it as the other cameras see it, :mod:`vhcap.stages.shadow`; on the
+    #: appearance matrix its median IoU is 0.92 against the paper's 0.83). A :class:`Segmenter` is one camera and
+    #: applies the paper's test; the multi-camera callers (:func:`segment_take`, the capture client) apply "views".
+    shadows: str = "views"
     #: Follow the camera's global gain frame by frame (exposure and white-balance jitter, mains flicker): the
     #: per-channel median ratio of frame to background over pixels that were background in the previous frame.
     follow_gain: bool = True
@@ -136,6 +139,8 @@ class SegmentParams:
             raise bad("tau_hue_deg", "need 0 <= tau_hue_deg <= 90")
         if not self.hue_min_levels >= 0:
             raise bad("hue_min_levels", "must be >= 0")
+        if not self.hue_min_sigma >= 0:
+            raise bad("hue_min_sigma", "must be >= 0")
         if not self.sigma_floor > 0:
             raise bad("sigma_floor", "must be positive (it keeps a noiseless pixel from making every change "
                                      "foreground)")
@@ -222,7 +227,9 @@ class Segmenter:
         self.ranges = np.empty((12 if self._upper else 6, h * w), np.uint8)
         self.reset()
         self._cos2_hue = math.cos(math.radians(p.tau_hue_deg)) ** 2
-        self._hue_min2 = float(p.hue_min_levels) ** 2
+        noise = np.sqrt(np.mean(self.sigma.astype(np.float64) ** 2, axis=2)).reshape(-1)
+        #: per pixel, the square of the least chroma distance the hue test counts (8-bit levels squared)
+        self._hue_min2 = np.maximum(float(p.hue_min_levels), float(p.hue_min_sigma) * noise) ** 2
         if p.shadow_brightness is None:
             self._alpha_lo, self._alpha_hi = 0.0, math.inf
         else:
@@ -603,7 +610,7 @@ def _hue_kernel(frame, mean, cos2_hue, hue_min2, alpha_lo, alpha_hi, codes, row_
             ni2 = i0 * i0 + i1 * i1 + i2 * i2
             dot2 = dot * dot
             # angle > tau_hue (dot >= 0 for colours) and |I|^2 sin^2(angle) = (ni2 nb2 - dot^2) / nb2 > hue_min^2
-            hue = (dot2 < cos2_hue * ni2 * nb2) & (ni2 * nb2 - dot2 > hue_min2 * nb2)
+            hue = (dot2 < cos2_hue * ni2 * nb2) & (ni2 * nb2 - dot2 > hue_min2[p] * nb2)
             brightness = (nb2 > 0.0) & ((dot < alpha_lo * nb2) | (dot > alpha_hi * nb2))
             k = code[p]
             code[p] = k + np.uint8((k == 1) & (hue | brightness))

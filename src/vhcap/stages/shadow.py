@@ -13,11 +13,15 @@ pixel in each other camera B (static tables, like carving's). A pixel the paper'
 - some other camera B sees the floor point as *lit background*: B's label there, and in its ``lit_erode_px``
   neighbourhood, is background (the erosion keeps a shadow's rim and the tables' half-pixel rounding from voting), or
 - its ray meets no floor within ``reach_m`` of the capture centre (a shirt seen against a wall, a torso whose ray
-  reaches the floor beyond the room), and the background behind it does not keep its texture there: a shadow on a
-  textured wall keeps the wall's pattern (normalised cross-correlation of frame and background brightness over a
-  ``texture_window`` square above ``texture_min_ncc``), cloth replaces it.
+  reaches the floor beyond the room), unless there is positive evidence of a shadow: the background behind it keeps
+  its texture (a shadow on a textured wall keeps the wall's pattern: normalised cross-correlation of frame and
+  background brightness over a ``texture_window`` square above ``texture_min_ncc``; cloth replaces it), or a camera
+  that looks at its floor point (within ``floor_extent_m``) from at least ``min_angle_deg`` away sees it in between
+  too, darkened by the same factor (the brightness ratio to the background, over 3x3, within ``ratio_tolerance``),
+  as a long shadow's far end is.
 
-Otherwise it stays shadow. What this cannot tell: a trouser pixel whose floor point every other view sees darkened
+Otherwise it stays shadow. Evidence *for* a shadow needs a camera far enough away: two cameras side by side see
+the same cloth along nearly the same rays, darkened alike. What this cannot tell: a trouser pixel whose floor point every other view sees darkened
 (by the real shadow) or hidden (by the body), and a shadow on a wall without texture. Both are measured by
 ``vhcap eval --matrix``, which reports this method beside the paper's.
 
@@ -43,6 +47,9 @@ _BACKGROUND, _SHADOW, _FOREGROUND = 0, 1, 2
 NOT_SEEN = -1
 
 SHADOW_METHODS = ("paper", "views")
+#: A frame whose brightness varies less than this (8-bit levels squared) over the window is flat: it kept no texture
+#: (and its correlation is rounding).
+_FLAT = 1e-3
 
 
 class ShadowError(ValueError):
@@ -64,6 +71,15 @@ class ShadowParams:
     texture_min_ncc: float = 0.5
     #: Background brightness variance (8-bit levels squared) over the window below which there is no texture to keep.
     texture_min_var: float = 4.0
+    #: Floor points further than this from the capture centre are not looked up in the other views (beyond any room).
+    floor_extent_m: float = 6.0
+    #: A camera confirms a far shadow only when its ray to the floor point is at least this far from the first's.
+    min_angle_deg: float = 20.0
+    #: ... and sees the floor point darkened by a factor within this of the first camera's.
+    ratio_tolerance: float = 0.1
+    #: Near pixels too: cloth when more wide-angle views see the floor point darkened by a factor further than this
+    #: from the first camera's than within it (0: off).
+    near_tolerance: float = 0.25
 
     def __post_init__(self) -> None:
         if not self.reach_m > 0:
@@ -76,6 +92,12 @@ class ShadowParams:
             raise ShadowError(f"shadow parameter texture_min_ncc = {self.texture_min_ncc!r}: need -1..1")
         if not self.texture_min_var >= 0:
             raise ShadowError(f"shadow parameter texture_min_var = {self.texture_min_var!r}: must be >= 0")
+        if not self.floor_extent_m >= self.reach_m:
+            raise ShadowError(f"shadow parameter floor_extent_m = {self.floor_extent_m!r}: must be >= reach_m")
+        if not 0 <= self.min_angle_deg < 90:
+            raise ShadowError(f"shadow parameter min_angle_deg = {self.min_angle_deg!r}: need 0..90")
+        if not self.ratio_tolerance > 0:
+            raise ShadowError(f"shadow parameter ratio_tolerance = {self.ratio_tolerance!r}: must be positive")
 
 
 @dataclass(frozen=True)
@@ -83,17 +105,20 @@ class FloorViews:
     """Static tables of a set of cameras sharing one image size.
 
     ``floor_pixel``: ``ndarray of shape (C, C, H W)`` int32, [a, b, p] the flat pixel of camera b that sees the floor
-    point behind pixel p of camera a (:data:`NOT_SEEN` if b cannot, and on the diagonal); ``far``: ``(C, H W)`` uint8,
-    1 where camera a's ray meets no floor within ``reach_m``.
+    point behind pixel p of camera a within ``floor_extent_m`` (:data:`NOT_SEEN` if b cannot, if there is no such
+    floor point, and on the diagonal); ``far``: ``(C, H W)`` uint8, 1 where camera a's ray meets no floor within
+    ``reach_m``; ``wide``: ``(C, C, H W)`` uint8, 1 where b's ray to that floor point is at least ``min_angle_deg``
+    from a's.
     """
 
     names: tuple[str, ...]
     size: tuple[int, int]
     floor_pixel: npt.NDArray[np.int32]
     far: npt.NDArray[np.uint8]
+    wide: npt.NDArray[np.uint8]
 
     @classmethod
-    def of(cls, cameras: Sequence[Camera], *, reach_m: float = ShadowParams.reach_m) -> FloorViews:
+    def of(cls, cameras: Sequence[Camera], params: ShadowParams = ShadowParams()) -> FloorViews:
         if len(cameras) < 1:
             raise ShadowError("the shadow test needs at least one camera")
         size = tuple(cameras[0].size)
@@ -107,14 +132,17 @@ class FloorViews:
         n = len(cameras)
         floor_pixel = np.full((n, n, h * w), NOT_SEEN, np.int32)
         far = np.ones((n, h * w), np.uint8)
+        wide = np.zeros((n, n, h * w), np.uint8)
+        cos_wide = np.cos(np.radians(params.min_angle_deg))
         for a, cam_a in enumerate(cameras):
             rays_in_world = cam_a.rays(pixels_uv)
             origin = cam_a.centre_in_world
             down = rays_in_world[:, 2] < -1e-9
             t = np.where(down, -origin[2] / np.where(down, rays_in_world[:, 2], -1.0), np.nan)
             floor_in_world = origin + t[:, None] * rays_in_world
-            near = down & (np.hypot(floor_in_world[:, 0], floor_in_world[:, 1]) <= reach_m)
-            far[a] = ~near
+            radius = np.where(down, np.hypot(floor_in_world[:, 0], floor_in_world[:, 1]), np.inf)
+            far[a] = ~(radius <= params.reach_m)
+            near = radius <= params.floor_extent_m  # the floor points looked up in the other views
             for b, cam_b in enumerate(cameras):
                 if b == a or not near.any():
                     continue
@@ -125,7 +153,11 @@ class FloorViews:
                 col, row = np.round(uv[:, 0]), np.round(uv[:, 1])
                 seen = near & in_front & (col >= 0) & (col < w) & (row >= 0) & (row < h)
                 floor_pixel[a, b] = np.where(seen, row * w + col, NOT_SEEN).astype(np.int32)
-        return cls(names=tuple(c.name for c in cameras), size=(int(w), int(h)), floor_pixel=floor_pixel, far=far)
+                to_b = floor_in_world[near] - cam_b.centre_in_world
+                cosine = np.sum(-rays_in_world[near] * to_b, axis=1) / np.linalg.norm(to_b, axis=1)
+                wide[a, b, near] = seen[near] & (cosine <= cos_wide)
+        return cls(names=tuple(c.name for c in cameras), size=(int(w), int(h)), floor_pixel=floor_pixel, far=far,
+                   wide=wide)
 
 
 def _in_front(camera: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -158,12 +190,15 @@ def resolve_shadows(
     kernel = np.ones((params.lit_erode_px, params.lit_erode_px), np.uint8)
     for c in range(n):
         cv2.erode((labels[c] == _BACKGROUND).view(np.uint8), kernel, dst=lit[c], borderType=cv2.BORDER_REPLICATE)
-    textured = np.zeros((n, h, w), np.uint8)
+    frames_flat = np.empty((n, h * w * 3), np.uint8)
+    means_flat = np.empty((n, h * w * 3), np.float32)
     for c in range(n):
-        if views.far[c].any() and (labels[c] == _SHADOW).any():
-            textured[c] = keeps_texture(frames[c], means[c], params)
-    _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), views.floor_pixel, views.far,
-                 textured.reshape(n, -1), out.reshape(n, -1))
+        frames_flat[c] = np.asarray(frames[c], np.uint8).reshape(-1)
+        means_flat[c] = np.asarray(means[c], np.float32).reshape(-1)
+    _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), views.floor_pixel, views.far, views.wide,
+                 frames_flat, means_flat, w, float(params.ratio_tolerance), params.near_tolerance > 0,
+                 float(params.near_tolerance), params.texture_window // 2, float(params.texture_min_ncc),
+                 float(params.texture_min_var), out.reshape(n, -1))
     return out
 
 
@@ -181,16 +216,79 @@ def keeps_texture(frame: npt.NDArray[np.uint8], mean: npt.NDArray[np.float32],
     var_b = cv2.blur(lum_bg * lum_bg, size) - m_b * m_b
     # cov > t sqrt(var_f var_b), without the square root's zero cases: both sides squared where cov > 0
     thr = np.float32(params.texture_min_ncc)
-    keeps = (var_b >= params.texture_min_var) & (cov > 0) & (cov * cov > thr * thr * np.maximum(var_f * var_b, 0))
+    textured = (var_b >= params.texture_min_var) & (var_f >= _FLAT)
+    keeps = textured & (cov > 0) & (cov * cov > thr * thr * np.maximum(var_f * var_b, 0))
     if thr < 0:
-        keeps |= (var_b >= params.texture_min_var) & (cov <= 0) & (cov * cov < thr * thr * var_f * var_b)
+        keeps |= textured & (cov <= 0) & (cov * cov < thr * thr * var_f * var_b)
     return keeps.view(np.uint8)
 
 
+@numba.njit(cache=True, inline="always")
+def _ratio(frame, mean, p, w):
+    """Brightness ratio of frame to background, (I . mu) / |mu|^2, summed over the 3x3 around flat pixel p (clipped
+    at the image's edges; 0 where the background is black)."""
+    n_pixels = frame.size // 3
+    h = n_pixels // w
+    r, c = p // w, p % w
+    dot = 0.0
+    nb2 = 0.0
+    for dr in range(-1, 2):
+        rr = min(max(r + dr, 0), h - 1)
+        for dc in range(-1, 2):
+            cc = min(max(c + dc, 0), w - 1)
+            q = 3 * (rr * w + cc)
+            for k in range(3):
+                m = float(mean[q + k])
+                dot += float(frame[q + k]) * m
+                nb2 += m * m
+    return dot / nb2 if nb2 > 0.0 else 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _luminance(image, q):
+    """BGR at flat offset q to brightness, with OpenCV's BGR2GRAY weights."""
+    return 0.114 * float(image[q]) + 0.587 * float(image[q + 1]) + 0.299 * float(image[q + 2])
+
+
 @numba.njit(cache=True)
-def _vote_kernel(labels, lit, floor_pixel, far, textured, out):
-    """out[a, p] = 1 for foreground, and for in-between pixels that another view sees as lit floor or that are far
-    and keep no texture; 0 otherwise. labels, lit, textured, out (C, N) uint8; floor_pixel (C, C, N) int32."""
+def _keeps_texture_at(frame, mean, p, width, half, min_ncc, min_var):
+    """:func:`keeps_texture` at the one flat pixel p: the window is the (2 half + 1) square around it, cut at the
+    image's edges (OpenCV's blur reflects them instead, so the two differ within ``half`` of an edge)."""
+    n_pixels = frame.size // 3
+    h = n_pixels // width
+    r, c = p // width, p % width
+    sf = sb = sff = sbb = sfb = 0.0
+    k = 0
+    for rr in range(max(r - half, 0), min(r + half + 1, h)):
+        for cc in range(max(c - half, 0), min(c + half + 1, width)):
+            q = 3 * (rr * width + cc)
+            lf = _luminance(frame, q)
+            lb = _luminance(mean, q)
+            sf += lf
+            sb += lb
+            sff += lf * lf
+            sbb += lb * lb
+            sfb += lf * lb
+            k += 1
+    mf, mb = sf / k, sb / k
+    cov = sfb / k - mf * mb
+    var_f = sff / k - mf * mf
+    var_b = sbb / k - mb * mb
+    if var_b < min_var or var_f < _FLAT:
+        return False
+    if cov > 0.0:
+        return cov * cov > min_ncc * min_ncc * max(var_f * var_b, 0.0) if min_ncc > 0.0 else True
+    return min_ncc < 0.0 and cov * cov < min_ncc * min_ncc * var_f * var_b
+
+
+@numba.njit(cache=True)
+def _vote_kernel(labels, lit, floor_pixel, far, wide, frames, means, width, tolerance, check_near,
+                 near_tolerance, half, min_ncc, min_var, out):
+    """out[a, p] = 1 for foreground, and for in-between pixels that another view sees as lit floor, or that are far
+    with no evidence of a shadow (texture kept, or a wide-angle view darkened alike); 0 otherwise.
+
+    labels, lit, far, out (C, N) uint8; floor_pixel (C, C, N) int32; wide (C, C, N) uint8; frames (C, 3 N) uint8
+    and means (C, 3 N) float32, BGR interleaved; width: W of the images; the texture window is (2 half + 1) px."""
     n, n_pixels = labels.shape
     for a in range(n):
         for p in range(n_pixels):
@@ -198,11 +296,37 @@ def _vote_kernel(labels, lit, floor_pixel, far, textured, out):
             if code != 1:
                 out[a, p] = 1 if code == 2 else 0
                 continue
-            body = far[a, p] != 0 and textured[a, p] == 0
-            if not body:
+            body = False
+            for b in range(n):
+                q = floor_pixel[a, b, p]
+                if q >= 0 and lit[b, q] != 0:
+                    body = True
+                    break
+            if not body and far[a, p] == 0 and check_near:
+                # near: a wide-angle view that sees the floor point in between but darkened otherwise shows cloth
+                agree = 0
+                disagree = 0
+                ratio_a = _ratio(frames[a], means[a], p, width)
                 for b in range(n):
                     q = floor_pixel[a, b, p]
-                    if q >= 0 and lit[b, q] != 0:
-                        body = True
+                    if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
+                        continue
+                    if abs(_ratio(frames[b], means[b], q, width) - ratio_a) <= near_tolerance:
+                        agree += 1
+                    else:
+                        disagree += 1
+                body = disagree > agree
+            if not body and far[a, p] != 0 and not _keeps_texture_at(frames[a], means[a], p, width, half, min_ncc,
+                                                                     min_var):
+                body = True  # far and no texture kept: cloth, unless a wide-angle view confirms a shadow
+                ratio_a = -1.0
+                for b in range(n):
+                    q = floor_pixel[a, b, p]
+                    if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
+                        continue
+                    if ratio_a < 0.0:
+                        ratio_a = _ratio(frames[a], means[a], p, width)
+                    if abs(_ratio(frames[b], means[b], q, width) - ratio_a) <= tolerance:
+                        body = False
                         break
             out[a, p] = 1 if body else 0

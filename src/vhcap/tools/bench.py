@@ -30,8 +30,10 @@ from vhcap.stages.carve import (
 )
 from vhcap.stages.features import FeatureParams, FeatureTracker
 from vhcap.stages.gvd import decompose
-from vhcap.stages.segment import Segmenter
+from vhcap.stages.segment import Segmenter, SegmentParams, segment_views
+from vhcap.stages.shadow import FloorViews
 from vhcap.stages.triangulate import triangulate
+from vhcap.synth.appearance import WEBCAM, Appearance, CameraModel
 from vhcap.synth.body import BodyShape, dress
 from vhcap.synth.motions import procedural_motion, with_init
 from vhcap.synth.render import LABEL_CLOTHES, Light, render_body, trace_room
@@ -250,9 +252,11 @@ def bench_segment() -> list[Row]:
     """Silhouettes: ours (vhcap.stages.segment, defaults) against OpenCV's MOG2 with shadow detection, on the same frames.
 
     The frames are a small synthetic take rendered here (two cameras, 12 poses of the built-in mix, MJPG like every
-    take), at 320x240 and 640x480. MOG2 first learns from the same 30 empty-studio frames our model is built from.
+    take), at 320x240 and 640x480, once with the studio's camera and once with a webcam's (``_webcam`` rows: mains
+    flicker, exposure and white-balance jitter, chroma noise, vignetting, inter-frame compression). MOG2 first learns from the same 30 empty-studio frames our model is built from.
     Times are per frame per camera on one thread (numba's kernels are serial; cv2 and MOG2 are set to one thread),
-    plus MOG2 and our full pipeline on all threads; quality is scored as ``vhcap eval`` does.
+    plus MOG2 and our full pipeline on all threads, and the views' shadow test over the pair (``segment_views_*``);
+    quality is scored as ``vhcap eval`` does.
     """
     from pathlib import Path
 
@@ -261,12 +265,15 @@ def bench_segment() -> list[Row]:
 
     rows: list[Row] = []
     threads = cv2.getNumThreads()
+    cases = [((w, h), suffix, camera) for suffix, camera in (("", CameraModel()), ("_webcam", WEBCAM))
+             for w, h in ((320, 240), (640, 480))]
     try:
-        for w, h in ((320, 240), (640, 480)):
-            size = f"{w}x{h}"
+        for (w, h), suffix, camera in cases:
+            size = f"{w}x{h}{suffix}"
             with tempfile.TemporaryDirectory(prefix="vhcap-bench-segment-") as tmp:
                 settings = TakeSettings(motion="mix", size=(w, h), fps=2.0, frames=12, n_cameras=2,
-                                        init_seconds=0.1, background_frames=30)
+                                        init_seconds=0.1, background_frames=30,
+                                        appearance=Appearance(camera=camera))
                 take = Take(make_take(Path(tmp) / "take", settings))
                 names = list(take.rig.names)
                 backgrounds = [read_video(take.background_path(n)) for n in names]
@@ -282,7 +289,7 @@ def bench_segment() -> list[Row]:
                 return sub
 
             ours_tally, mog_tally = SilhouetteTally.empty(), SilhouetteTally.empty()
-            segmenters = [Segmenter(m) for m in models]
+            segmenters = [Segmenter(m, SegmentParams(shadows="paper")) for m in models]
             subtractors = [mog2(c) for c in range(len(names))]
             mog_out = np.empty((h, w), np.uint8)
             for f in range(n_frames):
@@ -292,8 +299,21 @@ def bench_segment() -> list[Row]:
                 ours_tally.add(ours, true_masks, true_shadows)
                 mog_tally.add(theirs, true_masks, true_shadows)
 
+            views_tally = SilhouetteTally.empty()
+            view_segmenters = [Segmenter(m, SegmentParams(shadows="views")) for m in models]
+            floor_views = FloorViews.of(take.rig.cameras)
+            pair_out = np.empty((len(names), h, w), np.uint8)
+            for f in range(n_frames):
+                segment_views(view_segmenters, [v[f] for v in videos], floor_views, out=pair_out)
+                views_tally.add(pair_out, truth.silhouettes(f), truth.shadows(f))
+            step_pair = [0]
+
+            def pair_frames() -> list[np.ndarray]:
+                step_pair[0] += 1
+                return [v[step_pair[0] % n_frames] for v in videos]
+
             frames = list(videos[0][:n_frames])  # one camera's frames through that camera's model
-            seg = Segmenter(models[0])
+            seg = Segmenter(models[0], SegmentParams(shadows="paper"))
             out = np.empty((h, w), np.uint8)
             sub = mog2(0)
             step = [0]
@@ -304,6 +324,8 @@ def bench_segment() -> list[Row]:
 
             cv2.setNumThreads(1)
             ours_ms = best_ms(lambda: seg.segment(next_frame(), out=out))
+            views_ms = best_ms(lambda: segment_views(view_segmenters, pair_frames(), floor_views, out=pair_out))
+            views_ms /= len(names)
             classify_ms = best_ms(lambda: seg.classify(next_frame(), out=out))
             mog_ms = best_ms(lambda: sub.apply(next_frame(), mog_out))
             cv2.setNumThreads(threads)
@@ -313,6 +335,8 @@ def bench_segment() -> list[Row]:
             rows += [
                 Row(f"segment_ms_{size}", ours_ms, "ms", "per frame per camera, one thread, whole pipeline"),
                 Row(f"segment_classify_ms_{size}", classify_ms, "ms", "classification only (no cleanup), one thread"),
+                Row(f"segment_views_ms_{size}", views_ms, "ms",
+                    "per camera, the views' shadow test over a pair of cameras, one thread"),
                 Row(f"mog2_ms_{size}", mog_ms, "ms", "cv2 MOG2 with shadow detection, one thread"),
                 Row(f"speedup_vs_mog2_{size}", mog_ms / ours_ms, "x", "one thread each"),
                 Row(f"segment_ms_{size}_all_threads", ours_all_ms, "ms", f"cv2 on {threads} threads"),
@@ -320,6 +344,7 @@ def bench_segment() -> list[Row]:
             ]
             rows += ours_tally.rows(prefix="segment_", suffix=f"_{size}",
                                     note=f"{n_frames} frames x {len(names)} cameras")
+            rows += views_tally.rows(prefix="segment_views_", suffix=f"_{size}", note="the views' shadow test")
             rows += mog_tally.rows(prefix="mog2_", suffix=f"_{size}", note="the same frames")
     finally:
         cv2.setNumThreads(threads)

@@ -112,8 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         variants = None if args.variants is None else [v.strip() for v in args.variants.split(",") if v.strip()]
 
         def progress(name: str, done: int, total: int) -> None:
-            if name:
-                console.say(f"[{done + 1}/{total}] {name}: rendering (if not cached) and scoring")
+            if name:  # on stderr, so that --json's stdout stays JSON
+                print(f"[{done + 1}/{total}] {name}: rendering (if not cached) and scoring", file=sys.stderr,
+                      flush=True)
 
         try:
             scores = run_matrix(variants, size=args.size, frames=args.frames, cache=args.cache, progress=progress)

@@ -7,7 +7,7 @@ check the take itself: that the truth and the videos agree, so that later scores
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.recording import STATUS_COMPLETE
 from vhcap.formats.take import Take
 from vhcap.stages.carve import Carver, build_projection_tables
-from vhcap.stages.segment import segment_take
+from vhcap.stages.segment import SegmentParams, segment_take
 from vhcap.synth.body import inside_body
 from vhcap.tools.score_features import score_features as score_feature_take
 from vhcap.tools.score_fit import score_fit as fit_rows
@@ -237,19 +237,22 @@ class SilhouetteTally:
 
 
 def score_silhouettes(take: Take) -> list[Row]:
-    """Our silhouettes (vhcap.stages.segment, default parameters) against the true ones, every frame and camera."""
-
+    """Our silhouettes (vhcap.stages.segment, default parameters: the views' shadow test) against the true ones, every
+    frame and camera; then the same with the paper's shadow test (``paper_`` rows)."""
     truth = take.truth
     if tuple(take.rig.names) != truth.camera_names:
         raise ValueError(f"{take.root}: rig cameras {list(take.rig.names)} are not the truth's "
                          f"{list(truth.camera_names)}")
-    tally = SilhouetteTally.empty()
-    for frame, masks in segment_take(take):
-        if frame >= truth.n_frames:
-            break
-        tally.add(masks, truth.silhouettes(frame), truth.shadows(frame))
     w, h = truth.image_size
-    return tally.rows(note=f"{w}x{h}")
+    rows: list[Row] = []
+    for prefix, params in (("", SegmentParams()), ("paper_", replace(SegmentParams(), shadows="paper"))):
+        tally = SilhouetteTally.empty()
+        for frame, masks in segment_take(take, params=params):
+            if frame >= truth.n_frames:
+                break
+            tally.add(masks, truth.silhouettes(frame), truth.shadows(frame))
+        rows += tally.rows(prefix=prefix, note=f"{w}x{h}, shadows: {params.shadows}")
+    return rows
 
 
 def score_fit(take: Take) -> list[Row]:

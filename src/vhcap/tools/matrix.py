@@ -2,7 +2,8 @@
 
 Each variant of :data:`vhcap.synth.appearance.MATRIX` (clothes, skin, hair, lamps, floor, camera model) is rendered
 once into the take cache and scored with each shadow test (:data:`vhcap.stages.shadow.SHADOW_METHODS`: the paper's
-hue-and-brightness test, and the test by the other views): silhouette IoU (median and worst 5 % of frame-camera
+hue-and-brightness test, and the test by the other views), and with the views' test as the live clients apply it
+(``client_views``: each client's own pair of cameras, :func:`vhcap.server.merge.default_client_views`): silhouette IoU (median and worst 5 % of frame-camera
 pairs), band IoU (1 px around the true outline is don't-care), true cast-shadow pixels kept as background, and the
 fraction of true-body voxels the 64^3 hull keeps with the true masks and with ours.
 """
@@ -20,6 +21,7 @@ from vhcap.formats.take import Take
 from vhcap.stages.segment import SegmentParams, segment_take
 from vhcap.stages.shadow import SHADOW_METHODS
 from vhcap.synth.appearance import MATRIX, MATRIX_NOTES, matrix_settings
+from vhcap.server.merge import default_client_views
 from vhcap.synth.studio import cached_take
 from vhcap.tools.evaluate import (
     SilhouetteTally,
@@ -50,7 +52,20 @@ class VariantScore:
     by_method: dict[str, dict[str, float]]
 
 
-def score_take_methods(take: Take, methods: Sequence[str] = SHADOW_METHODS,
+#: The methods scored: each shadow test over all cameras, and the views' test within each client's pair.
+METHODS = (*SHADOW_METHODS, "client_views")
+
+
+def masks_by_method(take: Take, method: str, params: SegmentParams):
+    """(frame, masks (C, H, W)) of the take with ``method`` (a :data:`METHODS` name)."""
+    if method != "client_views":
+        return segment_take(take, params=replace(params, shadows=method))
+    groups = default_client_views(take.rig)
+    streams = [segment_take(take, params=replace(params, shadows="views"), cameras=g) for g in groups]
+    return ((items[0][0], np.concatenate([m for _, m in items])) for items in zip(*streams))
+
+
+def score_take_methods(take: Take, methods: Sequence[str] = METHODS,
                        params: SegmentParams | None = None) -> tuple[float, dict[str, dict[str, float]]]:
     """(true-mask hull kept, {method: figures}) of one take, each method's masks scored frame by frame."""
     truth = take.truth
@@ -62,7 +77,7 @@ def score_take_methods(take: Take, methods: Sequence[str] = SHADOW_METHODS,
         tally = SilhouetteTally.empty()
         kept: list[tuple[int, np.ndarray]] = []
         wanted = set(frames)
-        for frame, masks in segment_take(take, params=replace(base, shadows=method)):
+        for frame, masks in masks_by_method(take, method, base):
             if frame >= truth.n_frames:
                 break
             tally.add(masks, truth.silhouettes(frame), truth.shadows(frame))
@@ -75,7 +90,7 @@ def score_take_methods(take: Take, methods: Sequence[str] = SHADOW_METHODS,
 
 
 def run_matrix(variants: Sequence[str] | None = None, *, size: tuple[int, int] = (320, 240), frames: int = 60,
-               cache: str | Path | None = None, methods: Sequence[str] = SHADOW_METHODS,
+               cache: str | Path | None = None, methods: Sequence[str] = METHODS,
                progress: Callable[[str, int, int], None] | None = None) -> list[VariantScore]:
     """Render (cached) and score each variant; ``progress(variant, done, total)`` before each."""
     names = list(MATRIX) if variants is None else list(variants)
