@@ -3,6 +3,7 @@ rendered case of dark trousers whose silhouettes the paper's test loses and the 
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -72,13 +73,18 @@ def _ratio(frame, mean, r, c):
     return (f * m).sum() / nb2 if nb2 > 0 else 0.0
 
 
+def _brightness(frame, mean):
+    """The texture test's brightness planes: OpenCV's BGR2GRAY of the frame (8-bit) and of the mean (float)."""
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY).astype(np.float32), cv2.cvtColor(mean, cv2.COLOR_BGR2GRAY)
+
+
 def _ncc(frame, mean, r, c, half):
     """(ncc, background variance) of brightness over the window, cut at the edges."""
     h, w = frame.shape[:2]
-    weights = np.array([0.114, 0.587, 0.299])
+    lum_f, lum_b = _brightness(frame, mean)
     win = (slice(max(r - half, 0), min(r + half + 1, h)), slice(max(c - half, 0), min(c + half + 1, w)))
-    lf = (frame[win].astype(np.float64) * weights).sum(-1).ravel()
-    lb = (mean[win].astype(np.float64) * weights).sum(-1).ravel()
+    lf = lum_f[win].astype(np.float64).ravel()
+    lb = lum_b[win].astype(np.float64).ravel()
     var_f, var_b = lf.var(), lb.var()
     cov = ((lf - lf.mean()) * (lb - lb.mean())).mean()
     return cov / np.sqrt(var_f * var_b) if var_f * var_b > 0 else 0.0, var_b
@@ -136,9 +142,12 @@ def test_vote_kernel_matches_the_plain_loop(seed):
     frames = np.clip(means * rng.uniform(0.3, 1.1, (n, h, w, 1)) + rng.normal(0, 15, (n, h, w, 3)), 0, 255)
     frames = frames.astype(np.uint8)
     out = np.empty((n, h * w), np.uint8)
+    planes = [_brightness(f, m) for f, m in zip(frames, means)]
+    lum_f = np.stack([f for f, _ in planes]).reshape(n, -1)
+    lum_b = np.stack([b for _, b in planes]).reshape(n, -1)
     _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), floor_pixel, far, wide, frames.reshape(n, -1),
-                 means.reshape(n, -1), w, p.ratio_tolerance, True, p.near_tolerance, p.texture_window // 2,
-                 p.texture_min_ncc, p.texture_min_var, out)
+                 means.reshape(n, -1), lum_f, lum_b, w, p.ratio_tolerance, True, p.near_tolerance,
+                 p.texture_window // 2, p.texture_min_ncc, p.texture_min_var, out)
     expected, undecided = _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p)
     assert undecided.mean() < 0.01
     np.testing.assert_array_equal(out[~undecided], expected[~undecided])
@@ -159,10 +168,10 @@ def test_kernel_texture_test_is_the_whole_image_one_away_from_edges():
     p = ShadowParams()
     whole = keeps_texture(frame, mean, p)
     half = p.texture_window // 2
+    lum_f, lum_b = (plane.reshape(-1) for plane in _brightness(frame, mean))
     for r in range(half, h - half):
         for c in range(half, w - half):
-            at = _keeps_texture_at(frame.reshape(-1), mean.reshape(-1), r * w + c, w, half, p.texture_min_ncc,
-                                   p.texture_min_var)
+            at = _keeps_texture_at(lum_f, lum_b, r * w + c, w, half, p.texture_min_ncc, p.texture_min_var)
             assert at == bool(whole[r, c]), (r, c)
     assert whole[half:-half, half: w // 2 - half].all() and not whole[:, w // 2 + half:].any()
 
@@ -171,8 +180,8 @@ def test_edges_no_in_between_pixels_and_nothing_seen(views):
     rig, fv = views
     w, h = fv.size
     n = len(rig.cameras)
-    frames = [np.full((h, w, 3), 100, np.uint8)] * n
-    means = [np.full((h, w, 3), 100, np.float32)] * n
+    frames = np.full((n, h, w, 3), 100, np.uint8)
+    means = np.full((n, h, w, 3), 100, np.float32)
     labels = np.zeros((n, h, w), np.uint8)
     labels[:, 10:20, 10:20] = 2
     out = resolve_shadows(labels, frames, means, fv)
@@ -190,9 +199,63 @@ def test_bad_inputs_are_refused(views):
     rig, fv = views
     w, h = fv.size
     with pytest.raises(ShadowError, match="labels must be"):
-        resolve_shadows(np.zeros((2, h, w), np.uint8), [], [], fv)
+        resolve_shadows(np.zeros((2, h, w), np.uint8), np.zeros((2, h, w, 3), np.uint8),
+                        np.zeros((2, h, w, 3), np.float32), fv)
     with pytest.raises(ShadowError, match="lit_erode_px"):
         ShadowParams(lit_erode_px=2)
     small = studio_rig((32, 24)).cameras[0]
     with pytest.raises(ShadowError, match="share one size"):
         FloorViews.of([rig.cameras[0], small])
+
+
+def test_hull_refiner_kernels_match_plain_loops():
+    from vhcap.stages.shadow import _add_kernel, _seen_kernel
+
+    rng = np.random.default_rng(5)
+    n_voxels, n_pixels = 500, 120
+    hull = rng.random(n_voxels) < 0.3
+    above = rng.random(n_voxels) < 0.7
+    pixel_of_voxel = rng.integers(-1, n_pixels, n_voxels).astype(np.int32)
+    seen = np.full(n_pixels, 7, np.uint8)
+    _seen_kernel(hull, above, pixel_of_voxel, seen)
+    expected = np.zeros(n_pixels, np.uint8)
+    for v in range(n_voxels):
+        if hull[v] and above[v] and pixel_of_voxel[v] >= 0:
+            expected[pixel_of_voxel[v]] = 1
+    np.testing.assert_array_equal(seen, expected)
+    labels = rng.integers(0, 3, n_pixels).astype(np.uint8)
+    mask = rng.integers(0, 2, n_pixels).astype(np.uint8)
+    new = (labels == 1) & (seen == 1) & (mask == 0)
+    want = mask | new
+    added = _add_kernel(labels, seen, mask)
+    np.testing.assert_array_equal(mask, want)
+    assert added == int(new.sum())
+
+
+def test_hull_refiner_puts_a_missed_leg_back_and_leaves_the_floor(views):
+    # Four views of a standing cylinder (a leg, 0-0.9 m) and its "shadow" on the floor beside it. Camera 0 lost the
+    # leg (in-between, left as shadow): the other three views' hull puts it back; the floor shadow stays shadow.
+    from vhcap.stages.shadow import HullRefiner
+
+    rig, _ = views
+    cams = rig.cameras
+    w, h = cams[0].size
+    refiner = HullRefiner(cams, ShadowParams(hull_resolution=48))
+    leg = np.array([[0.0, 0.0, z] for z in np.linspace(0.25, 0.9, 30)])
+    shadow = np.array([[x, 0.5, 0.0] for x in np.linspace(-0.2, 0.2, 30)])
+    masks = np.zeros((len(cams), h, w), np.uint8)
+    labels = np.zeros_like(masks)
+    for c, cam in enumerate(cams):
+        for points, code in ((leg, 2), (shadow, 1)):
+            uv = np.round(cam.project(points)).astype(int)
+            for u, v in uv:
+                labels[c, max(v - 1, 0): v + 2, max(u - 1, 0): u + 2] = code
+    masks[:] = labels == 2
+    labels[0][labels[0] == 2] = 1  # camera 0 saw the leg as in between, and left it as shadow
+    masks[0] = 0
+    added = refiner.refine(labels, masks)
+    assert added > 0
+    leg_uv = np.round(cams[0].project(leg)).astype(int)
+    assert masks[0, leg_uv[:, 1], leg_uv[:, 0]].mean() > 0.8
+    shadow_uv = np.round(cams[0].project(shadow)).astype(int)
+    assert masks[0, shadow_uv[:, 1], shadow_uv[:, 0]].mean() < 0.2

@@ -20,7 +20,7 @@ from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.messages import ClientFrame
 from vhcap.stages.background import BackgroundModel
 from vhcap.stages.carve import Carver, build_projection_tables
-from vhcap.stages.segment import Segmenter, SegmentParams, segment_views
+from vhcap.stages.segment import Segmenter, SegmentParams, ViewsSegmenter
 from vhcap.stages.shadow import FloorViews
 
 log = logging.getLogger(__name__)
@@ -50,11 +50,12 @@ class ClientPipeline:
         self.grid = grid
         self.segmenters = [Segmenter(bg, params) for bg in backgrounds]
         # the views' shadow test uses the client's own cameras: a client sees the floor from its views only
-        self.floor_views = FloorViews.of(self.cameras) if self.segmenters[0].params.shadows == "views" else None
+        self.views_segmenter = None
+        if self.segmenters[0].params.shadows == "views":
+            self.views_segmenter = ViewsSegmenter(self.segmenters, FloorViews.of(self.cameras))
         self.carver = Carver(build_projection_tables(self.cameras, grid), method=carve_method)
         w, h = cameras[0].size
         self.masks = np.empty((len(cameras), h, w), np.uint8)
-        self._labels = np.empty((len(cameras), h, w), np.uint8)
         self.hull = np.empty(grid.shape, np.bool_)
         self._tracker_factory = tracker_factory
         self.tracker = tracker_factory(self.cameras) if tracker_factory is not None else None
@@ -73,10 +74,9 @@ class ClientPipeline:
             seg.segment(frame, out=self.masks[c], update=False)  # a foreground blob runs the cleanup paths too
             seg.frames_seen = seen
             frames.append(frame)
-        if self.floor_views is not None:
+        if self.views_segmenter is not None:
             seen = [seg.frames_seen for seg in self.segmenters]
-            segment_views(self.segmenters, frames, self.floor_views, out=self.masks, labels=self._labels,
-                          update=False)
+            self.views_segmenter.segment(frames, out=self.masks, update=False)
             for seg, n in zip(self.segmenters, seen):
                 seg.frames_seen = n
         self.carver(self.masks, out=self.hull)
@@ -94,11 +94,11 @@ class ClientPipeline:
         for this frame (:class:`FeaturePredictor`), None when the trigger brought none."""
         timings: dict[str, float] = {}
         t = time.perf_counter()
-        if self.floor_views is None:
+        if self.views_segmenter is None:
             for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
                 seg.segment(frame, out=self.masks[c])
         else:
-            segment_views(self.segmenters, frames, self.floor_views, out=self.masks, labels=self._labels)
+            self.views_segmenter.segment(frames, out=self.masks)
         t = _lap(timings, "segment", t)
         self.carver(self.masks, out=self.hull)
         t = _lap(timings, "carve", t)

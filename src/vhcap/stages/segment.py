@@ -58,7 +58,13 @@ from vhcap.stages.background import (
     BackgroundModel,
     background_from_video,
 )
-from vhcap.stages.shadow import SHADOW_METHODS, FloorViews, resolve_shadows
+from vhcap.stages.shadow import (
+    SHADOW_METHODS,
+    FloorViews,
+    HullRefiner,
+    ShadowParams,
+    resolve_shadows,
+)
 
 if TYPE_CHECKING:
     from vhcap.formats.take import Take
@@ -68,6 +74,9 @@ log = logging.getLogger(__name__)
 #: A global gain that has crept this far from the background is folded into it (its mean scaled, its ranges
 #: recomputed: ~1 ms at 640x480, so not every frame).
 _FOLD_GAIN = 0.05
+#: A global gain nearer 1 than this is left uncorrected: the background's sigma, learned from frames that jitter too,
+#: already covers it, and correcting it costs a pass over the frame (~1 ms at 640x480).
+_CORRECT_GAIN = 0.02
 
 #: Codes of the three-way labels (:meth:`Segmenter.segment` with ``labels=``).
 LABEL_BACKGROUND, LABEL_SHADOW, LABEL_FOREGROUND = 0, 1, 2
@@ -225,6 +234,7 @@ class Segmenter:
         #: six planes are kept (half the memory the kernel reads).
         self._upper = p.tau_upper * p.sigma_floor < 255.0
         self.ranges = np.empty((12 if self._upper else 6, h * w), np.uint8)
+        self.mean: npt.NDArray[np.float32] | None = None
         self.reset()
         self._cos2_hue = math.cos(math.radians(p.tau_hue_deg)) ** 2
         noise = np.sqrt(np.mean(self.sigma.astype(np.float64) ** 2, axis=2)).reshape(-1)
@@ -253,8 +263,9 @@ class Segmenter:
             self._edge_weights = (1.0, 0.0)
         self._smoothed = np.empty((h, w), np.float32)
         self.frames_seen = 0
-        # gain samples: a sparse grid of pixels (every 7th row and column, ~1/49 of the image)
-        rows, cols = np.mgrid[3:h:7, 3:w:7]
+        # gain samples: a sparse grid of about 1500 pixels (a median of that many ratios is good to ~0.1 %)
+        step = max(3, int(math.sqrt(h * w / 1500)))
+        rows, cols = np.mgrid[step // 2:h:step, step // 2:w:step]
         self._gain_pixels = (rows * w + cols).ravel().astype(np.int64)
         self._gain_ratios = np.empty((3, len(self._gain_pixels)), np.float32)
         self._gain_lut = np.empty((1, 256, 3), np.uint8)
@@ -268,7 +279,10 @@ class Segmenter:
     def reset(self) -> None:
         """Forget the drift and any relearning: back to the model's mean."""
         self._have_codes = False
-        self.mean = np.array(self.model.mean, np.float32, order="C")
+        if getattr(self, "mean", None) is None:
+            self.mean = np.array(self.model.mean, np.float32, order="C")
+        else:  # in place: a ViewsSegmenter may hold this array as a slice of its stacked means
+            np.copyto(self.mean, self.model.mean)
         _ranges_kernel(self.mean, self.sigma, float(self.params.tau_lower), float(self.params.tau_upper),
                        self.ranges)
 
@@ -389,7 +403,7 @@ class Segmenter:
                 log.warning("camera %s: the light changed at once (gain %s against the background): background "
                             "relearned", self.camera, np.round(gain, 3).tolist())
             return frame
-        if np.abs(gain - 1.0).max() < 0.004:  # less than one level at full scale: nothing to correct
+        if np.abs(gain - 1.0).max() < _CORRECT_GAIN:
             return frame
         levels = np.arange(256, dtype=np.float64)
         for c in range(3):
@@ -415,12 +429,13 @@ def segment_frame(frame: npt.NDArray[np.uint8], model: BackgroundModel, *, param
     return Segmenter(model, params).segment(frame, labels=labels, update=False)
 
 
-def segment_take(take: Take, *, params: SegmentParams | None = None,
-                 cameras: list[str] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+def segment_take(take: Take, *, params: SegmentParams | None = None, cameras: list[str] | None = None,
+                 shadow_params: ShadowParams | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Build each camera's background model from take.background_path(cam) and yield (frame_index, masks) with masks
     of shape (C, H, W) uint8 0/1, cameras in rig order, for every frame of the take's videos.
 
-    ``cameras`` picks a subset (still yielded in rig order). Every yielded ``masks`` is a new array. If the videos
+    ``cameras`` picks a subset (still yielded in rig order). ``shadow_params`` tune the views' shadow test (when
+    ``params.shadows`` is "views"). Every yielded ``masks`` is a new array. If the videos
     differ in length, iteration stops at the shortest and logs a warning naming the cameras.
     """
     names = camera_order(take, cameras)
@@ -433,8 +448,10 @@ def segment_take(take: Take, *, params: SegmentParams | None = None,
     streams = [iter_frames(take.video_path(n)) for n in names]
     views = None
     if segmenters[0].params.shadows == "views":
-        views = FloorViews.of([take.rig[n] for n in names])
-        labels = np.empty((len(names), h, w), np.uint8)
+        cameras = [take.rig[n] for n in names]
+        shadow_params = shadow_params if shadow_params is not None else ShadowParams()
+        refiner = HullRefiner(cameras, shadow_params) if shadow_params.hull_refine and len(cameras) >= 3 else None
+        views = ViewsSegmenter(segmenters, FloorViews.of(cameras, shadow_params), shadow_params, refiner=refiner)
     index = 0
     try:
         while True:
@@ -452,7 +469,7 @@ def segment_take(take: Take, *, params: SegmentParams | None = None,
                 for c, (s, frame) in enumerate(zip(segmenters, frames)):
                     s.segment(frame, out=masks[c])
             else:
-                segment_views(segmenters, frames, views, out=masks, labels=labels)
+                views.segment(frames, out=masks)
             yield index, masks
             index += 1
     finally:
@@ -460,19 +477,51 @@ def segment_take(take: Take, *, params: SegmentParams | None = None,
             s.close()
 
 
-def segment_views(segmenters: Sequence[Segmenter], frames: Sequence[np.ndarray], views: FloorViews, *,
-                  out: np.ndarray, labels: np.ndarray | None = None, update: bool = True) -> np.ndarray:
-    """Cleaned 0/1 silhouettes ``(C, H, W)`` of one frame of several cameras (``views``' order), cast shadows told
-    from cloth by the other views (:func:`vhcap.stages.shadow.resolve_shadows`): classify each, resolve, clean."""
-    if labels is None:
-        labels = np.empty(out.shape, np.uint8)
-    for c, (s, frame) in enumerate(zip(segmenters, frames)):
-        s.classify(frame, out=out[c], labels=labels[c], update=update)
-    used = [s.frame_used for s in segmenters]
-    resolve_shadows(labels, used, [s.mean for s in segmenters], views, out=out)
-    for s, frame, mask in zip(segmenters, used, out):
-        s.clean(mask, frame)
-    return out
+class ViewsSegmenter:
+    """Several cameras' :class:`Segmenter` s with cast shadows told from cloth by the views
+    (:func:`vhcap.stages.shadow.resolve_shadows`): classify each, resolve, clean.
+
+    It keeps the cameras' frames and background means stacked, as the shadow test reads them: each segmenter's
+    ``mean`` becomes a slice of :attr:`means` (it drifts and is relearned in place).
+    """
+
+    def __init__(self, segmenters: Sequence[Segmenter], views: FloorViews,
+                 shadow_params: ShadowParams | None = None, *, refiner: HullRefiner | None = None) -> None:
+        self.segmenters = list(segmenters)
+        #: The hull's second look (:class:`vhcap.stages.shadow.HullRefiner`), for three or more cameras; None: off.
+        self.refiner = refiner
+        self.views = views
+        self.shadow_params = shadow_params if shadow_params is not None else ShadowParams()
+        if len(self.segmenters) != len(views.names):
+            raise SegmentError(f"{len(self.segmenters)} segmenters but floor views of {len(views.names)} cameras "
+                               f"({', '.join(views.names)})")
+        w, h = views.size
+        for seg in self.segmenters:
+            if seg.shape != (h, w):
+                raise SegmentError(f"camera {seg.camera!r} is {seg.shape[1]}x{seg.shape[0]}, the floor views are "
+                                   f"{w}x{h}")
+        n = len(self.segmenters)
+        self.means = np.empty((n, h, w, 3), np.float32)
+        for c, seg in enumerate(self.segmenters):
+            self.means[c] = seg.mean
+            seg.mean = self.means[c]
+        self.frames = np.empty((n, h, w, 3), np.uint8)
+        self.labels = np.empty((n, h, w), np.uint8)
+
+    def segment(self, frames: Sequence[np.ndarray], *, out: np.ndarray, update: bool = True) -> np.ndarray:
+        """Cleaned 0/1 silhouettes ``(C, H, W)`` uint8 into ``out`` of one frame per camera (BGR uint8)."""
+        if len(frames) != len(self.segmenters):
+            raise SegmentError(f"{len(frames)} frames for {len(self.segmenters)} cameras")
+        for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
+            seg.classify(frame, out=out[c], labels=self.labels[c], update=update)
+            np.copyto(self.frames[c], seg.frame_used)
+        resolve_shadows(self.labels, self.frames, self.means, self.views, self.shadow_params, out=out)
+        for c, seg in enumerate(self.segmenters):
+            seg.clean(out[c], self.frames[c])
+        if self.refiner is not None and self.refiner.refine(self.labels, out):
+            for c, seg in enumerate(self.segmenters):
+                seg.clean(out[c], self.frames[c])
+        return out
 
 
 def camera_order(take: Take, cameras: Sequence[str] | None) -> list[str]:

@@ -11,19 +11,29 @@ pixel in each other camera B (static tables, like carving's). A pixel the paper'
 ``LABEL_SHADOW``) becomes foreground when
 
 - some other camera B sees the floor point as *lit background*: B's label there, and in its ``lit_erode_px``
-  neighbourhood, is background (the erosion keeps a shadow's rim and the tables' half-pixel rounding from voting), or
-- its ray meets no floor within ``reach_m`` of the capture centre (a shirt seen against a wall, a torso whose ray
-  reaches the floor beyond the room), unless there is positive evidence of a shadow: the background behind it keeps
-  its texture (a shadow on a textured wall keeps the wall's pattern: normalised cross-correlation of frame and
-  background brightness over a ``texture_window`` square above ``texture_min_ncc``; cloth replaces it), or a camera
-  that looks at its floor point (within ``floor_extent_m``) from at least ``min_angle_deg`` away sees it in between
-  too, darkened by the same factor (the brightness ratio to the background, over 3x3, within ``ratio_tolerance``),
-  as a long shadow's far end is.
+  neighbourhood, is background (the erosion keeps a shadow's rim and the tables' half-pixel rounding from voting);
+- or more of the cameras that look at the floor point from at least ``min_angle_deg`` away and see it in between
+  see it darkened by another factor than A does (the brightness ratio to the background, over 3x3, differs by more
+  than ``near_tolerance``) than by the same: a shadow darkens a floor point alike in every view, cloth does not;
+- or its ray meets no floor within ``reach_m`` of the capture centre (a shirt seen against a wall, a torso whose
+  ray reaches the floor beyond the room), unless there is positive evidence of a shadow: the background behind it
+  keeps its texture (a shadow on a textured wall keeps the wall's pattern: normalised cross-correlation of frame and
+  background brightness over a ``texture_window`` square above ``texture_min_ncc``; cloth replaces it), or a
+  camera that looks at its floor point (within ``floor_extent_m``) from at least ``min_angle_deg`` away sees it in
+  between too, darkened by the same factor (within ``ratio_tolerance``), as a long shadow's far end is.
 
 Otherwise it stays shadow. Evidence *for* a shadow needs a camera far enough away: two cameras side by side see
-the same cloth along nearly the same rays, darkened alike. What this cannot tell: a trouser pixel whose floor point every other view sees darkened
-(by the real shadow) or hidden (by the body), and a shadow on a wall without texture. Both are measured by
-``vhcap eval --matrix``, which reports this method beside the paper's.
+the same cloth along nearly the same rays, darkened alike. What this cannot tell: a trouser pixel whose floor point
+every other view sees darkened (by the real shadow) or hidden (by the body), and a shadow on a wall without
+texture. ``vhcap eval --matrix`` measures both, beside the paper's test.
+
+With three or more cameras (offline, or a server that has them all), :class:`HullRefiner` can take a second look
+(``ShadowParams.hull_refine``, off by default) at the in-between pixels left as shadow: a pixel whose ray passes
+through the visual hull of the *other* cameras' silhouettes higher than ``hull_slab_m`` above the floor is on the
+body. A cast shadow lies on the floor, below that; a trouser leg whose floor point every view saw darkened stands
+above it. Below 20 cm the hull of three views still holds the shadows' own ghosts; and at 160x120 the three-view
+hull's rim covers shadow pixels beside the legs (the tiny take's worst band IoU falls from 0.95 to 0.92), which is
+why it is not on by default.
 
 Frames: pixels are indexed flat, ``row * W + col``; the tables' floor points use each camera's distorted projection
 (:meth:`vhcap.calib.Camera.project`), rounded to the nearest pixel.
@@ -40,6 +50,8 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap.calib.camera import Camera
+from vhcap.formats.grid import VoxelGrid
+from vhcap.stages.carve import Carver, build_projection_tables, projection_table
 
 #: The label codes of :mod:`vhcap.stages.segment` (repeated so the kernel sees plain numbers).
 _BACKGROUND, _SHADOW, _FOREGROUND = 0, 1, 2
@@ -77,6 +89,11 @@ class ShadowParams:
     min_angle_deg: float = 20.0
     #: ... and sees the floor point darkened by a factor within this of the first camera's.
     ratio_tolerance: float = 0.1
+    #: The hull's second look (:class:`HullRefiner`, three or more cameras): on or off, its grid (voxels per axis
+    #: over the studio box) and the floor slab it ignores.
+    hull_refine: bool = False
+    hull_resolution: int = 128
+    hull_slab_m: float = 0.2
     #: Near pixels too: cloth when more wide-angle views see the floor point darkened by a factor further than this
     #: from the first camera's than within it (0: off).
     near_tolerance: float = 0.25
@@ -166,22 +183,78 @@ def _in_front(camera: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.N
     return (points_in_world - centre) @ axis > 0
 
 
+class HullRefiner:
+    """The second look of the module docstring: for each camera, the hull carved from the other cameras' silhouettes
+    (the camera's own replaced by an all-foreground mask, which carves nothing in its view), its voxels above the
+    floor slab projected to the camera's pixels (the nearest pixel of each voxel centre)."""
+
+    def __init__(self, cameras: Sequence[Camera], params: ShadowParams = ShadowParams(),
+                 grid: VoxelGrid | None = None) -> None:
+        if len(cameras) < 3:
+            raise ShadowError(f"the hull's second look needs at least 3 cameras (the others' hull of one camera is "
+                              f"its cone), got {len(cameras)}")
+        self.grid = grid if grid is not None else VoxelGrid.studio(params.hull_resolution)
+        self.carver = Carver(build_projection_tables(cameras, self.grid))
+        self.pixel_of_voxel = [projection_table(cam, self.grid, "nearest") for cam in cameras]
+        self.above = np.ascontiguousarray(
+            np.broadcast_to(self.grid.axis_centres(2) > params.hull_slab_m, self.grid.shape).reshape(-1))
+        w, h = cameras[0].size
+        self._hull = np.empty(self.grid.shape, np.bool_)
+        self._masks = np.empty((len(cameras), h, w), np.uint8)
+        self._seen = np.empty(h * w, np.uint8)
+
+    def refine(self, labels: npt.NDArray[np.uint8], masks: npt.NDArray[np.uint8]) -> int:
+        """Set to 1 the in-between pixels (``labels`` == shadow) of ``masks`` ``(C, H, W)`` that the others' hull puts
+        on the body, in place; returns how many pixels it set."""
+        added = 0
+        for a in range(len(self.pixel_of_voxel)):
+            np.copyto(self._masks, masks)
+            self._masks[a] = 1
+            self.carver(self._masks, out=self._hull)
+            _seen_kernel(self._hull.reshape(-1), self.above, self.pixel_of_voxel[a], self._seen)
+            added += _add_kernel(labels[a].reshape(-1), self._seen, masks[a].reshape(-1))
+        return added
+
+
+@numba.njit(cache=True)
+def _seen_kernel(hull, above, pixel_of_voxel, seen):
+    """seen[pixel] = 1 where some occupied voxel above the slab has its centre's nearest pixel there."""
+    seen[:] = 0
+    for v in range(hull.size):
+        if hull[v] and above[v]:
+            q = pixel_of_voxel[v]
+            if q >= 0:
+                seen[q] = 1
+
+
+@numba.njit(cache=True)
+def _add_kernel(labels, seen, mask):
+    added = 0
+    for p in range(mask.size):
+        if labels[p] == 1 and seen[p] and mask[p] == 0:
+            mask[p] = 1
+            added += 1
+    return added
+
+
 def resolve_shadows(
-    labels: npt.NDArray[np.uint8], frames: Sequence[npt.NDArray[np.uint8]], means: Sequence[npt.NDArray[np.float32]],
+    labels: npt.NDArray[np.uint8], frames: npt.NDArray[np.uint8], means: npt.NDArray[np.float32],
     views: FloorViews, params: ShadowParams = ShadowParams(), *, out: npt.NDArray[np.uint8] | None = None,
 ) -> npt.NDArray[np.uint8]:
     """0/1 silhouettes ``(C, H, W)`` uint8 from the three-way labels ``(C, H, W)`` of the cameras of ``views`` (in
     its order): foreground, plus the in-between pixels the other views or the texture show to be no shadow.
 
-    ``frames`` are the BGR uint8 images ``(H, W, 3)`` and ``means`` the backgrounds' (drifting) means ``(H, W, 3)``
-    float32 the labels came from; they feed the texture test of far pixels. No cleanup is applied.
+    ``frames`` are the BGR uint8 images ``(C, H, W, 3)`` and ``means`` the backgrounds' (drifting) means
+    ``(C, H, W, 3)`` float32 the labels came from. No cleanup is applied.
     """
-    labels = np.ascontiguousarray(labels, np.uint8)
     n, (w, h) = len(views.names), views.size
-    if labels.shape != (n, h, w):
-        raise ShadowError(f"labels must be ({n}, {h}, {w}) for cameras {', '.join(views.names)}, got {labels.shape}")
-    if len(frames) != n or len(means) != n:
-        raise ShadowError(f"need a frame and a background mean per camera ({n}), got {len(frames)} and {len(means)}")
+    checks = ((labels, "labels", (n, h, w), np.uint8), (frames, "frames", (n, h, w, 3), np.uint8),
+              (means, "means", (n, h, w, 3), np.float32))
+    for array, name, shape, dtype in checks:
+        if not isinstance(array, np.ndarray) or array.shape != shape or array.dtype != dtype:
+            raise ShadowError(f"{name} must be {shape} {np.dtype(dtype).name} for cameras {', '.join(views.names)}, "
+                              f"got {getattr(array, 'shape', None)} {getattr(array, 'dtype', type(array).__name__)}")
+    labels, frames, means = (np.ascontiguousarray(a) for a in (labels, frames, means))
     if out is None:
         out = np.empty((n, h, w), np.uint8)
     elif out.shape != (n, h, w) or out.dtype != np.uint8 or not out.flags.c_contiguous:
@@ -190,13 +263,14 @@ def resolve_shadows(
     kernel = np.ones((params.lit_erode_px, params.lit_erode_px), np.uint8)
     for c in range(n):
         cv2.erode((labels[c] == _BACKGROUND).view(np.uint8), kernel, dst=lit[c], borderType=cv2.BORDER_REPLICATE)
-    frames_flat = np.empty((n, h * w * 3), np.uint8)
-    means_flat = np.empty((n, h * w * 3), np.float32)
+    # brightness planes for the texture test (OpenCV's BGR2GRAY weights; the frame's rounded to 8 bits)
+    luminance = np.empty((2, n, h, w), np.float32)
     for c in range(n):
-        frames_flat[c] = np.asarray(frames[c], np.uint8).reshape(-1)
-        means_flat[c] = np.asarray(means[c], np.float32).reshape(-1)
+        luminance[0, c] = cv2.cvtColor(frames[c], cv2.COLOR_BGR2GRAY)
+        cv2.cvtColor(means[c], cv2.COLOR_BGR2GRAY, dst=luminance[1, c])
     _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), views.floor_pixel, views.far, views.wide,
-                 frames_flat, means_flat, w, float(params.ratio_tolerance), params.near_tolerance > 0,
+                 frames.reshape(n, -1), means.reshape(n, -1), luminance[0].reshape(n, -1),
+                 luminance[1].reshape(n, -1), w, float(params.ratio_tolerance), params.near_tolerance > 0,
                  float(params.near_tolerance), params.texture_window // 2, float(params.texture_min_ncc),
                  float(params.texture_min_var), out.reshape(n, -1))
     return out
@@ -244,26 +318,20 @@ def _ratio(frame, mean, p, w):
     return dot / nb2 if nb2 > 0.0 else 0.0
 
 
-@numba.njit(cache=True, inline="always")
-def _luminance(image, q):
-    """BGR at flat offset q to brightness, with OpenCV's BGR2GRAY weights."""
-    return 0.114 * float(image[q]) + 0.587 * float(image[q + 1]) + 0.299 * float(image[q + 2])
-
-
 @numba.njit(cache=True)
-def _keeps_texture_at(frame, mean, p, width, half, min_ncc, min_var):
-    """:func:`keeps_texture` at the one flat pixel p: the window is the (2 half + 1) square around it, cut at the
-    image's edges (OpenCV's blur reflects them instead, so the two differ within ``half`` of an edge)."""
-    n_pixels = frame.size // 3
-    h = n_pixels // width
+def _keeps_texture_at(lum_frame, lum_mean, p, width, half, min_ncc, min_var):
+    """:func:`keeps_texture` at the one flat pixel p of the brightness planes (N,): the window is the
+    (2 half + 1) square around it, cut at the image's edges (OpenCV's blur reflects them instead, so the two differ
+    within ``half`` of an edge)."""
+    h = lum_frame.size // width
     r, c = p // width, p % width
     sf = sb = sff = sbb = sfb = 0.0
     k = 0
     for rr in range(max(r - half, 0), min(r + half + 1, h)):
         for cc in range(max(c - half, 0), min(c + half + 1, width)):
-            q = 3 * (rr * width + cc)
-            lf = _luminance(frame, q)
-            lb = _luminance(mean, q)
+            q = rr * width + cc
+            lf = float(lum_frame[q])
+            lb = float(lum_mean[q])
             sf += lf
             sb += lb
             sff += lf * lf
@@ -282,13 +350,14 @@ def _keeps_texture_at(frame, mean, p, width, half, min_ncc, min_var):
 
 
 @numba.njit(cache=True)
-def _vote_kernel(labels, lit, floor_pixel, far, wide, frames, means, width, tolerance, check_near,
-                 near_tolerance, half, min_ncc, min_var, out):
+def _vote_kernel(labels, lit, floor_pixel, far, wide, frames, means, lum_frames, lum_means, width, tolerance,
+                 check_near, near_tolerance, half, min_ncc, min_var, out):
     """out[a, p] = 1 for foreground, and for in-between pixels that another view sees as lit floor, or that are far
     with no evidence of a shadow (texture kept, or a wide-angle view darkened alike); 0 otherwise.
 
     labels, lit, far, out (C, N) uint8; floor_pixel (C, C, N) int32; wide (C, C, N) uint8; frames (C, 3 N) uint8
-    and means (C, 3 N) float32, BGR interleaved; width: W of the images; the texture window is (2 half + 1) px."""
+    and means (C, 3 N) float32, BGR interleaved; lum_frames, lum_means (C, N) float32 their brightness; width: W of
+    the images; the texture window is (2 half + 1) px."""
     n, n_pixels = labels.shape
     for a in range(n):
         for p in range(n_pixels):
@@ -316,8 +385,8 @@ def _vote_kernel(labels, lit, floor_pixel, far, wide, frames, means, width, tole
                     else:
                         disagree += 1
                 body = disagree > agree
-            if not body and far[a, p] != 0 and not _keeps_texture_at(frames[a], means[a], p, width, half, min_ncc,
-                                                                     min_var):
+            if not body and far[a, p] != 0 and not _keeps_texture_at(lum_frames[a], lum_means[a], p, width, half,
+                                                                     min_ncc, min_var):
                 body = True  # far and no texture kept: cloth, unless a wide-angle view confirms a shadow
                 ratio_a = -1.0
                 for b in range(n):

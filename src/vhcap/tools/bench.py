@@ -30,7 +30,7 @@ from vhcap.stages.carve import (
 )
 from vhcap.stages.features import FeatureParams, FeatureTracker
 from vhcap.stages.gvd import decompose
-from vhcap.stages.segment import Segmenter, SegmentParams, segment_views
+from vhcap.stages.segment import Segmenter, SegmentParams, ViewsSegmenter
 from vhcap.stages.shadow import FloorViews
 from vhcap.stages.triangulate import triangulate
 from vhcap.synth.appearance import WEBCAM, Appearance, CameraModel
@@ -255,7 +255,7 @@ def bench_segment() -> list[Row]:
     take), at 320x240 and 640x480, once with the studio's camera and once with a webcam's (``_webcam`` rows: mains
     flicker, exposure and white-balance jitter, chroma noise, vignetting, inter-frame compression). MOG2 first learns from the same 30 empty-studio frames our model is built from.
     Times are per frame per camera on one thread (numba's kernels are serial; cv2 and MOG2 are set to one thread),
-    plus MOG2 and our full pipeline on all threads, and the views' shadow test over the pair (``segment_views_*``);
+    plus MOG2 and our full pipeline on all threads, and the views' shadow test over the pair (``segment_views_*``, :class:`vhcap.stages.segment.ViewsSegmenter`);
     quality is scored as ``vhcap eval`` does.
     """
     from pathlib import Path
@@ -300,11 +300,11 @@ def bench_segment() -> list[Row]:
                 mog_tally.add(theirs, true_masks, true_shadows)
 
             views_tally = SilhouetteTally.empty()
-            view_segmenters = [Segmenter(m, SegmentParams(shadows="views")) for m in models]
-            floor_views = FloorViews.of(take.rig.cameras)
+            pair = ViewsSegmenter([Segmenter(m, SegmentParams(shadows="views")) for m in models],
+                                  FloorViews.of(take.rig.cameras))
             pair_out = np.empty((len(names), h, w), np.uint8)
             for f in range(n_frames):
-                segment_views(view_segmenters, [v[f] for v in videos], floor_views, out=pair_out)
+                pair.segment([v[f] for v in videos], out=pair_out)
                 views_tally.add(pair_out, truth.silhouettes(f), truth.shadows(f))
             step_pair = [0]
 
@@ -324,7 +324,7 @@ def bench_segment() -> list[Row]:
 
             cv2.setNumThreads(1)
             ours_ms = best_ms(lambda: seg.segment(next_frame(), out=out))
-            views_ms = best_ms(lambda: segment_views(view_segmenters, pair_frames(), floor_views, out=pair_out))
+            views_ms = best_ms(lambda: pair.segment(pair_frames(), out=pair_out))
             views_ms /= len(names)
             classify_ms = best_ms(lambda: seg.classify(next_frame(), out=out))
             mog_ms = best_ms(lambda: sub.apply(next_frame(), mog_out))

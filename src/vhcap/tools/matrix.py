@@ -2,7 +2,8 @@
 
 Each variant of :data:`vhcap.synth.appearance.MATRIX` (clothes, skin, hair, lamps, floor, camera model) is rendered
 once into the take cache and scored with each shadow test (:data:`vhcap.stages.shadow.SHADOW_METHODS`: the paper's
-hue-and-brightness test, and the test by the other views), and with the views' test as the live clients apply it
+hue-and-brightness test, and the test by the other views), with the views' test and the hull's second look
+(``views_hull``, :class:`vhcap.stages.shadow.HullRefiner`), and with the views' test as the live clients apply it
 (``client_views``: each client's own pair of cameras, :func:`vhcap.server.merge.default_client_views`): silhouette IoU (median and worst 5 % of frame-camera
 pairs), band IoU (1 px around the true outline is don't-care), true cast-shadow pixels kept as background, and the
 fraction of true-body voxels the 64^3 hull keeps with the true masks and with ours.
@@ -18,10 +19,10 @@ import numpy as np
 
 from vhcap.console import Row
 from vhcap.formats.take import Take
-from vhcap.stages.segment import SegmentParams, segment_take
-from vhcap.stages.shadow import SHADOW_METHODS
-from vhcap.synth.appearance import MATRIX, MATRIX_NOTES, matrix_settings
 from vhcap.server.merge import default_client_views
+from vhcap.stages.segment import SegmentParams, segment_take
+from vhcap.stages.shadow import SHADOW_METHODS, ShadowParams
+from vhcap.synth.appearance import MATRIX, MATRIX_NOTES, matrix_settings
 from vhcap.synth.studio import cached_take
 from vhcap.tools.evaluate import (
     SilhouetteTally,
@@ -52,12 +53,15 @@ class VariantScore:
     by_method: dict[str, dict[str, float]]
 
 
-#: The methods scored: each shadow test over all cameras, and the views' test within each client's pair.
-METHODS = (*SHADOW_METHODS, "client_views")
+#: The methods scored: each shadow test over all cameras, the views' test with the hull's second look, and the
+#: views' test within each client's pair.
+METHODS = (*SHADOW_METHODS, "views_hull", "client_views")
 
 
 def masks_by_method(take: Take, method: str, params: SegmentParams):
     """(frame, masks (C, H, W)) of the take with ``method`` (a :data:`METHODS` name)."""
+    if method == "views_hull":
+        return segment_take(take, params=replace(params, shadows="views"), shadow_params=ShadowParams(hull_refine=True))
     if method != "client_views":
         return segment_take(take, params=replace(params, shadows=method))
     groups = default_client_views(take.rig)
