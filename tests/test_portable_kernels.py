@@ -33,7 +33,10 @@ CARVE = [f"tests/test_carve.py::{name}" for name in (
 SEGMENT = [f"tests/test_segment.py::{name}" for name in (
     "test_labels_agree_exactly_with_the_reference", "test_range_ends_are_exact_on_ties",
     "test_ranges_match_trying_every_value", "test_drift_update_agrees_with_the_reference",
-    "test_component_filter_agrees_with_scipy")]
+    "test_component_filter_agrees_with_scipy", "test_gain_samples_kernel_matches_numpy")]
+SHADOW = [f"tests/test_shadow.py::{name}" for name in (
+    "test_vote_kernel_matches_the_plain_loop", "test_kernel_texture_test_is_the_whole_image_one_away_from_edges",
+    "test_hull_refiner_kernels_match_plain_loops")]
 GVD = [f"tests/test_gvd.py::{name}" for name in (
     "test_simple_point_table_matches_the_definition", "test_kernels_match_slow_references")]
 FITTER = ["tests/test_fit_kernels.py"]
@@ -84,9 +87,10 @@ def test_cheap_kernel_tests_pass_as_plain_python(tmp_path):
 
 @pytest.mark.slow
 def test_the_other_kernel_tests_pass_for_a_generic_cpu(tmp_path):
-    run_pytest(tmp_path, CARVE + SEGMENT + GVD + FITTER + RLE + RENDER, jit=True)
+    run_pytest(tmp_path, CARVE + SEGMENT + SHADOW + GVD + FITTER + RLE + RENDER, jit=True)
 
 
 @pytest.mark.slow
 def test_the_other_kernel_tests_pass_as_plain_python(tmp_path):
-    run_pytest(tmp_path, TRIANGULATION + FITTER + CARVE + SEGMENT, jit=False, extra=("-k", f"not ({CHEAP_AS_PYTHON})"))
+    run_pytest(tmp_path, TRIANGULATION + FITTER + CARVE + SEGMENT + SHADOW, jit=False,
+               extra=("-k", f"not ({CHEAP_AS_PYTHON})"))
