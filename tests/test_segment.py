@@ -543,3 +543,24 @@ def test_the_gain_of_a_jittering_camera_is_followed(tiny_take):
             errors.append(abs(seg.gain.mean() * np.prod(seg.mean.mean() / seg.model.mean.mean()) - gain))
         assert out.mean() < 0.01
     assert np.median(errors) < 0.01
+
+
+def test_gain_kernel_is_the_median_of_the_samples():
+    from vhcap.stages.segment import _GAIN_BINS, _GAIN_BINS_PER_UNIT, _gain_kernel
+
+    rng = np.random.default_rng(4)
+    h, w = 31, 43
+    mean = rng.uniform(20, 255, (h, w, 3)).astype(np.float32)
+    frame = np.clip(mean * rng.normal(1.05, 0.02, (h, w, 3)), 0, 255).astype(np.uint8)
+    codes = (rng.random((h, w)) < 0.2).astype(np.uint8)
+    pixels = np.arange(0, h * w, 3, dtype=np.int64)
+    ratios = np.empty((3, len(pixels)), np.float32)
+    gain = np.zeros(3)
+    histogram = np.zeros(_GAIN_BINS, np.int64)
+    assert _gain_kernel(frame, mean, codes, pixels, ratios, 50, histogram, gain)
+    for c in range(3):
+        keep = pixels[codes.reshape(-1)[pixels] == 0]
+        values = np.sort(frame.reshape(-1, 3)[keep, c] / mean.reshape(-1, 3)[keep, c])
+        # the sample of rank n // 2, to within the histogram's bin (plus float32 rounding of the ratios)
+        assert abs(gain[c] - values[len(values) // 2]) <= 0.5 / _GAIN_BINS_PER_UNIT + 1e-6
+    assert not _gain_kernel(frame, mean, np.ones_like(codes), pixels, ratios, 50, histogram, gain)

@@ -268,6 +268,8 @@ class Segmenter:
         rows, cols = np.mgrid[step // 2:h:step, step // 2:w:step]
         self._gain_pixels = (rows * w + cols).ravel().astype(np.int64)
         self._gain_ratios = np.empty((3, len(self._gain_pixels)), np.float32)
+        self._gain_buffer = np.ones(3)
+        self._gain_histogram = np.zeros(_GAIN_BINS, np.int64)
         self._gain_lut = np.empty((1, 256, 3), np.uint8)
         self._scaled = np.empty((h, w, 3), np.uint8)
         self._have_codes = False
@@ -381,15 +383,12 @@ class Segmenter:
         jumped); see ``follow_gain`` and ``relearn_gain``."""
         if not self._have_codes:
             return frame
-        counts = _gain_samples_kernel(frame, self.mean, self._codes, self._gain_pixels, self._gain_ratios)
-        if counts.min() < 50:
+        gain = self._gain_buffer
+        if not _gain_kernel(frame, self.mean, self._codes, self._gain_pixels, self._gain_ratios, 50,
+                            self._gain_histogram, gain):
             # the person (or a change) fills the view, or it is dark: too little background to measure the gain on
             return frame
-        gain = np.ones(3)
-        for c in range(3):
-            samples = self._gain_ratios[c, : counts[c]]
-            samples.sort()  # in place: nothing allocated per frame
-            gain[c] = float(samples[counts[c] // 2])
+        gain = gain.copy()
         sudden = np.abs(gain / self.gain - 1.0).max() > self.params.relearn_gain
         self.gain = gain
         if update and (sudden or np.abs(gain - 1.0).max() > _FOLD_GAIN):
@@ -683,6 +682,37 @@ def _gain_samples_kernel(frame, mean, codes, pixels, ratios):
                 ratios[c, counts[c]] = np.float32(f[3 * p + c]) / mu
                 counts[c] += 1
     return counts
+
+
+#: The gain's median is read off a histogram of the ratios: bins of 1/1024 over 0..4 (0.1 % of a gain of 1; the
+#: thresholds that use it are 2 % and more), in O(samples) where sorting them cost ~0.3 ms a frame.
+_GAIN_BINS_PER_UNIT = 1024
+_GAIN_BINS = 4 * _GAIN_BINS_PER_UNIT
+
+
+@numba.njit(cache=True)
+def _gain_kernel(frame, mean, codes, pixels, ratios, min_samples, histogram, gain):
+    """gain[c] = the median of :func:`_gain_samples_kernel`'s ratios in channel c, to the histogram's bin (the centre
+    of the bin holding the sample of rank count // 2; ratios beyond the last bin count in it); False (and ``gain``
+    untouched) when a channel has fewer than ``min_samples``. ``histogram`` (_GAIN_BINS,) int64 is scratch."""
+    counts = _gain_samples_kernel(frame, mean, codes, pixels, ratios)
+    for c in range(3):
+        if counts[c] < min_samples:
+            return False
+    top = histogram.size - 1
+    for c in range(3):
+        histogram[:] = 0
+        for k in range(counts[c]):
+            b = int(ratios[c, k] * _GAIN_BINS_PER_UNIT)
+            histogram[min(max(b, 0), top)] += 1
+        rank = counts[c] // 2
+        seen = 0
+        for b in range(histogram.size):
+            seen += histogram[b]
+            if seen > rank:
+                gain[c] = (b + 0.5) / _GAIN_BINS_PER_UNIT
+                break
+    return True
 
 
 @numba.njit(cache=True)
