@@ -20,9 +20,13 @@ from vhcap.tools.matrix import format_table, matrix_rows, run_matrix, score_take
 SIZE, FRAMES = (160, 120), 4
 
 
+#: The two shadow tests the floors are about (the matrix's other methods cost a hull per camera and frame).
+METHODS = ("paper", "views")
+
+
 def scored(variant):
     take = Take(cached_take(matrix_settings(variant, size=SIZE, frames=FRAMES), CACHE))
-    return score_take_methods(take)
+    return score_take_methods(take, METHODS)
 
 
 # variant: (failure class, views' IoU floor, paper's IoU ceiling or None when the paper's test copes)
@@ -69,11 +73,12 @@ def test_dim_light_at_40_percent():
 
 
 def test_matrix_table_and_rows_name_every_variant():
-    scores = run_matrix(["studio"], size=SIZE, frames=FRAMES, cache=CACHE)
+    # a variant the floors above render anyway, so the table costs no render of its own
+    scores = run_matrix(["charcoal_navy"], size=SIZE, frames=FRAMES, cache=CACHE, methods=("paper", "client_views"))
     table = format_table(scores)
-    assert "studio" in table and "[paper]" in table and "[views]" in table
+    assert "charcoal_navy" in table and "[paper]" in table and "[client_views]" in table
     names = {r.name for r in matrix_rows(scores)}
-    assert {"studio.paper.silhouette_iou_median", "studio.views.hull_kept", "studio.hull_kept_true_masks",
-            "matrix.views.silhouette_iou_median_median"} <= names
+    assert {"charcoal_navy.paper.silhouette_iou_median", "charcoal_navy.client_views.hull_kept",
+            "charcoal_navy.hull_kept_true_masks", "matrix.client_views.silhouette_iou_median_median"} <= names
     with pytest.raises(ValueError, match="unknown appearance variant"):
         run_matrix(["no_such_look"], size=SIZE, frames=FRAMES, cache=CACHE)
