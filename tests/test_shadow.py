@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from vhcap.stages.shadow import (
+    brightness_planes,
     NOT_SEEN,
     FloorViews,
     ShadowError,
@@ -62,17 +63,6 @@ def test_a_ray_that_meets_no_floor_within_reach_is_far(views):
     assert fv.far[0, (h // 2) * w + w // 2] == 1
 
 
-def _ratio(frame, mean, r, c):
-    """Brightness ratio over the 3x3 around (r, c), edges clamped (the kernel's rule, written plainly)."""
-    h, w = frame.shape[:2]
-    rows = np.clip(np.arange(r - 1, r + 2), 0, h - 1)
-    cols = np.clip(np.arange(c - 1, c + 2), 0, w - 1)
-    f = frame[np.ix_(rows, cols)].astype(np.float64)
-    m = mean[np.ix_(rows, cols)].astype(np.float64)
-    nb2 = (m * m).sum()
-    return (f * m).sum() / nb2 if nb2 > 0 else 0.0
-
-
 def _brightness(frame, mean):
     """The texture test's brightness planes: OpenCV's BGR2GRAY of the frame (8-bit) and of the mean (float)."""
     return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY).astype(np.float32), cv2.cvtColor(mean, cv2.COLOR_BGR2GRAY)
@@ -91,8 +81,10 @@ def _ncc(frame, mean, r, c, half):
 
 
 def _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p: ShadowParams):
-    """The vote of every pixel, and where a float comparison lies within 1e-9 of its threshold (either is right)."""
+    """The vote of every pixel, and where a float comparison lies within 1e-9 of its threshold (either is right).
+    The brightness ratios are brightness_planes' (OpenCV's box filters; tested on their own below)."""
     n, h, w = labels.shape
+    ratio = brightness_planes(frames, means)[1].reshape(n, -1)
     out = np.zeros((n, h * w), np.uint8)
     undecided = np.zeros((n, h * w), bool)
     for a in range(n):
@@ -107,8 +99,7 @@ def _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p: Shad
                 out[a, q_a] = 1
                 continue
             wide_between = [(b, q) for b, q in seen if wide[a, b, q_a] and labels[b].ravel()[q] == 1]
-            ratio_a = _ratio(frames[a], means[a], r, c)
-            diffs = [abs(_ratio(frames[b], means[b], *divmod(q, w)) - ratio_a) for b, q in wide_between]
+            diffs = [abs(float(ratio[b, q]) - float(ratio[a, q_a])) for b, q in wide_between]
             if not far[a, q_a]:
                 if p.near_tolerance > 0:
                     agree = sum(d <= p.near_tolerance for d in diffs)
@@ -142,12 +133,10 @@ def test_vote_kernel_matches_the_plain_loop(seed):
     frames = np.clip(means * rng.uniform(0.3, 1.1, (n, h, w, 1)) + rng.normal(0, 15, (n, h, w, 3)), 0, 255)
     frames = frames.astype(np.uint8)
     out = np.empty((n, h * w), np.uint8)
-    planes = [_brightness(f, m) for f, m in zip(frames, means)]
-    lum_f = np.stack([f for f, _ in planes]).reshape(n, -1)
-    lum_b = np.stack([b for _, b in planes]).reshape(n, -1)
-    _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), floor_pixel, far, wide, frames.reshape(n, -1),
-                 means.reshape(n, -1), lum_f, lum_b, w, p.ratio_tolerance, True, p.near_tolerance,
-                 p.texture_window // 2, p.texture_min_ncc, p.texture_min_var, out)
+    luminance, ratios = brightness_planes(frames, means)
+    _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), floor_pixel, far, wide, ratios.reshape(n, -1),
+                 luminance[0].reshape(n, -1), luminance[1].reshape(n, -1), w, p.ratio_tolerance, True,
+                 p.near_tolerance, p.texture_window // 2, p.texture_min_ncc, p.texture_min_var, out)
     expected, undecided = _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p)
     assert undecided.mean() < 0.01
     np.testing.assert_array_equal(out[~undecided], expected[~undecided])
@@ -155,6 +144,19 @@ def test_vote_kernel_matches_the_plain_loop(seed):
     between = labels.reshape(n, -1) == 1
     for where in (far == 1, far == 0):
         assert 0 < expected[between & where].mean() < 1
+
+
+def test_brightness_ratio_is_the_darkening_of_a_shadow():
+    # a shadow darkens the background by one factor: the ratio plane is that factor (to 8-bit rounding)
+    rng = np.random.default_rng(2)
+    means = rng.uniform(40, 220, (2, 12, 16, 3)).astype(np.float32)
+    frames = np.clip(means * np.array([0.4, 0.8])[:, None, None, None] + 0.5, 0, 255).astype(np.uint8)
+    luminance, ratios = brightness_planes(frames, means)
+    np.testing.assert_allclose(luminance[1], (means * [0.114, 0.587, 0.299]).sum(-1), rtol=1e-3)
+    # the frame's brightness is rounded to 8 bits, its channels were too: within 1.5 levels over at least 40
+    assert np.abs(ratios[0] - 0.4).max() < 1.5 / 40 and np.abs(ratios[1] - 0.8).max() < 1.5 / 40
+    _, dark = brightness_planes(frames, np.zeros_like(means))
+    assert np.isfinite(dark).all() and (dark > 1e3).all()  # a black background: a huge ratio, no division by zero
 
 
 def test_kernel_texture_test_is_the_whole_image_one_away_from_edges():

@@ -62,6 +62,8 @@ SHADOW_METHODS = ("paper", "views")
 #: A frame whose brightness varies less than this (8-bit levels squared) over the window is flat: it kept no texture
 #: (and its correlation is rounding).
 _FLAT = 1e-3
+#: The least background brightness the ratio divides by (8-bit levels).
+_BLACK = 1e-3
 
 
 class ShadowError(ValueError):
@@ -263,17 +265,34 @@ def resolve_shadows(
     kernel = np.ones((params.lit_erode_px, params.lit_erode_px), np.uint8)
     for c in range(n):
         cv2.erode((labels[c] == _BACKGROUND).view(np.uint8), kernel, dst=lit[c], borderType=cv2.BORDER_REPLICATE)
-    # brightness planes for the texture test (OpenCV's BGR2GRAY weights; the frame's rounded to 8 bits)
-    luminance = np.empty((2, n, h, w), np.float32)
-    for c in range(n):
-        luminance[0, c] = cv2.cvtColor(frames[c], cv2.COLOR_BGR2GRAY)
-        cv2.cvtColor(means[c], cv2.COLOR_BGR2GRAY, dst=luminance[1, c])
+    luminance, ratios = brightness_planes(frames, means)
     _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), views.floor_pixel, views.far, views.wide,
-                 frames.reshape(n, -1), means.reshape(n, -1), luminance[0].reshape(n, -1),
-                 luminance[1].reshape(n, -1), w, float(params.ratio_tolerance), params.near_tolerance > 0,
+                 ratios.reshape(n, -1), luminance[0].reshape(n, -1), luminance[1].reshape(n, -1), w,
+                 float(params.ratio_tolerance), params.near_tolerance > 0,
                  float(params.near_tolerance), params.texture_window // 2, float(params.texture_min_ncc),
                  float(params.texture_min_var), out.reshape(n, -1))
     return out
+
+
+def brightness_planes(frames: npt.NDArray[np.uint8], means: npt.NDArray[np.float32]
+                      ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """The planes the shadow test reads, for frames and means ``(C, H, W, 3)``: the brightness of both
+    ``(2, C, H, W)`` float32 (OpenCV's BGR2GRAY weights; the frame's rounded to 8 bits), and the ratio of the frame's
+    brightness to the background's over 3x3 (box filters, OpenCV's reflected edges) ``(C, H, W)`` float32; a black
+    background counts as :data:`_BLACK` bright, so a lit pixel over it has a huge ratio that no view's darkening
+    matches. A shadow darkens a point by one factor in every channel, so the ratio is that factor."""
+    n, h, w = frames.shape[:3]
+    luminance = np.empty((2, n, h, w), np.float32)
+    ratios = np.empty((n, h, w), np.float32)
+    box_f, box_b = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+    for c in range(n):
+        luminance[0, c] = cv2.cvtColor(frames[c], cv2.COLOR_BGR2GRAY)
+        cv2.cvtColor(means[c], cv2.COLOR_BGR2GRAY, dst=luminance[1, c])
+        cv2.blur(luminance[0, c], (3, 3), dst=box_f)
+        cv2.blur(luminance[1, c], (3, 3), dst=box_b)
+        np.maximum(box_b, np.float32(_BLACK), out=box_b)  # no division by zero (OpenCV's gives inf)
+        cv2.divide(box_f, box_b, dst=ratios[c])
+    return luminance, ratios
 
 
 def keeps_texture(frame: npt.NDArray[np.uint8], mean: npt.NDArray[np.float32],
@@ -295,27 +314,6 @@ def keeps_texture(frame: npt.NDArray[np.uint8], mean: npt.NDArray[np.float32],
     if thr < 0:
         keeps |= textured & (cov <= 0) & (cov * cov < thr * thr * var_f * var_b)
     return keeps.view(np.uint8)
-
-
-@numba.njit(cache=True, inline="always")
-def _ratio(frame, mean, p, w):
-    """Brightness ratio of frame to background, (I . mu) / |mu|^2, summed over the 3x3 around flat pixel p (clipped
-    at the image's edges; 0 where the background is black)."""
-    n_pixels = frame.size // 3
-    h = n_pixels // w
-    r, c = p // w, p % w
-    dot = 0.0
-    nb2 = 0.0
-    for dr in range(-1, 2):
-        rr = min(max(r + dr, 0), h - 1)
-        for dc in range(-1, 2):
-            cc = min(max(c + dc, 0), w - 1)
-            q = 3 * (rr * w + cc)
-            for k in range(3):
-                m = float(mean[q + k])
-                dot += float(frame[q + k]) * m
-                nb2 += m * m
-    return dot / nb2 if nb2 > 0.0 else 0.0
 
 
 @numba.njit(cache=True)
@@ -350,14 +348,14 @@ def _keeps_texture_at(lum_frame, lum_mean, p, width, half, min_ncc, min_var):
 
 
 @numba.njit(cache=True)
-def _vote_kernel(labels, lit, floor_pixel, far, wide, frames, means, lum_frames, lum_means, width, tolerance,
+def _vote_kernel(labels, lit, floor_pixel, far, wide, ratios, lum_frames, lum_means, width, tolerance,
                  check_near, near_tolerance, half, min_ncc, min_var, out):
     """out[a, p] = 1 for foreground, and for in-between pixels that another view sees as lit floor, or that are far
     with no evidence of a shadow (texture kept, or a wide-angle view darkened alike); 0 otherwise.
 
-    labels, lit, far, out (C, N) uint8; floor_pixel (C, C, N) int32; wide (C, C, N) uint8; frames (C, 3 N) uint8
-    and means (C, 3 N) float32, BGR interleaved; lum_frames, lum_means (C, N) float32 their brightness; width: W of
-    the images; the texture window is (2 half + 1) px."""
+    labels, lit, far, out (C, N) uint8; floor_pixel (C, C, N) int32; wide (C, C, N) uint8; ratios (C, N) float32
+    the brightness ratio of frame to background over 3x3; lum_frames, lum_means (C, N) float32 the brightness;
+    width: W of the images; the texture window is (2 half + 1) px."""
     n, n_pixels = labels.shape
     for a in range(n):
         for p in range(n_pixels):
@@ -375,12 +373,12 @@ def _vote_kernel(labels, lit, floor_pixel, far, wide, frames, means, lum_frames,
                 # near: a wide-angle view that sees the floor point in between but darkened otherwise shows cloth
                 agree = 0
                 disagree = 0
-                ratio_a = _ratio(frames[a], means[a], p, width)
+                ratio_a = ratios[a, p]
                 for b in range(n):
                     q = floor_pixel[a, b, p]
                     if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
                         continue
-                    if abs(_ratio(frames[b], means[b], q, width) - ratio_a) <= near_tolerance:
+                    if abs(ratios[b, q] - ratio_a) <= near_tolerance:
                         agree += 1
                     else:
                         disagree += 1
@@ -388,14 +386,12 @@ def _vote_kernel(labels, lit, floor_pixel, far, wide, frames, means, lum_frames,
             if not body and far[a, p] != 0 and not _keeps_texture_at(lum_frames[a], lum_means[a], p, width, half,
                                                                      min_ncc, min_var):
                 body = True  # far and no texture kept: cloth, unless a wide-angle view confirms a shadow
-                ratio_a = -1.0
+                ratio_a = ratios[a, p]
                 for b in range(n):
                     q = floor_pixel[a, b, p]
                     if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
                         continue
-                    if ratio_a < 0.0:
-                        ratio_a = _ratio(frames[a], means[a], p, width)
-                    if abs(_ratio(frames[b], means[b], q, width) - ratio_a) <= tolerance:
+                    if abs(ratios[b, q] - ratio_a) <= tolerance:
                         body = False
                         break
             out[a, p] = 1 if body else 0
