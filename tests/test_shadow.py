@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from vhcap.stages.shadow import (
-    brightness_planes,
     NOT_SEEN,
     FloorViews,
     ShadowError,
     ShadowParams,
     _vote_kernel,
+    brightness_planes,
     resolve_shadows,
 )
 from vhcap.synth.studio import studio_rig
