@@ -233,19 +233,28 @@ def test_no_drift_when_switched_off():
     np.testing.assert_array_equal(seg.mean, model.mean)
 
 
+def _empty_studio_under(tiny_take, gains, params=None, each=None):
+    """Segment cam_0's empty studio, frame i brightened by gains[i]; returns the segmenter and the foreground
+    fraction of every frame. ``each(i, segmenter)`` runs after each frame."""
+    background = read_video(Take(tiny_take).background_path("cam_0"))
+    seg = Segmenter(background_from_frames(background, camera="cam_0"), params)
+    out = np.empty(background.shape[1:3], np.uint8)
+    fractions = []
+    for i, gain in enumerate(gains):
+        frame = np.clip(background[i % len(background)] * gain + 0.5, 0, 255).astype(np.uint8)
+        seg.segment(frame, out=out)
+        fractions.append(out.mean())
+        if each is not None:
+            each(i, seg)
+    return seg, np.array(fractions)
+
+
 def test_a_slow_exposure_drift_does_not_turn_the_frame_foreground(tiny_take):
     # The empty studio, brightening by 12 % over 400 frames (auto-exposure creeping up): should stay empty.
-    background = read_video(Take(tiny_take).background_path("cam_0"))
-    model = background_from_frames(background, camera="cam_0")
+    creep = 1.0 + 0.12 * np.arange(400) / 399
 
     def last_fraction(params):
-        seg = Segmenter(model, params)
-        out = np.empty(background.shape[1:3], np.uint8)
-        for i in range(400):
-            gain = 1.0 + 0.12 * i / 399
-            frame = np.clip(background[i % len(background)] * gain + 0.5, 0, 255).astype(np.uint8)
-            seg.segment(frame, out=out)
-        return out.mean()
+        return _empty_studio_under(tiny_take, creep, params)[1][-1]
 
     assert last_fraction(SegmentParams()) < 0.01
     # either the drift update or the gain following alone keeps up with a global creep; without both it fails
@@ -487,25 +496,12 @@ def test_parameter_checks_name_the_field(tmp_path):
 def test_a_lamp_switched_on_is_relearned_not_taken_as_the_person(tiny_take):
     # The empty studio; at frame 20 the light jumps by 40 % (a lamp switched on). The frame must not become
     # foreground: the jump is measured on the previous frame's background and the model relearned once.
-    background = read_video(Take(tiny_take).background_path("cam_0"))
-    model = background_from_frames(background, camera="cam_0")
-
-    def fractions(params):
-        seg = Segmenter(model, params)
-        out = np.empty(background.shape[1:3], np.uint8)
-        result = []
-        for i in range(40):
-            gain = 1.0 if i < 20 else 1.4
-            frame = np.clip(background[i % len(background)] * gain + 0.5, 0, 255).astype(np.uint8)
-            seg.segment(frame, out=out)
-            result.append(out.mean())
-        return np.array(result), seg.relearned
-
-    followed, relearned = fractions(SegmentParams())
-    assert relearned == 1
+    jump = np.where(np.arange(40) < 20, 1.0, 1.4)
+    seg, followed = _empty_studio_under(tiny_take, jump, SegmentParams())
+    assert seg.relearned == 1
     assert followed.max() < 0.01
     # without following the gain the whole frame turns foreground after the jump (what the relearning is for)
-    blind, _ = fractions(SegmentParams(follow_gain=False))
+    _, blind = _empty_studio_under(tiny_take, jump, SegmentParams(follow_gain=False))
     assert blind[25:].min() > 0.5
 
 
@@ -530,18 +526,15 @@ def test_gain_samples_kernel_matches_numpy():
 
 def test_the_gain_of_a_jittering_camera_is_followed(tiny_take):
     # per-frame exposure jitter of 3 % (more than a webcam's): the measured gain follows it to within 1 %
-    background = read_video(Take(tiny_take).background_path("cam_0"))
-    seg = Segmenter(background_from_frames(background, camera="cam_0"))
-    out = np.empty(background.shape[1:3], np.uint8)
-    rng = np.random.default_rng(0)
+    jitter = 1.0 + 0.03 * np.random.default_rng(0).standard_normal(30)
     errors = []
-    for i in range(30):
-        gain = 1.0 + 0.03 * rng.standard_normal()
-        frame = np.clip(background[i % len(background)] * gain + 0.5, 0, 255).astype(np.uint8)
-        seg.segment(frame, out=out)
-        if i > 0:
-            errors.append(abs(seg.gain.mean() * np.prod(seg.mean.mean() / seg.model.mean.mean()) - gain))
-        assert out.mean() < 0.01
+
+    def measured(i, seg):
+        if i > 0:  # the gain against the (possibly relearned) background, times that background's own change
+            errors.append(abs(seg.gain.mean() * seg.mean.mean() / seg.model.mean.mean() - jitter[i]))
+
+    _, fractions = _empty_studio_under(tiny_take, jitter, each=measured)
+    assert fractions.max() < 0.01
     assert np.median(errors) < 0.01
 
 

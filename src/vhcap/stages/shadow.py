@@ -347,6 +347,23 @@ def _keeps_texture_at(lum_frame, lum_mean, p, width, half, min_ncc, min_var):
     return min_ncc < 0.0 and cov * cov < min_ncc * min_ncc * var_f * var_b
 
 
+@numba.njit(cache=True, inline="always")
+def _wide_votes(a, p, labels, floor_pixel, wide, ratios, tolerance):
+    """(agree, disagree): the cameras that look at pixel p's floor point from wide enough and see it in between,
+    darkened by a factor within ``tolerance`` of camera a's, or not."""
+    agree = 0
+    disagree = 0
+    for b in range(labels.shape[0]):
+        q = floor_pixel[a, b, p]
+        if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
+            continue
+        if abs(ratios[b, q] - ratios[a, p]) <= tolerance:
+            agree += 1
+        else:
+            disagree += 1
+    return agree, disagree
+
+
 @numba.njit(cache=True)
 def _vote_kernel(labels, lit, floor_pixel, far, wide, ratios, lum_frames, lum_means, width, tolerance,
                  check_near, near_tolerance, half, min_ncc, min_var, out):
@@ -370,28 +387,12 @@ def _vote_kernel(labels, lit, floor_pixel, far, wide, ratios, lum_frames, lum_me
                     body = True
                     break
             if not body and far[a, p] == 0 and check_near:
-                # near: a wide-angle view that sees the floor point in between but darkened otherwise shows cloth
-                agree = 0
-                disagree = 0
-                ratio_a = ratios[a, p]
-                for b in range(n):
-                    q = floor_pixel[a, b, p]
-                    if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
-                        continue
-                    if abs(ratios[b, q] - ratio_a) <= near_tolerance:
-                        agree += 1
-                    else:
-                        disagree += 1
+                # near: wide-angle views that see the floor point in between but darkened otherwise show cloth
+                agree, disagree = _wide_votes(a, p, labels, floor_pixel, wide, ratios, near_tolerance)
                 body = disagree > agree
             if not body and far[a, p] != 0 and not _keeps_texture_at(lum_frames[a], lum_means[a], p, width, half,
                                                                      min_ncc, min_var):
-                body = True  # far and no texture kept: cloth, unless a wide-angle view confirms a shadow
-                ratio_a = ratios[a, p]
-                for b in range(n):
-                    q = floor_pixel[a, b, p]
-                    if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
-                        continue
-                    if abs(ratios[b, q] - ratio_a) <= tolerance:
-                        body = False
-                        break
+                # far and no texture kept: cloth, unless a wide-angle view confirms a shadow
+                agree, _ = _wide_votes(a, p, labels, floor_pixel, wide, ratios, tolerance)
+                body = agree == 0
             out[a, p] = 1 if body else 0
