@@ -515,7 +515,7 @@ def test_gain_samples_kernel_matches_numpy():
     codes = rng.integers(0, 3, (h, w)).astype(np.uint8)
     pixels = rng.choice(h * w, 200, replace=False).astype(np.int64)
     ratios = np.full((3, len(pixels)), np.nan, np.float32)
-    counts = _gain_samples_kernel(frame, mean, codes, pixels, ratios)
+    counts = _gain_samples_kernel(frame, mean, codes.reshape(-1)[pixels], pixels, ratios)
     for c in range(3):
         keep = pixels[(codes.reshape(-1)[pixels] == 0) & (mean.reshape(-1, 3)[pixels, c] > 16)]
         expected = frame.reshape(-1, 3)[keep, c] / mean.reshape(-1, 3)[keep, c]
@@ -550,10 +550,10 @@ def test_gain_kernel_is_the_median_of_the_samples():
     ratios = np.empty((3, len(pixels)), np.float32)
     gain = np.zeros(3)
     histogram = np.zeros(_GAIN_BINS, np.int64)
-    assert _gain_kernel(frame, mean, codes, pixels, ratios, 50, histogram, gain)
+    assert _gain_kernel(frame, mean, codes.reshape(-1)[pixels], pixels, ratios, 50, histogram, gain)
     for c in range(3):
         keep = pixels[codes.reshape(-1)[pixels] == 0]
         values = np.sort(frame.reshape(-1, 3)[keep, c] / mean.reshape(-1, 3)[keep, c])
         # the sample of rank n // 2, to within the histogram's bin (plus float32 rounding of the ratios)
         assert abs(gain[c] - values[len(values) // 2]) <= 0.5 / _GAIN_BINS_PER_UNIT + 1e-6
-    assert not _gain_kernel(frame, mean, np.ones_like(codes), pixels, ratios, 50, histogram, gain)
+    assert not _gain_kernel(frame, mean, np.ones(len(pixels), np.uint8), pixels, ratios, 50, histogram, gain)

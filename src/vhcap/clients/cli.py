@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shadows", choices=SHADOW_METHODS, default=None,
                    help="how a cast shadow is told from dark or grey cloth: 'paper' (hue and brightness) or 'views' "
                         "(also the floor point behind the pixel as this client's other camera sees it); default: the "
-                        "--segment-config's, else paper")
+                        "--segment-config's, else views")
     p.add_argument("--wait", type=float, default=60.0, metavar="SECONDS",
                    help="give up when the server has been unreachable this long at the start (default: 60; the "
                         "client may start before its server). A server that is reachable but busy is always waited "

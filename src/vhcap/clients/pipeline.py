@@ -66,19 +66,15 @@ class ClientPipeline:
         took. A client does this before it says it is ready, so that its first real frame is not late."""
         t0 = time.perf_counter()
         frames = []
-        for c, seg in enumerate(self.segmenters):
+        for seg in self.segmenters:  # a foreground blob in each background runs the cleanup paths too
             frame = np.clip(seg.mean, 0, 255).astype(np.uint8)
             h, w = frame.shape[:2]
             frame[h // 4: 3 * h // 4, w // 3: 2 * w // 3] = 255 - frame[h // 4: 3 * h // 4, w // 3: 2 * w // 3]
-            seen = seg.frames_seen  # the drift schedule counts frames: the warm-up must not shift it
-            seg.segment(frame, out=self.masks[c], update=False)  # a foreground blob runs the cleanup paths too
-            seg.frames_seen = seen
             frames.append(frame)
-        if self.views_segmenter is not None:
-            seen = [seg.frames_seen for seg in self.segmenters]
-            self.views_segmenter.segment(frames, out=self.masks, update=False)
-            for seg, n in zip(self.segmenters, seen):
-                seg.frames_seen = n
+        seen = [seg.frames_seen for seg in self.segmenters]  # the drift schedule counts frames: keep it
+        self._segment(frames, update=False)
+        for seg, n in zip(self.segmenters, seen):
+            seg.frames_seen = n
         self.carver(self.masks, out=self.hull)
         rle.encode(self.hull, self.grid)
         if self._tracker_factory is not None:
@@ -88,17 +84,21 @@ class ClientPipeline:
                 log.debug("tracker warm-up: %s", exc)
         return time.perf_counter() - t0
 
+    def _segment(self, frames: Sequence[np.ndarray], *, update: bool = True) -> None:
+        """This client's views' silhouettes into :attr:`masks`, with the views' shadow test if it is on."""
+        if self.views_segmenter is not None:
+            self.views_segmenter.segment(frames, out=self.masks, update=update)
+            return
+        for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
+            seg.segment(frame, out=self.masks[c], update=update)
+
     def process(self, frame_index: int, frames: Sequence[np.ndarray], *,
                 predicted_in_world: npt.NDArray[np.float64] | None = None) -> ClientFrame:
         """One frame of this client's views; ``predicted_in_world`` (5, 3) is the server's 3D prediction of the parts
         for this frame (:class:`FeaturePredictor`), None when the trigger brought none."""
         timings: dict[str, float] = {}
         t = time.perf_counter()
-        if self.views_segmenter is None:
-            for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
-                seg.segment(frame, out=self.masks[c])
-        else:
-            self.views_segmenter.segment(frames, out=self.masks)
+        self._segment(frames)
         t = _lap(timings, "segment", t)
         self.carver(self.masks, out=self.hull)
         t = _lap(timings, "carve", t)

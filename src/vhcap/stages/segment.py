@@ -267,6 +267,7 @@ class Segmenter:
         step = max(3, int(math.sqrt(h * w / 1500)))
         rows, cols = np.mgrid[step // 2:h:step, step // 2:w:step]
         self._gain_pixels = (rows * w + cols).ravel().astype(np.int64)
+        self._gain_codes = np.empty(len(self._gain_pixels), np.uint8)
         self._gain_ratios = np.empty((3, len(self._gain_pixels)), np.float32)
         self._gain_buffer = np.ones(3)
         self._gain_histogram = np.zeros(_GAIN_BINS, np.int64)
@@ -281,7 +282,7 @@ class Segmenter:
     def reset(self) -> None:
         """Forget the drift and any relearning: back to the model's mean."""
         self._have_codes = False
-        if getattr(self, "mean", None) is None:
+        if self.mean is None:
             self.mean = np.array(self.model.mean, np.float32, order="C")
         else:  # in place: a ViewsSegmenter may hold this array as a slice of its stacked means
             np.copyto(self.mean, self.model.mean)
@@ -373,8 +374,8 @@ class Segmenter:
                                   p.drift_every)
         _codes_to_mask(codes, out)
         self.frames_seen += 1
-        if codes is not self._codes:
-            np.copyto(self._codes, codes)
+        # the next frame's gain is measured where this one was background: keep the samples' codes (not the image's)
+        np.take(codes.reshape(-1), self._gain_pixels, out=self._gain_codes, mode="clip")  # clip: unbuffered
         self._have_codes = True
         return out
 
@@ -384,7 +385,7 @@ class Segmenter:
         if not self._have_codes:
             return frame
         gain = self._gain_buffer
-        if not _gain_kernel(frame, self.mean, self._codes, self._gain_pixels, self._gain_ratios, 50,
+        if not _gain_kernel(frame, self.mean, self._gain_codes, self._gain_pixels, self._gain_ratios, 50,
                             self._gain_histogram, gain):
             # the person (or a change) fills the view, or it is dark: too little background to measure the gain on
             return frame
@@ -447,10 +448,11 @@ def segment_take(take: Take, *, params: SegmentParams | None = None, cameras: li
     streams = [iter_frames(take.video_path(n)) for n in names]
     views = None
     if segmenters[0].params.shadows == "views":
-        cameras = [take.rig[n] for n in names]
+        rig_cameras = [take.rig[n] for n in names]
         shadow_params = shadow_params if shadow_params is not None else ShadowParams()
-        refiner = HullRefiner(cameras, shadow_params) if shadow_params.hull_refine and len(cameras) >= 3 else None
-        views = ViewsSegmenter(segmenters, FloorViews.of(cameras, shadow_params), shadow_params, refiner=refiner)
+        refiner = HullRefiner(rig_cameras, shadow_params) if shadow_params.hull_refine and len(rig_cameras) >= 3 \
+            else None
+        views = ViewsSegmenter(segmenters, FloorViews.of(rig_cameras, shadow_params), shadow_params, refiner=refiner)
     index = 0
     try:
         while True:
@@ -665,16 +667,16 @@ def _hue_kernel(frame, mean, cos2_hue, hue_min2, alpha_lo, alpha_hi, codes, row_
 
 
 @numba.njit(cache=True)
-def _gain_samples_kernel(frame, mean, codes, pixels, ratios):
-    """ratios[c, :counts[c]] = frame / mean in channel c at the sample ``pixels`` (flat) whose code is background
-    and whose mean is above 16 levels (dark pixels are all noise); returns counts (3,) int64."""
+def _gain_samples_kernel(frame, mean, sample_codes, pixels, ratios):
+    """ratios[c, :counts[c]] = frame / mean in channel c at the sample ``pixels`` (flat) whose code (``sample_codes``,
+    one per sample) is background and whose mean is above 16 levels (dark pixels are all noise); returns counts (3,)
+    int64."""
     f = frame.reshape(-1)
     m = mean.reshape(-1)
-    code = codes.reshape(-1)
     counts = np.zeros(3, np.int64)
     for k in range(pixels.size):
         p = pixels[k]
-        if code[p] != 0:
+        if sample_codes[k] != 0:
             continue
         for c in range(3):
             mu = m[3 * p + c]
@@ -691,11 +693,11 @@ _GAIN_BINS = 4 * _GAIN_BINS_PER_UNIT
 
 
 @numba.njit(cache=True)
-def _gain_kernel(frame, mean, codes, pixels, ratios, min_samples, histogram, gain):
+def _gain_kernel(frame, mean, sample_codes, pixels, ratios, min_samples, histogram, gain):
     """gain[c] = the median of :func:`_gain_samples_kernel`'s ratios in channel c, to the histogram's bin (the centre
     of the bin holding the sample of rank count // 2; ratios beyond the last bin count in it); False (and ``gain``
     untouched) when a channel has fewer than ``min_samples``. ``histogram`` (_GAIN_BINS,) int64 is scratch."""
-    counts = _gain_samples_kernel(frame, mean, codes, pixels, ratios)
+    counts = _gain_samples_kernel(frame, mean, sample_codes, pixels, ratios)
     for c in range(3):
         if counts[c] < min_samples:
             return False

@@ -253,10 +253,11 @@ def bench_segment() -> list[Row]:
 
     The frames are a small synthetic take rendered here (two cameras, 12 poses of the built-in mix, MJPG like every
     take), at 320x240 and 640x480, once with the studio's camera and once with a webcam's (``_webcam`` rows: mains
-    flicker, exposure and white-balance jitter, chroma noise, vignetting, inter-frame compression). MOG2 first learns from the same 30 empty-studio frames our model is built from.
-    Times are per frame per camera on one thread (numba's kernels are serial; cv2 and MOG2 are set to one thread),
-    plus MOG2 and our full pipeline on all threads, and the views' shadow test over the pair (``segment_views_*``, :class:`vhcap.stages.segment.ViewsSegmenter`);
-    quality is scored as ``vhcap eval`` does.
+    flicker, exposure and white-balance jitter, chroma noise, vignetting, inter-frame compression). MOG2 first
+    learns from the same 30 empty-studio frames our model is built from. Times are per frame per camera on one
+    thread (numba's kernels are serial; cv2 and MOG2 are set to one thread), plus MOG2 and our full pipeline on all
+    threads, and the views' shadow test over the pair (``segment_views_*``,
+    :class:`vhcap.stages.segment.ViewsSegmenter`); quality is scored as ``vhcap eval`` does.
     """
     from pathlib import Path
 

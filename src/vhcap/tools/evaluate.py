@@ -6,7 +6,7 @@ check the take itself: that the truth and the videos agree, so that later scores
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -236,6 +236,22 @@ class SilhouetteTally:
         ]
 
 
+def tally_silhouettes(take: Take, masks_by_frame: Iterable[tuple[int, np.ndarray]], *,
+                      keep: Collection[int] = ()) -> tuple[SilhouetteTally, list[tuple[int, np.ndarray]]]:
+    """Every frame's masks ((C, H, W), rig camera order) against the truth, up to the truth's last frame; and the
+    (frame, masks) of the frames in ``keep`` (for the hull scorers)."""
+    truth = take.truth
+    tally = SilhouetteTally.empty()
+    kept: list[tuple[int, np.ndarray]] = []
+    for frame, masks in masks_by_frame:
+        if frame >= truth.n_frames:
+            break
+        tally.add(masks, truth.silhouettes(frame), truth.shadows(frame))
+        if frame in keep:
+            kept.append((frame, masks))
+    return tally, kept
+
+
 def score_silhouettes(take: Take) -> list[Row]:
     """Our silhouettes (vhcap.stages.segment, default parameters: the views' shadow test) against the true ones, every
     frame and camera; then the same with the paper's shadow test (``paper_`` rows)."""
@@ -246,11 +262,7 @@ def score_silhouettes(take: Take) -> list[Row]:
     w, h = truth.image_size
     rows: list[Row] = []
     for prefix, params in (("", SegmentParams()), ("paper_", replace(SegmentParams(), shadows="paper"))):
-        tally = SilhouetteTally.empty()
-        for frame, masks in segment_take(take, params=params):
-            if frame >= truth.n_frames:
-                break
-            tally.add(masks, truth.silhouettes(frame), truth.shadows(frame))
+        tally, _ = tally_silhouettes(take, segment_take(take, params=params))
         rows += tally.rows(prefix=prefix, note=f"{w}x{h}, shadows: {params.shadows}")
     return rows
 

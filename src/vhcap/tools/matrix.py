@@ -25,9 +25,9 @@ from vhcap.stages.shadow import SHADOW_METHODS, ShadowParams
 from vhcap.synth.appearance import MATRIX, MATRIX_NOTES, matrix_settings
 from vhcap.synth.studio import cached_take
 from vhcap.tools.evaluate import (
-    SilhouetteTally,
     hull_counts,
     hull_frames,
+    tally_silhouettes,
     true_mask_frames,
 )
 
@@ -72,21 +72,12 @@ def masks_by_method(take: Take, method: str, params: SegmentParams):
 def score_take_methods(take: Take, methods: Sequence[str] = METHODS,
                        params: SegmentParams | None = None) -> tuple[float, dict[str, dict[str, float]]]:
     """(true-mask hull kept, {method: figures}) of one take, each method's masks scored frame by frame."""
-    truth = take.truth
     frames = hull_frames(take)
     true_hull = hull_counts(take, true_mask_frames(take, frames), frames=frames)
     base = params if params is not None else SegmentParams()
     by_method: dict[str, dict[str, float]] = {}
     for method in methods:
-        tally = SilhouetteTally.empty()
-        kept: list[tuple[int, np.ndarray]] = []
-        wanted = set(frames)
-        for frame, masks in masks_by_method(take, method, base):
-            if frame >= truth.n_frames:
-                break
-            tally.add(masks, truth.silhouettes(frame), truth.shadows(frame))
-            if frame in wanted:
-                kept.append((frame, masks))
+        tally, kept = tally_silhouettes(take, masks_by_method(take, method, base), keep=set(frames))
         figures = {r.name: float(r.value) for r in tally.rows()}
         figures["hull_kept"] = hull_counts(take, iter(kept), frames=frames).kept_fraction
         by_method[method] = figures
