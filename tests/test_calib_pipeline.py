@@ -234,3 +234,63 @@ def test_import_cli_round_trip(calib_take, tmp_path, capsys):
     rows = {row["name"]: row["value"] for row in json.loads(stdout)}
     assert rows["calib_center_err_cm"] == pytest.approx(0.0, abs=1e-9)
     assert load_rig(tmp_path / "b.toml").cameras == load_rig(truth).cameras
+
+
+# -- in steps: lenses first, then the floor (one still per camera) --------------------------------------------------
+
+
+def test_lenses_alone_then_one_floor_still_per_camera_place_the_cameras(calib_take, tmp_path, capsys):
+    lenses = tmp_path / "lenses.toml"
+    code, stdout, stderr = _run(capsys, "--intrinsics", calib_take / "intrinsics", "--boards",
+                                calib_take / "boards.toml", "--out", lenses, "--no-report")
+    assert code == 0, stderr
+    assert "extrinsics are missing" in stdout
+    assert load_rig(lenses).metadata["extrinsics"] == "missing"
+    stills = tmp_path / "extrinsics"
+    stills.mkdir()
+    for video in sorted((calib_take / "floor").glob("*.avi")):
+        cv2.imwrite(str(stills / f"{video.stem}_ext.png"), _frames(video)[0])  # Pose2Sim's naming: cam_0_ext.png
+    out = tmp_path / "rig.toml"
+    code, stdout, stderr = _run(capsys, "--lenses", lenses, "--floor", stills, "--boards", calib_take / "boards.toml",
+                                "--out", out, "--against", calib_take / "true_rig.toml", "--json", "--no-report")
+    assert code == 0, stderr
+    rows = {row["name"]: row["value"] for row in json.loads(stdout)}
+    # The lenses are not refined by the floor views here, and their focal error (0.24 % on this take, against 0.16 %
+    # after the one-step bundle adjustment) moves each camera along its axis by as much of its 4-5 m distance:
+    # measured 1.35 cm (one still) and 1.24 cm (the three floor frames), against 0.93 cm in one step. A camera placed
+    # from a wrongly numbered board, or chained wrongly, would be metres off.
+    assert rows["calib_center_err_cm"] < 2.0
+    assert rows["calib_rotation_err_deg"] < 0.2
+    assert rows["calib_focal_err_pct"] < 0.5
+    rig = load_rig(out)
+    assert "extrinsics" not in rig.metadata
+    for name in rig.names:  # the lenses are kept as they were
+        np.testing.assert_array_equal(rig[name].matrix, load_rig(lenses)[name].matrix)
+
+
+def test_floor_without_lenses_and_lenses_without_floor_are_refused(calib_take, tmp_path, capsys):
+    code, _, stderr = _run(capsys, "--floor", calib_take / "floor", "--out", tmp_path / "rig.toml")
+    assert code != 0 and "give the lenses too" in stderr
+    code, _, stderr = _run(capsys, "--lenses", calib_take / "true_rig.toml", "--out", tmp_path / "rig.toml")
+    assert code != 0 and "give the floor recordings" in stderr
+    assert not (tmp_path / "rig.toml").exists()
+
+
+@pytest.mark.slow  # 13 s: a 640x480 take is rendered
+def test_charuco_boards_end_to_end(tmp_path, capsys):
+    from vhcap.calib.board import Board
+
+    # At 320x240 a ChArUco board's markers on the floor are a few pixels and seldom decoded: 640x480, a 5x4 board.
+    settings = CalibrationTakeSettings(
+        size=(640, 480), n_cameras=2, intrinsic_frames=8, floor_frames=1, seed=7,
+        intrinsics_board=Board("charuco", (9, 6), 0.06), floor_board=Board("charuco", (5, 4), 0.3))
+    take = make_calibration_take(tmp_path / "charuco", settings)
+    code, stdout, stderr = _run(capsys, take, "--out", tmp_path / "rig.toml", "--against", take / "true_rig.toml",
+                                "--json", "--no-report")
+    assert code == 0, stderr
+    rows = {row["name"]: row["value"] for row in json.loads(stdout)}
+    # Eight views and one floor frame per camera, ChArUco corners less sharp than a checkerboard's: looser than the
+    # checkerboard take's targets, but a wrongly numbered board would be metres and degrees off.
+    assert rows["calib_center_err_cm"] < 2.0
+    assert rows["calib_rotation_err_deg"] < 0.5
+    assert rows["calib_focal_err_pct"] < 1.0

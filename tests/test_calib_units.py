@@ -238,3 +238,78 @@ def test_camera_errors_against_itself_are_zero():
     moved = Rig(cameras=(shifted,))  # its centre 1 cm along world x
     rows = {row.name: row.value for row in compare_rigs(moved, rig)}
     assert rows["calib_center_err_cm"] == pytest.approx(1.0)
+
+
+# -- the square-colour test of a found checkerboard: tolerant where real boards differ, strict where OpenCV errs ------
+
+
+@pytest.fixture(scope="module")
+def printed_board():
+    """A fronto-parallel 7x6 checkerboard (48 px squares) as a grey image, and its corners as OpenCV finds them."""
+    import cv2
+
+    board = Board("checkerboard", (7, 6), 0.1)
+    grey = np.round(board.image(48) * 255).astype(np.uint8)
+    found, corners = cv2.findChessboardCornersSB(grey, board.corners)
+    assert found
+    corners = corners.reshape(6, 7, 2).astype(np.float64)
+    if corners[0, 0, 0] > corners[-1, -1, 0]:  # OpenCV may start from either end: numbered from the top-left here
+        corners = corners[::-1, ::-1]
+    return board, grey, corners
+
+
+def _square_centre(grid: np.ndarray, row: int, column: int) -> tuple[int, int]:
+    """Pixel (u, v) of the centre of square (row, column) of the print, counted from its top-left square."""
+    square = grid[0, 1, 0] - grid[0, 0, 0]
+    u = grid[0, 0, 0] + (column - 0.5) * square
+    v = grid[0, 0, 1] + (row - 0.5) * square
+    return round(u), round(v)
+
+
+def test_square_colours_orient_the_printed_board(printed_board):
+    from vhcap.calib.board import _canonical_order
+
+    board, grey, corners = printed_board
+    for turned in (corners, corners[::-1, ::-1]):
+        grid, why = _canonical_order(grey, turned, board)
+        assert why == "" and grid is not None
+        # Corner 0 is the printed top-left one (the image's top-left here), whichever end OpenCV started from.
+        assert np.linalg.norm(grid[0, 0] - corners[0, 0]) < 1e-9 or np.linalg.norm(grid[0, 0] - corners[-1, -1]) < 1e-9
+        assert grid[0, 0, 0] < grid[0, -1, 0] and grid[0, 0, 1] < grid[-1, 0, 1]
+
+
+def test_an_outer_square_a_little_off_colour_is_tolerated(printed_board):
+    """The real rejects of the issue: one or two extrapolated outer squares a few grey levels past the threshold."""
+    import cv2
+
+    from vhcap.calib.board import _canonical_order
+
+    board, grey, corners = printed_board
+    image = grey.copy()
+    dark, light = float(np.round(0.06 * 255)), float(np.round(0.86 * 255))
+    past_threshold = int(0.5 * (dark + light) + 8)  # a black square gone light grey: 8 levels past half way
+    for row, column in ((0, 0), (0, 2)):  # two black squares of the outer ring (row + column even)
+        u, v = _square_centre(corners, row, column)
+        cv2.rectangle(image, (u - 10, v - 10), (u + 10, v + 10), past_threshold, -1)
+    grid, why = _canonical_order(image, corners, board)
+    assert grid is not None, why
+
+
+def test_a_side_of_white_margin_or_a_wrong_inner_square_is_refused(printed_board):
+    import cv2
+
+    from vhcap.calib.board import _canonical_order
+
+    board, grey, corners = printed_board
+    margin = grey.copy()
+    columns = board.squares[0]
+    for column in range(columns):  # the top row of squares painted white: as if OpenCV took the board's edge for
+        u, v = _square_centre(corners, 0, column)  # a row of corners and the white margin were the outer ring
+        cv2.rectangle(margin, (u - 20, v - 20), (u + 20, v + 20), 219, -1)
+    grid, why = _canonical_order(margin, corners, board)
+    assert grid is None and "4 of the 8 outer squares along its" in why
+    inner = grey.copy()
+    u, v = _square_centre(corners, 2, 2)  # a black inner square painted white
+    cv2.rectangle(inner, (u - 20, v - 20), (u + 20, v + 20), 219, -1)
+    grid, why = _canonical_order(inner, corners, board)
+    assert grid is None and "inner squares have the other colour" in why

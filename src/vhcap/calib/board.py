@@ -166,6 +166,7 @@ class Detection:
 
 def detect(
     image: npt.NDArray[np.uint8], board: Board, *, min_corners: int = 6, scales: tuple[int, ...] = (1, 2, 3),
+    thorough: bool = False, why: list[str] | None = None,
 ) -> Detection | None:
     """Find ``board`` in a BGR or grey uint8 image; None when it is not there (or too little of it is).
 
@@ -173,6 +174,11 @@ def detect(
     at least ``min_corners`` corners, not all on one line, are needed. The image is searched at each of ``scales`` in
     turn until the board is found (up to 1000 px a side): boards far away, with squares of a few pixels, are found
     only in the upsampled image. Corners are then refined by :func:`refine_corners`.
+
+    ``thorough`` adds the passes that make a checkerboard as likely to be found as by OpenCV's most permissive
+    settings (without image normalisation, and at half size for images over 1000 px): for folders of a few stills,
+    where every image counts; a video's frames are many, and these passes would double the time of frames without
+    the board. ``why``, when given, receives the reason a board found by OpenCV was not kept.
     """
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     if grey.dtype != np.uint8:
@@ -181,27 +187,47 @@ def detect(
     _last_scale.clear()
     if board.kind == "charuco":
         return _detect_charuco(grey, board, min_corners, scales)
-    return _detect_checkerboard(grey, board, scales)
+    return _detect_checkerboard(grey, board, scales, thorough, why)
 
 
-def _detect_checkerboard(grey: npt.NDArray[np.uint8], board: Board, scales: tuple[int, ...]) -> Detection | None:
+#: OpenCV's sector-based detector, in the order tried: normalised and accurate at each scale (exhaustive at the last),
+#: then, when thorough, exhaustive without normalisation (it finds boards under uneven light that normalisation
+#: flattens), and exhaustive at half size (large images of near boards, whose squares are a hundred pixels and more).
+_SB_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
+
+
+def _checkerboard_passes(shape: tuple[int, ...], scales: tuple[int, ...], thorough: bool) -> list[tuple[float, int]]:
+    passes = [(float(scale), _SB_FLAGS | (cv2.CALIB_CB_EXHAUSTIVE if scale == scales[-1] else 0)) for scale in scales]
+    if thorough:
+        passes.append((1.0, cv2.CALIB_CB_EXHAUSTIVE))
+        if max(shape) > _MAX_UPSAMPLED_SIDE:
+            passes.append((0.5, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE))
+    return passes
+
+
+def _detect_checkerboard(grey: npt.NDArray[np.uint8], board: Board, scales: tuple[int, ...], thorough: bool,
+                         why: list[str] | None) -> Detection | None:
     columns, rows = board.corners
-    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
-    found = False
-    for scale in scales:
-        image = grey if scale == 1 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
-        last = scale == scales[-1]
-        found, corners = cv2.findChessboardCornersSB(image, (columns, rows),
-                                                     flags=flags | (cv2.CALIB_CB_EXHAUSTIVE if last else 0))
-        if found:
-            corners = _from_scaled(np.asarray(corners, np.float64).reshape(-1, 2), scale)
-            grid = _canonical_order(grey, corners.reshape(rows, columns, 2), board)
-            if grid is not None:
-                _last_scale.append(scale)
-                break
-            found = False
-            log.debug("checkerboard found at scale %d, but its squares do not alternate: rejected", scale)
-    if not found:
+    grid = None
+    for scale, flags in _checkerboard_passes(grey.shape, scales, thorough):
+        if scale == 1.0:
+            image = grey
+        else:
+            shrink = scale < 1.0
+            image = cv2.resize(grey, None, fx=scale, fy=scale,
+                               interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
+        found, corners = cv2.findChessboardCornersSB(image, (columns, rows), flags=flags)
+        if not found:
+            continue
+        corners = _from_scaled(np.asarray(corners, np.float64).reshape(-1, 2), scale)
+        grid, reason = _canonical_order(grey, corners.reshape(rows, columns, 2), board)
+        if grid is not None:
+            _last_scale.append(int(scale) if scale >= 1 else 1)
+            break
+        log.debug("checkerboard found at scale %g, but rejected: %s", scale, reason)
+        if why is not None:
+            why.append(reason)
+    if grid is None:
         return None
     ids = np.arange(columns * rows, dtype=np.int64)
     return Detection(ids=ids, pixels_uv=refine_corners(grey, ids, grid.reshape(-1, 2), board))
@@ -232,12 +258,12 @@ _REFINE_MIN_SIDE = 8.0
 _REFINE_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
 
 
-def _to_scaled(pixels_uv: np.ndarray, scale: int) -> np.ndarray:
-    # cv2.resize by an integer factor keeps pixel areas: pixel centre u goes to scale * u + (scale - 1) / 2.
+def _to_scaled(pixels_uv: np.ndarray, scale: float) -> np.ndarray:
+    # cv2.resize by a factor keeps pixel areas: pixel centre u goes to scale * u + (scale - 1) / 2.
     return pixels_uv * scale + (scale - 1) / 2.0
 
 
-def _from_scaled(pixels_uv: np.ndarray, scale: int) -> np.ndarray:
+def _from_scaled(pixels_uv: np.ndarray, scale: float) -> np.ndarray:
     return (pixels_uv - (scale - 1) / 2.0) / scale
 
 
@@ -278,15 +304,28 @@ def refine_corners(
     return refined
 
 
-def _canonical_order(grey: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64], board: Board) -> np.ndarray | None:
-    """Renumber a checkerboard's corners ``(rows, columns, 2)`` so that corner 0 is the printed top-left one; None
-    if the squares around the corners do not alternate black and white as the board's do (a misdetection: OpenCV
-    sometimes takes the board's outer edge for a row of corners in small images).
+#: The square-colour test of a found checkerboard: a square is miscoloured when its brightness lies on the wrong side
+#: of the threshold between the two colours' medians by more than this fraction of their difference (so that glare,
+#: vignetting or an extrapolated outer square slightly off the board do not count), and a found board is rejected
+#: when any of its inner squares, or more than this fraction of the squares along one side of its outer ring, are.
+_COLOUR_MARGIN = 0.25
+_RING_SIDE_MAX_WRONG = 0.34
+_MIN_CONTRAST = 15.0
+
+
+def _canonical_order(grey: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
+                     board: Board) -> tuple[np.ndarray | None, str]:
+    """Renumber a checkerboard's corners ``(rows, columns, 2)`` so that corner 0 is the printed top-left one.
+
+    Returns (grid, "") or (None, why) when the squares around the corners do not alternate black and white as the
+    board's do: OpenCV sometimes takes the board's outer edge, against its white margin, for a row of corners in
+    small images, and then one side of the outer ring of squares is all white.
 
     OpenCV numbers the grid from whichever end it finds first. Seen from the front, the printed board is not
     mirrored, so "right" along a row and "down" a column must turn clockwise in the image (v points down); then the
-    colours of the squares tell the board from the board turned half a turn (every square votes: square (i, j) of
-    the print, counted from the top-left corner square, is black when i + j is even).
+    colours of the inner squares (those between found corners, never extrapolated) tell the board from the board
+    turned half a turn: square (i, j) of the print, counted from the top-left corner square, is black when i + j is
+    even, and for a board with an odd and an even count of corners the half turn swaps the colours of all of them.
     """
     along_row = grid[0, -1] - grid[0, 0]
     down_column = grid[-1, 0] - grid[0, 0]
@@ -304,16 +343,26 @@ def _canonical_order(grey: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
     brightness = blurred[v, u]
     i, j = np.mgrid[0 : centres.shape[0], 0 : centres.shape[1]]
     black = (i + j) % 2 == 0
-    if not board.symmetric and brightness[~black].mean() < brightness[black].mean():
+    inner = np.zeros(black.shape, bool)
+    inner[1:-1, 1:-1] = True
+    if not board.symmetric and brightness[~black & inner].mean() < brightness[black & inner].mean():
         grid, brightness = grid[::-1, ::-1], brightness[::-1, ::-1]
     # Whatever the numbering, squares of one colour are those of one parity.
-    dark, light = brightness[black], brightness[~black]
-    if np.median(dark) > np.median(light):
-        dark, light = light, dark
-    threshold = 0.5 * (np.median(dark) + np.median(light))
-    if np.median(light) - np.median(dark) < 15.0 or (dark > threshold).any() or (light < threshold).any():
-        return None
-    return grid
+    dark_class = black if np.median(brightness[black & inner]) <= np.median(brightness[~black & inner]) else ~black
+    dark, light = np.median(brightness[dark_class & inner]), np.median(brightness[~dark_class & inner])
+    contrast = light - dark
+    if contrast < _MIN_CONTRAST:
+        return None, f"the squares differ by only {contrast:.0f} grey levels (at least {_MIN_CONTRAST:.0f} needed)"
+    threshold = 0.5 * (dark + light)
+    margin = _COLOUR_MARGIN * contrast
+    wrong = np.where(dark_class, brightness > threshold + margin, brightness < threshold - margin)
+    if wrong[inner].any():
+        return None, f"{int(wrong[inner].sum())} of the {int(inner.sum())} inner squares have the other colour"
+    for side, squares in (("top", wrong[0]), ("bottom", wrong[-1]), ("left", wrong[:, 0]), ("right", wrong[:, -1])):
+        if squares.mean() > _RING_SIDE_MAX_WRONG:
+            return None, (f"{int(squares.sum())} of the {squares.size} outer squares along its {side} side have the "
+                          "other colour (its edge against the margin taken for a row of corners?)")
+    return grid, ""
 
 
 @functools.lru_cache(maxsize=8)

@@ -94,7 +94,8 @@ def project(lenses, camera_from_world, view_poses, obs: Observations, cameras=No
 
 def adjust(
     lenses: npt.NDArray[np.float64], camera_from_world: npt.NDArray[np.float64], view_poses: npt.NDArray[np.float64],
-    obs: Observations, *, fixed_view: int, fix_k3: bool = True, outlier_px: float = 2.0, rounds: int = 2,
+    obs: Observations, *, fixed_view: int, fix_k3: bool = True, fix_lenses: bool = False, outlier_px: float = 2.0,
+    rounds: int = 2,
 ) -> BundleResult:
     """Refine all parameters; ``fixed_view`` is the reference floor frame's view (its pose stays the identity).
 
@@ -104,6 +105,8 @@ def adjust(
     lens_free = np.ones((n_cameras, _N_LENS), bool)
     if fix_k3:
         lens_free[:, 8] = False
+    if fix_lenses:
+        lens_free[:] = False
     camera_free = np.ones((n_cameras, 6), bool)
     floor_cameras = np.unique(obs.camera[obs.view_camera[obs.view] < 0])
     camera_free[np.setdiff1d(np.arange(n_cameras), floor_cameras)] = False  # no floor view: no pose to fit

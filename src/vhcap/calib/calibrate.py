@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
@@ -44,26 +45,61 @@ FLOOR_VIEW_MAX_RMS_PX = 2.0
 # -- recordings ----------------------------------------------------------------------------------------------------------
 
 
-def find_recordings(folder: str | Path) -> dict[str, Path]:
-    """Camera name -> recording in ``folder``: video files (name = file stem) and sub-folders of images."""
+#: Words that name a recording's role rather than its camera, dropped from the ends of a file or folder name to give
+#: the camera's name: Pose2Sim keeps a camera's intrinsics images in ``int_cam01_img/`` and its floor still in
+#: ``cam01_ext.png``, and both are camera ``cam01``.
+ROLE_WORDS = ("int", "intr", "intri", "intrinsic", "intrinsics", "ext", "extr", "extri", "extrinsic", "extrinsics",
+              "img", "imgs", "image", "images", "calib", "calibration", "floor", "vid", "video", "videos")
+_ROLE_AFFIXES = re.compile(rf"^(?:(?:{'|'.join(ROLE_WORDS)})[_-])+|(?:[_-](?:{'|'.join(ROLE_WORDS)}))+$",
+                           re.IGNORECASE)
+
+
+def camera_name(stem: str) -> str:
+    """The camera a recording named ``stem`` is of: ``stem`` without the role words at its ends (:data:`ROLE_WORDS`)."""
+    return _ROLE_AFFIXES.sub("", stem) or stem
+
+
+def find_recordings(folder: str | Path, *, stills: bool = False) -> dict[str, Path]:
+    """Camera name -> recording in ``folder``: video files and sub-folders of images, one per camera, named by
+    :func:`camera_name` of the file stem or folder name.
+
+    With ``stills``, image files lying in ``folder`` itself are one-frame recordings, one camera each (a floor board
+    photographed once by every camera); otherwise such images are refused, since which camera took them is unknown.
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise CalibrationError(f"{folder}: no such folder")
     found: dict[str, Path] = {}
+    loose_images = []
     for path in sorted(folder.iterdir()):
         if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
-            name = path.stem
+            name = camera_name(path.stem)
+        elif path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
+            loose_images.append(path)
+            if not stills:
+                continue
+            name = camera_name(path.stem)
         elif path.is_dir() and any(p.suffix.lower() in IMAGE_SUFFIXES for p in path.iterdir()):
-            name = path.name
+            name = camera_name(path.name)
         else:
             continue
         if name in found:
             raise CalibrationError(f"{folder}: two recordings for camera {name!r}: {found[name].name} and {path.name}")
         found[name] = path
     if not found:
+        if loose_images:
+            raise CalibrationError(
+                f"{folder}: {len(loose_images)} images but no folder per camera: put each camera's images in a "
+                f"folder of its own, named after the camera (e.g. {folder}/cam01/*.png)"
+            )
         raise CalibrationError(
-            f"{folder}: no recordings found (video files {', '.join(VIDEO_SUFFIXES)} or folders of images)"
+            f"{folder}: no recordings found (video files {', '.join(VIDEO_SUFFIXES)} or folders of images"
+            + (", or one image per camera)" if stills else ")")
         )
+    renamed = {name: path.name for name, path in found.items() if name not in (path.name, path.stem)}
+    if renamed:
+        log.info("%s: camera names from the recordings' names: %s", folder,
+                 ", ".join(f"{original} -> {name}" for name, original in renamed.items()))
     return found
 
 
@@ -71,6 +107,8 @@ def frame_count(path: Path) -> int:
     """Number of frames of a recording (decoded, so exact for MJPG and every other codec)."""
     if path.is_dir():
         return len(_images(path))
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        return 1
     capture = _open(path)
     count = 0
     try:
@@ -91,6 +129,12 @@ def read_frames(path: Path, *, stride: int = 1) -> Iterator[tuple[int, npt.NDArr
             if image is None:
                 raise CalibrationError(f"{image_path}: OpenCV cannot read this image")
             yield index, image
+        return
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise CalibrationError(f"{path}: OpenCV cannot read this image")
+        yield 0, image
         return
     capture = _open(path)
     try:
@@ -122,7 +166,26 @@ def _images(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
+def frame_label(path: Path, index: int) -> str:
+    """How the report names frame ``index`` of a recording: the image's file name, or the video's frame number."""
+    if path.is_dir():
+        images = _images(path)
+        return images[index].name if 0 <= index < len(images) else f"image {index}"
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        return path.name
+    return f"frame {index}"
+
+
 # -- results -------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ImageNote:
+    """One searched intrinsics image (or video frame): used for the lens, or the reason it was not."""
+
+    label: str  # the image's file name, or "frame N" of a video
+    used: bool
+    reason: str  # "" when used
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +204,7 @@ class CameraSummary:
     floor_frames: tuple[int, ...]
     placed: str
     outliers: int
+    images: tuple[ImageNote, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,11 +225,16 @@ class Calibration:
 # -- the calibration ------------------------------------------------------------------------------------------------------
 
 
-def check_recordings(intrinsic: dict[str, Path], floor: dict[str, Path]) -> tuple[dict[str, tuple[int, int]], int]:
+def check_recordings(intrinsic: dict[str, Path] | None,
+                     floor: dict[str, Path]) -> tuple[dict[str, tuple[int, int]], int]:
     """Check the recordings before any work: same cameras, one image size per camera, floor videos of one length.
 
-    Returns the image size (w, h) of each camera and the number of floor frames.
+    Returns the image size (w, h) of each camera and the number of floor frames. Without intrinsics recordings (the
+    lenses known already), only the floor recordings are checked.
     """
+    if intrinsic is None:
+        sizes = {name: _recording_size(path) for name, path in sorted(floor.items())}
+        return sizes, _floor_length(floor)
     if set(intrinsic) != set(floor):
         only_intrinsic = sorted(set(intrinsic) - set(floor))
         only_floor = sorted(set(floor) - set(intrinsic))
@@ -192,6 +261,10 @@ def check_recordings(intrinsic: dict[str, Path], floor: dict[str, Path]) -> tupl
                 "recordings matched to the right cameras?"
             )
         sizes[name] = size_i
+    return sizes, _floor_length(floor)
+
+
+def _floor_length(floor: dict[str, Path]) -> int:
     lengths = {name: frame_count(path) for name, path in floor.items()}
     if len(set(lengths.values())) > 1:
         listed = ", ".join(f"{name}: {n}" for name, n in sorted(lengths.items()))
@@ -202,14 +275,14 @@ def check_recordings(intrinsic: dict[str, Path], floor: dict[str, Path]) -> tupl
     n_floor = next(iter(lengths.values()))
     if n_floor == 0:
         raise CalibrationError(f"the floor recordings have no frames ({', '.join(map(str, floor.values()))})")
-    return sizes, n_floor
+    return n_floor
 
 
 def _recording_size(path: Path) -> tuple[int, int]:
     """(w, h) of a recording, checking that every image of an image folder has it."""
-    if path.is_dir():
+    if path.is_dir() or path.suffix.lower() in IMAGE_SUFFIXES:
         sizes: dict[tuple[int, int], str] = {}
-        for image_path in _images(path):
+        for image_path in _images(path) if path.is_dir() else [path]:
             image = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
             if image is None:
                 raise CalibrationError(f"{image_path}: OpenCV cannot read this image")
@@ -225,41 +298,157 @@ def _recording_size(path: Path) -> tuple[int, int]:
     raise CalibrationError(f"{path}: the video has no frames")
 
 
+#: Recordings of at most this many frames are searched thoroughly for the board (see :func:`detect`): stills, where
+#: every image counts.
+THOROUGH_MAX_FRAMES = 60
+
+
+def find_boards(
+    path: Path, board: Board, *, scan_frames: int = 300, progress: Callable[[int, int], None] | None = None,
+) -> tuple[dict[int, Detection], dict[int, str], int]:
+    """Search a recording for ``board``: (frame -> detection, frame -> why the board was not taken, frames tried).
+
+    At most ``scan_frames`` frames are searched, evenly spread; short recordings are searched thoroughly.
+    """
+    n = frame_count(path)
+    stride = max(1, math.ceil(n / scan_frames))
+    total = len(range(0, n, stride))
+    thorough = n <= THOROUGH_MAX_FRAMES
+    observations: dict[int, Detection] = {}
+    missed: dict[int, str] = {}
+    tried = 0
+    for index, image in read_frames(path, stride=stride):
+        tried += 1
+        why: list[str] = []
+        detection = detect(image, board, thorough=thorough, why=why)
+        if detection is not None:
+            observations[index] = detection
+        else:
+            missed[index] = (f"board found but not taken: {why[-1]}" if why else "board not found")
+        if progress is not None:
+            progress(tried, max(total, tried))
+    return observations, missed, tried
+
+
+def measure_lenses(
+    recordings: dict[str, Path], board: Board, *, sizes: dict[str, tuple[int, int]], names: list[str] | None = None,
+    max_frames: int = 40, scan_frames: int = 300, min_frames: int = 6, fix_k3: bool = True,
+    progress: Callable[[str], None] | None = None,
+    frame_progress: Callable[[str], Callable[[int, int], None]] | None = None,
+) -> tuple[dict[str, Intrinsics], dict[str, tuple[ImageNote, ...]]]:
+    """Each camera's lens from its intrinsics recording, and a note per image searched (used, or why not)."""
+    intrinsics: dict[str, Intrinsics] = {}
+    notes: dict[str, tuple[ImageNote, ...]] = {}
+    for name in names if names is not None else sorted(recordings):
+        path = recordings[name]
+        observations, missed, tried = find_boards(
+            path, board, scan_frames=scan_frames,
+            progress=frame_progress(f"{name}: looking for the board") if frame_progress is not None else None)
+        if progress is not None:
+            progress(f"{name}: intrinsics board found in {len(observations)} of {tried} frames")
+        lens = calibrate_intrinsics(
+            name, sizes[name], board, observations, frames_tried=tried, max_frames=max_frames,
+            min_frames=min_frames, fix_k3=fix_k3, source=str(path),
+        )
+        intrinsics[name] = lens
+        notes[name] = image_notes(path, lens, observations, missed)
+        if progress is not None:
+            progress(f"{name}: fx {lens.matrix[0, 0]:.1f} fy {lens.matrix[1, 1]:.1f} px, centre "
+                     f"({lens.matrix[0, 2]:.1f}, {lens.matrix[1, 2]:.1f}) px, from {len(lens.frames)} frames, RMS "
+                     f"{lens.rms_px:.3f} px")
+    return intrinsics, notes
+
+
+def image_notes(path: Path, lens: Intrinsics, observations: dict[int, Detection],
+                missed: dict[int, str]) -> tuple[ImageNote, ...]:
+    """Per frame searched: used, or why not (no board, a board judged misdetected, too few corners, not chosen for
+    coverage, or a reprojection error far above the others')."""
+    rejected = {r.frame: r.reason for r in lens.rejected}
+    used = set(lens.frames)
+    notes = []
+    for index in sorted({*observations, *missed}):
+        if index in used:
+            reason = ""
+        elif index in missed:
+            reason = missed[index]
+        elif index in rejected:
+            reason = f"rejected: {rejected[index]}"
+        elif len(observations[index]) < 6:
+            reason = f"only {len(observations[index])} corners"
+        else:
+            reason = "not chosen (the frames used were chosen for coverage and tilt)"
+        notes.append(ImageNote(frame_label(path, index), index in used, reason))
+    return tuple(notes)
+
+
+def lenses_from_rig(rig: Rig, names: list[str]) -> dict[str, Intrinsics]:
+    """The lenses of ``rig``'s cameras ``names``, as intrinsics without board views (for extrinsics alone)."""
+    missing = sorted(set(names) - set(rig.names))
+    if missing:
+        raise CalibrationError(f"the rig has no camera named {missing} (its cameras: {list(rig.names)}); the floor "
+                               "recordings are matched to the rig's cameras by name")
+    return {name: Intrinsics(
+        camera=name, size=rig[name].size, matrix=rig[name].matrix.copy(), distortions=rig[name].distortions.copy(),
+        frames=(), detections=(), camera_from_board=(), rms_px=float("nan"), per_frame_rms_px=(), coverage=float("nan"),
+        frames_tried=0, frames_detected=0, rejected=()) for name in names}
+
+
+def lens_rig(intrinsics: dict[str, Intrinsics], *, board: Board) -> Rig:
+    """A rig of lenses only: each camera at the world origin, and ``extrinsics = "missing"`` in its metadata."""
+    cameras = tuple(Camera(name=name, size=lens.size, matrix=lens.matrix, distortions=lens.distortions,
+                           rotation=np.zeros(3), translation=np.zeros(3)) for name, lens in intrinsics.items())
+    return Rig(cameras=cameras, metadata={
+        "calibrated_by": "vhcap-calib", "intrinsics_board": board.describe(), "extrinsics": EXTRINSICS_MISSING,
+        "error": max(lens.rms_px for lens in intrinsics.values()),
+    })
+
+
+#: The metadata value of ``extrinsics`` in a rig of lenses only (cameras not yet placed).
+EXTRINSICS_MISSING = "missing"
+
+
 def calibrate(
-    intrinsic_recordings: dict[str, Path], floor_recordings: dict[str, Path], *, intrinsics_board: Board,
+    intrinsic_recordings: dict[str, Path] | None, floor_recordings: dict[str, Path], *, intrinsics_board: Board | None,
     floor_board: Board, max_frames: int = 40, scan_frames: int = 300, min_frames: int = 6,
     origin_frame: int | None = None, fix_k3: bool = True, camera_order: list[str] | None = None,
-    progress: Callable[[str], None] | None = None,
+    lenses: Rig | None = None, progress: Callable[[str], None] | None = None,
+    frame_progress: Callable[[str], Callable[[int, int], None]] | None = None,
 ) -> Calibration:
-    """Calibrate every camera; raises :class:`CalibrationError` (and makes no result) if any camera cannot be."""
+    """Calibrate every camera; raises :class:`CalibrationError` (and makes no result) if any camera cannot be.
+
+    With ``lenses`` (a rig, e.g. of lenses only), its cameras' intrinsics are kept as they are and only the cameras'
+    poses are found, from the floor recordings; ``intrinsic_recordings`` is then not needed.
+    """
     if floor_board.symmetric:
         raise CalibrationError(
             f"floor board {floor_board.describe()}: a checkerboard whose numbers of inner corners are both even or "
             "both odd looks the same turned half a turn, so the cameras cannot agree on its corners; use one with "
             "an odd and an even count (e.g. 7x6, 9x6) or a ChArUco board"
         )
-    sizes, n_floor = check_recordings(intrinsic_recordings, floor_recordings)
-    names = camera_order if camera_order is not None else sorted(intrinsic_recordings)
     warnings: list[str] = []
-
-    intrinsics: dict[str, Intrinsics] = {}
-    for name in names:
-        path = intrinsic_recordings[name]
-        n = frame_count(path)
-        stride = max(1, math.ceil(n / scan_frames))
-        observations: dict[int, Detection] = {}
-        tried = 0
-        for index, image in read_frames(path, stride=stride):
-            tried += 1
-            detection = detect(image, intrinsics_board)
-            if detection is not None:
-                observations[index] = detection
-        if progress is not None:
-            progress(f"{name}: intrinsics board found in {len(observations)} of {tried} frames")
-        intrinsics[name] = calibrate_intrinsics(
-            name, sizes[name], intrinsics_board, observations, frames_tried=tried, max_frames=max_frames,
-            min_frames=min_frames, fix_k3=fix_k3, source=str(path),
-        )
+    notes: dict[str, tuple[ImageNote, ...]] = {}
+    if lenses is None:
+        if intrinsic_recordings is None or intrinsics_board is None:
+            raise ValueError("calibrate: give the intrinsics recordings and board, or lenses")
+        sizes, n_floor = check_recordings(intrinsic_recordings, floor_recordings)
+        names = camera_order if camera_order is not None else sorted(intrinsic_recordings)
+        intrinsics, notes = measure_lenses(
+            intrinsic_recordings, intrinsics_board, sizes=sizes, names=names, max_frames=max_frames,
+            scan_frames=scan_frames, min_frames=min_frames, fix_k3=fix_k3, progress=progress,
+            frame_progress=frame_progress)
+    else:
+        sizes, n_floor = check_recordings(None, floor_recordings)
+        names = camera_order if camera_order is not None else sorted(floor_recordings)
+        intrinsics = lenses_from_rig(lenses, names)
+        for name in names:
+            if sizes[name] != lenses[name].size:
+                raise CalibrationError(
+                    f"camera {name!r}: the floor recording {floor_recordings[name]} is {sizes[name][0]}x"
+                    f"{sizes[name][1]} but the rig's lens is of {lenses[name].size[0]}x{lenses[name].size[1]} images"
+                )
+        if len(lenses) > len(names):
+            warnings.append(f"the rig's cameras {sorted(set(lenses.names) - set(names))} have no floor recording; "
+                            "they are left out")
 
     floor_views: dict[str, dict[int, FloorView]] = {}
     tried_floor: dict[str, int] = {}
@@ -270,7 +459,7 @@ def calibrate(
         scale = None  # the floor board looks alike in every floor frame: try first the scale it was last found at
         for index, image in read_frames(floor_recordings[name]):
             tried_floor[name] += 1
-            detection = detect(image, floor_board, scales=scales_from(scale))
+            detection = detect(image, floor_board, scales=scales_from(scale), thorough=n_floor <= THOROUGH_MAX_FRAMES)
             if detection is None:
                 continue
             scale = detection_scale()
@@ -304,7 +493,7 @@ def calibrate(
     camera_from_world0, world_from_board0, how = chain_poses(floor_views, reference, names, frames_tried=tried_floor)
 
     result = _bundle(names, intrinsics, floor_views, intrinsics_board, floor_board, camera_from_world0,
-                     world_from_board0, reference, fix_k3)
+                     world_from_board0, reference, fix_k3, fix_lenses=lenses is not None)
     bundle, obs, floor_frames = result
     cameras = []
     summaries = []
@@ -325,7 +514,7 @@ def calibrate(
             intrinsic_frames_tried=intrinsics[name].frames_tried,
             rejected=tuple(f"frame {r.frame}: {r.reason}" for r in intrinsics[name].rejected),
             coverage=intrinsics[name].coverage, floor_frames=tuple(sorted(floor_views[name])), placed=how[name],
-            outliers=int(((obs.camera == c) & ~bundle.inliers).sum()),
+            outliers=int(((obs.camera == c) & ~bundle.inliers).sum()), images=notes.get(name, ()),
         ))
         camera = cameras[-1]
         if camera.centre_in_world[2] <= 0:
@@ -337,7 +526,7 @@ def calibrate(
     metadata = {
         "calibrated_by": "vhcap-calib",
         "world": f"the floor board of floor frame {reference}: origin at its origin corner, x and y along it, z up",
-        "intrinsics_board": intrinsics_board.describe(),
+        "intrinsics_board": intrinsics_board.describe() if lenses is None else "none: the lenses of the rig given",
         "floor_board": floor_board.describe(),
         "reference_floor_frame": reference,
         "adjusted": True,
@@ -351,11 +540,12 @@ def calibrate(
 
 
 def _bundle(names, intrinsics, floor_views, intrinsics_board, floor_board, camera_from_world0, world_from_board0,
-            reference, fix_k3) -> tuple[BundleResult, Observations, dict[int, int]]:
+            reference, fix_k3, *, fix_lenses=False) -> tuple[BundleResult, Observations, dict[int, int]]:
     cameras, views, points, pixels, view_camera, poses = [], [], [], [], [], []
     for c, name in enumerate(names):
         lens = intrinsics[name]
         for detection, (rvec, tvec) in zip(lens.detections, lens.camera_from_board):
+            assert intrinsics_board is not None  # lenses with board views were measured on it
             v = len(poses)
             poses.append(np.concatenate([rvec, tvec]))
             view_camera.append(c)
@@ -388,9 +578,10 @@ def _bundle(names, intrinsics, floor_views, intrinsics_board, floor_board, camer
         rvec, _ = cv2.Rodrigues(camera_from_world0[name][:3, :3])
         camera_poses.append(np.concatenate([rvec.ravel(), camera_from_world0[name][:3, 3]]))
     bundle = adjust(lenses, np.array(camera_poses), np.array(poses), obs, fixed_view=floor_frames[reference],
-                    fix_k3=fix_k3)
+                    fix_k3=fix_k3, fix_lenses=fix_lenses)
     return bundle, obs, floor_frames
 
 
-__all__ = ["Calibration", "CameraSummary", "calibrate", "check_recordings", "find_recordings", "frame_count",
-           "read_frames"]
+__all__ = ["EXTRINSICS_MISSING", "Calibration", "CameraSummary", "ImageNote", "calibrate", "camera_name",
+           "check_recordings", "find_boards", "find_recordings", "frame_count", "lens_rig", "lenses_from_rig",
+           "measure_lenses", "read_frames"]

@@ -12,10 +12,23 @@ from typing import Any
 
 from vhcap import console
 from vhcap.calib.board import Board, BoardError
-from vhcap.calib.calibrate import calibrate, find_recordings
+from vhcap.calib.calibrate import (
+    THOROUGH_MAX_FRAMES,
+    calibrate,
+    check_recordings,
+    find_recordings,
+    lens_rig,
+    measure_lenses,
+)
 from vhcap.calib.errors import CalibrationError
 from vhcap.calib.importers import import_rig, save_easymocap, save_pose2sim
-from vhcap.calib.report import compare_rigs, summary_rows, write_report
+from vhcap.calib.report import (
+    compare_rigs,
+    lens_rows,
+    summary_rows,
+    write_lens_report,
+    write_report,
+)
 from vhcap.calib.rig import load_rig, save_rig
 from vhcap.formats.video import VideoError
 
@@ -40,21 +53,31 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog=(
             "recordings: TAKE/intrinsics/<camera>.avi and TAKE/floor/<camera>.avi (or image folders "
-            "<camera>/*.png); frame k of every floor recording is the same moment. The boards are read from "
-            "TAKE/boards.toml ([intrinsics] and [floor] tables of kind, corners, square, marker, dictionary) when it "
-            "exists; options override it.\n\n"
+            "<camera>/*.png); frame k of every floor recording is the same moment. The floor may also be one still "
+            "per camera (floor/<camera>.png). Camera names come from the file and folder names, without role words "
+            "at their ends (Pose2Sim's int_cam01_img/ and cam01_ext.png are both camera cam01). The boards are read "
+            "from TAKE/boards.toml ([intrinsics] and [floor] tables of kind, corners, square, marker, dictionary) "
+            "when it exists; options override it.\n\n"
+            "in steps: --intrinsics DIR alone writes a rig of lenses only (extrinsics missing: clients and server "
+            "refuse it); --lenses THAT_RIG --floor DIR then places the cameras, keeping the lenses.\n\n"
             "examples:\n"
             "  vhcap-synth --calibration --out calib_take\n"
             "  vhcap-calib calib_take --out rig.toml --against calib_take/true_rig.toml\n"
             "  vhcap-calib --intrinsics rec/intr --floor rec/floor --corners 9x6 --square 0.05 "
             "--floor-corners 7x6 --floor-square 0.2\n"
+            "  vhcap-calib --intrinsics calibration/intrinsics --corners 4x7 --square 0.06 --out lenses.toml\n"
+            "  vhcap-calib --lenses lenses.toml --floor calibration/extrinsics --corners 4x7 --square 0.06\n"
             "  vhcap-calib --import easymocap/intri.yml easymocap/extri.yml --out rig.toml"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("take", nargs="?", type=Path, help="calibration take folder (with intrinsics/ and floor/)")
     p.add_argument("--intrinsics", type=Path, metavar="DIR", help="folder of intrinsics recordings, one per camera")
-    p.add_argument("--floor", type=Path, metavar="DIR", help="folder of floor recordings, one per camera")
+    p.add_argument("--floor", type=Path, metavar="DIR",
+                   help="folder of floor recordings, one per camera (videos, image folders, or one still each)")
+    p.add_argument("--lenses", type=Path, metavar="RIG",
+                   help="keep the lenses of this rig (e.g. one of lenses only) and find only where the cameras are, "
+                        "from --floor")
     p.add_argument("--boards", type=Path, metavar="TOML", help="board description file (default: TAKE/boards.toml)")
     g = p.add_argument_group("intrinsics board (also the floor board unless --floor-* says otherwise)")
     g.add_argument("--board", dest="kind", choices=("checkerboard", "charuco"), help="board kind")
@@ -163,25 +186,37 @@ def _calibrate(args: argparse.Namespace, truth) -> int:
         floor_dir = floor_dir or args.take / "floor"
         if board_file is None and (args.take / "boards.toml").is_file():
             board_file = args.take / "boards.toml"
-    if intrinsics_dir is None or floor_dir is None:
-        raise CalibrationError("give a calibration take folder, or both --intrinsics DIR and --floor DIR")
+    if args.lenses is not None and intrinsics_dir is not None and args.take is None:
+        raise CalibrationError("--lenses RIG and --intrinsics DIR both give the lenses: give one")
+    if args.lenses is not None and floor_dir is None:
+        raise CalibrationError("--lenses RIG: give the floor recordings (--floor DIR) that place the cameras")
+    if intrinsics_dir is None and floor_dir is None:
+        raise CalibrationError("give a calibration take folder, --intrinsics DIR (lenses only), --intrinsics DIR and "
+                               "--floor DIR, or --lenses RIG and --floor DIR")
+    if intrinsics_dir is None and args.lenses is None:
+        raise CalibrationError("--floor DIR: give the lenses too, --intrinsics DIR or --lenses RIG")
     if args.max_frames < args.min_frames or args.min_frames < 3:
         raise CalibrationError(f"--max-frames {args.max_frames} / --min-frames {args.min_frames}: need "
                                "max-frames >= min-frames >= 3")
     intrinsics_board, floor_board = _boards(args, board_file)
     if not args.out.parent.is_dir():
         raise CalibrationError(f"--out {args.out}: the folder {args.out.parent} does not exist")
-    intrinsic = find_recordings(intrinsics_dir)
-    floor = find_recordings(floor_dir)
+    lenses = load_rig(args.lenses) if args.lenses is not None else None
+    intrinsic = find_recordings(intrinsics_dir) if lenses is None else None
+    if floor_dir is None:
+        return _lenses_only(args, intrinsic, intrinsics_board)
+    floor = find_recordings(floor_dir, stills=True)
     if not args.json:
-        console.say(f"intrinsics board: {intrinsics_board.describe()}; floor board: {floor_board.describe()}; "
-                    f"cameras: {', '.join(sorted(intrinsic))}")
+        lens_text = f"intrinsics board: {intrinsics_board.describe()}" if lenses is None else f"lenses: {args.lenses}"
+        console.say(f"{lens_text}; floor board: {floor_board.describe()}; cameras: {', '.join(sorted(floor))}")
     t0 = time.perf_counter()
     calibration = calibrate(
         intrinsic, floor, intrinsics_board=intrinsics_board, floor_board=floor_board, max_frames=args.max_frames,
-        min_frames=args.min_frames, origin_frame=args.origin_frame, fix_k3=not args.k3,
-        progress=None if args.json else console.say,
+        min_frames=args.min_frames, origin_frame=args.origin_frame, fix_k3=not args.k3, lenses=lenses,
+        progress=None if args.json else console.say, frame_progress=None if args.json else console.Progress,
     )
+    if not args.json:
+        _say_images({s.name: s.images for s in calibration.cameras})
     rows = summary_rows(calibration)
     if truth is not None:
         rows = compare_rigs(calibration.rig, truth,
@@ -202,6 +237,53 @@ def _calibrate(args: argparse.Namespace, truth) -> int:
     console.say(f"rig written to {args.out}" + (f"; report, pictures and rerun view in {report_dir}"
                                                  if report_dir else ""))
     return 0
+
+
+def _lenses_only(args: argparse.Namespace, intrinsic, board: Board) -> int:
+    """``--intrinsics DIR`` alone: a rig of lenses, its cameras not yet placed."""
+    sizes, _ = check_recordings(None, intrinsic)
+    if not args.json:
+        console.say(f"intrinsics board: {board.describe()}; cameras: {', '.join(sorted(intrinsic))}; no --floor: "
+                    "lenses only")
+    t0 = time.perf_counter()
+    intrinsics, notes = measure_lenses(
+        intrinsic, board, sizes=sizes, max_frames=args.max_frames, min_frames=args.min_frames, fix_k3=not args.k3,
+        progress=None if args.json else console.say, frame_progress=None if args.json else console.Progress)
+    rig = lens_rig(intrinsics, board=board)
+    rows = lens_rows(intrinsics)
+    report_dir = None
+    if not args.no_report:
+        report_dir = args.report or args.out.with_name(args.out.stem + "_report")
+        write_lens_report(intrinsics, notes, report_dir)
+    _exports(args, rig)
+    save_rig(rig, args.out)
+    if args.json:
+        console.print_rows(rows, as_json=True)
+        return 0
+    _say_images(notes)
+    console.print_rows(rows, title=f"lenses of {len(rig)} cameras in {time.perf_counter() - t0:.1f} s")
+    console.say(f"rig of lenses only written to {args.out}: extrinsics are missing (the cameras are not placed yet); "
+                f"place them with: vhcap-calib --lenses {args.out} --floor DIR"
+                + (f"; report in {report_dir}" if report_dir else ""))
+    return 0
+
+
+def _say_images(notes: dict) -> None:
+    """Per camera, the images not used and why (each one for a few stills, counted by reason for a video)."""
+    for name, images in notes.items():
+        unused = [note for note in images if not note.used]
+        if not unused:
+            continue
+        used = len(images) - len(unused)
+        if len(images) <= THOROUGH_MAX_FRAMES:
+            console.say(f"{name}: {used} of {len(images)} images used; "
+                        + "; ".join(f"{note.label}: {note.reason}" for note in unused))
+        else:
+            reasons: dict[str, int] = {}
+            for note in unused:
+                reasons[note.reason.split(":")[0]] = reasons.get(note.reason.split(":")[0], 0) + 1
+            console.say(f"{name}: {used} of {len(images)} frames used; "
+                        + ", ".join(f"{count} {reason}" for reason, count in sorted(reasons.items())))
 
 
 if __name__ == "__main__":

@@ -86,6 +86,54 @@ def summary_rows(calibration) -> list[Row]:
     return rows
 
 
+def lens_rows(intrinsics: dict) -> list[Row]:
+    """Per camera: focal lengths, principal point, distortion coefficients, RMS, frames used (OpenCV's calibration on
+    the camera's own board views)."""
+    rows = []
+    for name, lens in intrinsics.items():
+        k = lens.matrix
+        rows += [
+            Row(f"{name}_fx_px", float(k[0, 0]), "px"), Row(f"{name}_fy_px", float(k[1, 1]), "px"),
+            Row(f"{name}_cx_px", float(k[0, 2]), "px", f"image {lens.size[0]}x{lens.size[1]}"),
+            Row(f"{name}_cy_px", float(k[1, 2]), "px"),
+        ]
+        rows += [Row(f"{name}_{term}", float(value), "") for term, value in zip(DISTORTION_TERMS, lens.distortions)]
+        if lens.frames:
+            rows += [
+                Row(f"{name}_intrinsics_rms_px", float(lens.rms_px), "px", "the camera's own board views"),
+                Row(f"{name}_intrinsic_frames", float(len(lens.frames)), "frames",
+                    f"used, of {lens.frames_detected} with the board, {lens.frames_tried} tried"),
+                Row(f"{name}_coverage", float(lens.coverage), "fraction", "image cells (8x6) holding a used corner"),
+            ]
+    return rows
+
+
+#: The names of vhcap's five distortion coefficients, in OpenCV's order.
+DISTORTION_TERMS = ("k1", "k2", "p1", "p2", "k3")
+
+
+def _lens_document(lens, notes) -> dict:
+    return {
+        "size": list(lens.size), "fx_px": float(lens.matrix[0, 0]), "fy_px": float(lens.matrix[1, 1]),
+        "cx_px": float(lens.matrix[0, 2]), "cy_px": float(lens.matrix[1, 2]),
+        "distortions": dict(zip(DISTORTION_TERMS, map(float, lens.distortions))),
+        "images": [{"image": note.label, "used": note.used, **({"why_not": note.reason} if note.reason else {})}
+                   for note in notes],
+    }
+
+
+def write_lens_report(intrinsics: dict, notes: dict, folder: str | Path) -> Path:
+    """``report.json`` of a calibration of lenses only: each camera's lens and each image searched."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    document = {"version": 1, "extrinsics": "missing",
+                "cameras": [{"name": name, "intrinsics_rms_px": lens.rms_px, "coverage": lens.coverage,
+                             **_lens_document(lens, notes.get(name, ()))} for name, lens in intrinsics.items()]}
+    path = folder / "report.json"
+    write_text_atomic(path, json.dumps(document, indent=1, allow_nan=True) + "\n")
+    return path
+
+
 def write_report(calibration, folder: str | Path, *, floor_board: Board, rrd: bool = True) -> list[Path]:
     """Write ``report.json``, ``<camera>.png`` per camera and ``rig.rrd`` (if ``rrd``) into ``folder``."""
     folder = Path(folder)
@@ -103,6 +151,7 @@ def write_report(calibration, folder: str | Path, *, floor_board: Board, rrd: bo
                 "intrinsic_frames_tried": s.intrinsic_frames_tried, "intrinsic_frames": list(calibration.intrinsics[s.name].frames),
                 "rejected": list(s.rejected), "coverage": s.coverage, "floor_frames": list(s.floor_frames),
                 "placed": s.placed, "outlier_corners": s.outliers,
+                "lens": _lens_document(calibration.rig[s.name], s.images),
             }
             for s in calibration.cameras
         ],
