@@ -56,7 +56,9 @@ def test_bad_flags_are_refused_with_the_reason(capsys):
 
 def test_eval_scores_the_tiny_take(tiny_take, capsys):
     assert vhcap_cli.main(["eval", str(tiny_take), "--json"]) == 0
-    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    captured = capsys.readouterr()
+    rows = {r["name"]: r for r in json.loads(captured.out)}
+    assert "vhcap eval" in captured.err and "5/5" in captured.err  # progress goes to stderr, stdout stays JSON
     assert rows["truth_features_in_silhouette"]["value"] == 1.0
     assert 1.6 < rows["truth_person_height_m"]["value"] < 1.9
     assert all(set(r) >= {"name", "value", "unit"} for r in rows.values())

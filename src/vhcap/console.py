@@ -86,7 +86,8 @@ def print_rows(rows: list[Row], *, as_json: bool = False, title: str = "") -> No
 class Progress:
     """A progress bar on stderr for long offline work (quiet when stderr is not a terminal, except at the end)."""
 
-    def __init__(self, label: str, *, stream=sys.stderr) -> None:
+    def __init__(self, label: str, *, stream=None) -> None:
+        stream = sys.stderr if stream is None else stream  # looked up now: tests and callers may redirect stderr
         self.label, self.stream, self.t0 = label, stream, time.perf_counter()
         self.tty = hasattr(stream, "isatty") and stream.isatty()
 

@@ -131,7 +131,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.take is None:
             return console.fail("give a take folder (from vhcap-synth), or --matrix")
         try:
-            rows = evaluate(Take(args.take))
+            bar = console.Progress("vhcap eval")
+
+            def stage(name: str, done: int, total: int) -> None:
+                bar.label = f"vhcap eval {args.take}: {name:<11}"  # stderr: --json's stdout stays JSON
+                bar(done, total)
+
+            rows = evaluate(Take(args.take), progress=stage)
         except ValueError as exc:
             return console.fail(str(exc))
         console.print_rows(rows, as_json=args.json, title=f"vhcap eval {args.take}")

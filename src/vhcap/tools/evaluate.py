@@ -6,7 +6,7 @@ check the take itself: that the truth and the videos agree, so that later scores
 
 from __future__ import annotations
 
-from collections.abc import Collection, Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -283,10 +283,15 @@ def score_features(take: Take) -> list[Row]:
 SCORERS = (score_truth, score_hull, score_silhouettes, score_fit, score_features)
 
 
-def evaluate(take: Take) -> list[Row]:
+def evaluate(take: Take, *, progress: Callable[[str, int, int], None] | None = None) -> list[Row]:
+    """Every scorer's rows; ``progress(stage, done, total)`` is told before each scorer runs and when all have."""
     rows: list[Row] = []
-    for scorer in SCORERS:
+    for done, scorer in enumerate(SCORERS):
+        if progress is not None:
+            progress(scorer.__name__.removeprefix("score_"), done, len(SCORERS))
         rows.extend(scorer(take))
+    if progress is not None:
+        progress("done", len(SCORERS), len(SCORERS))
     return rows
 
 
