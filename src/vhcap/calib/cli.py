@@ -102,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="write no report folder")
     p.add_argument("--no-rrd", action="store_true", help="no rerun recording in the report")
     p.add_argument("--against", type=Path, metavar="TRUE_RIG",
-                   help="compare the result with this rig (same world frame, cameras matched by name)")
+                   help="compare the result with this rig (same world frame, cameras matched by name; lenses only when "
+                        "--intrinsics is given alone)")
     p.add_argument("--import", dest="import_files", type=Path, nargs="+", metavar="FILE",
                    help="import a rig instead of calibrating: a Pose2Sim Calib.toml, or EasyMocap's intri.yml and "
                         "extri.yml (or their folder)")
@@ -204,7 +205,7 @@ def _calibrate(args: argparse.Namespace, truth) -> int:
     lenses = load_rig(args.lenses) if args.lenses is not None else None
     intrinsic = find_recordings(intrinsics_dir) if lenses is None else None
     if floor_dir is None:
-        return _lenses_only(args, intrinsic, intrinsics_board)
+        return _lenses_only(args, intrinsic, intrinsics_board, truth)
     floor = find_recordings(floor_dir, stills=True)
     if not args.json:
         lens_text = f"intrinsics board: {intrinsics_board.describe()}" if lenses is None else f"lenses: {args.lenses}"
@@ -239,7 +240,7 @@ def _calibrate(args: argparse.Namespace, truth) -> int:
     return 0
 
 
-def _lenses_only(args: argparse.Namespace, intrinsic, board: Board) -> int:
+def _lenses_only(args: argparse.Namespace, intrinsic, board: Board, truth) -> int:
     """``--intrinsics DIR`` alone: a rig of lenses, its cameras not yet placed."""
     sizes, _ = check_recordings(None, intrinsic)
     if not args.json:
@@ -251,6 +252,8 @@ def _lenses_only(args: argparse.Namespace, intrinsic, board: Board) -> int:
         progress=None if args.json else console.say, frame_progress=None if args.json else console.Progress)
     rig = lens_rig(intrinsics, board=board)
     rows = lens_rows(intrinsics)
+    if truth is not None:
+        rows = compare_rigs(rig, truth, lenses_only=True) + rows
     report_dir = None
     if not args.no_report:
         report_dir = args.report or args.out.with_name(args.out.stem + "_report")

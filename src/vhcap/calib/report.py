@@ -42,9 +42,11 @@ def camera_errors(camera: Camera, truth: Camera) -> dict[str, float]:
     return {"focal_pct": 100.0 * focal, "principal_px": principal, "centre_cm": 100.0 * centre, "rotation_deg": angle}
 
 
-def compare_rigs(rig: Rig, truth: Rig, *, reprojection_rms_px: dict[str, float] | None = None) -> list[Row]:
+def compare_rigs(rig: Rig, truth: Rig, *, reprojection_rms_px: dict[str, float] | None = None,
+                 lenses_only: bool = False) -> list[Row]:
     """Rows of the worst camera's errors against ``truth`` (same world frame, cameras matched by name), then one row
-    per camera and figure. ``reprojection_rms_px`` (camera -> RMS) adds ``calib_reproj_rms_px``."""
+    per camera and figure. ``reprojection_rms_px`` (camera -> RMS) adds ``calib_reproj_rms_px``; ``lenses_only``
+    compares focal lengths and principal points only (for a rig whose cameras are not placed)."""
     missing = sorted(set(rig.names) - set(truth.names))
     if missing:
         raise ValueError(f"the true rig has no camera named {missing}; its cameras: {list(truth.names)}")
@@ -55,6 +57,8 @@ def compare_rigs(rig: Rig, truth: Rig, *, reprojection_rms_px: dict[str, float] 
     errors = {camera.name: camera_errors(camera, truth[camera.name]) for camera in rig.cameras}
     specs = (("calib_focal_err_pct", "focal_pct", "%"), ("calib_principal_err_px", "principal_px", "px"),
              ("calib_center_err_cm", "centre_cm", "cm"), ("calib_rotation_err_deg", "rotation_deg", "deg"))
+    if lenses_only:
+        specs = specs[:2]
     rows = []
     for row_name, key, unit in specs:
         worst = max(errors, key=lambda name: errors[name][key])
