@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import datetime
+import json
 import logging
+import math
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from vhcap.calib import Camera, Rig, RigError, load_rig, save_rig
+from vhcap.calib import Camera, Rig, RigError, dumps_rig, load_rig, save_rig
+from vhcap.clients import cli as client_cli
+from vhcap.server import cli as server_cli
+
+RIGS = Path(__file__).resolve().parents[1] / "fixtures" / "rigs"
 
 
 def make_rig() -> Rig:
@@ -115,6 +122,43 @@ def test_save_refuses_metadata_toml_cannot_hold_and_keeps_the_old_file(tmp_path:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rig.toml"]
 
 
+def test_metadata_of_numpy_dates_and_nan_is_written_as_plain_toml() -> None:
+    metadata = {
+        "rms_px": np.float32(0.25),
+        "frames": np.int64(120),
+        "adjusted": np.bool_(True),
+        "origin": np.array([0.5, -1.0, 2.0]),
+        "when": datetime.datetime(2024, 3, 1, 10, 5, 12),
+        "day": datetime.date(2024, 3, 1),
+        "worst": float("nan"),
+        "limit": float("inf"),
+        "per_camera": [{"name": "a", "rms": np.float64(0.1)}],
+    }
+    text = dumps_rig(make_rig(), metadata=metadata)
+    assert "np." not in text and "array" not in text
+    back = tomllib.loads(text)["metadata"]
+    assert back["rms_px"] == 0.25 and back["frames"] == 120 and back["adjusted"] is True
+    assert back["origin"] == [0.5, -1.0, 2.0] and back["per_camera"] == [{"name": "a", "rms": 0.1}]
+    assert back["when"] == metadata["when"] and back["day"] == metadata["day"]
+    assert math.isnan(back["worst"]) and back["limit"] == math.inf
+
+
+@pytest.mark.parametrize(
+    ("metadata", "named"),
+    [
+        ({"when": None}, "metadata.when"),
+        ({"board": {"rows": 5, "obj": object()}}, "metadata.board.obj"),
+        ({"list": [1, {2, 3}]}, "metadata.list[1]"),
+        ({"board": {3: "int key"}}, "metadata.board: key 3"),
+        ({"at": datetime.time(10, 5, tzinfo=datetime.UTC)}, "metadata.at"),
+    ],
+)
+def test_unwritable_metadata_is_a_value_error_naming_the_key(metadata: dict, named: str) -> None:
+    with pytest.raises(ValueError) as caught:
+        dumps_rig(make_rig(), metadata=metadata)
+    assert str(caught.value).startswith(named), caught.value
+
+
 def test_saved_unit_keys_are_replaced_by_metres(tmp_path: Path) -> None:
     rig = Rig(cameras=make_rig().cameras, metadata={"unit": "mm", "length_unit": "cm"})
     save_rig(rig, tmp_path / "rig.toml")
@@ -199,15 +243,113 @@ def test_freemocap_file_without_a_unit_warns(tmp_path: Path, caplog: pytest.LogC
     np.testing.assert_array_equal(rig["A"].translation, [120.0, -250.0, 3000.0])
 
 
-def test_cameras_are_ordered_by_table_number(tmp_path: Path) -> None:
-    camera_text = ANIPOSE_TEXT.split("\n\n")[0].split("\n", 1)[1]  # the body of [cam_0]
-    text = "\n".join(
-        f"[cam_{number}]\n" + camera_text.replace('name = "A"', f'name = "camera{number}"') + "\n"
-        for number in (0, 2, 10, 9)
+CAMERA_BODY = ANIPOSE_TEXT.split("\n\n")[0].split("\n", 1)[1]  # the keys of [cam_0], without its header
+
+
+def cameras_text(table_names: list[str]) -> str:
+    """One camera table per name, in this order, each camera named after its table."""
+    return "\n".join(
+        f"[{table}]\n" + CAMERA_BODY.replace('name = "A"', f'name = "from {table}"') + "\n" for table in table_names
     )
-    rig = load_rig(write(tmp_path, text))
-    assert rig.names == ("camera0", "camera2", "camera9", "camera10")
+
+
+def test_cameras_are_ordered_by_table_number_and_the_order_is_said(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level(logging.INFO, logger="vhcap.calib.rig"):
+        rig = load_rig(write(tmp_path, cameras_text(["cam_0", "cam_2", "cam_10", "cam_9"])))
+    assert rig.names == ("from cam_0", "from cam_2", "from cam_9", "from cam_10")
     assert rig.metadata == {}
+    said = [r.getMessage() for r in caplog.records if "cameras ordered by the number" in r.getMessage()]
+    assert len(said) == 1
+    assert "[cam_0], [cam_2], [cam_9], [cam_10]" in said[0]
+    # and what aniposelib would make of the same file, so that a user comparing the two sees why they differ
+    assert "aniposelib" in said[0] and "[cam_0], [cam_10], [cam_2], [cam_9]" in said[0]
+
+
+@pytest.mark.parametrize(
+    ("tables", "expected"),
+    [
+        # Pose2Sim names tables after its cameras or their folders; the last number in the name counts.
+        (["cam02", "cam01", "cam03"], ["cam01", "cam02", "cam03"]),
+        (["int_cam02_img", "int_cam10_img", "int_cam01_img"], ["int_cam01_img", "int_cam02_img", "int_cam10_img"]),
+        (["Camera_003", "cam_x1", "GoPro2"], ["cam_x1", "GoPro2", "Camera_003"]),
+        # Without a number in every name, or with a number twice, the file's order is the only one there is.
+        (["right", "left", "top"], ["right", "left", "top"]),
+        (["cam_2", "side", "cam_1"], ["cam_2", "side", "cam_1"]),
+        (["cam_1", "cam_01", "cam_0"], ["cam_1", "cam_01", "cam_0"]),
+    ],
+)
+def test_any_table_name_is_a_camera(tmp_path: Path, tables: list[str], expected: list[str]) -> None:
+    rig = load_rig(write(tmp_path, cameras_text(tables)))
+    assert rig.names == tuple(f"from {table}" for table in expected)
+
+
+def test_file_order_is_said_with_its_reason(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="vhcap.calib.rig"):
+        load_rig(write(tmp_path, cameras_text(["cam_2", "side", "cam_1"])))
+    assert "cameras in file order, because [side] has no number in the name: [cam_2], [side], [cam_1]" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="vhcap.calib.rig"):
+        load_rig(write(tmp_path, cameras_text(["cam_1", "cam_01"])))
+    assert "[cam_1] and [cam_01] have the same number 1" in caplog.text
+
+
+def eleven_cameras() -> Rig:
+    return Rig(cameras=tuple(
+        Camera.look_at(f"c{number}", (640, 480), fov_deg=50.0 + number, eye=(4.0, 0.3 * number - 1.5, 2.0),
+                       target=(0.0, 0.0, 1.0))
+        for number in range(11)
+    ))
+
+
+def aniposelib_order(text: str) -> list[str]:
+    """Camera names in the order aniposelib's CameraGroup.load reads them (aniposelib 0.8.0, cameras.py):
+    ``keys = sorted(master_dict.keys())``, then ``items = [master_dict[k] for k in keys if k != 'metadata']``."""
+    document = tomllib.loads(text)
+    return [document[key]["name"] for key in sorted(document) if key != "metadata"]
+
+
+def test_eleven_cameras_write_and_read_in_the_same_order_here_and_in_aniposelib(tmp_path: Path) -> None:
+    rig = eleven_cameras()
+    path = tmp_path / "eleven.toml"
+    save_rig(rig, path)
+    text = path.read_text()
+    assert list(tomllib.loads(text)) == [f"cam_{number:02d}" for number in range(11)] + ["metadata"]
+    assert_same_cameras(load_rig(path), rig)
+    assert aniposelib_order(text) == list(rig.names)  # unpadded [cam_10] would sort before [cam_2]
+
+
+def test_an_eleven_camera_file_aniposelib_wrote_is_read_in_its_written_order() -> None:
+    path = RIGS / "aniposelib_eleven_mm.toml"  # CameraGroup.dump of cam0..cam10: tables [cam_0]..[cam_10]
+    rig = load_rig(path, unit="mm")
+    assert rig.names == tuple(f"cam{number}" for number in range(11))
+    # aniposelib itself reads this file back as cam0, cam1, cam10, cam2, ... (checked with aniposelib 0.8.0)
+    assert aniposelib_order(path.read_text())[:4] == ["cam0", "cam1", "cam10", "cam2"]
+    studio = json.loads((RIGS / "studio.json").read_text())["cameras"]
+    for camera, truth in zip(rig, studio, strict=True):
+        np.testing.assert_array_equal(camera.matrix, truth["matrix"])
+        np.testing.assert_array_equal(camera.rotation, truth["rotation"])
+        np.testing.assert_allclose(camera.translation, truth["translation"], rtol=1e-14, atol=1e-15)
+
+
+def test_a_fisheye_camera_is_refused_by_load_rig() -> None:
+    path = RIGS / "aniposelib_fisheye.toml"  # aniposelib's FisheyeCamera, dumped by CameraGroup.dump
+    with pytest.raises(RigError) as caught:
+        load_rig(path)
+    assert str(caught.value) == (f"{path}: [cam_0] fisheye = true: vhcap has no fisheye lens model; calibrate with a "
+                                 "pinhole model (k1 k2 p1 p2 k3)")
+
+
+@pytest.mark.parametrize("tool", ["server", "client"])
+def test_vhcap_server_and_client_refuse_a_fisheye_rig(tool: str, capsys: pytest.CaptureFixture[str]) -> None:
+    path = str(RIGS / "aniposelib_fisheye.toml")
+    if tool == "server":
+        code = server_cli.main(["--calib", path, "--headless"])
+    else:
+        code = client_cli.main(["--cams", "0", "--views", "fish", "--calib", path])
+    assert code == 2
+    assert "[cam_0] fisheye = true: vhcap has no fisheye lens model" in capsys.readouterr().err
 
 
 def test_unrelated_tables_are_ignored_with_a_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -242,10 +384,14 @@ BAD_CASES = {
     "fractional size": (("size = [ 1280, 1024,]\nmatrix = [ [ 1000", "size = [ 1280.5, 1024,]\nmatrix = [ [ 1000"), ["[cam_0]", "size", "integers"]),
     "name not string": (('name = "B"', "name = 2"), ["[cam_1]", "name", "string"]),
     "duplicate name": (('name = "B"', 'name = "A"'), ["[cam_1]", "name", "'A'", "[cam_0]"]),
-    "duplicate number": (("[cam_1]", "[cam_00]"), ["[cam_00]", "[cam_0]", "same camera number 0"]),
-    "bad table name": (("[cam_1]", "[cam_x]"), ["[cam_x]", "cam_<number>"]),
     "camera not a table": ((ANIPOSE_TEXT, "cam_5 = 3\n" + ANIPOSE_TEXT), ["cam_5", "table"]),
-    "camera-like table name": (("[cam_1]", "[camera_b]"), ["[camera_b]", "cam_<number>"]),
+    "camera table with only a matrix": (
+        ("[metadata]\n", "[extra]\nmatrix = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n\n[metadata]\n"),
+        ["[extra]", "name", "missing key"],
+    ),
+    "fisheye": (('name = "B"', 'name = "B"\nfisheye = true'), ["[cam_1]", "fisheye = true", "no fisheye lens model",
+                                                               "k1 k2 p1 p2 k3"]),
+    "fisheye not a bool": (('name = "B"', 'name = "B"\nfisheye = "yes"'), ["[cam_1]", "fisheye", "true or false"]),
     "unknown unit": (("[metadata]\n", '[metadata]\nunits = "furlong"\n'), ["[metadata]", "units", "'furlong'", "mm"]),
     "non-string unit": (("[metadata]\n", "[metadata]\nunit = 1000\n"), ["[metadata]", "unit", "1000"]),
     "conflicting units": (("[metadata]\n", '[metadata]\nunits = "mm"\nunit = "m"\n'), ["[metadata]", "units", "disagree"]),

@@ -1,11 +1,22 @@
-"""Rig files: a set of cameras in aniposelib's ``CameraGroup.dump`` TOML layout.
+"""Rig files: a set of cameras in aniposelib's ``CameraGroup.dump`` TOML layout, read from any tool that writes it.
 
-One table per camera, ``[cam_0]`` ... ``[cam_N]``, ordered by the number in the table name, each with
-``name``, ``size = [width, height]``, ``matrix`` (3x3 K), ``distortions`` (k1, k2, p1, p2[, k3]),
-``rotation`` (Rodrigues vector, world -> camera) and ``translation``; plus a free ``[metadata]``
-table (aniposelib writes ``adjusted`` and ``error``). Pose2Sim's Calib.toml is the same layout with
-``[cam_01]`` names, float sizes, four distortions and extra keys such as ``fisheye``; extra keys are
-ignored.
+One table per camera, each with ``name``, ``size = [width, height]``, ``matrix`` (3x3 K), ``distortions``
+(k1, k2, p1, p2[, k3]), ``rotation`` (Rodrigues vector, world -> camera) and ``translation``; plus a free
+``[metadata]`` table (Anipose writes ``adjusted`` and ``error``, FreeMoCap its board). Extra keys are ignored.
+
+Table names are free. aniposelib and FreeMoCap write ``[cam_0]`` ... ``[cam_N]``, Pose2Sim the camera's name
+(``[cam01]``, or whatever its folders are called), and sizes as floats with four distortions. A table is a camera
+table when it holds any of ``matrix``, ``distortions``, ``rotation``, ``translation``; one that lacks the others is an
+error naming the missing key, and other tables are ignored with a warning.
+
+Camera order: by the last number in each table's name when every name has one and no two share it (``cam_2`` before
+``cam_10``), else the file's order; loading logs which. aniposelib's ``CameraGroup.load`` sorts the names as text
+(``keys = sorted(master_dict.keys())``), so it reads its own eleven-camera file as cam_0, cam_1, cam_10, cam_2, ...;
+vhcap keeps the order the cameras were written in, and writes ``[cam_00]`` ... ``[cam_10]`` (zero-padded to the
+widest number) so that aniposelib reads vhcap's files in vhcap's order too.
+
+Fisheye lenses (``fisheye = true``, aniposelib's ``FisheyeCamera``) are refused: vhcap has only the pinhole model with
+OpenCV's five distortion coefficients.
 
 Neither aniposelib nor FreeMoCap records the length unit: translations are in whatever unit the
 calibration board was measured in, and FreeMoCap asks for millimetres. vhcap reads the unit from
@@ -17,16 +28,16 @@ from __future__ import annotations
 
 import datetime
 import logging
-import math
 import os
 import re
 import tomllib
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from vhcap.calib.camera import Camera
 from vhcap.formats.files import write_text_atomic
@@ -41,9 +52,15 @@ UNIT_SCALES: dict[str, float] = {
 }
 #: Metadata keys that may state the translation unit, in the order they are looked up.
 UNIT_KEYS: tuple[str, ...] = ("units", "unit", "length_unit")
+#: What vhcap's pinhole model can do instead of a fisheye lens; every loader's refusal says it.
+NO_FISHEYE = "vhcap has no fisheye lens model; calibrate with a pinhole model (k1 k2 p1 p2 k3)"
 
-_CAMERA_TABLE = re.compile(r"cam_(\d+)")
 _CAMERA_KEYS = ("name", "size", "matrix", "distortions", "rotation", "translation")
+#: A table holding any of these is meant as a camera (``name`` and ``size`` alone are too common to tell).
+_CAMERA_HINT_KEYS = ("matrix", "distortions", "rotation", "translation")
+#: A top-level value (not a table) with such a key is a camera table written wrong, not an unrelated key.
+_CAMERA_LIKE_KEY = re.compile(r"cam(era)?[_-]?\d+", re.IGNORECASE)
+_LAST_NUMBER = re.compile(r"(\d+)\D*$")
 
 
 class RigError(ValueError):
@@ -52,7 +69,7 @@ class RigError(ValueError):
 
 @dataclass(frozen=True)
 class Rig:
-    """The cameras of a studio, in file order, and the file's free metadata."""
+    """The cameras of a studio, in the order of its file (see the module docstring), and the file's free metadata."""
 
     cameras: tuple[Camera, ...]
     metadata: dict[str, Any] = field(default_factory=dict)
@@ -95,7 +112,7 @@ class Rig:
 
 
 def load_rig(path: str | os.PathLike[str], *, unit: str | None = None) -> Rig:
-    """Read a rig file (aniposelib / Pose2Sim / FreeMoCap TOML) with translations converted to metres.
+    """Read a rig file (aniposelib / Anipose / Pose2Sim / FreeMoCap TOML) with translations converted to metres.
 
     ``unit`` states the translation unit and wins over the file's metadata; without either the
     file is taken to be in metres. The returned metadata has the unit keys removed, because the
@@ -114,7 +131,10 @@ def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: s
     path = source
     explicit_scale = None
     if unit is not None:
-        explicit_scale = _unit_scale(unit, lambda message: ValueError(f"unit={unit!r}: {message}"))
+        try:
+            explicit_scale = unit_scale(unit)
+        except ValueError as exc:
+            raise ValueError(f"unit={unit!r}: {exc}") from None
     try:
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -125,33 +145,23 @@ def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: s
     metadata = document.get("metadata", {})
     if not isinstance(metadata, dict):
         raise RigError(f"{path}: metadata: expected a table, got {_describe(metadata)}")
+    table_names = _camera_table_names(path, document)
+    if not table_names:
+        raise RigError(f"{path}: no camera tables found (tables with name, size, matrix, distortions, rotation and "
+                       "translation, e.g. [cam_0])")
 
-    tables_by_number: dict[int, str] = {}
-    for table_name, table in document.items():
-        if table_name == "metadata":
-            continue
-        match = _CAMERA_TABLE.fullmatch(table_name)
-        if match is None:
-            looks_like_camera = table_name.lower().startswith("cam") or (isinstance(table, dict) and "matrix" in table)
-            if looks_like_camera:
-                raise RigError(f"{path}: [{table_name}]: camera tables must be named cam_<number>, e.g. [cam_0]")
-            log.warning("%s: ignoring [%s], which is neither a camera table nor [metadata]", path, table_name)
-            continue
-        if not isinstance(table, dict):
-            raise RigError(f"{path}: {table_name}: expected a [{table_name}] table, got {_describe(table)}")
-        number = int(match.group(1))
-        if number in tables_by_number:
-            other = tables_by_number[number]
-            raise RigError(f"{path}: [{table_name}] and [{other}] give the same camera number {number}")
-        tables_by_number[number] = table_name
-    if not tables_by_number:
-        raise RigError(f"{path}: no camera tables ([cam_0], [cam_1], ...) found")
+    order, how = order_by_number([f"[{name}]" for name in table_names], what="table names")
+    ordered_names = [table_names[k] for k in order]
+    aniposelib_names = sorted(table_names)  # aniposelib's CameraGroup.load: keys = sorted(master_dict.keys())
+    if ordered_names != aniposelib_names:
+        how += ("; aniposelib's CameraGroup.load sorts table names as text and would read them as "
+                + ", ".join(f"[{name}]" for name in aniposelib_names))
+    log.log(logging.DEBUG if ordered_names == table_names == aniposelib_names else logging.INFO, "%s: %s", path, how)
 
     scale = explicit_scale if explicit_scale is not None else _metadata_scale(path, metadata)
     cameras = []
     table_of_name: dict[str, str] = {}
-    for number in sorted(tables_by_number):
-        table_name = tables_by_number[number]
+    for table_name in ordered_names:
         camera = _read_camera(path, table_name, document[table_name])
         if camera.name in table_of_name:
             raise RigError(
@@ -163,14 +173,61 @@ def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: s
     return Rig(cameras=tuple(cameras), metadata=rig_metadata)
 
 
+def order_by_number(labels: Sequence[str], *, what: str) -> tuple[list[int], str]:
+    """The order of cameras labelled ``labels`` (table or file names, in file order), and a sentence that says it.
+
+    By the last number in each label when every label has one and no two share it (``cam_2`` before ``cam_10``);
+    otherwise the labels' own order, and the sentence says why. Returns indices into ``labels``.
+    """
+    numbers = [_last_number(label) for label in labels]
+    in_file_order = list(range(len(labels)))
+    without = [label for label, number in zip(labels, numbers) if number is None]
+    if without:
+        return in_file_order, (f"cameras in file order, because {', '.join(without)} "
+                               f"{'has' if len(without) == 1 else 'have'} no number in the name: {', '.join(labels)}")
+    first_with: dict[int, str] = {}
+    for label, number in zip(labels, numbers):
+        if number in first_with:
+            return in_file_order, (f"cameras in file order, because {first_with[number]} and {label} have the same "
+                                   f"number {number} in their names: {', '.join(labels)}")
+        first_with[number] = label
+    order = sorted(in_file_order, key=lambda k: numbers[k])
+    return order, f"cameras ordered by the number in their {what}: {', '.join(labels[k] for k in order)}"
+
+
+def _last_number(label: str) -> int | None:
+    match = _LAST_NUMBER.search(label)
+    return int(match.group(1)) if match else None
+
+
+def _camera_table_names(path: str | os.PathLike[str], document: dict[str, Any]) -> list[str]:
+    """The document's camera tables, in file order; warns about the tables it ignores."""
+    names = []
+    for table_name, table in document.items():
+        if table_name == "metadata":
+            continue
+        if isinstance(table, dict) and any(key in table for key in _CAMERA_HINT_KEYS):
+            names.append(table_name)
+        elif not isinstance(table, dict) and _CAMERA_LIKE_KEY.fullmatch(table_name):
+            raise RigError(f"{path}: {table_name}: expected a [{table_name}] camera table, got {_describe(table)}")
+        else:
+            log.warning("%s: ignoring [%s], which is neither a camera table nor [metadata]", path, table_name)
+    return names
+
+
 def _read_camera(path: str | os.PathLike[str], table_name: str, table: dict[str, Any]) -> Camera:
     def error(key: str, message: str) -> RigError:
         return RigError(f"{path}: [{table_name}] {key}: {message}")
 
+    fisheye = table.get("fisheye", False)
+    if not isinstance(fisheye, bool):
+        raise error("fisheye", f"expected true or false, got {_describe(fisheye)}")
+    if fisheye:
+        raise RigError(f"{path}: [{table_name}] fisheye = true: {NO_FISHEYE}")
     for key in _CAMERA_KEYS:
         if key not in table:
-            raise error(key, "missing key")
-    ignored = sorted(set(table) - set(_CAMERA_KEYS))
+            raise error(key, f"missing key (a camera table has {', '.join(_CAMERA_KEYS)})")
+    ignored = sorted(set(table) - set(_CAMERA_KEYS) - {"fisheye"})
     if ignored:
         log.debug("%s: [%s]: ignoring keys %s", path, table_name, ignored)
 
@@ -223,10 +280,12 @@ def _shape_text(shape: tuple[int, ...]) -> str:
 
 def _metadata_scale(path: str | os.PathLike[str], metadata: dict[str, Any]) -> float:
     stated = {key: metadata[key] for key in UNIT_KEYS if key in metadata}
-    scales = {
-        key: _unit_scale(value, lambda message, key=key: RigError(f"{path}: [metadata] {key}: {message}"))
-        for key, value in stated.items()
-    }
+    scales = {}
+    for key, value in stated.items():
+        try:
+            scales[key] = unit_scale(value)
+        except ValueError as exc:
+            raise RigError(f"{path}: [metadata] {key}: {exc}") from None
     if len(set(scales.values())) > 1:
         raise RigError(f"{path}: [metadata] {', '.join(stated)}: the unit keys disagree: {stated}")
     if not scales and "charuco_square_size" in metadata:
@@ -238,11 +297,12 @@ def _metadata_scale(path: str | os.PathLike[str], metadata: dict[str, Any]) -> f
     return next(iter(scales.values()), 1.0)
 
 
-def _unit_scale(value: Any, error: Any) -> float:
+def unit_scale(unit: Any) -> float:
+    """Metres per ``unit``: m, cm or mm, or spelt out (metre, meters, ...), in any case; a ValueError otherwise."""
     accepted = "m, cm, mm, or spelt out (metre, meters, centimetres, millimeter, ...)"
-    if not isinstance(value, str) or value.strip().lower() not in UNIT_SCALES:
-        raise error(f"unknown unit {value!r}; accepted, in any case: {accepted}")
-    return UNIT_SCALES[value.strip().lower()]
+    if not isinstance(unit, str) or unit.strip().lower() not in UNIT_SCALES:
+        raise ValueError(f"unknown unit {unit!r}; accepted, in any case: {accepted}")
+    return UNIT_SCALES[unit.strip().lower()]
 
 
 def _describe(value: Any) -> str:
@@ -256,8 +316,8 @@ def save_rig(rig: Rig, path: str | os.PathLike[str], *, metadata: Mapping[str, A
     """Write ``rig`` as a TOML rig file in metres, atomically (temporary file + rename).
 
     ``metadata`` entries are added to (and override) ``rig.metadata``. Values may be str, bool,
-    int, float, date/time, lists of those, or tables of those (anything tomllib reads);
-    ``units = "m"`` is always recorded. Floats are
+    int, float, date/time, lists of those, or tables of those (anything tomllib reads; numpy
+    scalars and arrays become numbers and lists); ``units = "m"`` is always recorded. Floats are
     written with repr(), so the file reads back to exactly the same cameras.
     """
     write_text_atomic(Path(path), dumps_rig(rig, metadata=metadata))
@@ -265,93 +325,55 @@ def save_rig(rig: Rig, path: str | os.PathLike[str], *, metadata: Mapping[str, A
 
 
 def dumps_rig(rig: Rig, *, metadata: Mapping[str, Any] | None = None) -> str:
-    """The rig file's text (see :func:`save_rig`)."""
+    """The rig file's text (see :func:`save_rig`): ``[cam_<i>]`` tables zero-padded to the widest number, so that
+    aniposelib's text sort of the table names keeps the cameras' order, then ``[metadata]``."""
     merged = {**rig.metadata, **(metadata or {})}
     merged = {"units": "m", **{key: value for key, value in merged.items() if key not in UNIT_KEYS}}
-
-    lines: list[str] = []
-    for number, camera in enumerate(rig.cameras):
-        lines += [
-            f"[cam_{number}]",
-            f"name = {_toml_string(camera.name)}",
-            f"size = [{camera.size[0]}, {camera.size[1]}]",
-            f"matrix = [{', '.join(_toml_floats(row) for row in camera.matrix)}]",
-            f"distortions = {_toml_floats(camera.distortions)}",
-            f"rotation = {_toml_floats(camera.rotation)}",
-            f"translation = {_toml_floats(camera.translation)}",
-            "",
-        ]
-    _write_table(lines, "metadata", merged)
-    return "\n".join(lines).rstrip("\n") + "\n"
-
-
-def _write_table(lines: list[str], dotted_name: str, table: Mapping[str, Any]) -> None:
-    """Append ``[dotted_name]`` with its plain keys, then its sub-tables (TOML needs that order)."""
-    lines.append(f"[{dotted_name}]")
-    subtables = []
-    for key, value in table.items():
-        _string_key(key, f"[{dotted_name}]")
-        if isinstance(value, Mapping):
-            subtables.append((key, value))
-        else:
-            lines.append(f"{_toml_key(key)} = {_toml_value(value, f'{dotted_name}.{key}')}")
-    lines.append("")
-    for key, value in subtables:
-        _write_table(lines, f"{dotted_name}.{_toml_key(key)}", value)
+    width = len(str(max(len(rig.cameras) - 1, 0)))
+    document: dict[str, Any] = {
+        f"cam_{number:0{width}d}": {
+            "name": camera.name,
+            "size": [int(camera.size[0]), int(camera.size[1])],
+            "matrix": camera.matrix.tolist(),
+            "distortions": camera.distortions.tolist(),
+            "rotation": camera.rotation.tolist(),
+            "translation": camera.translation.tolist(),
+        }
+        for number, camera in enumerate(rig.cameras)
+    }
+    document["metadata"] = toml_ready(merged, "metadata")
+    return tomli_w.dumps(document)
 
 
-def _toml_value(value: Any, where: str) -> str:
+def toml_ready(value: Any, where: str) -> Any:
+    """``value`` as the plain Python types tomli_w writes (numpy scalars and arrays converted), checked all the way
+    down; a ValueError naming ``where`` and the key for anything TOML cannot hold (None, sets, non-string keys)."""
     if isinstance(value, (bool, np.bool_)):
-        return "true" if value else "false"
+        return bool(value)
     if isinstance(value, (int, np.integer)):
-        return str(int(value))
+        return int(value)
     if isinstance(value, (float, np.floating)):
-        return _toml_float(float(value))
+        return float(value)  # nan and inf are TOML too
     if isinstance(value, str):
-        return _toml_string(value)
+        return value
+    if isinstance(value, datetime.time) and value.tzinfo is not None:
+        raise ValueError(f"{where}: cannot write the time {value!r} to TOML: TOML times have no time zone")
     if isinstance(value, (datetime.datetime, datetime.date, datetime.time)):
-        return value.isoformat()  # tomllib hands out TOML dates and times as these
+        return value  # tomllib hands out TOML dates and times as these
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+        if not isinstance(value, list):
+            return toml_ready(value, where)
     if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(item, f"{where}[{i}]") for i, item in enumerate(value)) + "]"
-    if isinstance(value, Mapping):  # only reached inside arrays: top-level tables become [sub.tables]
-        items = [
-            f"{_toml_key(_string_key(key, where))} = {_toml_value(item, f'{where}.{key}')}"
-            for key, item in value.items()
-        ]
-        return "{" + ", ".join(items) + "}"
+        return [toml_ready(item, f"{where}[{i}]") for i, item in enumerate(value)]
+    if isinstance(value, Mapping):
+        table = {}
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise ValueError(f"{where}: key {key!r}: TOML keys must be strings")
+            table[key] = toml_ready(item, f"{where}.{key}")
+        return table
     raise ValueError(
-        f"metadata {where}: cannot write a {type(value).__name__} ({value!r}) to TOML; "
+        f"{where}: cannot write a {type(value).__name__} ({value!r}) to TOML; "
         "use str, bool, int, float, dates, lists of those or tables"
     )
-
-
-def _string_key(key: Any, where: str) -> str:
-    if not isinstance(key, str):
-        raise ValueError(f"metadata key {key!r} in {where}: keys must be strings")
-    return key
-
-
-def _toml_float(value: float) -> str:
-    if math.isnan(value):
-        return "nan"
-    return repr(value)  # repr is the shortest string that reads back to the same float; 'inf' is TOML too
-
-
-def _toml_floats(values: np.ndarray) -> str:
-    return "[" + ", ".join(_toml_float(float(value)) for value in values) + "]"
-
-
-def _toml_string(text: str) -> str:
-    escaped = []
-    for character in text:
-        if character in '"\\':
-            escaped.append("\\" + character)
-        elif ord(character) < 0x20 or ord(character) == 0x7F:
-            escaped.append(f"\\u{ord(character):04X}")
-        else:
-            escaped.append(character)
-    return '"' + "".join(escaped) + '"'
-
-
-def _toml_key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else _toml_string(key)
