@@ -37,9 +37,9 @@ def test_body_toml_round_trip(tmp_path):
     (lambda t: t.replace("format_version = 1", "format_version = 2"), "format_version"),
     (lambda t: t.replace("[body]", "[bodies]"), r"no \[body\]"),
     (lambda t: "\n".join(ln for ln in t.splitlines() if not ln.startswith("thigh ")), "missing thigh"),
-    (lambda t: t.replace("shin = 0.420000", "shin = -0.42"), "shin must be positive"),
+    (lambda t: t.replace("shin = 0.42\n", "shin = -0.42\n"), "shin must be positive"),
     (lambda t: t + "elbow = 1.0\n", "unknown fields elbow"),
-    (lambda t: t.replace("torso = 0.520000", "torso = 'long'"), "torso must be a finite number"),
+    (lambda t: t.replace("torso = 0.52\n", "torso = 'long'\n"), "torso must be a finite number"),
     (lambda t: t + "[[[", "not TOML"),
 ])
 def test_body_toml_refusals_name_the_file_and_field(tmp_path, edit, message):

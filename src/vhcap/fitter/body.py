@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+import tomli_w
 
 from vhcap.formats.files import write_text_atomic
 from vhcap.formats.grid import VoxelGrid
@@ -125,11 +126,12 @@ class BodyDims:
 
 
 def format_body(body: BodyDims, *, comment: str = "") -> str:
-    lines = ["# vhcap body dimensions, metres (see vhcap.fitter.body)"]
-    lines += [f"# {line}" for line in comment.splitlines() if line.strip()]
-    lines += ["format_version = 1", "", "[body]"]
-    lines += [f"{k} = {v:.6f}" for k, v in body.as_dict().items()]
-    return "\n".join(lines) + "\n"
+    """``body.toml``'s text: header comments (``comment``'s lines among them), ``format_version`` and ``[body]``.
+    Floats are written with repr(), so the file reads back to exactly ``body``."""
+    header = ["# vhcap body dimensions, metres (see vhcap.fitter.body)"]
+    header += [f"# {line}" for line in comment.splitlines() if line.strip()]
+    document = {"format_version": BODY_FORMAT_VERSION, "body": {k: float(v) for k, v in body.as_dict().items()}}
+    return "\n".join(header) + "\n" + tomli_w.dumps(document)
 
 
 def write_body(path: str | Path, body: BodyDims, *, comment: str = "") -> None:

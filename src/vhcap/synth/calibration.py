@@ -30,11 +30,12 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import cv2
 import numpy as np
 import numpy.typing as npt
+import tomli_w
 
 from vhcap.calib import Camera, Rig, save_rig
 from vhcap.calib.board import Board
@@ -271,12 +272,13 @@ def rig_in_board_frame(rig: Rig, studio_from_board: npt.NDArray[np.float64]) -> 
     return Rig(cameras=tuple(cameras), metadata=dict(rig.metadata))
 
 
-def _board_toml(board: Board) -> list[str]:
-    lines = [f'kind = "{board.kind}"', f"corners = [{board.corners[0]}, {board.corners[1]}]",
-             f"square = {board.square!r}"]
+def _board_toml(board: Board) -> dict[str, Any]:
+    """A board's table of ``boards.toml``, as vhcap-calib reads it."""
+    table: dict[str, Any] = {"kind": board.kind, "corners": [int(board.corners[0]), int(board.corners[1])],
+                             "square": float(board.square)}
     if board.kind == "charuco":
-        lines += [f"marker = {board.marker!r}", f'dictionary = "{board.dictionary}"']
-    return lines
+        table |= {"marker": float(board.marker), "dictionary": str(board.dictionary)}
+    return table
 
 
 def make_calibration_take(
@@ -357,9 +359,8 @@ def make_calibration_take(
         "world": "the floor board of floor frame 0 (origin at its origin corner, z up)",
         "studio_from_board": {"rotation": rotation.ravel().tolist(), "translation": studio_from_board[:3, 3].tolist()},
     })
-    boards = ["[intrinsics]", *_board_toml(settings.intrinsics_board), "", "[floor]",
-              *_board_toml(settings.floor_board), ""]
-    write_text_atomic(out / "boards.toml", "\n".join(boards))
+    boards = {"intrinsics": _board_toml(settings.intrinsics_board), "floor": _board_toml(settings.floor_board)}
+    write_text_atomic(out / "boards.toml", tomli_w.dumps(boards))
     settings_dict = asdict(settings)
     truth = {
         "version": 1,
