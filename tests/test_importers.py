@@ -53,6 +53,18 @@ def test_aniposelib_file_in_millimetres() -> None:
     assert_is_the_studio(rig)
 
 
+def test_vhcap_calib_imports_with_the_unit_given(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from vhcap.calib.cli import main
+
+    out = tmp_path / "rig.toml"
+    assert main(["--import", str(RIGS / "aniposelib_eleven_mm.toml"), "--unit", "mm", "--out", str(out)]) == 0
+    assert "imported 11 cameras" in capsys.readouterr().out
+    assert_is_the_studio(load_rig(out), atol=1e-15)
+    with pytest.raises(SystemExit) as exited:
+        main(["--import", str(RIGS / "aniposelib_eleven_mm.toml"), "--unit", "inch", "--out", str(out)])
+    assert exited.value.code == 2 and "--unit: invalid choice: 'inch'" in capsys.readouterr().err
+
+
 def test_freemocap_file_in_millimetres_with_its_extra_keys(caplog: pytest.LogCaptureFixture) -> None:
     path = RIGS / "freemocap_camera_calibration.toml"
     rig = import_rig([path], unit="mm")

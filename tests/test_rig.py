@@ -352,6 +352,35 @@ def test_vhcap_server_and_client_refuse_a_fisheye_rig(tool: str, capsys: pytest.
     assert "[cam_0] fisheye = true: vhcap has no fisheye lens model" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("tool", ["server", "client"])
+def test_vhcap_server_and_client_refuse_a_rig_of_lenses_only(tool: str, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    rig = load_rig(write(tmp_path, ANIPOSE_TEXT))
+    lenses = tmp_path / "lenses.toml"
+    save_rig(Rig(cameras=rig.cameras, metadata={"extrinsics": "missing"}), lenses)
+    assert not load_rig(lenses).placed and load_rig(write(tmp_path, ANIPOSE_TEXT)).placed
+    if tool == "server":
+        code = server_cli.main(["--calib", str(lenses), "--headless"])
+    else:
+        code = client_cli.main(["--cams", "0", "--views", "A", "--calib", str(lenses)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "a rig of lenses only" in err and f"vhcap-calib --lenses {lenses} --floor DIR" in err
+
+
+def test_a_rig_without_a_unit_far_from_its_origin_is_suspected_of_millimetres(
+        caplog: pytest.LogCaptureFixture) -> None:
+    path = RIGS / "aniposelib_eleven_mm.toml"  # CameraGroup.dump of a studio measured in millimetres: no unit key
+    with caplog.at_level(logging.WARNING, logger="vhcap.calib.rig"):
+        load_rig(path)
+    assert "if they are millimetres, say so (unit='mm', --unit mm)" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="vhcap.calib.rig"):
+        rig = load_rig(path, unit="mm")
+    assert "millimetres" not in caplog.text
+    assert max(float(np.linalg.norm(camera.centre_in_world)) for camera in rig) < 20
+
+
 def test_unrelated_tables_are_ignored_with_a_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     text = 'format = "anipose"\n' + ANIPOSE_TEXT + "\n[board]\nrows = 5\n"
     with caplog.at_level(logging.WARNING, logger="vhcap.calib.rig"):

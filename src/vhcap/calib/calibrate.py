@@ -31,7 +31,7 @@ from vhcap.calib.extrinsics import (
     transform,
 )
 from vhcap.calib.intrinsics import Intrinsics, calibrate_intrinsics
-from vhcap.calib.rig import Rig
+from vhcap.calib.rig import EXTRINSICS_MISSING, Rig
 from vhcap.formats.video import VideoError
 
 log = logging.getLogger(__name__)
@@ -403,10 +403,6 @@ def lens_rig(intrinsics: dict[str, Intrinsics], *, board: Board) -> Rig:
     })
 
 
-#: The metadata value of ``extrinsics`` in a rig of lenses only (cameras not yet placed).
-EXTRINSICS_MISSING = "missing"
-
-
 def calibrate(
     intrinsic_recordings: dict[str, Path] | None, floor_recordings: dict[str, Path], *, intrinsics_board: Board | None,
     floor_board: Board, max_frames: int = 40, scan_frames: int = 300, min_frames: int = 6,
@@ -582,6 +578,6 @@ def _bundle(names, intrinsics, floor_views, intrinsics_board, floor_board, camer
     return bundle, obs, floor_frames
 
 
-__all__ = ["EXTRINSICS_MISSING", "Calibration", "CameraSummary", "ImageNote", "calibrate", "camera_name",
+__all__ = ["Calibration", "CameraSummary", "ImageNote", "calibrate", "camera_name",
            "check_recordings", "find_boards", "find_recordings", "frame_count", "lens_rig", "lenses_from_rig",
            "measure_lenses", "read_frames"]

@@ -67,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
             "--floor-corners 7x6 --floor-square 0.2\n"
             "  vhcap-calib --intrinsics calibration/intrinsics --corners 4x7 --square 0.06 --out lenses.toml\n"
             "  vhcap-calib --lenses lenses.toml --floor calibration/extrinsics --corners 4x7 --square 0.06\n"
-            "  vhcap-calib --import easymocap/intri.yml easymocap/extri.yml --out rig.toml"
+            "  vhcap-calib --import easymocap/intri.yml easymocap/extri.yml --out rig.toml\n"
+            "  vhcap-calib --import freemocap_camera_calibration.toml --unit mm --out rig.toml"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -105,8 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compare the result with this rig (same world frame, cameras matched by name; lenses only when "
                         "--intrinsics is given alone)")
     p.add_argument("--import", dest="import_files", type=Path, nargs="+", metavar="FILE",
-                   help="import a rig instead of calibrating: a Pose2Sim Calib.toml, or EasyMocap's intri.yml and "
-                        "extri.yml (or their folder)")
+                   help="import a rig instead of calibrating: an aniposelib / Anipose / FreeMoCap / Pose2Sim .toml, "
+                        "EasyMocap's intri.yml and extri.yml (or their folder), or OpenCV FileStorage .xml/.yml files, "
+                        "one per camera (CameraMatrix, DistortionCoeffs, RotationVector, TranslationVector)")
+    p.add_argument("--unit", choices=("m", "cm", "mm"), default=None,
+                   help="the imported file's length unit, where it does not say (aniposelib and FreeMoCap files "
+                        "never do; FreeMoCap measures in mm); default: the file's own, else metres")
     p.add_argument("--size", type=_size, metavar="WxH", help="image size for imported cameras that lack one")
     p.add_argument("--export-easymocap", type=Path, metavar="DIR", help="also write the rig as EasyMocap yml files")
     p.add_argument("--export-pose2sim", type=Path, metavar="TOML", help="also write the rig as Pose2Sim's Calib.toml")
@@ -159,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _import(args: argparse.Namespace, truth) -> int:
-    rig = import_rig(args.import_files, size=args.size)
+    rig = import_rig(args.import_files, size=args.size, unit=args.unit)
     rows = compare_rigs(rig, truth) if truth is not None else []
     _exports(args, rig)
     save_rig(rig, args.out)

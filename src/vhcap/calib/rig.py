@@ -63,6 +63,14 @@ _CAMERA_LIKE_KEY = re.compile(r"cam(era)?[_-]?\d+", re.IGNORECASE)
 _LAST_NUMBER = re.compile(r"(\d+)\D*$")
 
 
+#: The metadata value of ``extrinsics`` in a rig of lenses only (``vhcap-calib --intrinsics DIR`` alone): its cameras
+#: sit at the world origin until ``vhcap-calib --lenses RIG --floor DIR`` places them.
+EXTRINSICS_MISSING = "missing"
+#: A camera centre further than this from the world origin, in a file without a unit, is taken as a sign that its
+#: translations are in millimetres (aniposelib and FreeMoCap record no unit): a studio is not 100 m across.
+_FAR_CENTRE_M = 100.0
+
+
 class RigError(ValueError):
     """A rig file that cannot be read; the message names the file, the table and the key."""
 
@@ -90,6 +98,11 @@ class Rig:
     def names(self) -> tuple[str, ...]:
         return tuple(camera.name for camera in self.cameras)
 
+    @property
+    def placed(self) -> bool:
+        """Are the cameras placed in the world (False for a rig of lenses only)?"""
+        return self.metadata.get("extrinsics") != EXTRINSICS_MISSING
+
     def index(self, name: str) -> int:
         try:
             return self.names.index(name)
@@ -111,19 +124,24 @@ class Rig:
 # -- reading ---------------------------------------------------------------------------------------
 
 
-def load_rig(path: str | os.PathLike[str], *, unit: str | None = None) -> Rig:
+def load_rig(path: str | os.PathLike[str], *, unit: str | None = None, placed: bool = False) -> Rig:
     """Read a rig file (aniposelib / Anipose / Pose2Sim / FreeMoCap TOML) with translations converted to metres.
 
     ``unit`` states the translation unit and wins over the file's metadata; without either the
     file is taken to be in metres. The returned metadata has the unit keys removed, because the
-    rig is then in metres whatever the file said.
+    rig is then in metres whatever the file said. With ``placed``, a rig of lenses only is refused (for capture,
+    where every camera must be in the world).
     """
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as exc:
         raise RigError(f"{path}: not a valid TOML file: {exc}") from None
-    return loads_rig(text, source=path, unit=unit)
+    rig = loads_rig(text, source=path, unit=unit)
+    if placed and not rig.placed:
+        raise RigError(f"{path}: a rig of lenses only (extrinsics = \"{EXTRINSICS_MISSING}\" in its metadata): its "
+                       f"cameras are not placed yet; place them with vhcap-calib --lenses {path} --floor DIR")
+    return rig
 
 
 def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: str | None = None) -> Rig:
@@ -169,6 +187,12 @@ def loads_rig(text: str, *, source: str | os.PathLike[str] = "<string>", unit: s
             )
         table_of_name[camera.name] = table_name
         cameras.append(camera.scaled(scale) if scale != 1.0 else camera)
+    if explicit_scale is None and not any(key in metadata for key in UNIT_KEYS):
+        far = max(cameras, key=lambda camera: float(np.linalg.norm(camera.centre_in_world)))
+        distance = float(np.linalg.norm(far.centre_in_world))
+        if distance > _FAR_CENTRE_M:
+            log.warning("%s: no unit given, so translations are read as metres, and camera %r is then %.0f m from "
+                        "the origin: if they are millimetres, say so (unit='mm', --unit mm)", path, far.name, distance)
     rig_metadata = {key: value for key, value in metadata.items() if key not in UNIT_KEYS}
     return Rig(cameras=tuple(cameras), metadata=rig_metadata)
 

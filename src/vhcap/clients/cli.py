@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             return console.fail(f"{len(sources)} sources in --cams but {len(views)} names in --views")
         if backgrounds is not None and len(backgrounds) != len(sources):
             return console.fail(f"{len(sources)} sources in --cams but {len(backgrounds)} in --background")
-        rig = load_rig(calib)
+        rig = load_rig(calib, placed=True)
         unknown = [v for v in views if v not in rig.names]
         if unknown:
             return console.fail(f"{calib} has no camera {', '.join(unknown)} (it has {', '.join(rig.names)})")

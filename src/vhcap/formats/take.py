@@ -134,7 +134,7 @@ class Take:
     @cached_property
     def rig(self):  # -> vhcap.calib.Rig
 
-        return load_rig(self.root / "rig.toml")
+        return load_rig(self.root / "rig.toml", placed=True)
 
     @cached_property
     def truth(self) -> Truth:

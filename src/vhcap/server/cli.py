@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         return console.fail(f"--grid must be 4..512 voxels per axis, got {args.grid}")
 
     try:
-        rig = load_rig(args.calib)
+        rig = load_rig(args.calib, placed=True)
         lo, hi = args.bounds if args.bounds is not None else floor_box(rig)
         grid = VoxelGrid(lower=np.array(lo), upper=np.array(hi), shape=args.grid)
     except (RigError, ValueError) as exc:  # an OSError (no such file) is an error line from console.guarded
