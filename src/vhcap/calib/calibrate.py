@@ -453,8 +453,11 @@ def calibrate(
         views: dict[int, FloorView] = {}
         tried_floor[name] = 0
         scale = None  # the floor board looks alike in every floor frame: try first the scale it was last found at
+        bar = frame_progress(f"{name}: the floor board") if frame_progress is not None and n_floor > 1 else None
         for index, image in read_frames(floor_recordings[name]):
             tried_floor[name] += 1
+            if bar is not None:
+                bar(tried_floor[name], n_floor)
             detection = detect(image, floor_board, scales=scales_from(scale), thorough=n_floor <= THOROUGH_MAX_FRAMES)
             if detection is None:
                 continue
