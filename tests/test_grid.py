@@ -88,3 +88,22 @@ def test_grids_compare_by_value_and_check_occupancies():
         small_grid().check_occupancy(np.zeros((4, 6, 4), bool))
     with pytest.raises(GridError, match="bool"):
         small_grid().check_occupancy(np.zeros((4, 6, 5), np.float32))
+
+
+@pytest.mark.parametrize("shape", [(4, 6, 5), (9, 7, 16), (3, 3, 8), (1, 1, 1), (2, 5, 24)])
+def test_centres_kernel_matches_its_numpy_reference(shape):
+    """occupied_centres' one-pass kernel (word-skipping rows when nz is a multiple of 8) against argwhere, all
+    voxels and surface voxels, on random and on blocky occupancies: the same voxels in the same (voxel) order, and
+    centres equal to the last bits but for the rounding of one multiply-add (2 ulp of the box's extent)."""
+    grid = VoxelGrid(lower=(-1.2, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=shape)
+    rng = np.random.default_rng(sum(shape))
+    blocky = np.zeros(shape, bool)
+    blocky[tuple(slice(s // 4, max(s // 4 + 1, 3 * s // 4 + 1)) for s in shape)] = True
+    for occupancy in (rng.random(shape) < 0.3, rng.random(shape) < 0.9, blocky, np.zeros(shape, bool),
+                      np.ones(shape, bool)):
+        for surface in (False, True):
+            chosen = surface_voxels(occupancy) if surface else occupancy
+            expected = grid.centres_of(np.argwhere(chosen))
+            got = occupied_centres(grid, occupancy, surface=surface)
+            assert got.shape == expected.shape, (shape, surface)
+            np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15 * 4)

@@ -41,6 +41,7 @@ GVD = [f"tests/test_gvd.py::{name}" for name in (
     "test_simple_point_table_matches_the_definition", "test_kernels_match_slow_references")]
 FITTER = ["tests/test_fit_kernels.py"]
 RLE = ["tests/test_rle.py"]
+GRID = ["tests/test_grid.py::test_centres_kernel_matches_its_numpy_reference"]
 RENDER = ["tests/test_synth.py::test_render_labels_match_a_sphere_tracing_reference"]
 
 
@@ -87,10 +88,10 @@ def test_cheap_kernel_tests_pass_as_plain_python(tmp_path):
 
 @pytest.mark.slow
 def test_the_other_kernel_tests_pass_for_a_generic_cpu(tmp_path):
-    run_pytest(tmp_path, CARVE + SEGMENT + SHADOW + GVD + FITTER + RLE + RENDER, jit=True)
+    run_pytest(tmp_path, CARVE + SEGMENT + SHADOW + GVD + FITTER + RLE + RENDER + GRID, jit=True)
 
 
 @pytest.mark.slow
 def test_the_other_kernel_tests_pass_as_plain_python(tmp_path):
-    run_pytest(tmp_path, TRIANGULATION + FITTER + CARVE + SEGMENT + SHADOW, jit=False,
+    run_pytest(tmp_path, TRIANGULATION + FITTER + CARVE + SEGMENT + SHADOW + GRID, jit=False,
                extra=("-k", f"not ({CHEAP_AS_PYTHON})"))

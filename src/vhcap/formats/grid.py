@@ -19,6 +19,7 @@ import numbers
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -149,10 +150,52 @@ class VoxelGrid:
 # -- helpers for the viewer and the fitter ---------------------------------------------------------
 
 
-def occupied_centres(grid: VoxelGrid, occupancy: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """centres_in_world, ndarray of shape (M, 3): the centres of the occupied voxels, in voxel order."""
-    occupied = grid.check_occupancy(occupancy)
-    return grid.centres_of(np.argwhere(occupied))
+def occupied_centres(grid: VoxelGrid, occupancy: npt.ArrayLike, *, surface: bool = False) -> npt.NDArray[np.float64]:
+    """centres_in_world, ndarray of shape (M, 3): the centres of the occupied voxels, in voxel order.
+
+    With ``surface``, only those with an empty face neighbour or on the grid's border: what a viewer of the hull can
+    see (a quarter to a half of a person's voxels at 128^3), the inside hidden behind it anyway.
+    """
+    occupied = np.ascontiguousarray(grid.check_occupancy(occupancy))
+    out = np.empty((int(np.count_nonzero(occupied)), 3), np.float64)
+    nz = occupied.shape[2]
+    # A row along z of a multiple of 8 voxels is looked at in 64-bit words first, so that empty rows (most of the
+    # box) cost an eighth; other grids look at every voxel.
+    words = occupied.reshape(-1, nz).view(np.uint64) if nz % 8 == 0 else np.zeros((occupied.shape[0] * occupied.shape[1], 0), np.uint64)
+    count = _centres_kernel(occupied, words, grid.lower.astype(np.float64), grid.voxel_size.astype(np.float64),
+                            surface, out)
+    return out[:count]
+
+
+@numba.njit(cache=True, nogil=True)
+def _centres_kernel(occupied, row_words, lower, size, surface, out):
+    """Write the centres of the occupied (with ``surface``: face-exposed) voxels into ``out`` in voxel order; returns
+    how many. ``row_words`` (nx * ny, nz / 8) holds each z row as uint64 words, or no columns where nz % 8 != 0."""
+    nx, ny, nz = occupied.shape
+    count = 0
+    for ix in range(nx):
+        for iy in range(ny):
+            row = ix * ny + iy
+            if row_words.shape[1] > 0:
+                empty = True
+                for w in range(row_words.shape[1]):
+                    if row_words[row, w] != 0:
+                        empty = False
+                        break
+                if empty:
+                    continue
+            for iz in range(nz):
+                if not occupied[ix, iy, iz]:
+                    continue
+                if surface and 0 < ix < nx - 1 and 0 < iy < ny - 1 and 0 < iz < nz - 1 \
+                        and occupied[ix - 1, iy, iz] and occupied[ix + 1, iy, iz] and occupied[ix, iy - 1, iz] \
+                        and occupied[ix, iy + 1, iz] and occupied[ix, iy, iz - 1] and occupied[ix, iy, iz + 1]:
+                    continue
+                out[count, 0] = lower[0] + (ix + 0.5) * size[0]
+                out[count, 1] = lower[1] + (iy + 0.5) * size[1]
+                out[count, 2] = lower[2] + (iz + 0.5) * size[2]
+                count += 1
+    return count
 
 
 def occupancy_at(grid: VoxelGrid, occupancy: npt.ArrayLike, points_in_world: npt.ArrayLike) -> npt.NDArray[np.bool_]:

@@ -1,7 +1,8 @@
 """The live view in rerun: camera frusta over the floor, the merged hull as voxel points, features with trails.
 
-Entity layout: ``world/cameras/<name>`` (pinhole + pose, with ``image`` and ``silhouette`` every few frames), ``world/hull`` (points at occupied voxel centres),
-``world/features/<part>`` (3D features), ``world/trails/<part>`` (their last second), ``status`` (a text log).
+Entity layout: ``world/cameras/<name>`` (pinhole + pose, with ``image`` and ``silhouette`` every few frames),
+``world/hull`` (points at the centres of the hull's surface voxels), ``world/features`` (the 3D features, labelled by
+part), ``world/trails`` (their last second, a strip per part), ``status`` (a text log).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from vhcap.formats.recording import STATUS_COMPLETE, FrameRecord
 from vhcap.viz import PART_COLOURS, log_rig
 
 log = logging.getLogger(__name__)
+
+HULL_COLOUR = np.array([150, 170, 200], np.uint8)
 
 
 def add_rerun_args(parser: argparse.ArgumentParser) -> None:
@@ -85,6 +88,8 @@ class LiveView:
         self.rr, self.rig, self.grid = rr, rig, grid
         self.trails = [collections.deque(maxlen=trail_frames) for _ in PART_NAMES]
         self.occupancy = np.empty(grid.shape, np.bool_)
+        self.hull_radius = float(grid.voxel_size.min() * 0.45)
+        self.part_colours = np.array(PART_COLOURS, np.uint8)
         log_rig(rr, rig)
 
     def warm_up(self, record: FrameRecord) -> None:
@@ -92,11 +97,12 @@ class LiveView:
         self._hull_centres(record)
 
     def _hull_centres(self, record: FrameRecord) -> np.ndarray | None:
-        """centres_in_world (M, 3) of the record's hull's occupied voxels; None where no hull was made."""
+        """centres_in_world (M, 3) of the record's hull's surface voxels (the inside is hidden behind them); None
+        where no hull was made."""
         if not record.hull_rle:
             return None
         rle.decode(record.hull_rle, self.grid, out=self.occupancy)
-        return occupied_centres(self.grid, self.occupancy)
+        return occupied_centres(self.grid, self.occupancy, surface=True)
 
     def preview(self, frame: int, view: str, jpeg: bytes, png: bytes) -> None:
         """A view's current image and silhouette, shown in its camera frustum (sent every few frames)."""
@@ -116,19 +122,23 @@ class LiveView:
         rr.set_time("capture_time", timestamp=record.trigger_time)
         centres = self._hull_centres(record)
         if centres is not None:
-            rr.log("world/hull", rr.Points3D(centres, radii=float(self.grid.voxel_size.min() * 0.45),
-                                             colors=[150, 170, 200]))
+            rr.log("world/hull", rr.Points3D(centres, radii=self.hull_radius, colors=HULL_COLOUR))
         else:
             rr.log("world/hull", rr.Clear(recursive=False))
-        for k, name in enumerate(PART_NAMES):
-            p = record.features3d[k]
-            if np.all(np.isfinite(p)):
-                self.trails[k].append(p)
-                rr.log(f"world/features/{name}", rr.Points3D([p], radii=0.04, colors=PART_COLOURS[k], labels=[name]))
-            else:
-                rr.log(f"world/features/{name}", rr.Clear(recursive=False))
-            if len(self.trails[k]) > 1:
-                rr.log(f"world/trails/{name}", rr.LineStrips3D([np.array(self.trails[k])], colors=PART_COLOURS[k]))
+        # One entity for the five parts and one for their trails: each rr.log costs ~0.2 ms of Python, and eleven of
+        # them a frame were most of the view's time once the hull was its surface.
+        found = np.isfinite(record.features3d).all(axis=1)
+        for k in np.flatnonzero(found):
+            self.trails[k].append(record.features3d[k])
+        if found.any():
+            rr.log("world/features", rr.Points3D(record.features3d[found], radii=0.04, colors=self.part_colours[found],
+                                                 labels=[PART_NAMES[k] for k in np.flatnonzero(found)]))
+        else:
+            rr.log("world/features", rr.Clear(recursive=False))
+        trails = [k for k in range(len(PART_NAMES)) if len(self.trails[k]) > 1]
+        if trails:
+            rr.log("world/trails", rr.LineStrips3D([np.array(self.trails[k]) for k in trails],
+                                                   colors=self.part_colours[trails]))
         if record.status != STATUS_COMPLETE:
             missing = [n for n, t in zip(self.rig.names, record.capture_times) if not np.isfinite(t)]
             rr.log("status", rr.TextLog(f"frame {record.frame} incomplete: no data from {', '.join(missing) or '?'}",
