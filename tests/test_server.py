@@ -144,3 +144,43 @@ def test_results_in_time_late_and_malformed(server_and_client, caplog):
 
 def test_the_default_wait_for_clients_is_the_command_lines():
     assert ServerSettings().wait_clients == DEFAULT_WAIT_CLIENTS_S == build_parser().parse_args([]).wait_clients
+
+
+def test_the_live_view_logs_the_hull_surface_and_parts_to_an_rrd(tmp_path):
+    """LiveView with the real rerun SDK saving to a file: the hull as its surface voxels, parts partly lost, frames
+    with no hull; the .rrd grows with every frame."""
+    import rerun as rr
+
+    from vhcap.formats.grid import surface_voxels
+    from vhcap.formats.recording import STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRecord
+    from vhcap.server.merge import warm_up_scene
+    from vhcap.server.view import LiveView
+
+    grid = VoxelGrid.studio(64)  # the box person's torso is 9 voxels wide: it has an inside
+    occupancy, features3d = warm_up_scene(grid)
+    rig = studio_rig((160, 120))
+    path = tmp_path / "view.rrd"
+    recording = rr.RecordingStream("vhcap-test-view")
+    recording.save(path)
+
+    class OneRecording:  # rerun's module functions, bound to this test's own recording stream
+        def __getattr__(self, name):
+            attribute = getattr(rr, name)
+            return (lambda *a, **k: attribute(*a, recording=recording, **k)) if name in ("log", "set_time") \
+                else attribute
+
+    view = LiveView(OneRecording(), rig, grid)
+    sizes = []
+    for frame in range(4):
+        features = features3d.copy()
+        features[frame % 5] = np.nan
+        record = FrameRecord(frame=frame, status=STATUS_COMPLETE if frame < 3 else STATUS_INCOMPLETE,
+                             trigger_time=float(frame), hull_rle=rle.encode(occupancy, grid) if frame != 2 else b"",
+                             features3d=features, confidence3d=np.ones(5), features2d=np.zeros((4, 5, 2), np.float32),
+                             confidence2d=np.ones((4, 5), np.float32),
+                             capture_times=np.array([0.0, 0.0, 0.0, np.nan]) if frame == 3 else np.zeros(4))
+        view(record)
+        recording.flush()
+        sizes.append(path.stat().st_size)
+    assert len(view._hull_centres(record)) == surface_voxels(occupancy).sum() < occupancy.sum()
+    assert all(later > earlier for earlier, later in zip(sizes, sizes[1:])), sizes
