@@ -73,6 +73,7 @@ def test_bench_prints_json_rows(capsys):
     assert vhcap_cli.main(["bench", "calib", "--json"]) == 0
     rows = {r["name"]: r["value"] for r in json.loads(capsys.readouterr().out)}
     assert rows["project_ms_100k"] > 0 and rows["cv2_project_ms_100k"] > 0
+    assert rows["machine_cpu"] and rows["machine_vector"]  # the machine the figures came from, with them
     assert rows["project_speedup_vs_cv2"] == pytest.approx(rows["cv2_project_ms_100k"] / rows["project_ms_100k"])
 
 

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from vhcap import __version__, console
+from vhcap.console import Row
 from vhcap.formats.keys import make_keys
 from vhcap.formats.take import Take
 from vhcap.tools.bench import STAGES
@@ -15,6 +16,7 @@ from vhcap.tools.demo import run_demo
 from vhcap.tools.evaluate import evaluate
 from vhcap.tools.matrix import format_table, matrix_rows, run_matrix
 from vhcap.tools.soak import main_soak
+from vhcap.tools.timing import machine
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -147,8 +149,11 @@ def main(argv: list[str] | None = None) -> int:
             return console.fail(f"--seconds must be at least 10 (one of each fault), got {args.seconds:g}")
         return main_soak(args)
     if args.command == "bench":
-        rows = STAGES[args.stage]()
-        title = f"vhcap bench {args.stage} on {platform.node()} ({platform.processor() or platform.machine()})"
+        host = machine()
+        rows = [Row("machine_cpu", host["cpu"], "", f"numba: {host['numba_cpu']}; {host['cores']} cores"),
+                Row("machine_vector", host["vector"], "", host["versions"])] + STAGES[args.stage]()
+        title = (f"vhcap bench {args.stage} on {platform.node()}: {host['cpu']}, {host['numba_cpu']}, "
+                 f"{host['vector']}, {host['cores']} cores")
         console.print_rows(rows, as_json=args.json, title=title)
         return 0
     return 2

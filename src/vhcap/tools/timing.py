@@ -20,3 +20,46 @@ def best_ms(fn: Callable[[], object], *, repeat: int = 5, min_time: float = 0.2)
                 break
         best = min(best, elapsed / n)
     return best * 1e3
+
+
+#: The vector extensions a benchmark's figures depend on, in the order they are listed.
+VECTOR_EXTENSIONS = ("sse4.2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "neon", "asimd", "sve")
+
+
+def machine() -> dict[str, str]:
+    """What a benchmark ran on: the CPU (model, family/model/stepping, numba's name for it), its vector extensions,
+    the cores this process may use, and the versions of the libraries the figures depend on."""
+    import os
+    import platform
+
+    import numba
+    import numpy as np
+
+    info: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+            for line in cpuinfo:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "cpu family", "model", "stepping", "flags", "Features") and key not in info:
+                    info[key] = value.strip()
+                if not line.strip() and info:
+                    break  # the first processor's block is enough
+    except OSError:
+        pass
+    import llvmlite.binding as llvm
+
+    host = llvm.get_host_cpu_name()
+    flags = set((info.get("flags") or info.get("Features") or "").replace("_", ".").split())
+    flags |= {name for name, on in llvm.get_host_cpu_features().items() if on}
+    model = info.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in info:
+        model += f" (family {info['cpu family']}, model {info.get('model', '?')}, stepping {info.get('stepping', '?')})"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "cpu": model,
+        "numba_cpu": host,
+        "vector": " ".join(ext for ext in VECTOR_EXTENSIONS if ext in flags) or "none found",
+        "cores": str(cores),
+        "versions": f"python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}",
+    }
