@@ -408,21 +408,31 @@ CLIENT_STAGES = ("decode", "segment", "carve", "track", "encode")
 SERVER_STAGES = ("merge", "record", "view")
 
 
-def bench_capture(*, frames: int = 150) -> list[Row]:
+#: The captures of ``vhcap bench capture``: (image size, grid, cameras, row suffix). The first two are the live targets;
+#: the others show how the cost grows with the grid and with the cameras (four clients of two views each), all the
+#: processes sharing this one machine's cores.
+CAPTURES = (((320, 240), 64, 4, ""), ((640, 480), 128, 4, "_640x480"), ((640, 480), 256, 4, "_640x480_256"),
+            ((320, 240), 64, 8, "_8cams"))
+
+
+def bench_capture(*, frames: int = 150, captures=CAPTURES) -> list[Row]:
     """Sustained fps of the whole live system (server + two clients, four views from video files) and per-stage
-    latency, at 320x240 / 64^3 and 640x480 / 128^3, the live view saving an .rrd as a user's would."""
-
-
+    latency, as a user runs it: the views are a webcam's (:data:`vhcap.synth.appearance.WEBCAM`: mains flicker,
+    exposure and white-balance jitter, chroma noise, vignetting, inter-frame compression), the clients and the server
+    warm their kernels up before the first trigger (not counted), the live view saves an .rrd."""
     bounds = ",".join(str(v) for v in (*STUDIO_BOX_LOWER, *STUDIO_BOX_UPPER))
     rows = []
-    for (w, h), n in (((320, 240), 64), ((640, 480), 128)):
-        take = cached_take(TakeSettings(motion="mix", size=(w, h), frames=frames))
+    for (w, h), n, cameras, suffix in captures:
+        take = cached_take(TakeSettings(motion="mix", size=(w, h), frames=frames, n_cameras=cameras,
+                                        appearance=Appearance(camera=WEBCAM)))
         with tempfile.TemporaryDirectory() as tmp:
             summary = capture_take(take, Path(tmp) / "rec.npz", client_args=["--track"],
                                    server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd"])
-        suffix = "" if n == 64 else f"_{w}x{h}"
-        rows.append(Row(f"capture_fps_{w}x{h}_{n}", summary["fps"], "fps",
-                        f"{summary['frames']} frames, {summary['complete']} complete"))
+        clients = cameras // 2
+        name = f"capture_fps_{w}x{h}_{n}" + ("_8cams" if cameras == 8 else "")
+        rows.append(Row(name, summary["fps"], "fps",
+                        f"{summary['frames']} frames, {summary['complete']} complete; {clients} clients of two webcam "
+                        f"views and the server on this machine"))
         lat = summary["latency_ms"]
         client_ms = sum(lat.get(s, 0.0) for s in CLIENT_STAGES)
         for stage in CLIENT_STAGES + SERVER_STAGES:
@@ -432,8 +442,7 @@ def bench_capture(*, frames: int = 150) -> list[Row]:
         if "round_trip" in lat:
             rows.append(Row(f"latency_ms_transport{suffix}", max(0.0, lat["round_trip"] - client_ms), "ms",
                             "trigger to result, less the client's own work"))
-        if n == 64:  # the same capture authenticated and encrypted (vhcap keys): what CURVE costs
-
+        if (w, h, n, cameras) == (320, 240, 64, 4):  # the same capture authenticated and encrypted: what CURVE costs
             with tempfile.TemporaryDirectory() as tmp:
                 make_keys(Path(tmp) / "keys", 2)
                 keys = str(Path(tmp) / "keys")
