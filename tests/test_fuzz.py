@@ -347,6 +347,9 @@ def test_rle_decoder_refuses_mutated_buffers(data):
     if out is not None:
         assert out.shape == RLE_GRID.shape and out.dtype == np.bool_
     refuses_only(rle.RLEError, rle.merge, [RLE_SEED, buffer], RLE_GRID)
+    merged = refuses_only(rle.RLEError, rle.merge_encoded, [RLE_SEED, buffer], RLE_GRID)
+    if merged is not None:
+        assert np.array_equal(rle.decode(merged, RLE_GRID), rle.merge([RLE_SEED, buffer], RLE_GRID))
 
 
 # -- rig TOML -------------------------------------------------------------------------------------------------------------

@@ -7,15 +7,16 @@ decisions away from their thresholds and numbers within tolerances derived from 
 bits (see tests/test_triangulate_kernel.py), so they must pass either way.
 
 In the default run (some 50 s on a quiet 2-core machine): the triangulation kernel tests for the generic CPU (about
-40 s, half of it compiling) and the cheaper kernel tests as plain Python (about 10 s). Marked slow (one to one and a
-half minutes): the other kernels for the generic CPU, and the rest as plain Python. The pure-Python runs use smaller
-inputs (``VHCAP_SMALL_KERNEL_TESTS=1``), and leave out the RLE kernels, whose uint8 arithmetic wraps in numba and
-raises in numpy, and the tests on rendered takes.
+40 s, half of it compiling) and the cheaper kernel tests as plain Python (about 10 s), among them the RLE merge on the
+runs. Marked slow (one to one and a half minutes): the other kernels for the generic CPU, and the rest as plain
+Python. The pure-Python runs use smaller inputs (``VHCAP_SMALL_KERNEL_TESTS=1``), and leave out the tests on rendered
+takes.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -79,19 +80,34 @@ def test_triangulation_kernel_tests_pass_for_a_generic_cpu_at_full_size(tmp_path
     run_pytest(tmp_path, TRIANGULATION, jit=True)
 
 
-CHEAP_AS_PYTHON = "random_rigs or edges or undistortion or layer2 or torso or slow_references or simple_point"
+CHEAP_AS_PYTHON = ("random_rigs or edges or undistortion or layer2 or torso or slow_references or simple_point"
+                   " or merge_encoded")
+# What each run is given (the plain-Python ones then pick by CHEAP_AS_PYTHON, or by its negation).
+PYTHON_CHEAP = TRIANGULATION + FITTER + GVD + RLE
+GENERIC_OTHERS = CARVE + SEGMENT + SHADOW + GVD + FITTER + RLE + RENDER + GRID
+PYTHON_OTHERS = TRIANGULATION + FITTER + CARVE + SEGMENT + SHADOW + GRID + RLE
 
 
 def test_cheap_kernel_tests_pass_as_plain_python(tmp_path):
-    run_pytest(tmp_path, TRIANGULATION + FITTER + GVD, jit=False, extra=("-k", CHEAP_AS_PYTHON))
+    run_pytest(tmp_path, PYTHON_CHEAP, jit=False, extra=("-k", CHEAP_AS_PYTHON))
 
 
 @pytest.mark.slow
 def test_the_other_kernel_tests_pass_for_a_generic_cpu(tmp_path):
-    run_pytest(tmp_path, CARVE + SEGMENT + SHADOW + GVD + FITTER + RLE + RENDER + GRID, jit=True)
+    run_pytest(tmp_path, GENERIC_OTHERS, jit=True)
 
 
 @pytest.mark.slow
 def test_the_other_kernel_tests_pass_as_plain_python(tmp_path):
-    run_pytest(tmp_path, TRIANGULATION + FITTER + CARVE + SEGMENT + SHADOW + GRID, jit=False,
-               extra=("-k", f"not ({CHEAP_AS_PYTHON})"))
+    run_pytest(tmp_path, PYTHON_OTHERS, jit=False, extra=("-k", f"not ({CHEAP_AS_PYTHON})"))
+
+
+def test_the_rle_merge_kernel_is_in_the_portable_runs():
+    """The merge on the runs (``rle._merge_kernel``) is tested for the generic CPU and, in the default run, as plain
+    Python: its tests are in tests/test_rle.py, given whole to both kinds of run, and picked by name for the cheap
+    plain-Python one."""
+    names = re.findall(r"^def (test_\w+)", (REPO / "tests" / "test_rle.py").read_text(), re.MULTILINE)
+    assert len([name for name in names if "merge_encoded" in name]) >= 4, names
+    assert RLE == ["tests/test_rle.py"]
+    assert all(part in PYTHON_CHEAP and part in GENERIC_OTHERS and part in PYTHON_OTHERS for part in RLE)
+    assert "merge_encoded" in CHEAP_AS_PYTHON.split(" or ")

@@ -1,7 +1,9 @@
-"""The run-length wire format: round trips (property tests), every corruption refused, merge = AND = all views."""
+"""The run-length wire format: round trips (property tests), every corruption refused, merge = AND = all views, and
+the merge on the runs (``merge_encoded``) byte for byte against a plain-Python encoder of the AND."""
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 import zlib
 
@@ -195,6 +197,195 @@ def test_merge_names_the_bad_partial_hull_and_needs_one():
         rle.decode("not bytes", grid)
 
 
+# -- the merge on the runs against a plain-Python encoder of the AND ------------------------------------------------
+
+
+def reference_buffer(occupancy: np.ndarray, grid: VoxelGrid) -> bytes:
+    """The canonical buffer of ``occupancy``, the slow way: runs by a loop over the voxels in C order, each written
+    as a shortest LEB128 varint, the header packed field by field as the format's table says."""
+    runs = [0]
+    value = False
+    for voxel in occupancy.reshape(-1).tolist():
+        if voxel == value:
+            runs[-1] += 1
+        else:
+            runs.append(1)
+            value = voxel
+    payload = bytearray()
+    for run in runs:
+        while run >= 0x80:
+            payload.append(run & 0x7F | 0x80)
+            run >>= 7
+        payload.append(run)
+    n_occupied = sum(runs[1::2])
+    header = struct.pack("<4sHH3IQQII6d", b"VXRL", 1, 0, *grid.shape, grid.n_voxels, n_occupied, len(runs),
+                         len(payload), *grid.lower.tolist(), *grid.upper.tolist())
+    return header + struct.pack("<I", zlib.crc32(bytes(payload), zlib.crc32(header))) + bytes(payload)
+
+
+@st.composite
+def hull_sets(draw):
+    """A grid (1 to 10 voxels a side, so also 1 voxel) and 1 to 4 occupancies of it. Most are runs between cut
+    points drawn from one pool, so that runs of different hulls start and end at the same voxels, touch, or
+    coincide; the rest are noise, all empty or all full."""
+    shape = tuple(draw(st.integers(1, 10)) for _ in range(3))
+    n_voxels = int(np.prod(shape))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    pool = np.unique(rng.integers(0, n_voxels + 1, size=draw(st.integers(0, 12))))
+    hulls = []
+    for _ in range(draw(st.integers(1, 4))):
+        kind = draw(st.sampled_from(["cuts", "cuts", "cuts", "noise", "empty", "full"]))
+        if kind == "cuts":  # the value flips at each chosen cut point
+            cuts = pool[rng.random(pool.size) < 0.6]
+            flips = np.searchsorted(cuts, np.arange(n_voxels), side="right") + int(rng.integers(0, 2))
+            hull = (flips % 2 == 1).reshape(shape)
+        elif kind == "noise":
+            hull = rng.random(shape) < draw(st.sampled_from([0.1, 0.5, 0.9, 0.99]))
+        else:
+            hull = np.full(shape, kind == "full")
+        hulls.append(hull)
+    return grid_of(shape), hulls
+
+
+@PROPERTY
+@given(hull_sets())
+def test_merge_encoded_equals_the_reference_bytes(case):
+    grid, hulls = case
+    buffers = [rle.encode(hull, grid) for hull in hulls]
+    merged = rle.merge_encoded(buffers, grid)
+    expected = reference_buffer(np.logical_and.reduce(hulls), grid)
+    assert merged == expected
+    assert merged == rle.encode(rle.merge(buffers, grid), grid)
+    # Any buffer objects (zmq frames' memoryviews, numpy arrays of the bytes), in any order.
+    assert rle.merge_encoded([memoryview(b) for b in buffers[::-1]], grid) == expected
+    assert rle.merge_encoded((np.frombuffer(b, np.uint8) for b in buffers), grid) == expected
+
+
+@pytest.mark.parametrize("runs_of_hulls, expected_runs", [
+    ([[8]], [8]),  # one all-empty hull
+    ([[0, 8]], [0, 8]),  # one all-full hull: the leading empty run of length 0
+    ([[0, 8], [0, 8], [0, 8], [0, 8]], [0, 8]),  # all full
+    ([[8], [0, 8]], [8]),
+    ([[0, 8], [2, 3, 3]], [2, 3, 3]),  # full AND x = x
+    ([[0, 5, 3], [5, 3]], [8]),  # [0, 5) and [5, 8) touch: nothing in common
+    ([[2, 3, 3], [2, 3, 3]], [2, 3, 3]),  # the same intervals
+    ([[0, 4, 4], [0, 2, 6]], [0, 2, 6]),  # both start at voxel 0
+    ([[4, 4], [6, 2]], [6, 2]),  # both end at the last voxel
+    ([[0, 3, 1, 4], [2, 4, 2]], [2, 1, 1, 2, 2]),  # one interval of the second spans the gap of the first
+    ([[0, 1, 1, 1, 1, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1, 1, 1]], [8]),  # alternating voxels, out of phase
+    ([[0, 7, 1], [1, 7], [0, 8]], [1, 6, 1]),
+])
+def test_merge_encoded_edges(runs_of_hulls, expected_runs):
+    grid = grid_of((2, 2, 2))
+    hulls = []
+    for runs in runs_of_hulls:
+        hulls.append(np.repeat(np.arange(len(runs)) % 2 == 1, runs).reshape(grid.shape))
+    merged = rle.merge_encoded([rle.encode(hull, grid) for hull in hulls], grid)
+    expected = np.repeat(np.arange(len(expected_runs)) % 2 == 1, expected_runs).reshape(grid.shape)
+    assert np.array_equal(expected, np.logical_and.reduce(hulls))  # the cases add up
+    assert merged == reference_buffer(expected, grid)
+    header = rle.read_header(merged, grid)
+    assert header.n_runs == len(expected_runs) and header.n_occupied == sum(expected_runs[1::2])
+
+
+@pytest.mark.parametrize("occupied", [False, True])
+def test_merge_encoded_of_a_one_voxel_grid(occupied):
+    grid = grid_of((1, 1, 1))
+    one, other = rle.encode(np.full((1, 1, 1), occupied), grid), rle.encode(np.ones((1, 1, 1), bool), grid)
+    assert rle.merge_encoded([one], grid) == one
+    assert rle.merge_encoded([one, other, one], grid) == one
+    assert rle.merge_encoded([one, other, one], grid)[rle.HEADER_SIZE:] == (bytes([0, 1]) if occupied else b"\x01")
+
+
+def test_merge_encoded_of_one_buffer_is_its_canonical_encoding():
+    grid = grid_of((4, 5, 6))  # 120 voxels
+    # Valid but not canonical: run lengths in longer varints than they need (the decoder takes up to 5 bytes).
+    padded = rebuild(rle.encode(np.zeros(grid.shape, bool), grid), payload=bytes([0x8A, 0x00, 0x94, 0x80, 0x00, 90]),
+                     n_runs=3, n_occupied=20)
+    occupancy = rle.decode(padded, grid)
+    assert occupancy.sum() == 20
+    assert rle.merge_encoded([padded], grid) == rle.encode(occupancy, grid) == reference_buffer(occupancy, grid)
+    assert rle.merge_encoded([padded, rle.encode(occupancy, grid)], grid) == rle.encode(occupancy, grid)
+
+
+def refusal(fn, *args) -> str:
+    """The message of the RLEError ``fn(*args)`` raises, less the function's name."""
+    with pytest.raises(rle.RLEError) as caught:
+        fn(*args)
+    message = str(caught.value)
+    name = f"rle.{fn.__name__}: "
+    assert message.startswith(name), message
+    return message[len(name):]
+
+
+def malformed_buffers():
+    """(name, buffer, grid): a buffer refused for each of the header's and the payload's checks."""
+    grid = grid_of((4, 5, 6))
+    occupancy = np.zeros(grid.shape, bool)
+    occupancy[1:3, 2:4, :] = True
+    good = rle.encode(occupancy, grid)
+    flipped = bytearray(good)
+    flipped[rle.HEADER_SIZE] ^= 4
+    cases = [("short", good[:50]), ("truncated", good[:-1]), ("padded", good + b"\x00"), ("flipped", bytes(flipped)),
+             ("not bytes", "not bytes"), ("other grid", rle.encode(np.ones((6, 5, 4), bool), grid_of((6, 5, 4)))),
+             ("moved grid", rle.encode(occupancy, VoxelGrid(lower=(-1.0, -1.0, 0.1), upper=(1.0, 1.0, 2.0),
+                                                            shape=(4, 5, 6))))]
+    for change in [{"magic": b"XXXX"}, {"version": 2}, {"flags": 1}, {"n_voxels": 121}, {"n_occupied": 121},
+                   {"n_occupied": 3}, {"n_runs": 0}, {"n_runs": 4}]:
+        cases.append((str(change), rebuild(good, **change)))
+    empty = rle.encode(np.zeros(grid.shape, bool), grid)
+    for payload, n_runs, n_occupied in [(bytes([60, 0, 60]), 3, 0), (bytes([100, 21]), 2, 21),
+                                        (bytes([100, 19]), 2, 19), (bytes([100, 20, 0]), 2, 20),
+                                        (bytes([100, 0x80 | 20]), 2, 20),
+                                        (bytes([0x80, 0x80, 0x80, 0x80, 0x80, 0x01]), 1, 0)]:
+        cases.append((f"payload {payload.hex()}", rebuild(empty, payload=payload, n_runs=n_runs,
+                                                          n_occupied=n_occupied)))
+    return [pytest.param(buffer, grid, good, id=name) for name, buffer in cases]
+
+
+@pytest.mark.parametrize("bad, grid, good", malformed_buffers())
+def test_merge_encoded_refuses_what_merge_refuses_saying_the_same(bad, grid, good):
+    for buffers in ([bad], [good, bad], [good, good, good, bad]):
+        message = refusal(rle.merge_encoded, buffers, grid)
+        assert message == refusal(rle.merge, buffers, grid)
+        assert message.startswith(f"partial hull {len(buffers) - 1}: rle buffer: ")
+    # A bad buffer is refused wherever it is, before any other is looked at.
+    assert refusal(rle.merge_encoded, [bad, "not bytes"], grid).startswith("partial hull 0: ")
+
+
+@PROPERTY
+@given(hull_sets(), st.data())
+def test_merge_encoded_refuses_cut_or_flipped_buffers_as_merge_does(case, data):
+    grid, hulls = case
+    buffers = [rle.encode(hull, grid) for hull in hulls]
+    number = data.draw(st.integers(0, len(buffers) - 1))
+    bad = bytearray(buffers[number][:data.draw(st.integers(0, len(buffers[number])))])
+    if bad:
+        bad[data.draw(st.integers(0, len(bad) - 1))] ^= 1 << data.draw(st.integers(0, 7))
+    buffers[number] = bytes(bad)
+    assert refusal(rle.merge_encoded, buffers, grid) == refusal(rle.merge, buffers, grid)
+
+
+def test_merge_encoded_needs_a_buffer():
+    assert refusal(rle.merge_encoded, [], grid_of((3, 3, 3))) == refusal(rle.merge, [], grid_of((3, 3, 3))) \
+        == "no partial hulls given"
+
+
+def test_merge_frame_records_the_and_of_the_clients_hulls():
+    from vhcap.server.merge import merge_frame, warm_up_parts, warm_up_scene
+    from vhcap.synth.studio import studio_rig
+
+    rig, grid = studio_rig((160, 120)), VoxelGrid.studio(24)
+    person = warm_up_scene(grid)[0]
+    rng = np.random.default_rng(5)
+    front, sides = person | (rng.random(grid.shape) < 0.3), person | (rng.random(grid.shape) < 0.3)
+    parts = [dataclasses.replace(part, hull_rle=rle.encode(hull, grid))
+             for part, hull in zip(warm_up_parts(rig, grid), (front, sides))]
+    record = merge_frame(rig, grid, 7, 0.25, parts, {})
+    assert record.hull_rle == reference_buffer(front & sides, grid)
+    assert merge_frame(rig, grid, 8, 0.5, [], {}).hull_rle == b""  # no client answered: no hull
+
+
 # -- partial hulls of two clients merge into the all-view hull ---------------------------------------------------
 
 
@@ -212,3 +403,5 @@ def test_and_of_partial_hulls_equals_the_all_view_hull(tiny_take):
         assert front.sum() > everything.sum() > 0 and sides.sum() > everything.sum()
         merged = rle.merge([rle.encode(front, grid), rle.encode(sides, grid)], grid)
         assert np.array_equal(merged, everything)
+        assert rle.merge_encoded([rle.encode(front, grid), rle.encode(sides, grid)], grid) \
+            == rle.encode(everything, grid)

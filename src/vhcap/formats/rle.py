@@ -2,9 +2,10 @@
 
 A client carves its partial hull from its own views, encodes it with :func:`encode` and sends the bytes (one raw
 ZeroMQ frame); the server checks and decodes each with :func:`decode`, or ANDs them straight into the full hull with
-:func:`merge`. Nothing in a buffer is trusted: every length is checked against the grid the receiver expects before
-anything is allocated or written, decoding is bounded by that grid's voxel count, and a buffer that does not add up
-raises :class:`RLEError` naming the field.
+:func:`merge`, or into the full hull's buffer with :func:`merge_encoded` (on the runs, with no grid in between).
+Nothing in a buffer is trusted: every length is checked against the grid the receiver expects before anything is
+allocated or written, decoding is bounded by that grid's voxel count, and a buffer that does not add up raises
+:class:`RLEError` naming the field.
 
 Format version 1, little-endian, a 96-byte header then the payload:
 
@@ -94,9 +95,13 @@ def encode(occupancy: npt.ArrayLike, grid: VoxelGrid) -> bytes:
     payload = np.empty(flat.size + 1, np.uint8)
     n_words = flat.size // 8
     n_bytes, n_runs, n_occupied = _encode_kernel(flat, flat[: 8 * n_words].view(np.uint64), payload)
-    payload_bytes = payload[:n_bytes].tobytes()
-    header = _HEADER.pack(RLE_MAGIC, RLE_VERSION, 0, *grid.shape, grid.n_voxels, n_occupied, n_runs, n_bytes,
-                          *grid.lower.tolist(), *grid.upper.tolist(), 0)
+    return _packed(grid, payload[:n_bytes].tobytes(), n_runs, n_occupied)
+
+
+def _packed(grid: VoxelGrid, payload_bytes: bytes, n_runs: int, n_occupied: int) -> bytes:
+    """Header (with its crc32) and payload: the one place a buffer is put together."""
+    header = _HEADER.pack(RLE_MAGIC, RLE_VERSION, 0, *grid.shape, grid.n_voxels, n_occupied, n_runs,
+                          len(payload_bytes), *grid.lower.tolist(), *grid.upper.tolist(), 0)
     crc = zlib.crc32(payload_bytes, zlib.crc32(header[:_CRC_OFFSET]))
     return header[:_CRC_OFFSET] + struct.pack("<I", crc) + payload_bytes
 
@@ -166,10 +171,7 @@ def merge(
     """
     target: npt.NDArray[np.bool_] | None = None
     for number, buffer in enumerate(buffers):
-        try:
-            header, payload = _checked(buffer, grid)
-        except RLEError as exc:
-            raise RLEError(f"rle.merge: partial hull {number}: {exc}") from None
+        header, payload = _checked_part(buffer, grid, "rle.merge", number)
         if target is None:
             target = _target(out, grid)
             _apply_kernel(payload, header.n_runs, target.reshape(-1), False)
@@ -178,6 +180,36 @@ def merge(
     if target is None:
         raise RLEError("rle.merge: no partial hulls given")
     return target
+
+
+def merge_encoded(buffers: Iterable[Any], grid: VoxelGrid) -> bytes:
+    """The run-length buffer of the bitwise AND of the partial hulls in ``buffers`` (one or more run-length buffers
+    of ``grid``), intersected run by run without decoding them to a grid.
+
+    The bytes equal ``encode(merge(buffers, grid), grid)`` (runs in their shortest varints, so one buffer comes back
+    re-encoded), and every buffer is checked as :func:`merge` checks it, raising :class:`RLEError` with the same
+    message after ``rle.merge_encoded: partial hull N:``. The work is in the buffers' run counts, not the grid's
+    voxel count.
+    """
+    checked = [_checked_part(buffer, grid, "rle.merge_encoded", number) for number, buffer in enumerate(buffers)]
+    if not checked:
+        raise RLEError("rle.merge_encoded: no partial hulls given")
+    payloads = np.concatenate([payload for _, payload in checked])
+    starts = np.cumsum([0] + [header.payload_length for header, _ in checked[:-1]], dtype=np.int64)
+    n_runs = np.array([header.n_runs for header, _ in checked], np.int64)
+    # The AND has at most as many occupied runs as all the buffers together, each after an empty run, plus a last
+    # empty run; a run length takes at most _MAX_VARINT_BYTES.
+    out = np.empty(_MAX_VARINT_BYTES * (int(n_runs.sum()) + 1), np.uint8)
+    n_bytes, n_runs_out, n_occupied = _merge_kernel(payloads, starts, n_runs, grid.n_voxels, out)
+    return _packed(grid, out[:n_bytes].tobytes(), n_runs_out, n_occupied)
+
+
+def _checked_part(buffer: Any, grid: VoxelGrid, caller: str, number: int
+                  ) -> tuple[RLEHeader, npt.NDArray[np.uint8]]:
+    try:
+        return _checked(buffer, grid)
+    except RLEError as exc:
+        raise RLEError(f"{caller}: partial hull {number}: {exc}") from None
 
 
 def _checked(buffer: Any, grid: VoxelGrid) -> tuple[RLEHeader, npt.NDArray[np.uint8]]:
@@ -277,7 +309,7 @@ def _validate_kernel(payload, n_runs, n_voxels, n_occupied):
                 return _TRUNCATED
             if shift >= 7 * _MAX_VARINT_BYTES:
                 return _VARINT_TOO_LONG
-            byte = payload[position]
+            byte = int(payload[position])
             position += 1
             value |= (byte & 0x7F) << shift
             shift += 7
@@ -313,7 +345,7 @@ def _apply_kernel(payload, n_runs, out, and_into):
         value = 0
         shift = 0
         while True:
-            byte = payload[position]
+            byte = int(payload[position])
             position += 1
             value |= (byte & 0x7F) << shift
             shift += 7
@@ -324,3 +356,82 @@ def _apply_kernel(payload, n_runs, out, and_into):
         elif not and_into:
             out[voxel:voxel + value] = True
         voxel += value
+
+
+@numba.njit(cache=True, nogil=True)
+def _get_varint(payload, position):
+    """The validated run length at payload[position]: (value, the position after it)."""
+    value = 0
+    shift = 0
+    while True:
+        byte = int(payload[position])
+        position += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if byte < 0x80:
+            return value, position
+
+
+@numba.njit(cache=True, nogil=True)
+def _next_interval(payloads, positions, runs_left, voxels, k):
+    """Payload k's next occupied interval [start, end) of voxels, reading an empty and an occupied run from
+    positions[k] on (and advancing positions[k], runs_left[k], voxels[k]); (-1, -1) when no occupied run is left."""
+    if runs_left[k] < 2:  # at most the last empty run is left
+        return -1, -1
+    empty, position = _get_varint(payloads, positions[k])
+    occupied, position = _get_varint(payloads, position)
+    positions[k] = position
+    runs_left[k] -= 2
+    start = voxels[k] + empty
+    voxels[k] = start + occupied
+    return start, start + occupied
+
+
+@numba.njit(cache=True, nogil=True)
+def _merge_kernel(payloads, starts_of_payloads, n_runs, n_voxels, out):
+    """The AND of K validated payloads, written to ``out`` as the canonical payload; returns (bytes, runs, occupied
+    voxels). payloads, the K payloads end to end (uint8); starts_of_payloads (K,) int64, where each begins in it;
+    n_runs (K,) int64, each one's run count.
+
+    Walks every payload's occupied intervals [start, end) at once: the overlap of the current intervals is occupied
+    in all, and the one that ends first is done with. Each step drops one interval, so the work is K times the
+    total run count. Overlaps are never adjacent, so need no coalescing: voxels end - 1 and end both occupied in every
+    payload lie in one interval of each (a valid payload's occupied runs are separated by empty runs of at least 1),
+    so in one overlap.
+    """
+    n_parts = n_runs.shape[0]
+    positions = starts_of_payloads.copy()
+    runs_left = n_runs.copy()
+    voxels = np.zeros(n_parts, np.int64)
+    starts = np.empty(n_parts, np.int64)
+    ends = np.empty(n_parts, np.int64)
+    position = 0
+    n_runs_out = 0
+    n_occupied = 0
+    written_to = 0  # the voxels before this are in runs written to out
+    exhausted = False
+    for k in range(n_parts):
+        starts[k], ends[k] = _next_interval(payloads, positions, runs_left, voxels, k)
+        if ends[k] < 0:
+            exhausted = True
+    while not exhausted:
+        lo = starts[0]
+        hi = ends[0]
+        first_done = 0
+        for k in range(1, n_parts):
+            lo = max(lo, starts[k])
+            if ends[k] < hi:
+                hi = ends[k]
+                first_done = k
+        if lo < hi:
+            position = _put_varint(out, position, lo - written_to)
+            position = _put_varint(out, position, hi - lo)
+            n_runs_out += 2
+            n_occupied += hi - lo
+            written_to = hi
+        starts[first_done], ends[first_done] = _next_interval(payloads, positions, runs_left, voxels, first_done)
+        exhausted = ends[first_done] < 0
+    if written_to < n_voxels:
+        position = _put_varint(out, position, n_voxels - written_to)
+        n_runs_out += 1
+    return position, n_runs_out, n_occupied

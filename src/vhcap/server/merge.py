@@ -78,7 +78,7 @@ def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, part
             features2d[i], confidence2d[i] = part.features2d[k], part.confidence2d[k]
             times[i] = capture_times.get(view, np.nan)
             present.add(view)
-    hull_rle = rle.encode(rle.merge([p.hull_rle for p in parts], grid), grid) if parts else b""
+    hull_rle = rle.merge_encoded([p.hull_rle for p in parts], grid) if parts else b""
     if triangulate is not None and parts:
         features3d, confidence3d = triangulate(rig.cameras, features2d, confidence2d)
     else:
