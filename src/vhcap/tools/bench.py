@@ -151,7 +151,8 @@ def bench_hull() -> list[Row]:
     sides = Carver(build_projection_tables(rig.cameras[2:], grid))(masks[2:])
     encoded = rle.encode(hull, grid)
     partials = [rle.encode(front, grid), rle.encode(sides, grid)]
-    merged_ok = np.array_equal(rle.merge(partials, grid), hull)
+    merged_ok = (np.array_equal(rle.merge(partials, grid), hull)
+                 and rle.merge_encoded(partials, grid) == rle.encode(hull, grid))
     encode_ms = best_ms(lambda: rle.encode(hull, grid))
     decode_ms = best_ms(lambda: rle.decode(encoded, grid))
     rows += [
@@ -160,9 +161,13 @@ def bench_hull() -> list[Row]:
         Row("rle_roundtrip_ms_128", encode_ms + decode_ms, "ms", "encode + decode"),
         Row("rle_bytes_128", float(len(encoded)), "bytes", f"{int(hull.sum())} occupied voxels"),
         Row("rle_bytes_ratio_128", len(encoded) / (grid.n_voxels / 8), "ratio", "encoded / bit-packed size"),
-        Row("rle_merge_ms_128_2partials", best_ms(lambda: rle.merge(partials, grid)), "ms",
-            f"check and AND two clients' 2-view partial hulls ({len(partials[0])} + {len(partials[1])} bytes); "
-            f"equal to the 4-view hull: {'yes' if merged_ok else 'NO'}"),
+        Row("rle_merge_ms_128_2partials", best_ms(lambda: rle.merge_encoded(partials, grid)), "ms",
+            f"the server's merge: check and AND two clients' 2-view partial hulls ({len(partials[0])} + "
+            f"{len(partials[1])} bytes) on their runs, to the full hull's bytes; equal to the 4-view hull: "
+            f"{'yes' if merged_ok else 'NO'}"),
+        Row("rle_merge_dense_ms_128_2partials",
+            best_ms(lambda: rle.encode(rle.merge(partials, grid), grid)), "ms",
+            "the same through a dense 128^3 grid (decode, AND, encode): what the server did before"),
     ]
 
     numpy_hull = _hull_numpy_carve(masks, tables[4])
