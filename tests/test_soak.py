@@ -1,12 +1,16 @@
-"""A short soak in the default run (one of each fault); the long one is `vhcap soak --seconds 180`."""
+"""A short soak (one of each fault), in `pytest -m slow` since it takes 25 s of the default run's five minutes (the
+killed client and server of tests/test_capture.py stay there); the long one is `vhcap soak --seconds 180`."""
 
 from __future__ import annotations
 
 import json
 
+import pytest
+
 from vhcap.tools.soak import SoakSettings, run_soak
 
 
+@pytest.mark.slow
 def test_a_short_soak_loses_no_frame_and_recovers_the_killed_server(tmp_path, take_factory):
     take = take_factory(motion="mix", size=(160, 120), frames=60)
     settings = SoakSettings(seconds=20, seed=1, fps=15, grid=32, client_kills=2, garbage_every=5, stall_seconds=3)
