@@ -543,8 +543,7 @@ def _bundle(names, intrinsics, floor_views, intrinsics_board, floor_board, camer
     cameras, views, points, pixels, view_camera, poses = [], [], [], [], [], []
     for c, name in enumerate(names):
         lens = intrinsics[name]
-        for detection, (rvec, tvec) in zip(lens.detections, lens.camera_from_board):
-            assert intrinsics_board is not None  # lenses with board views were measured on it
+        for detection, (rvec, tvec) in zip(lens.detections, lens.camera_from_board):  # none for a rig's lenses
             v = len(poses)
             poses.append(np.concatenate([rvec, tvec]))
             view_camera.append(c)
