@@ -41,6 +41,13 @@ def test_recording_equals_the_single_process_pipeline(tiny_take, tmp_path):
         np.testing.assert_array_equal(rec["features2d"][f], ref.features2d)
     assert np.all(np.isfinite(rec["capture_times"]))
     assert np.all(np.diff(rec["frame_index"]) == 1)
+    # The frames' rate is the cameras' (the take's videos say 10 fps), not the server's pace (--fps 0: as fast as
+    # the clients answer): the fit's motion filter and the BVH's frame time follow it.
+    assert rec.settings["camera_fps"] == take.truth.fps == 10.0
+    assert "the clients' cameras: cam_0 10" in rec.settings["camera_fps_source"]
+    from vhcap.fitter.run import recording_fps
+
+    assert recording_fps(rec)[0] == 10.0  # the triggers came as fast as the clients answered
 
 
 def test_a_client_with_an_unknown_view_is_refused_with_the_reason(tiny_take, tmp_path):

@@ -313,3 +313,13 @@ def test_a_hello_without_the_optional_fields_has_their_defaults():
     got = m.Hello.from_message(unpack(_frames(pack("hello", {"client": "a", "views": ["cam_0"],
                                                              "sizes": [[160, 120]]}))))
     assert got == m.Hello(client="a", views=("cam_0",), sizes=((160, 120),), track=False, instance=None)
+
+
+def test_a_hello_carries_each_views_frame_rate_and_refuses_bad_ones():
+    hello = m.Hello(client="front", views=("cam_0", "cam_1"), sizes=((160, 120), (160, 120)), rates=(25.0, 0.0))
+    assert _read(hello) == hello and _read(hello).rates == (25.0, 0.0)  # 0: the camera does not say
+    assert _read(m.Hello(client="a", views=("cam_0",), sizes=((160, 120),))).rates == ()  # an older client's
+    base = {"client": "a", "views": ["cam_0", "cam_1"], "sizes": [[160, 120], [160, 120]]}
+    for bad in ([25.0], [25.0, -1.0], [25.0, "30"], [True, 30.0], 25.0):
+        with pytest.raises(WireError, match="field 'rates'.*a frame rate >= 0 per view"):
+            m.Hello.from_message(unpack(_frames(pack("hello", {**base, "rates": bad}))))

@@ -8,6 +8,7 @@ until bye.
 from __future__ import annotations
 
 import logging
+import math
 import secrets
 import threading
 import time
@@ -216,7 +217,8 @@ class CaptureClient:
         # ``instance`` tells the server a hello again from this process (keep me as I am) from a restarted one.
         self.hello = Hello(client=settings.name, views=self.views,
                            sizes=tuple((int(c.size[0]), int(c.size[1])) for c in self.cameras),
-                           track=tracker_factory is not None, instance=secrets.token_hex(6))
+                           track=tracker_factory is not None, instance=secrets.token_hex(6),
+                           rates=tuple(_rate(source) for source in self.sources))
         self.sent = 0  # results sent (not counting end-of-file notices)
         self.session = ""
         self.grid: VoxelGrid | None = None
@@ -389,6 +391,15 @@ class CaptureClient:
         if self._sent_log is not None:
             self._sent_log.write(f"{self.session} {frame}\n")
             self._sent_log.flush()
+
+
+def _rate(source: FrameSource) -> float:
+    """The frames per second a source says it delivers (a file's container, a camera's mode; 0 when it does not)."""
+    try:
+        rate = float(source.mode[2])
+    except (AttributeError, TypeError, ValueError):
+        return 0.0
+    return rate if math.isfinite(rate) and 0 < rate < 1000 else 0.0
 
 
 def run_client(rig: Rig, views: Sequence[str], sources: Sequence[FrameSource],

@@ -60,7 +60,7 @@ class ClientFrame:
 
 @dataclass(frozen=True)
 class Hello:
-    """A client introduces itself: its name, its views and their image sizes."""
+    """A client introduces itself: its name, its views, their image sizes and their cameras' frame rates."""
 
     KIND: ClassVar[str] = "hello"
     client: str
@@ -68,12 +68,16 @@ class Hello:
     sizes: tuple[tuple[int, int], ...]  # (width, height) pixels, one per view
     track: bool = False  # it tracks head, hands and feet (sends features2d worth triangulating)
     instance: str | None = None  # the client process's own id: a restarted client has a new one
+    #: Frames per second each view's camera or video delivers (0: it does not say); absent from older clients.
+    rates: tuple[float, ...] = ()
 
     def pack(self) -> list[bytes | memoryview]:
         header: dict[str, Any] = {"client": self.client, "views": list(self.views),
                                   "sizes": [[int(w), int(h)] for w, h in self.sizes], "track": bool(self.track)}
         if self.instance is not None:
             header["instance"] = self.instance
+        if self.rates:
+            header["rates"] = [float(r) for r in self.rates]
         return wire.pack(self.KIND, header)
 
     @classmethod
@@ -90,8 +94,13 @@ class Hello:
                 or not all(isinstance(s, list) and len(s) == 2 and all(_is_int(v) and v > 0 for v in s)
                            for s in sizes)):
             raise _bad(msg, "sizes", sizes, f"an image size [width, height] per view ({len(views)})")
+        rates = msg.header.get("rates", [])
+        if not (isinstance(rates, list) and len(rates) in (0, len(views))
+                and all(_is_finite_number(r) and r >= 0 for r in rates)):
+            raise _bad(msg, "rates", rates, f"a frame rate >= 0 per view ({len(views)}), or none")
         return cls(client=client, views=views, sizes=tuple((w, h) for w, h in sizes),
-                   track=_flag(msg, "track", False), instance=_optional_text(msg, "instance"))
+                   track=_flag(msg, "track", False), instance=_optional_text(msg, "instance"),
+                   rates=tuple(float(r) for r in rates))
 
 
 @dataclass(frozen=True)

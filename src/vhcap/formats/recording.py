@@ -1,7 +1,8 @@
 """``recording.npz``: what the capture server records, written crash-safely. Writer, recovery and reader.
 
 While capturing, frames are appended to a journal directory beside the target (``recording.npz.journal/``):
-``meta.json`` (written once, atomically) and ``frames.log``, a sequence of records, each::
+``meta.json`` (written atomically at the start, and again when :meth:`RecordingWriter.update_settings` adds what is
+learnt later, e.g. the cameras' frame rates) and ``frames.log``, a sequence of records, each::
 
     b"VHJ1" | u32 n_parts | (u32 length | bytes) * n_parts | u32 crc32 of everything after the magic
 
@@ -160,9 +161,9 @@ class RecordingWriter:
             self.journal.mkdir(parents=True)
         except OSError as exc:
             raise RecordingError(f"{self.journal}: cannot start the recording ({exc.strerror or exc})") from None
+        self._meta = {"format_version": RECORDING_FORMAT_VERSION, **meta}
         try:
-            write_text_atomic(self.journal / "meta.json",
-                              json.dumps({"format_version": RECORDING_FORMAT_VERSION, **meta}))
+            write_text_atomic(self.journal / "meta.json", json.dumps(self._meta))
             # Unbuffered: each record goes to the OS in whole as it is appended (it survives SIGKILL of this
             # process), and a failed write leaves nothing in a buffer for close() to fail on again.
             self._log: BinaryIO = open(self.journal / "frames.log", "ab", buffering=0)
@@ -173,6 +174,12 @@ class RecordingWriter:
         self.n_bytes = 0  # of frames.log, whole records only
         #: Set when writing failed (see :meth:`append`, :meth:`close`): the journal is kept, nothing is packed.
         self.stopped: RecordingFull | None = None
+
+    def update_settings(self, **settings: Any) -> None:
+        """Add ``settings`` (JSON values) to the recording's settings: ``meta.json`` is replaced atomically, so a
+        killed server's journal holds either the old settings or the new ones."""
+        self._meta = {**self._meta, "settings": {**self._meta.get("settings", {}), **settings}}
+        write_text_atomic(self.journal / "meta.json", json.dumps(self._meta))
 
     def append(self, record: FrameRecord) -> None:
         """Append one frame to the journal. On an OS error (a full disk) the torn record is cut off, the journal is

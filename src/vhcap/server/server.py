@@ -194,6 +194,8 @@ class CaptureServer:
         self.socket.bind(settings.bind)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.clients: dict[str, _Client] = {}
+        #: Frames per second each view's camera says it delivers (from the clients' hellos).
+        self.camera_rates: dict[str, float] = {}
         self.stats = CaptureStats()
         self.writer = None
         if record is not None:
@@ -271,8 +273,28 @@ class CaptureServer:
             self.clients[name] = _Client(identity=identity, views=views, heard=time.monotonic(), instance=instance)
             log.info("client %s %s with views %s", name, "rejoined" if known is not None else "joined",
                      ", ".join(views))
+        self._note_rates(hello)
         self._send(identity, Welcome(grid=self.grid, fps=self.settings.fps, views=tuple(self.rig.names),
                                      session=self.session).pack())
+
+    def _note_rates(self, hello: Hello) -> None:
+        """Keep the frame rates the client's cameras say they deliver, and record their median as the recording's
+        ``camera_fps`` (with ``camera_fps_source``): the rate the frames were taken at, whatever pace the triggers
+        had, for the fit and the BVH's frame time."""
+        rates = {view: rate for view, rate in zip(hello.views, hello.rates) if rate > 0}
+        if not rates or all(self.camera_rates.get(view) == rate for view, rate in rates.items()):
+            return
+        self.camera_rates.update(rates)
+        fps = float(np.median(list(self.camera_rates.values())))
+        if max(self.camera_rates.values()) > 1.01 * min(self.camera_rates.values()):
+            log.warning("the cameras deliver different frame rates (%s): recording %.3f fps, their median",
+                        ", ".join(f"{v} {r:g}" for v, r in sorted(self.camera_rates.items())), fps)
+        if self.writer is not None and self.writer.stopped is None:
+            source = "the clients' cameras: " + ", ".join(f"{v} {r:g}" for v, r in sorted(self.camera_rates.items()))
+            try:
+                self.writer.update_settings(camera_fps=fps, camera_fps_source=source)
+            except OSError as exc:  # a full disk: the frames matter more; the fit can be told the rate
+                log.warning("could not record the cameras' frame rate (%s); give vhcap-fit --fps %g", exc, fps)
 
     def _refuse(self, identity: bytes, name: str, reason: str) -> None:
         self.stats.refused += 1
