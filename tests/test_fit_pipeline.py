@@ -211,6 +211,45 @@ def test_vhcap_fit_end_to_end_on_the_tiny_take(tiny_take, tmp_path):
     assert cli.main([str(tmp_path / "missing.npz"), "--out", str(again)]) == 2
 
 
+def _frame_time(bvh_path) -> float:
+    line = next(line for line in bvh_path.read_text().splitlines() if line.startswith("Frame Time:"))
+    return float(line.split(":")[1])
+
+
+def test_the_bvh_frame_time_is_the_cameras_whatever_the_triggers(tiny_take, tmp_path, caplog):
+    """Issue 17: a 10 fps take whose server triggered at 60 fps is fitted at 10 fps and its BVH says 0.1 s; --fps
+    overrides; only a recording with no rate at all falls back to the trigger intervals, and says so."""
+    import json
+    import logging
+
+    from vhcap.fitter import cli
+    from vhcap.fitter.body import BodyDims, write_body
+
+    made = tmp_path / "made"
+    assert cli.main(["--from-take", str(tiny_take), "--out", str(made), "--no-rrd"]) == 0
+    with np.load(made / "recording.npz") as data:
+        arrays = dict(data)
+    arrays["trigger_time"] = 1000.0 + np.arange(len(arrays["trigger_time"])) / 60.0  # a fast server
+    fast = tmp_path / "fast.npz"
+    np.savez(fast, **arrays)
+    settings = json.loads(str(arrays["settings"]))
+    unknown = {key: value for key, value in settings.items() if key not in ("fps", "camera_fps", "camera_fps_source")}
+    arrays["settings"] = np.array(json.dumps(unknown))
+    no_rate = tmp_path / "no_rate.npz"
+    np.savez(no_rate, **arrays)
+    write_body(tmp_path / "body.toml", BodyDims())
+    body = ["--body", str(tmp_path / "body.toml"), "--no-rrd", "--upright", "--no-twist"]
+    assert cli.main([str(fast), "--out", str(tmp_path / "a"), *body]) == 0
+    assert _frame_time(tmp_path / "a" / "pose.bvh") == pytest.approx(0.1)
+    assert cli.main([str(fast), "--out", str(tmp_path / "b"), "--fps", "25", *body]) == 0
+    assert _frame_time(tmp_path / "b" / "pose.bvh") == pytest.approx(0.04)
+    with caplog.at_level(logging.WARNING, logger="vhcap.fitter.run"):
+        assert cli.main([str(no_rate), "--out", str(tmp_path / "c"), *body]) == 0
+    assert _frame_time(tmp_path / "c" / "pose.bvh") == pytest.approx(1 / 60)
+    assert "records no camera frame rate" in caplog.text and "--fps" in caplog.text
+    assert cli.main([str(fast), "--out", str(tmp_path / "d"), "--fps", "0", *body]) == 2
+
+
 def test_fitted_pose_bvh_drives_a_synthetic_take(tmp_path):
     """The BVH's joint names are the usual ones: vhcap's own retargeting (as any engine's) maps them."""
     from vhcap.fitter.skeleton import rest_skeleton, to_bvh

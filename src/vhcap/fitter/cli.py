@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "features from its truth) and fit that; RECORDING is then where to write it "
                         "(default: OUT/recording.npz)")
     p.add_argument("--noise", type=float, default=0.0, help="with --from-take: feature noise, metres per axis")
+    p.add_argument("--fps", type=float, default=None,
+                   help="the cameras' frame rate (the motion filter's, and the BVH's frame time); default: the rate "
+                        "the server recorded from the clients' cameras")
     p.add_argument("--no-rrd", action="store_true", help="do not write fit.rrd")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -97,13 +100,14 @@ def main(argv: list[str] | None = None) -> int:
             return console.fail(f"{path}: the recording has no frames")
         body = read_body(args.body) if args.body is not None else None
         fit = fit_recording(recording, body=body, params=params, init_frames=args.init_frames,
-                            progress=console.Progress("fitting"))
+                            progress=console.Progress("fitting"), fps=args.fps)
         paths = write_outputs(args.out, fit, recording, bvh_unit=0.01 if args.bvh_unit == "cm" else 1.0,
                               rerun=not args.no_rrd)
     except ValueError as exc:
         return console.fail(str(exc))
     valid = fit.valid.mean() if fit.valid.size else 0.0
-    console.say(f"fitted {len(fit.joints)} frames ({100 * valid:.1f} % of joints valid; body {fit.body_source})")
+    console.say(f"fitted {len(fit.joints)} frames ({100 * valid:.1f} % of joints valid; body {fit.body_source}; "
+                f"{fit.fps:g} fps, from {fit.fps_source})")
     for name, p in paths.items():
         console.say(f"  {name:6s} {p}")
     return 0

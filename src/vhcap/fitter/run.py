@@ -54,16 +54,32 @@ class FitOutput:
     bent: npt.NDArray[np.bool_]  # (F, 4)
     torso_angles: npt.NDArray[np.float64]  # (F, 3)
     features: npt.NDArray[np.float64]  # (F, 5, 3)
+    fps_source: str = ""  # where ``fps`` came from (see recording_fps)
 
 
-def recording_fps(recording: Recording) -> float:
-    fps = recording.settings.get("fps")
-    if isinstance(fps, (int, float)) and fps > 0:
-        return float(fps)
+def recording_fps(recording: Recording, fps: float | None = None) -> tuple[float, str]:
+    """The frame rate the recording's frames were taken at, and where it comes from: ``fps`` when given (``vhcap-fit
+    --fps``), else the cameras' rate the server recorded (``camera_fps``), else the server's fixed trigger rate
+    (``--fps``), else the median interval of its triggers. The last follows the server's pace, not the cameras', so
+    the same frames would be fitted otherwise on a busier machine: it is a last resort, and said to be one."""
+    if fps is not None:
+        if not (np.isfinite(fps) and fps > 0):
+            raise ValueError(f"--fps must be a frame rate above 0, got {fps!r}")
+        return float(fps), "given"
+    settings = recording.settings
+    camera = settings.get("camera_fps")
+    if isinstance(camera, (int, float)) and not isinstance(camera, bool) and camera > 0:
+        return float(camera), str(settings.get("camera_fps_source", "the cameras"))
+    trigger = settings.get("fps")
+    if isinstance(trigger, (int, float)) and not isinstance(trigger, bool) and trigger > 0:
+        return float(trigger), "the server's trigger rate (--fps)"
     t = recording["trigger_time"]
     steps = np.diff(t[np.isfinite(t)])
     steps = steps[steps > 0]
-    return float(1.0 / np.median(steps)) if steps.size else 30.0
+    rate = float(1.0 / np.median(steps)) if steps.size else 30.0
+    log.warning("%s records no camera frame rate: using the server's trigger intervals, %.2f fps, which follow its "
+                "pace rather than the cameras'; give the cameras' rate with --fps", recording.path, rate)
+    return rate, "the server's trigger intervals (no camera rate recorded)"
 
 
 def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int | None = None
@@ -86,10 +102,12 @@ def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int 
 
 def fit_recording(recording: Recording, *, body: BodyDims | None = None, params: FitParams | None = None,
                   init_frames: int | None = None, progress: Callable[[int, int], None] | None = None,
-                  frames: slice | None = None) -> FitOutput:
-    """Fit every frame of ``recording`` (or ``frames``); the body is estimated from the init pose unless given."""
+                  frames: slice | None = None, fps: float | None = None) -> FitOutput:
+    """Fit every frame of ``recording`` (or ``frames``); the body is estimated from the init pose unless given. The
+    frame rate (the motion filter's, and the BVH's frame time) is :func:`recording_fps`'s."""
     grid = recording.grid
-    fps = recording_fps(recording)
+    fps, fps_source = recording_fps(recording, fps)
+    log.info("%s: %g fps, from %s", recording.path, fps, fps_source)
     if body is None:
         body, init_frames = body_from_recording(recording, grid, init_frames)
         source = f"estimated from init frames 0..{init_frames - 1} of {recording.path}"
@@ -112,7 +130,7 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
         if progress is not None:
             progress(i + 1, len(indices))
     return FitOutput(
-        body=body, body_source=source, init_frames=int(init_frames), fps=fps,
+        body=body, body_source=source, init_frames=int(init_frames), fps=fps, fps_source=fps_source,
         frame_index=np.asarray(recording["frame_index"])[list(indices)],
         joints=np.stack([r.joints for r in results]), valid=np.stack([r.valid for r in results]),
         global_rotations=np.stack([r.global_rotations for r in results]),

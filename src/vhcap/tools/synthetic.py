@@ -131,7 +131,8 @@ def recording_from_take(take, path: str | Path, *, grid: VoxelGrid | None = None
             "grid_shape": list(grid.shape), "views": list(rig.names),
             "settings": {"source": "vhcap.tools.synthetic (" + ("given" if masks is not None else "true")
                          + " silhouettes)", "take": str(take.root),
-                         "fps": truth.fps, "init_frames": truth.init_frames, **source}}
+                         "fps": truth.fps, "camera_fps": truth.fps, "camera_fps_source": "the take's truth",
+                         "init_frames": truth.init_frames, **source}}
     carver = Carver(build_projection_tables(rig.cameras, grid))
     hull = np.empty(grid.shape, bool)
     n_views = len(rig.names)
