@@ -184,3 +184,30 @@ def test_the_live_view_logs_the_hull_surface_and_parts_to_an_rrd(tmp_path):
         sizes.append(path.stat().st_size)
     assert len(view._hull_centres(record)) == surface_voxels(occupancy).sum() < occupancy.sum()
     assert all(later > earlier for earlier, later in zip(sizes, sizes[1:])), sizes
+
+
+def test_the_clients_camera_rates_go_into_the_recording_and_the_prediction(tmp_path):
+    import json
+
+    from vhcap.formats.messages import Hello
+    from vhcap.formats.recording import journal_dir
+
+    ctx = zmq.Context()
+    grid = VoxelGrid(lower=(-1.2, -1.2, 0.0), upper=(1.2, 1.2, 2.2), shape=(8, 8, 8))
+    record = tmp_path / "rec.npz"
+    server = CaptureServer(studio_rig((160, 120)), grid, ServerSettings(bind="tcp://127.0.0.1:*", clients=2),
+                           context=ctx, record=record, predict=True)
+    try:
+        server._note_rates(Hello(client="front", views=("cam_0", "cam_1"), sizes=((160, 120),) * 2,
+                                 rates=(25.0, 0.0)))  # cam_1 does not say: not counted
+        server._note_rates(Hello(client="sides", views=("cam_2", "cam_3"), sizes=((160, 120),) * 2,
+                                 rates=(25.0, 25.0)))
+        meta = json.loads((journal_dir(record) / "meta.json").read_text())
+        assert meta["settings"]["camera_fps"] == 25.0
+        assert meta["settings"]["camera_fps_source"] == "the clients' cameras: cam_0 25, cam_2 25, cam_3 25"
+        server._predict_at_camera_rate()  # no --fps: the parts are predicted at the cameras' rate
+        assert server._predict_fps == 25.0 and server.predictor.filters.dt == 1 / 25.0
+    finally:
+        server.writer.close()
+        server.socket.close(linger=0)
+        ctx.term()

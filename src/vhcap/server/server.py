@@ -539,11 +539,24 @@ class CaptureServer:
     def _lap(self, stage: str, t0: float) -> None:
         self.stats.note(stage, (time.perf_counter() - t0) * 1e3)
 
+    def _predict_at_camera_rate(self) -> None:
+        """Without a fixed trigger rate, predict the parts at the rate the clients' cameras deliver (what the frames
+        are apart in time), not at the default :data:`CAMERA_FPS`."""
+        if self.settings.fps > 0 or not self.camera_rates:
+            return
+        fps = float(np.median(list(self.camera_rates.values())))
+        if fps != self._predict_fps:
+            log.info("predicting the parts at the cameras' %g fps", fps)
+            self._predict_fps = fps
+            if self.predictor is not None:
+                self.predictor = FeaturePredictor(fps=fps)
+
     def run(self) -> CaptureStats:
         """Capture until ``frames``, the end of every client's files, or SIGINT/SIGTERM; then close the recording."""
         previous = {sig: signal.signal(sig, self.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             self._warm_up_while_waiting()
+            self._predict_at_camera_rate()
             self.check_disk()
             t0 = time.perf_counter()
             frame = 0

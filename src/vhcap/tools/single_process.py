@@ -38,7 +38,9 @@ def process_take(take, grid: VoxelGrid, *, client_views: list[list[str]] | None 
     streams = {v: iter_frames(take.video_path(v)) for views in client_views for v in views}
     if predict is None:
         predict = tracker_factory is not None and triangulate is not None
-    predictor = FeaturePredictor() if predict and triangulate is not None else None
+    # At the cameras' rate, as the server predicts when its clients say it (a synthetic take's is its truth's).
+    rate = take.truth.fps if take.has_truth else CAMERA_FPS
+    predictor = FeaturePredictor(fps=rate) if predict and triangulate is not None else None
     frame = 0
     try:
         while n_frames is None or frame < n_frames:
