@@ -342,15 +342,7 @@ def _apply_kernel(payload, n_runs, out, and_into):
     position = 0
     voxel = 0
     for run in range(n_runs):
-        value = 0
-        shift = 0
-        while True:
-            byte = int(payload[position])
-            position += 1
-            value |= (byte & 0x7F) << shift
-            shift += 7
-            if byte < 0x80:
-                break
+        value, position = _get_varint(payload, position)
         if run % 2 == 0:
             out[voxel:voxel + value] = False
         elif not and_into:
