@@ -115,3 +115,16 @@ def test_camera_names_drop_role_words(stem, name):
     from vhcap.calib.calibrate import camera_name
 
     assert camera_name(stem) == name
+
+
+def test_cameras_with_different_numbers_of_images_calibrate_alone(tmp_path, capsys):
+    """Intrinsics recordings are one camera's each: unlike floor recordings, they need not be of one length."""
+    for camera, n in (("int_cam01_img", 3), ("int_cam02_img", 4)):
+        (tmp_path / camera).mkdir()
+        for path in sorted((DEMO / "intrinsics" / camera).glob("*.jpg"))[:n]:
+            (tmp_path / camera / path.name).write_bytes(path.read_bytes())
+    out = tmp_path / "lenses.toml"
+    code = main(["--intrinsics", str(tmp_path), "--corners", "4x7", "--square", "0.06", "--min-frames", "3",
+                 "--max-frames", "3", "--out", str(out), "--no-report", "--json"])
+    assert code == 0, capsys.readouterr().err
+    assert load_rig(out).names == ("cam01", "cam02")

@@ -13,7 +13,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -30,7 +30,7 @@ from vhcap.calib.extrinsics import (
     reference_frame,
     transform,
 )
-from vhcap.calib.intrinsics import Intrinsics, calibrate_intrinsics
+from vhcap.calib.intrinsics import MIN_CORNERS, Intrinsics, calibrate_intrinsics
 from vhcap.calib.rig import EXTRINSICS_MISSING, Rig
 from vhcap.formats.video import VideoError
 
@@ -166,14 +166,15 @@ def _images(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def frame_label(path: Path, index: int) -> str:
-    """How the report names frame ``index`` of a recording: the image's file name, or the video's frame number."""
+def frame_labels(path: Path, indices: Iterable[int]) -> dict[int, str]:
+    """How the report names frames ``indices`` of a recording: the images' file names (the folder listed once), or
+    the video's frame numbers."""
     if path.is_dir():
         images = _images(path)
-        return images[index].name if 0 <= index < len(images) else f"image {index}"
+        return {i: images[i].name if 0 <= i < len(images) else f"image {i}" for i in indices}
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        return path.name
-    return f"frame {index}"
+        return dict.fromkeys(indices, path.name)
+    return {i: f"frame {i}" for i in indices}
 
 
 # -- results -------------------------------------------------------------------------------------------------------------
@@ -233,8 +234,7 @@ def check_recordings(intrinsic: dict[str, Path] | None,
     lenses known already), only the floor recordings are checked.
     """
     if intrinsic is None:
-        sizes = {name: _recording_size(path) for name, path in sorted(floor.items())}
-        return sizes, _floor_length(floor)
+        return recording_sizes(floor), _floor_length(floor)
     if set(intrinsic) != set(floor):
         only_intrinsic = sorted(set(intrinsic) - set(floor))
         only_floor = sorted(set(floor) - set(intrinsic))
@@ -262,6 +262,11 @@ def check_recordings(intrinsic: dict[str, Path] | None,
             )
         sizes[name] = size_i
     return sizes, _floor_length(floor)
+
+
+def recording_sizes(recordings: dict[str, Path]) -> dict[str, tuple[int, int]]:
+    """The image size (w, h) of each camera's recording (every image of a folder checked to have it)."""
+    return {name: _recording_size(path) for name, path in sorted(recordings.items())}
 
 
 def _floor_length(floor: dict[str, Path]) -> int:
@@ -365,19 +370,20 @@ def image_notes(path: Path, lens: Intrinsics, observations: dict[int, Detection]
     coverage, or a reprojection error far above the others')."""
     rejected = {r.frame: r.reason for r in lens.rejected}
     used = set(lens.frames)
+    labels = frame_labels(path, sorted({*observations, *missed}))
     notes = []
-    for index in sorted({*observations, *missed}):
+    for index, label in labels.items():
         if index in used:
             reason = ""
         elif index in missed:
             reason = missed[index]
         elif index in rejected:
             reason = f"rejected: {rejected[index]}"
-        elif len(observations[index]) < 6:
+        elif len(observations[index]) < MIN_CORNERS:
             reason = f"only {len(observations[index])} corners"
         else:
             reason = "not chosen (the frames used were chosen for coverage and tilt)"
-        notes.append(ImageNote(frame_label(path, index), index in used, reason))
+        notes.append(ImageNote(label, index in used, reason))
     return tuple(notes)
 
 
@@ -582,4 +588,4 @@ def _bundle(names, intrinsics, floor_views, intrinsics_board, floor_board, camer
 
 __all__ = ["Calibration", "CameraSummary", "ImageNote", "calibrate", "camera_name",
            "check_recordings", "find_boards", "find_recordings", "frame_count", "lens_rig", "lenses_from_rig",
-           "measure_lenses", "read_frames"]
+           "measure_lenses", "read_frames", "recording_sizes"]

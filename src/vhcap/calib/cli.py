@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import sys
 import time
@@ -15,10 +16,10 @@ from vhcap.calib.board import Board, BoardError
 from vhcap.calib.calibrate import (
     THOROUGH_MAX_FRAMES,
     calibrate,
-    check_recordings,
     find_recordings,
     lens_rig,
     measure_lenses,
+    recording_sizes,
 )
 from vhcap.calib.errors import CalibrationError
 from vhcap.calib.importers import import_rig, save_easymocap, save_pose2sim
@@ -247,7 +248,7 @@ def _calibrate(args: argparse.Namespace, truth) -> int:
 
 def _lenses_only(args: argparse.Namespace, intrinsic, board: Board, truth) -> int:
     """``--intrinsics DIR`` alone: a rig of lenses, its cameras not yet placed."""
-    sizes, _ = check_recordings(None, intrinsic)
+    sizes = recording_sizes(intrinsic)  # intrinsics recordings need not be of one length, as floor ones must
     if not args.json:
         console.say(f"intrinsics board: {board.describe()}; cameras: {', '.join(sorted(intrinsic))}; no --floor: "
                     "lenses only")
@@ -287,9 +288,7 @@ def _say_images(notes: dict) -> None:
             console.say(f"{name}: {used} of {len(images)} images used; "
                         + "; ".join(f"{note.label}: {note.reason}" for note in unused))
         else:
-            reasons: dict[str, int] = {}
-            for note in unused:
-                reasons[note.reason.split(":")[0]] = reasons.get(note.reason.split(":")[0], 0) + 1
+            reasons = collections.Counter(note.reason.split(":")[0] for note in unused)
             console.say(f"{name}: {used} of {len(images)} frames used; "
                         + ", ".join(f"{count} {reason}" for reason, count in sorted(reasons.items())))
 

@@ -23,6 +23,8 @@ log = logging.getLogger(__name__)
 #: Image cells (columns, rows) for coverage: the fraction of cells holding a used corner.
 COVERAGE_GRID = (8, 6)
 _TILT_BIN_DEG = 15.0
+#: A view with fewer corners than this (a ChArUco board mostly hidden) is not used for the lens.
+MIN_CORNERS = 6
 _AZIMUTH_BINS = 6
 
 
@@ -111,7 +113,7 @@ def calibrate_intrinsics(
     fewer than ``min_frames`` frames remain.
     """
     where = f"camera {camera!r}" + (f" ({source})" if source else "")
-    usable = {f: d for f, d in sorted(observations.items()) if len(d) >= 6}
+    usable = {f: d for f, d in sorted(observations.items()) if len(d) >= MIN_CORNERS}
     if len(usable) < min_frames:
         raise CalibrationError(
             f"{where}: the intrinsics board ({board.describe()}) was found in {len(usable)} of {frames_tried} frames "
