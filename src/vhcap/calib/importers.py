@@ -195,12 +195,17 @@ def _opencv_size(storage: cv2.FileStorage, path: Path, size: tuple[int, int] | N
     else:
         raise ImportError_(f"{path}: {', '.join(_WIDTH_KEYS[:1] + _HEIGHT_KEYS[:1] + _SIZE_KEYS[:1])}: the image "
                            "size is not in the file; give it (size=(width, height), --size WxH)")
-    if not all(isinstance(v, float) and v > 0 and v.is_integer() for v in found):
-        raise ImportError_(f"{path}: {keys}: expected two positive whole numbers, got {found}")
-    file_size = (int(found[0]), int(found[1]))
+    file_size = _whole_size(path, keys, *found)
     if size is not None and tuple(size) != file_size:
         log.warning("%s: %s say %dx%d, not the %dx%d given; using the file's", path, keys, *file_size, *size)
     return file_size
+
+
+def _whole_size(path: Path, keys: str, width: Any, height: Any) -> tuple[int, int]:
+    """(width, height) read from a file as numbers: both must be positive whole numbers."""
+    if not all(isinstance(v, float) and v > 0 and v.is_integer() for v in (width, height)):
+        raise ImportError_(f"{path}: {keys}: expected two positive whole numbers, got {width!r}, {height!r}")
+    return int(width), int(height)
 
 
 def _opencv_scale(storage: cv2.FileStorage, path: Path, unit: str | None) -> float:
@@ -326,10 +331,7 @@ def load_easymocap(intri: str | os.PathLike[str], extri: str | os.PathLike[str],
         width = _read_node(intrinsics, intri, f"W_{name}", required=False)
         height = _read_node(intrinsics, intri, f"H_{name}", required=False)
         if width is not None and height is not None:
-            if not all(isinstance(v, float) and v > 0 and v.is_integer() for v in (width, height)):
-                raise ImportError_(f"{intri}: W_{name}, H_{name}: expected two positive whole numbers, got "
-                                   f"{width!r}, {height!r}")
-            camera_size = (int(width), int(height))
+            camera_size = _whole_size(intri, f"W_{name}, H_{name}", width, height)
         elif size is not None:
             camera_size = tuple(size)
         else:

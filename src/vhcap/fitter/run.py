@@ -57,6 +57,11 @@ class FitOutput:
     fps_source: str = ""  # where ``fps`` came from (see recording_fps)
 
 
+def _is_rate(value) -> bool:
+    """A frame rate as a recording's settings (JSON) hold one: a number above 0, not a bool."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
+
+
 def recording_fps(recording: Recording, fps: float | None = None) -> tuple[float, str]:
     """The frame rate the recording's frames were taken at, and where it comes from: ``fps`` when given (``vhcap-fit
     --fps``), else the cameras' rate the server recorded (``camera_fps``), else the server's fixed trigger rate
@@ -67,12 +72,10 @@ def recording_fps(recording: Recording, fps: float | None = None) -> tuple[float
             raise ValueError(f"--fps must be a frame rate above 0, got {fps!r}")
         return float(fps), "given"
     settings = recording.settings
-    camera = settings.get("camera_fps")
-    if isinstance(camera, (int, float)) and not isinstance(camera, bool) and camera > 0:
-        return float(camera), str(settings.get("camera_fps_source", "the cameras"))
-    trigger = settings.get("fps")
-    if isinstance(trigger, (int, float)) and not isinstance(trigger, bool) and trigger > 0:
-        return float(trigger), "the server's trigger rate (--fps)"
+    if _is_rate(settings.get("camera_fps")):
+        return float(settings["camera_fps"]), str(settings.get("camera_fps_source", "the cameras"))
+    if _is_rate(settings.get("fps")):
+        return float(settings["fps"]), "the server's trigger rate (--fps)"
     t = recording["trigger_time"]
     steps = np.diff(t[np.isfinite(t)])
     steps = steps[steps > 0]

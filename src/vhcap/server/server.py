@@ -285,12 +285,12 @@ class CaptureServer:
         if not rates or all(self.camera_rates.get(view) == rate for view, rate in rates.items()):
             return
         self.camera_rates.update(rates)
-        fps = float(np.median(list(self.camera_rates.values())))
+        fps = self.camera_fps
+        listed = ", ".join(f"{v} {r:g}" for v, r in sorted(self.camera_rates.items()))
         if max(self.camera_rates.values()) > 1.01 * min(self.camera_rates.values()):
-            log.warning("the cameras deliver different frame rates (%s): recording %.3f fps, their median",
-                        ", ".join(f"{v} {r:g}" for v, r in sorted(self.camera_rates.items())), fps)
+            log.warning("the cameras deliver different frame rates (%s): recording %.3f fps, their median", listed, fps)
         if self.writer is not None and self.writer.stopped is None:
-            source = "the clients' cameras: " + ", ".join(f"{v} {r:g}" for v, r in sorted(self.camera_rates.items()))
+            source = f"the clients' cameras: {listed}"
             try:
                 self.writer.update_settings(camera_fps=fps, camera_fps_source=source)
             except OSError as exc:  # a full disk: the frames matter more; the fit can be told the rate
@@ -539,12 +539,17 @@ class CaptureServer:
     def _lap(self, stage: str, t0: float) -> None:
         self.stats.note(stage, (time.perf_counter() - t0) * 1e3)
 
+    @property
+    def camera_fps(self) -> float | None:
+        """The median of the rates the clients' cameras say they deliver; None before any has said one."""
+        return float(np.median(list(self.camera_rates.values()))) if self.camera_rates else None
+
     def _predict_at_camera_rate(self) -> None:
         """Without a fixed trigger rate, predict the parts at the rate the clients' cameras deliver (what the frames
         are apart in time), not at the default :data:`CAMERA_FPS`."""
-        if self.settings.fps > 0 or not self.camera_rates:
+        fps = self.camera_fps
+        if self.settings.fps > 0 or fps is None:
             return
-        fps = float(np.median(list(self.camera_rates.values())))
         if fps != self._predict_fps:
             log.info("predicting the parts at the cameras' %g fps", fps)
             self._predict_fps = fps

@@ -128,11 +128,12 @@ class LiveView:
         # One entity for the five parts and one for their trails: each rr.log costs ~0.2 ms of Python, and eleven of
         # them a frame were most of the view's time once the hull was its surface.
         found = np.isfinite(record.features3d).all(axis=1)
-        for k in np.flatnonzero(found):
+        parts = np.flatnonzero(found)
+        for k in parts:
             self.trails[k].append(record.features3d[k])
-        if found.any():
+        if parts.size:
             rr.log("world/features", rr.Points3D(record.features3d[found], radii=0.04, colors=self.part_colours[found],
-                                                 labels=[PART_NAMES[k] for k in np.flatnonzero(found)]))
+                                                 labels=[PART_NAMES[k] for k in parts]))
         else:
             rr.log("world/features", rr.Clear(recursive=False))
         trails = [k for k in range(len(PART_NAMES)) if len(self.trails[k]) > 1]

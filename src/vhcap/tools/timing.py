@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import platform
 import time
 from typing import Callable
+
+import llvmlite.binding as llvm
+import numba
+import numpy as np
 
 
 def best_ms(fn: Callable[[], object], *, repeat: int = 5, min_time: float = 0.2) -> float:
@@ -29,12 +35,6 @@ VECTOR_EXTENSIONS = ("sse4.2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx
 def machine() -> dict[str, str]:
     """What a benchmark ran on: the CPU (model, family/model/stepping, numba's name for it), its vector extensions,
     the cores this process may use, and the versions of the libraries the figures depend on."""
-    import os
-    import platform
-
-    import numba
-    import numpy as np
-
     info: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
@@ -47,8 +47,6 @@ def machine() -> dict[str, str]:
                     break  # the first processor's block is enough
     except OSError:
         pass
-    import llvmlite.binding as llvm
-
     host = llvm.get_host_cpu_name()
     flags = set((info.get("flags") or info.get("Features") or "").replace("_", ".").split())
     flags |= {name for name, on in llvm.get_host_cpu_features().items() if on}
