@@ -1,4 +1,4 @@
-"""``vhcap``: the umbrella command (demo, eval, bench, keys, soak)."""
+"""``vhcap``: the umbrella command (demo, process, eval, bench, keys, soak)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from vhcap.tools.bench import STAGES
 from vhcap.tools.demo import run_demo
 from vhcap.tools.evaluate import evaluate
 from vhcap.tools.matrix import format_table, matrix_rows, run_matrix
+from vhcap.tools.process import ProcessInputError, open_take, process_take
 from vhcap.tools.soak import main_soak
 from vhcap.tools.timing import machine
 
@@ -39,6 +40,39 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--grid", type=int, default=64, help="voxels per axis (default: 64)")
     de.add_argument("--frames", type=int, default=None, help="motion frames (default: the whole motion)")
     de.add_argument("--json", action="store_true", help="print the figures as JSON rows")
+    pr = sub.add_parser(
+        "process", help="recorded videos to a skeleton, offline, in one process",
+        description="The offline path for videos recorded beforehand (as FreeMoCap and Pose2Sim users work): in one "
+                    "process, segment every camera's frames against its empty studio (shadows told from cloth by the "
+                    "other views), carve the visual hull of all cameras on the capture server's grid over the rig's "
+                    "capture box, track head, hands and feet (the offline FeatureTracker: identities from the 3D "
+                    "tracks, swap checks), write OUT/recording.npz (as vhcap-server would, at the videos' frame "
+                    "rate), then fit the two-layer skeleton to it as vhcap-fit does: OUT/body.toml (the body "
+                    "measured from the init pose), OUT/joints.npz (world metres, vhcap's 15 joints, a validity "
+                    "mask), OUT/pose.bvh (Y up, centimetres, Frame Time 1/fps) and OUT/fit.rrd (rerun). The person "
+                    "starts in the init pose (facing cam_0 and cam_1, arms spread sideways) and holds it for a "
+                    "moment. Exit code 2 for bad input, 1 when a stage refuses the take (it says why).",
+        epilog="the take folder:\n"
+               "  TAKE/rig.toml                   the calibrated cameras (vhcap-calib; aniposelib's TOML layout)\n"
+               "  TAKE/videos/<camera>.avi        one video per camera of rig.toml, by its name (.mp4, .mkv, .mov\n"
+               "                                  too), synchronised: frame i of every video is one moment\n"
+               "  TAKE/background/<camera>.avi    the empty studio seen by the same camera (a second or more)\n"
+               "  TAKE/truth.npz                  not needed (synthetic takes only; vhcap eval scores against it)\n"
+               "\nexamples:\n  vhcap process take1 --out take1_fit\n"
+               "  vhcap process take1 --out quick --frames 60 --no-rrd     (a quick look)\n"
+               "  vhcap process take1 --out fine --resolution 128 --fps 25",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    pr.add_argument("take", type=Path, help="take folder (see the layout below)")
+    pr.add_argument("--out", type=Path, default=Path("fit"), help="output folder (default: fit)")
+    pr.add_argument("--resolution", type=int, default=64, metavar="N",
+                    help="voxels per axis of the capture box, as vhcap-server --grid (default: 64)")
+    pr.add_argument("--fps", type=float, default=None,
+                    help="the cameras' frame rate (default: the videos' own, CAP_PROP_FPS)")
+    pr.add_argument("--frames", type=int, default=None, metavar="N", help="only the first N frames")
+    pr.add_argument("--init-frames", type=int, default=None, metavar="N",
+                    help="frames of the init pose at the start (default: detected)")
+    pr.add_argument("--no-rrd", action="store_true", help="do not write fit.rrd")
+    pr.add_argument("-v", "--verbose", action="store_true")
     ev = sub.add_parser("eval", help="score a take against its truth, or the whole appearance matrix",
                         description="Score what the pipeline produces on a synthetic take against truth.npz. "
                                     "With --matrix, render (once, into the take cache) every look of the studio's "
@@ -88,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
 @console.guarded
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    console.setup_logging()
+    console.setup_logging(getattr(args, "verbose", False))
     if args.command == "demo":
         try:
             w, h = (int(v) for v in args.size.lower().split("x"))
@@ -97,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
             return console.fail(str(exc))
         console.print_rows(rows, as_json=args.json, title=f"vhcap demo: figures against the truth ({args.out})")
         return 0
+    if args.command == "process":
+        return _process(args)
     if args.command == "keys":
         try:
             written = make_keys(args.dir, args.clients)
@@ -157,6 +193,34 @@ def main(argv: list[str] | None = None) -> int:
         console.print_rows(rows, as_json=args.json, title=title)
         return 0
     return 2
+
+
+def _process(args: argparse.Namespace) -> int:
+    """``vhcap process``: exit code 2 for bad input, 1 when a stage refuses the take."""
+    bars: dict[str, console.Progress] = {}
+
+    def progress(phase: str, done: int, total: int) -> None:
+        if phase not in bars:
+            bars[phase] = console.Progress(f"{phase:<22}")
+        if total:
+            bars[phase](done, total)
+
+    try:
+        take = open_take(args.take)
+        done = process_take(take, args.out, resolution=args.resolution, fps=args.fps, n_frames=args.frames,
+                            init_frames=args.init_frames, rerun=not args.no_rrd, progress=progress)
+    except ProcessInputError as exc:
+        return console.fail(str(exc))
+    except ValueError as exc:
+        return console.fail(f"{args.take}: {exc}", code=1)
+    fit = done.fit
+    valid = fit.valid.mean() if fit.valid.size else 0.0
+    console.say(f"processed {done.n_frames} frames of {args.take} in {done.seconds['total']:.1f} s "
+                f"({done.frames_per_second:.1f} frames/s): {100 * valid:.1f} % of joints valid; {fit.fps:g} fps, "
+                f"from {fit.fps_source}; hulls {done.grid.shape[0]}^3; body {fit.body_source}")
+    for name, path in done.paths.items():
+        console.say(f"  {name:9s} {path}")
+    return 0
 
 
 if __name__ == "__main__":
