@@ -1,7 +1,7 @@
 """``vhcap eval``: score what the pipeline produces on a take against the take's truth.
 
-Each stage adds a scorer here as it lands (silhouettes, hull, features, calibration, fit). Until then the only rows
-check the take itself: that the truth and the videos agree, so that later scores are measured against a sound truth.
+The first rows are the user's offline path (``vhcap process``: :func:`score_user_path`) against the truth; then the
+take's own consistency, and each stage's scorer (hull, silhouettes, features) and the truth-fed fit as diagnostics.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from vhcap.synth.body import inside_body
 from vhcap.tools.score_features import score_features as score_feature_take
 from vhcap.tools.score_fit import score_fit as fit_rows
 from vhcap.tools.score_fit import score_fit_tracked as fit_tracked_rows
+from vhcap.tools.score_fit import score_user, user_path
 
 #: Joints that always lie inside the drawn body, so must project inside the true silhouette (METHOD.md's features).
 FEATURE_JOINTS = ("head", "l_wrist", "r_wrist", "l_ankle", "r_ankle")
@@ -267,11 +268,13 @@ def score_silhouettes(take: Take) -> list[Row]:
     return rows
 
 
-def score_fit(take: Take) -> list[Row]:
-    """The two-layer skeleton fitted to hulls of the true silhouettes and the truth's features with noise and losses
-    (see :mod:`vhcap.tools.score_fit`): per-joint errors, with and without the layer-2 twist, and the body estimate;
-    then the ``*_tracked`` rows: the fit on vhcap.stages.segment's masks, their hulls and the real tracker's features."""
-    return fit_rows(take) + fit_tracked_rows(take)
+def score_user_path(take: Take) -> list[Row]:
+    """The user's offline path (:func:`vhcap.tools.process.process_take`, what ``vhcap process`` runs) once, scored
+    against the truth: the ``user_*`` rows (MPJPE, pelvis-aligned, PCK, per joint, frames/s), then the ``*_tracked``
+    rows of the same run (with its features on hulls of the true silhouettes), then the diagnostic fit on hulls of the
+    true silhouettes and truth features with noise and losses (see :mod:`vhcap.tools.score_fit`)."""
+    processed = user_path(take)
+    return score_user(take, processed) + fit_tracked_rows(take, processed) + fit_rows(take)
 
 
 def score_features(take: Take) -> list[Row]:
@@ -280,7 +283,7 @@ def score_features(take: Take) -> list[Row]:
     return score_feature_take(take)
 
 
-SCORERS = (score_truth, score_hull, score_silhouettes, score_fit, score_features)
+SCORERS = (score_user_path, score_truth, score_hull, score_silhouettes, score_features)
 
 
 def evaluate(take: Take, *, progress: Callable[[str, int, int], None] | None = None) -> list[Row]:

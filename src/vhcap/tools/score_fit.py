@@ -1,10 +1,13 @@
 """The fitter's figures: ``vhcap eval`` rows on a synthetic take, ``vhcap bench fit`` rows.
 
-Eval inputs of :func:`score_fit`: hulls carved from the take's true silhouettes and the truth's features (head
-centre, hand and foot skin centroids) with :data:`EVAL_NOISE_M` of noise per axis and :data:`EVAL_LOSS_RATE` of each
-part's frames lost in bursts (:mod:`vhcap.tools.synthetic`): the fitter's own figures, apart from the stages before
-it. :func:`score_fit_tracked` fits the real pipeline's inputs instead: :mod:`vhcap.stages.segment`'s masks, the features
-:func:`vhcap.stages.features.track_take` finds on them, and hulls carved from the same masks (rows ``*_tracked``).
+The headline is the user's offline path, :func:`vhcap.tools.process.process_take` (what ``vhcap process`` runs, with no
+truth: segmentation, hulls, :class:`vhcap.stages.features.FeatureTracker`, the fit with the body measured from the
+init pose), run once by :func:`user_path` and scored against the truth by :func:`score_user` (rows ``user_*``) and
+:func:`score_fit_tracked` (rows ``*_tracked``, with the same features on hulls of the true silhouettes beside them).
+
+Diagnostics, apart from the stages before the fitter: :func:`score_fit` fits hulls carved from the take's true
+silhouettes and the truth's features (head centre, hand and foot skin centroids) with :data:`EVAL_NOISE_M` of noise
+per axis and :data:`EVAL_LOSS_RATE` of each part's frames lost in bursts (:mod:`vhcap.tools.synthetic`).
 
 Errors are over the frames after the init pose and the joints the fit marks valid.
 """
@@ -29,16 +32,18 @@ from vhcap.fitter.torso import fit_torso
 from vhcap.formats.grid import VoxelGrid, floor_box
 from vhcap.formats.recording import read_recording
 from vhcap.stages.features import track_take
-from vhcap.stages.segment import segment_take
 from vhcap.synth.body import BodyShape
 from vhcap.synth.motions import procedural_motion
 from vhcap.synth.studio import studio_rig
+from vhcap.tools.process import Processed, process_take
 from vhcap.tools.synthetic import body_frames, recording_from_take
 from vhcap.tools.timing import best_ms
 
 EVAL_NOISE_M = 0.01
 EVAL_LOSS_RATE = 0.02
 ELBOWS_KNEES = ("l_elbow", "r_elbow", "l_knee", "r_knee")
+#: PCK's threshold: a joint within this of the truth counts as right.
+PCK_M = 0.05
 
 
 def _errors(fit, truth) -> tuple[np.ndarray, np.ndarray]:
@@ -102,54 +107,96 @@ def score_fit(take, *, features=None, confidence=None, noise_m: float = EVAL_NOI
     return rows
 
 
-class _UnpackedMasks:
-    """Per-frame masks (C, H, W) uint8 kept bit-packed (a take's worth of 4 x 320 x 240 masks is 10 MB packed)."""
+def _pelvis_aligned_errors(fit, truth) -> tuple[np.ndarray, np.ndarray]:
+    """Like :func:`_errors` with the pelvis subtracted from the fitted and the true joints of each frame; the pelvis
+    itself (0 by construction) and the joints of frames whose fitted pelvis is not valid are left out."""
+    start, p = truth.init_frames, JOINT_NAMES.index("pelvis")
+    ours = fit.joints[start:]
+    true = truth.joints[start: len(fit.joints)]
+    err = np.linalg.norm((ours - ours[:, p: p + 1]) - (true - true[:, p: p + 1]), axis=-1)
+    valid = fit.valid[start:] & fit.valid[start:, p: p + 1] & np.isfinite(err)
+    valid[:, p] = False
+    return err, valid
 
-    def __init__(self, packed: list[np.ndarray], width: int) -> None:
-        self.packed, self.width = packed, width
 
-    def __len__(self) -> int:
-        return len(self.packed)
+UserPath = Processed | Exception
 
-    def __getitem__(self, f: int) -> np.ndarray:
-        return np.unpackbits(self.packed[f], axis=-1, count=self.width)
+
+def user_path(take) -> UserPath:
+    """:func:`vhcap.tools.process.process_take` on ``take`` (into a scratch folder, without fit.rrd; the files are gone
+    afterwards, the arrays kept), or the ``ValueError`` with which a stage refused it (an ``ImportError``: an optional dependency missing)."""
+    with tempfile.TemporaryDirectory(prefix="vhcap-process-eval-") as tmp:
+        try:
+            # track_take looked up here, at the call: the tests stand a truth-fed tracker in for it.
+            return process_take(take, tmp, rerun=False, track=track_take)
+        except (ImportError, ValueError) as exc:
+            return exc
+
+
+USER_ROWS = ("user_mpjpe_cm", "user_pa_mpjpe_cm", "user_pck5", "user_elbow_knee_err_cm",
+             *(f"user_joint_err_cm_{name}" for name in JOINT_NAMES), "user_fps")
+
+
+def score_user(take, processed: UserPath | None = None) -> list[Row]:
+    """The user's path (:func:`user_path`, run here unless given) against the truth: rows :data:`USER_ROWS`, NaN
+    saying why when a stage refused the take."""
+    processed = user_path(take) if processed is None else processed
+    if isinstance(processed, Exception):
+        return [Row(name, float("nan"), "", f"failed: {processed}") for name in USER_ROWS]
+    truth, fit = take.truth, processed.fit
+    err, valid = _errors(fit, truth)
+    pa_err, pa_valid = _pelvis_aligned_errors(fit, truth)
+    within = (err < PCK_M) & valid
+    what = (f"vhcap process: our silhouettes, hulls {processed.grid.shape[0]}^3, FeatureTracker, the fit; "
+            f"{err.shape[0]} frames after the init pose, no truth used")
+    rows = [
+        Row("user_mpjpe_cm", _mean(err, valid), "cm", f"all 15 joints; {what}"),
+        Row("user_pa_mpjpe_cm", _mean(pa_err, pa_valid), "cm",
+            "pelvis-aligned: the pelvis subtracted from the fitted and the true joints per frame; 14 joints"),
+        Row("user_pck5", float(within.sum() / max(err.size, 1)), "fraction",
+            f"joints within {PCK_M * 100:g} cm of the truth; a joint not valid counts as outside"),
+        Row("user_elbow_knee_err_cm", _mean(err, valid, ELBOWS_KNEES), "cm", "elbows and knees"),
+    ]
+    for j, name in enumerate(JOINT_NAMES):
+        e = err[:, j][valid[:, j]]
+        rows.append(Row(f"user_joint_err_cm_{name}", float(np.median(e) * 100) if e.size else float("nan"), "cm",
+                        "median" if j == 0 else ""))
+    rows.append(Row("user_fps", processed.frames_per_second, "fps",
+                    f"{processed.n_frames} frames, videos in to files out, this machine "
+                    f"({processed.seconds['total']:.1f} s)"))
+    return rows
 
 
 TRACKED_ROWS = ("mpjpe_cm_tracked", "elbow_knee_err_cm_tracked", "mpjpe_cm_tracked_true_hulls",
                 "elbow_knee_err_cm_tracked_true_hulls", "fit_valid_fraction_tracked")
 
 
-def score_fit_tracked(take) -> list[Row]:
-    """The fit on the real pipeline's inputs: :func:`vhcap.stages.segment.segment_take`'s masks, the features
-    :func:`vhcap.stages.features.track_take` finds on them (5 init frames, as its own scorer), and hulls carved from the same
-    masks; the body is estimated from those inputs too. Also the same features on hulls of the true silhouettes, to
-    tell the segmentation's share from the tracker's. NaN rows, saying why, when a stage refuses the take."""
+def score_fit_tracked(take, processed: UserPath | None = None) -> list[Row]:
+    """The fit on the real pipeline's inputs: the user's path (:func:`user_path`, run here unless given; its masks,
+    hulls and :func:`vhcap.stages.features.track_take`'s features, the body estimated from them). Also the same
+    features on hulls of the true silhouettes, to tell the segmentation's share from the tracker's. NaN rows, saying
+    why, when a stage refuses the take."""
     truth = take.truth
-    try:
-        packed = [np.packbits(m.astype(bool), axis=-1) for _, m in segment_take(take)]
-        masks = _UnpackedMasks(packed, truth.image_size[0])
-        tracked = track_take(take, ((f, masks[f]) for f in range(len(masks))),
-                             init_frames=min(5, truth.init_frames))
-    except (ImportError, ValueError) as exc:
-        return [Row(name, float("nan"), "", f"failed: {exc}") for name in TRACKED_ROWS]
-    n = min(len(tracked.points), len(masks), truth.n_frames)
+    processed = user_path(take) if processed is None else processed
+    if isinstance(processed, Exception):
+        return [Row(name, float("nan"), "", f"failed: {processed}") for name in TRACKED_ROWS]
+    fit = processed.fit
+    n = min(processed.n_frames, truth.n_frames)
     features = np.full((truth.n_frames, len(PART_NAMES), 3), np.nan)
     confidence = np.zeros((truth.n_frames, len(PART_NAMES)))
-    features[:n], confidence[:n] = tracked.points[:n], tracked.confidence[:n]
+    features[:n], confidence[:n] = processed.features3d[:n], processed.confidence3d[:n]
     with tempfile.TemporaryDirectory(prefix="vhcap-fit-eval-") as tmp:
-        seg = recording_from_take(take, Path(tmp) / "tracked.npz", features=features, confidence=confidence,
-                                  masks=masks, n_frames=n)
-        fit = fit_recording(read_recording(seg), params=FitParams())
         true_hulls = recording_from_take(take, Path(tmp) / "tracked_true_hulls.npz", features=features,
-                                         confidence=confidence, n_frames=n)
+                                         confidence=confidence, n_frames=n, grid=processed.grid)
         fit_true_hulls = fit_recording(read_recording(true_hulls), params=FitParams())
     err, valid = _errors(fit, truth)
     e2, v2 = _errors(fit_true_hulls, truth)
     return [
-        Row("mpjpe_cm_tracked", _mean(err, valid), "cm", "all 15 joints; vhcap.stages.segment masks, their hulls and "
-            "vhcap.stages.features.track_take's features; the body estimated from them"),
+        Row("mpjpe_cm_tracked", _mean(err, valid), "cm", "all 15 joints; the user's path (vhcap process): "
+            "vhcap.stages.segment masks, their hulls and the FeatureTracker's features; the body estimated from them"),
         Row("elbow_knee_err_cm_tracked", _mean(err, valid, ELBOWS_KNEES), "cm", "the same, elbows and knees"),
-        Row("mpjpe_cm_tracked_true_hulls", _mean(e2, v2), "cm", "tracked features, hulls of the true silhouettes"),
+        Row("mpjpe_cm_tracked_true_hulls", _mean(e2, v2), "cm", "tracked features, hulls of the true silhouettes "
+            "(init pose from the truth)"),
         Row("elbow_knee_err_cm_tracked_true_hulls", _mean(e2, v2, ELBOWS_KNEES), "cm"),
         Row("fit_valid_fraction_tracked", float(valid.mean()) if valid.size else 0.0, "fraction",
             "joints marked valid after the init pose (the tracker's lost parts make them invalid)"),
