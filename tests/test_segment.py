@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import tracemalloc
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -27,12 +28,14 @@ from vhcap.stages.segment import (
     Segmenter,
     SegmentError,
     SegmentParams,
+    ViewsSegmenter,
     _drop_small_components,
     _ranges_kernel,
     load_params,
     segment_frame,
     segment_take,
 )
+from vhcap.stages.shadow import _BLACK, FloorViews
 from vhcap.tools.evaluate import SilhouetteTally
 
 # --- the reference -----------------------------------------------------------------------------------------------------
@@ -380,6 +383,110 @@ def test_outline_refinement_puts_the_edge_where_pixels_are_half_covered():
         return (m & truth).sum() / (m | truth).sum()
 
     assert iou(refined) > 0.99 > 0.97 > iou(raw)
+
+
+def reference_refine(frame, mean, mask, p: SegmentParams, reach=2, min_sin2=0.02, min_contrast2=100.0):
+    """The outline refinement over the whole image, plainly: the coverage of every outline pixel from the colours
+    ``reach`` px inside and outside (as the module docstring says), the 3x3 Gaussian with replicated edges, the
+    threshold. Returns the mask and where the blurred coverage lies within 1e-5 of the threshold (the kernels keep
+    the coverage in float32: either side is right there)."""
+    h, w = mask.shape
+    frame, mean = frame.astype(np.float64), mean.astype(np.float64)
+    coverage = mask.astype(np.float64)
+    for r in range(h):
+        for c in range(w):
+            v = mask[r, c]
+            def other(rr, cc):
+                return 0 <= rr < h and 0 <= cc < w and mask[rr, cc] != v
+            dr = int(other(r + 1, c)) - int(other(r - 1, c))
+            dc = int(other(r, c + 1)) - int(other(r, c - 1))
+            if dr == 0 and dc == 0:
+                continue
+            if v == 1:
+                dr, dc = -dr, -dc
+            fr, fc, br, bc = r + reach * dr, c + reach * dc, r - reach * dr, c - reach * dc
+            if not (0 <= fr < h and 0 <= fc < w and 0 <= br < h and 0 <= bc < w):
+                continue
+            if mask[fr, fc] != 1 or mask[br, bc] != 0:
+                continue
+            nb = mean[br, bc] @ mean[br, bc]
+            ratio = frame[br, bc] @ mean[br, bc] / nb if nb > 0 else 1.0
+            b, f, i = ratio * mean[r, c], frame[fr, fc], frame[r, c]
+            det = (f @ f) * (b @ b) - (f @ b) ** 2
+            if det > min_sin2 * (f @ f) * (b @ b):
+                alpha = 1.0 - ((f @ f) * (b @ i) - (f @ b) * (f @ i)) / det
+            elif (f - b) @ (f - b) >= min_contrast2:
+                alpha = (i - b) @ (f - b) / ((f - b) @ (f - b))
+            else:
+                continue
+            coverage[r, c] = min(1.0, max(0.0, alpha))
+    side = math.exp(-1.0 / (2.0 * p.edge_smoothing**2))
+    taps = np.array([side, 1.0, side]) / (1.0 + 2.0 * side)
+    blurred = np.zeros((h, w))
+    for r in range(h):
+        for c in range(w):
+            for i, dr in enumerate((-1, 0, 1)):
+                for j, dc in enumerate((-1, 0, 1)):
+                    blurred[r, c] += taps[i] * taps[j] * coverage[min(max(r + dr, 0), h - 1), min(max(c + dc, 0),
+                                                                                               w - 1)]
+    return (blurred > p.edge_alpha).astype(np.uint8), np.abs(blurred - p.edge_alpha) < 1e-5
+
+
+def _blobs(rng, h, w, n):
+    """A 0/1 mask of n random discs and boxes (some cut by the image's edges) and a few loose pixels."""
+    rows, cols = np.mgrid[0:h, 0:w]
+    mask = np.zeros((h, w), bool)
+    for _ in range(n):
+        r, c = rng.uniform(-3, h + 3), rng.uniform(-3, w + 3)
+        if rng.random() < 0.5:
+            mask |= (rows - r) ** 2 + (cols - c) ** 2 < rng.uniform(1, 8) ** 2
+        else:
+            mask |= (np.abs(rows - r) < rng.uniform(0.5, 6)) & (np.abs(cols - c) < rng.uniform(0.5, 6))
+    mask.flat[rng.choice(h * w, 5, replace=False)] = True
+    return mask.astype(np.uint8)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_outline_refinement_kernels_match_the_whole_image_reference(seed):
+    # The kernels visit each row's span of nearby 1s, not the image: the result must be the whole image's.
+    rng = np.random.default_rng(seed)
+    h, w = (29, 41) if seed < 3 else (12, 9)
+    mean = rng.uniform(20, 230, (h, w, 3)).astype(np.float32)
+    mask = _blobs(rng, h, w, 1 + seed * 2)
+    body = rng.uniform(0, 255, 3)
+    frame = np.where(mask[..., None] == 1, body, mean) + rng.normal(0, 12, (h, w, 3))
+    frame = np.clip(np.round(frame), 0, 255).astype(np.uint8)
+    params = SegmentParams(majority=False, min_blob_px=0, max_hole_px=0)
+    seg = Segmenter(BackgroundModel("cam_t", mean, np.full((h, w, 3), 2.0, np.float32), 30), params)
+    got = seg.clean(mask.copy(), frame)
+    want, undecided = reference_refine(frame, mean, mask, params)
+    assert undecided.mean() < 0.01
+    np.testing.assert_array_equal(got[~undecided], want[~undecided])
+    assert (got != mask).any()  # the refinement moved some outline pixels
+    assert (seg.clean(np.zeros((h, w), np.uint8), frame) == 0).all()
+
+
+def test_views_segmenter_keeps_the_background_brightness_current(tiny_take):
+    # Drift (a stripe of rows a frame), a folded gain and a relearned jump all change the means: the shadow test's
+    # brightness of each background must follow them (OpenCV's grey and 3x3 blur of the current mean).
+    take = Take(tiny_take)
+    names = ["cam_0", "cam_1"]
+    backgrounds = [read_video(take.background_path(n)) for n in names]
+    segs = [Segmenter(background_from_frames(b, camera=n)) for b, n in zip(backgrounds, names)]
+    views = ViewsSegmenter(segs, FloorViews.of([take.rig[n] for n in names]))
+    videos = [read_video(take.video_path(n)) for n in names]
+    out = np.empty((2, *videos[0].shape[1:3]), np.uint8)
+    for i, gain in enumerate([1.0] * 5 + [1.07] * 5 + [1.5] * 5):
+        frames = [np.clip(v[i % len(v)] * gain + 0.5, 0, 255).astype(np.uint8) for v in videos]
+        views.segment(frames, out=out)
+    assert sum(s.relearned for s in segs) >= 1
+    test = views.shadow_test
+    for c, seg in enumerate(segs):
+        assert not np.array_equal(seg.mean, seg.model.mean)
+        lum = cv2.cvtColor(seg.mean, cv2.COLOR_BGR2GRAY)
+        np.testing.assert_allclose(test.lum_means[c], lum, rtol=1e-6)
+        np.testing.assert_allclose(test.box_means[c], np.maximum(cv2.blur(lum, (3, 3)), np.float32(_BLACK)),
+                                   rtol=1e-6)
 
 
 def test_segment_allocates_nothing_per_frame_with_an_output(tiny_take):

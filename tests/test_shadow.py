@@ -8,10 +8,15 @@ import numpy as np
 import pytest
 
 from vhcap.stages.shadow import (
+    _BLACK,
     NOT_SEEN,
     FloorViews,
     ShadowError,
     ShadowParams,
+    ShadowTest,
+    _box_mean_kernel,
+    _ratios_kernel,
+    _span_box,
     _vote_kernel,
     brightness_planes,
     resolve_shadows,
@@ -80,10 +85,24 @@ def _ncc(frame, mean, r, c, half):
     return cov / np.sqrt(var_f * var_b) if var_f * var_b > 0 else 0.0, var_b
 
 
-def _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p: ShadowParams):
+def _reference_lit(labels, half):
+    """1 where a camera's labels are background over the (2 half + 1) square, the square cut at the image's edges
+    (the erosion of the background with replicated edges)."""
+    n, h, w = labels.shape
+    lit = np.zeros((n, h, w), np.uint8)
+    for b in range(n):
+        for r in range(h):
+            for c in range(w):
+                window = labels[b, max(r - half, 0): r + half + 1, max(c - half, 0): c + half + 1]
+                lit[b, r, c] = (window == 0).all()
+    return lit
+
+
+def _reference_votes(labels, floor_pixel, far, wide, frames, means, p: ShadowParams):
     """The vote of every pixel, and where a float comparison lies within 1e-9 of its threshold (either is right).
     The brightness ratios are brightness_planes' (OpenCV's box filters; tested on their own below)."""
     n, h, w = labels.shape
+    lit = _reference_lit(labels, p.lit_erode_px // 2)
     ratio = brightness_planes(frames, means)[1].reshape(n, -1)
     out = np.zeros((n, h * w), np.uint8)
     undecided = np.zeros((n, h * w), bool)
@@ -116,13 +135,20 @@ def _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p: Shad
     return out, undecided
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_vote_kernel_matches_the_plain_loop(seed):
+def _spans_of(codes, value=1):
+    """(H, 2) int32: each row's columns (first, last + 1) of ``value``, (0, 0) if none."""
+    spans = np.zeros((codes.shape[0], 2), np.int32)
+    for r, row in enumerate(codes):
+        cols = np.flatnonzero(row == value)
+        if cols.size:
+            spans[r] = cols[0], cols[-1] + 1
+    return spans
+
+
+def _random_vote_case(seed, n=3, h=9, w=11):
     rng = np.random.default_rng(seed)
-    n, h, w = 3, 9, 11
-    p = ShadowParams(texture_window=3, texture_min_var=50.0, ratio_tolerance=0.15)
-    labels = rng.integers(0, 3, (n, h, w)).astype(np.uint8)
-    lit = (rng.random((n, h, w)) < 0.2).astype(np.uint8)
+    # mostly background, so that the erosion leaves some lit floor to see
+    labels = rng.choice(3, (n, h, w), p=[0.6, 0.3, 0.1]).astype(np.uint8)
     floor_pixel = rng.integers(-1, h * w, (n, n, h * w)).astype(np.int32)
     for a in range(n):
         floor_pixel[a, a] = NOT_SEEN
@@ -131,19 +157,121 @@ def test_vote_kernel_matches_the_plain_loop(seed):
     means = rng.uniform(40, 200, (n, h, w, 3)).astype(np.float32)
     # frames: the background darkened by a smooth factor (shadow-like) plus noise, so that all rules fire
     frames = np.clip(means * rng.uniform(0.3, 1.1, (n, h, w, 1)) + rng.normal(0, 15, (n, h, w, 3)), 0, 255)
-    frames = frames.astype(np.uint8)
-    out = np.empty((n, h * w), np.uint8)
-    luminance, ratios = brightness_planes(frames, means)
-    _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), floor_pixel, far, wide, ratios.reshape(n, -1),
-                 luminance[0].reshape(n, -1), luminance[1].reshape(n, -1), w, p.ratio_tolerance, True,
-                 p.near_tolerance, p.texture_window // 2, p.texture_min_ncc, p.texture_min_var, out)
-    expected, undecided = _reference_votes(labels, lit, floor_pixel, far, wide, frames, means, p)
+    return labels, floor_pixel, far, wide, means, frames.astype(np.uint8)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_vote_kernel_matches_the_plain_loop(seed):
+    n, h, w = 3, 9, 11
+    labels, floor_pixel, far, wide, means, frames = _random_vote_case(seed, n, h, w)
+    p = ShadowParams(texture_window=3, texture_min_var=50.0, ratio_tolerance=0.15, lit_erode_px=(1, 3)[seed % 2])
+    _, ratios = brightness_planes(frames, means)
+    expected, undecided = _reference_votes(labels, floor_pixel, far, wide, frames, means, p)
     assert undecided.mean() < 0.01
-    np.testing.assert_array_equal(out[~undecided], expected[~undecided])
-    # the case exercises every rule: some in-between pixels end as shadow, some as body, near and far
-    between = labels.reshape(n, -1) == 1
+    whole_rows = np.array([[0, w]] * h, np.int32)
+    for spans in ("whole rows", "spans of the in-between pixels"):
+        out = np.full((n, h * w), 7, np.uint8)  # the kernel writes the in-between pixels only
+        for a in range(n):
+            grey = cv2.cvtColor(frames[a], cv2.COLOR_BGR2GRAY)
+            lum_mean = cv2.cvtColor(means[a], cv2.COLOR_BGR2GRAY).reshape(-1)
+            row_span = whole_rows if spans == "whole rows" else _spans_of(labels[a])
+            _vote_kernel(a, labels.reshape(n, -1), floor_pixel, far, wide, ratios.reshape(n, -1), grey, 0, 0,
+                         lum_mean, row_span, p.lit_erode_px // 2, p.ratio_tolerance, True, p.near_tolerance,
+                         p.texture_window // 2, p.texture_min_ncc, p.texture_min_var, out[a])
+        between = labels.reshape(n, -1) == 1
+        np.testing.assert_array_equal(out[between & ~undecided], expected[between & ~undecided])
+        assert (out[~between] == 7).all()
+    # the case exercises every rule: some in-between pixels end as shadow, some as body, near and far, and lit floor
     for where in (far == 1, far == 0):
         assert 0 < expected[between & where].mean() < 1
+    assert _reference_lit(labels, p.lit_erode_px // 2).any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_ratios_kernel_is_brightness_planes_at_the_in_between_pixels(seed):
+    # The same arithmetic as OpenCV's blur (a float64 sum, exact for these values, times 1/9) and divide, from the
+    # frame's grey over the box around the spans: equal to float32 rounding (1e-6), edges (reflected) included.
+    rng = np.random.default_rng(seed)
+    h, w = 13, 17
+    means = rng.uniform(0, 220, (1, h, w, 3)).astype(np.float32)
+    means[0, :2, :3] = 0  # a black background: the floor of _BLACK
+    frames = rng.integers(0, 256, (1, h, w, 3)).astype(np.uint8)
+    codes = rng.choice(3, (h, w), p=[0.5, 0.3, 0.2]).astype(np.uint8)
+    if seed == 1:
+        codes[:, :] = 0
+        codes[4:7, 5:9] = 1  # in-between pixels away from the edges: the box is smaller than the image
+    _, want = brightness_planes(frames, means)
+    lum_mean = cv2.cvtColor(means[0], cv2.COLOR_BGR2GRAY)
+    box_mean = np.empty((h, w), np.float32)
+    _box_mean_kernel(lum_mean, np.ones(h, np.uint8), box_mean)
+    spans = _spans_of(codes)
+    box = np.zeros(4, np.int64)
+    assert _span_box(spans, 1, w, box)
+    y0, y1, x0, x1 = box
+    if seed == 1:
+        assert (y0, y1, x0, x1) == (3, 8, 4, 10)
+    grey = np.ascontiguousarray(cv2.cvtColor(frames[0], cv2.COLOR_BGR2GRAY)[y0:y1, x0:x1])
+    ratios = np.full(h * w, -1.0, np.float32)
+    _ratios_kernel(grey, y0, x0, box_mean, codes, spans, ratios)
+    between = codes.reshape(-1) == 1
+    np.testing.assert_allclose(ratios[between], want[0].reshape(-1)[between], rtol=1e-6)
+    assert (ratios[~between] == -1).all()
+    assert not _span_box(np.zeros((h, 2), np.int32), 1, w, box)
+
+
+def test_background_brightness_follows_the_rows_that_changed():
+    # OpenCV's blur of the mean's grey, floored at _BLACK, kept up to date row by row: after a change of a few rows
+    # (the drift's stripes), updating the rows within one of them gives the whole image's blur again.
+    rng = np.random.default_rng(4)
+    h, w = 20, 16
+    lum = rng.uniform(0, 200, (h, w)).astype(np.float32)
+    lum[5:7, 3:6] = 0
+
+    def whole(lum):
+        return np.maximum(cv2.blur(lum, (3, 3)), np.float32(_BLACK))
+
+    box = np.full((h, w), -1.0, np.float32)
+    rows = np.ones(h, np.uint8)
+    _box_mean_kernel(lum, rows, box)
+    np.testing.assert_allclose(box, whole(lum), rtol=1e-6)
+    for changed in ([0], [h - 1], [3, 11], list(range(2, h, 6))):
+        lum[changed] = rng.uniform(0, 200, (len(changed), w))
+        rows = np.zeros(h, np.uint8)
+        rows[changed] = 1
+        _box_mean_kernel(lum, rows, box)
+        np.testing.assert_allclose(box, whole(lum), rtol=1e-6)
+
+
+def test_shadow_test_keeps_the_backgrounds_and_equals_resolve_shadows(views):
+    # A stream through one ShadowTest (backgrounds changed on some rows between frames, tight spans) decides like
+    # resolve_shadows on each frame's whole images.
+    rig, fv = views
+    w, h = fv.size
+    n = len(rig.cameras)
+    rng = np.random.default_rng(6)
+    means = rng.uniform(40, 200, (n, h, w, 3)).astype(np.float32)
+    test = ShadowTest(fv)
+    for c in range(n):
+        test.background_changed(c, means[c], np.ones(h, np.uint8))
+    for step in range(3):
+        rows = np.zeros(h, np.uint8)
+        rows[step::5] = 1
+        means[:, step::5] *= np.float32(0.9)
+        for c in range(n):
+            flags = rows.copy()
+            test.background_changed(c, means[c], flags)
+            assert not flags.any()
+        labels = rng.choice(3, (n, h, w), p=[0.7, 0.2, 0.1]).astype(np.uint8)
+        labels[:, :, : w // 3] = 0  # spans narrower than the rows
+        frames = np.clip(means * rng.uniform(0.3, 1.1, (n, h, w, 1)) + rng.normal(0, 10, (n, h, w, 3)), 0, 255)
+        frames = frames.astype(np.uint8)
+        want = resolve_shadows(labels, frames, means, fv)
+        out = labels >> 1
+        test.resolve(labels, list(frames), [_spans_of(labels[c]) for c in range(n)], out)
+        np.testing.assert_array_equal(out, want)
+        assert 0 < want[labels == 1].mean() < 1
+        for c in range(n):
+            np.testing.assert_allclose(test.lum_means[c], cv2.cvtColor(means[c], cv2.COLOR_BGR2GRAY), rtol=1e-6)
 
 
 def test_brightness_ratio_is_the_darkening_of_a_shadow():
@@ -170,11 +298,17 @@ def test_kernel_texture_test_is_the_whole_image_one_away_from_edges():
     p = ShadowParams()
     whole = keeps_texture(frame, mean, p)
     half = p.texture_window // 2
-    lum_f, lum_b = (plane.reshape(-1) for plane in _brightness(frame, mean))
+    grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    lum_b = _brightness(frame, mean)[1].reshape(-1)
     for r in range(half, h - half):
         for c in range(half, w - half):
-            at = _keeps_texture_at(lum_f, lum_b, r * w + c, w, half, p.texture_min_ncc, p.texture_min_var)
+            at = _keeps_texture_at(grey, 0, 0, lum_b, r, c, w, h, half, p.texture_min_ncc, p.texture_min_var)
             assert at == bool(whole[r, c]), (r, c)
+            # the frame's grey over a box that holds the window only: the same decision
+            y0, x0 = r - half, c - half
+            box = np.ascontiguousarray(grey[y0: r + half + 1, x0: c + half + 1])
+            assert _keeps_texture_at(box, y0, x0, lum_b, r, c, w, h, half, p.texture_min_ncc,
+                                     p.texture_min_var) == at
     assert whole[half:-half, half: w // 2 - half].all() and not whole[:, w // 2 + half:].any()
 
 

@@ -63,7 +63,7 @@ from vhcap.stages.shadow import (
     FloorViews,
     HullRefiner,
     ShadowParams,
-    resolve_shadows,
+    ShadowTest,
 )
 
 if TYPE_CHECKING:
@@ -235,6 +235,9 @@ class Segmenter:
         self._upper = p.tau_upper * p.sigma_floor < 255.0
         self.ranges = np.empty((12 if self._upper else 6, h * w), np.uint8)
         self.mean: npt.NDArray[np.float32] | None = None
+        #: 1 on the rows where :attr:`mean` changed (drift, a folded gain, a reset) since a :class:`ViewsSegmenter`
+        #: last brought its copy of the background's brightness up to date (and cleared them).
+        self._mean_rows_changed = np.ones(h, np.uint8)
         self.reset()
         self._cos2_hue = math.cos(math.radians(p.tau_hue_deg)) ** 2
         noise = np.sqrt(np.mean(self.sigma.astype(np.float64) ** 2, axis=2)).reshape(-1)
@@ -262,6 +265,13 @@ class Segmenter:
         else:
             self._edge_weights = (1.0, 0.0)
         self._smoothed = np.empty((h, w), np.float32)
+        #: per row, the columns (first, last + 1) of the mask's 1s, and those of the 1s of the rows within k grown by
+        #: k columns (k = 4, 3, 2: where the outline refinement writes the coverage, blurs it along the row, and
+        #: writes the mask)
+        self._ones_span = np.empty((h, 2), np.int32)
+        self._cover_span = np.empty((h, 2), np.int32)
+        self._smooth_span = np.empty((h, 2), np.int32)
+        self._mask_span = np.empty((h, 2), np.int32)
         self.frames_seen = 0
         # gain samples: a sparse grid of about 1500 pixels (a median of that many ratios is good to ~0.1 %)
         step = max(3, int(math.sqrt(h * w / 1500)))
@@ -286,6 +296,7 @@ class Segmenter:
             self.mean = np.array(self.model.mean, np.float32, order="C")
         else:  # in place: a ViewsSegmenter may hold this array as a slice of its stacked means
             np.copyto(self.mean, self.model.mean)
+        self._mean_rows_changed[:] = 1
         _ranges_kernel(self.mean, self.sigma, float(self.params.tau_lower), float(self.params.tau_upper),
                        self.ranges)
 
@@ -324,12 +335,17 @@ class Segmenter:
         if r1 <= r0:
             return mask
         if p.refine_edges:
-            # the outline lies within 1 px of the box, its blur within 2
-            y0, y1, x0, x1 = max(r0 - 2, 0), min(r1 + 2, h), max(c0 - 2, 0), min(c1 + 2, w)
-            _outline_kernel(frame, self.mean, mask, self._coverage, y0, y1, x0, x1, _EDGE_REACH, _EDGE_MIN_SIN2,
-                            _EDGE_MIN_CONTRAST2)
-            _smooth_threshold_kernel(self._coverage, self._smoothed, self._edge_weights[0], self._edge_weights[1],
-                                     float(p.edge_alpha), mask, y0, y1, x0, x1)
+            # The outline lies within 1 px of the 1s, its blur within 2, and the blur reads 2 px further: the person
+            # fills a fraction of the box (whose corners reach any stray blob), so both passes follow each row's
+            # span of the nearby 1s instead of the box. Outside the spans the coverage is 0, as it is in the box.
+            y0, y1 = max(r0 - 3, 0), min(r1 + 3, h)
+            _rows_between_kernel(mask, self._ones_span)
+            for k, span in ((4, self._cover_span), (3, self._smooth_span), (2, self._mask_span)):
+                _grown_spans_kernel(self._ones_span, k, r0, r1, y0, y1, span)
+            _outline_kernel(frame, self.mean, mask, self._coverage, self._ones_span, self._cover_span, y0, y1,
+                            _EDGE_REACH, _EDGE_MIN_SIN2, _EDGE_MIN_CONTRAST2)
+            _smooth_threshold_kernel(self._coverage, self._smoothed, self._smooth_span, self._mask_span,
+                                     self._edge_weights[0], self._edge_weights[1], float(p.edge_alpha), mask, y0, y1)
             r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
             if r1 <= r0:
                 return mask
@@ -370,6 +386,7 @@ class Segmenter:
             p = self.params
             first = self.frames_seen % p.drift_every
             _drift_kernel(frame, codes, self.mean, self._drift, first, p.drift_every)
+            self._mean_rows_changed[first::p.drift_every] = 1
             _stripe_ranges_kernel(self.mean, self.sigma, float(p.tau_lower), float(p.tau_upper), self.ranges, first,
                                   p.drift_every)
         _codes_to_mask(codes, out)
@@ -395,6 +412,7 @@ class Segmenter:
         if update and (sudden or np.abs(gain - 1.0).max() > _FOLD_GAIN):
             # fold the gain into the background: at once after a jump, quietly once a creep has added up
             self.mean *= gain.astype(np.float32)
+            self._mean_rows_changed[:] = 1
             _ranges_kernel(self.mean, self.sigma, float(self.params.tau_lower), float(self.params.tau_upper),
                            self.ranges)
             self.gain = np.ones(3)
@@ -480,10 +498,11 @@ def segment_take(take: Take, *, params: SegmentParams | None = None, cameras: li
 
 class ViewsSegmenter:
     """Several cameras' :class:`Segmenter` s with cast shadows told from cloth by the views
-    (:func:`vhcap.stages.shadow.resolve_shadows`): classify each, resolve, clean.
+    (:class:`vhcap.stages.shadow.ShadowTest`, the test of :func:`vhcap.stages.shadow.resolve_shadows`): classify
+    each, resolve, clean.
 
-    It keeps the cameras' frames and background means stacked, as the shadow test reads them: each segmenter's
-    ``mean`` becomes a slice of :attr:`means` (it drifts and is relearned in place).
+    It keeps the cameras' background means stacked: each segmenter's ``mean`` becomes a slice of :attr:`means` (it
+    drifts and is relearned in place, and the shadow test's copy of its brightness follows the rows that changed).
     """
 
     def __init__(self, segmenters: Sequence[Segmenter], views: FloorViews,
@@ -506,7 +525,8 @@ class ViewsSegmenter:
         for c, seg in enumerate(self.segmenters):
             self.means[c] = seg.mean
             seg.mean = self.means[c]
-        self.frames = np.empty((n, h, w, 3), np.uint8)
+            seg._mean_rows_changed[:] = 1
+        self.shadow_test = ShadowTest(views, self.shadow_params)
         self.labels = np.empty((n, h, w), np.uint8)
 
     def segment(self, frames: Sequence[np.ndarray], *, out: np.ndarray, update: bool = True) -> np.ndarray:
@@ -514,14 +534,17 @@ class ViewsSegmenter:
         if len(frames) != len(self.segmenters):
             raise SegmentError(f"{len(frames)} frames for {len(self.segmenters)} cameras")
         for c, (seg, frame) in enumerate(zip(self.segmenters, frames)):
+            # out[c] is now the foreground, 0 in between (and labels[c] the three-way labels); the frames stay where
+            # they are (the caller's, or the segmenter's gain-corrected copy): the shadow test reads them in place
             seg.classify(frame, out=out[c], labels=self.labels[c], update=update)
-            np.copyto(self.frames[c], seg.frame_used)
-        resolve_shadows(self.labels, self.frames, self.means, self.views, self.shadow_params, out=out)
+            self.shadow_test.background_changed(c, seg.mean, seg._mean_rows_changed)
+        self.shadow_test.resolve(self.labels, [seg.frame_used for seg in self.segmenters],
+                                 [seg._row_span for seg in self.segmenters], out)
         for c, seg in enumerate(self.segmenters):
-            seg.clean(out[c], self.frames[c])
+            seg._clean(out[c], seg.frame_used)
         if self.refiner is not None and self.refiner.refine(self.labels, out):
             for c, seg in enumerate(self.segmenters):
-                seg.clean(out[c], self.frames[c])
+                seg._clean(out[c], seg.frame_used)
         return out
 
 
@@ -764,9 +787,28 @@ _EDGE_MIN_CONTRAST2 = 100.0
 
 
 @numba.njit(cache=True)
-def _outline_kernel(frame, mean, mask, coverage, y0, y1, x0, x1, reach, min_sin2, min_contrast2):
-    """Foreground coverage in rows y0..y1-1, cols x0..x1-1 of ``coverage`` (H, W) float32: the mask's 0/1, except
-    on its outline, where it is estimated.
+def _grown_spans_kernel(ones_span, k, r0, r1, y0, y1, span):
+    """span[r] (rows y0..y1-1) = the columns (first, last + 1) of the 1s of rows r - k .. r + k, grown by k columns
+    and cut at 0 on the left (the caller cuts at the width); (0, 0) where there are none. ``ones_span`` (H, 2) int32
+    holds each row's 1s (as :func:`_rows_between_kernel` gives them), rows r0..r1-1 all there are."""
+    for r in range(y0, y1):
+        lo, hi = 1 << 30, 0
+        for rr in range(max(r - k, r0), min(r + k + 1, r1)):
+            if ones_span[rr, 1] > ones_span[rr, 0]:
+                lo = min(lo, ones_span[rr, 0])
+                hi = max(hi, ones_span[rr, 1])
+        if hi <= lo:
+            span[r, 0], span[r, 1] = 0, 0
+        else:
+            span[r, 0], span[r, 1] = max(lo - k, 0), hi + k
+
+
+@numba.njit(cache=True)
+def _outline_kernel(frame, mean, mask, coverage, ones_span, cover_span, y0, y1, reach, min_sin2, min_contrast2):
+    """Foreground coverage in rows y0..y1-1 of ``coverage`` (H, W) float32, on each row's columns ``cover_span`` (H, 2)
+    (first, last + 1; cut at the width here): the mask's 0/1, except on its outline, where it is estimated. The
+    outline is looked for within a column of the 1s of the row and its two neighbours (``ones_span``, each row's
+    1s), where every outline pixel is; ``cover_span`` must hold those columns.
 
     An outline pixel (one with a 4-neighbour of the other value) mixes the foreground colour F, sampled ``reach`` px
     further inside, with the background B: the model's mean at the pixel scaled by the brightness ratio seen
@@ -779,11 +821,16 @@ def _outline_kernel(frame, mean, mask, coverage, y0, y1, x0, x1, reach, min_sin2
     for r in range(y0, y1):
         m = mask[r]
         cov = coverage[r]
+        for c in range(cover_span[r, 0], min(cover_span[r, 1], w)):
+            cov[c] = m[c]
+        lo, hi = w, 0
+        for rr in range(max(r - 1, 0), min(r + 2, h)):
+            if ones_span[rr, 1] > ones_span[rr, 0]:
+                lo = min(lo, ones_span[rr, 0])
+                hi = max(hi, ones_span[rr, 1])
         above = mask[r - 1] if r > 0 else m
         below = mask[r + 1] if r < h - 1 else m
-        for c in range(x0, x1):
-            cov[c] = m[c]
-        for c in range(x0, x1):
+        for c in range(max(lo - 1, 0), min(hi + 1, w)):
             v = m[c]
             dr = np.int64(below[c] != v) - np.int64(above[c] != v)
             dc = (np.int64(c < w - 1 and m[c + 1] != v)) - np.int64(c > 0 and m[c - 1] != v)
@@ -821,18 +868,23 @@ def _outline_kernel(frame, mean, mask, coverage, y0, y1, x0, x1, reach, min_sin2
 
 
 @numba.njit(cache=True)
-def _smooth_threshold_kernel(coverage, scratch, centre, side, edge_alpha, mask, y0, y1, x0, x1):
-    """mask = (3x3 separable Gaussian of coverage) > edge_alpha in rows y0..y1-1, cols x0..x1-1, the region's edge
-    replicated (outside it the coverage is 0 and so is the mask)."""
+def _smooth_threshold_kernel(coverage, scratch, smooth_span, mask_span, centre, side, edge_alpha, mask, y0, y1):
+    """mask = (3x3 separable Gaussian of coverage) > edge_alpha, the image's edge replicated: along each row r of
+    y0..y1-1 on the columns ``smooth_span`` (H, 2) into ``scratch`` (H, W) float32, then across the rows on the
+    columns ``mask_span`` (H, 2), where the mask is written (both cut at the width here). The coverage must be
+    written one column beyond every smooth span, the smooth spans must hold the mask spans of the rows next to
+    theirs, and the mask must be 0 outside its spans: :func:`_grown_spans_kernel` with k = 4, 3, 2 gives such
+    spans."""
+    h, w = mask.shape
     for r in range(y0, y1):
-        for c in range(x0, x1):
-            left = coverage[r, max(c - 1, x0)]
-            right = coverage[r, min(c + 1, x1 - 1)]
+        for c in range(smooth_span[r, 0], min(smooth_span[r, 1], w)):
+            left = coverage[r, max(c - 1, 0)]
+            right = coverage[r, min(c + 1, w - 1)]
             scratch[r, c] = side * left + centre * coverage[r, c] + side * right
     for r in range(y0, y1):
-        up = max(r - 1, y0)
-        down = min(r + 1, y1 - 1)
-        for c in range(x0, x1):
+        up = max(r - 1, 0)
+        down = min(r + 1, h - 1)
+        for c in range(mask_span[r, 0], min(mask_span[r, 1], w)):
             value = side * scratch[up, c] + centre * scratch[r, c] + side * scratch[down, c]
             mask[r, c] = 1 if value > edge_alpha else 0
 

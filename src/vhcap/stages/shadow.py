@@ -247,7 +247,8 @@ def resolve_shadows(
     its order): foreground, plus the in-between pixels the other views or the texture show to be no shadow.
 
     ``frames`` are the BGR uint8 images ``(C, H, W, 3)`` and ``means`` the backgrounds' (drifting) means
-    ``(C, H, W, 3)`` float32 the labels came from. No cleanup is applied.
+    ``(C, H, W, 3)`` float32 the labels came from. No cleanup is applied. (A video wants one :class:`ShadowTest`,
+    which keeps the backgrounds' brightness from frame to frame.)
     """
     n, (w, h) = len(views.names), views.size
     checks = ((labels, "labels", (n, h, w), np.uint8), (frames, "frames", (n, h, w, 3), np.uint8),
@@ -261,17 +262,87 @@ def resolve_shadows(
         out = np.empty((n, h, w), np.uint8)
     elif out.shape != (n, h, w) or out.dtype != np.uint8 or not out.flags.c_contiguous:
         raise ShadowError(f"out must be a C-contiguous ({n}, {h}, {w}) uint8 array, got {out.shape} {out.dtype}")
-    lit = np.empty((n, h, w), np.uint8)
-    kernel = np.ones((params.lit_erode_px, params.lit_erode_px), np.uint8)
+    test = ShadowTest(views, params)
+    every_row = np.ones(h, np.uint8)
     for c in range(n):
-        cv2.erode((labels[c] == _BACKGROUND).view(np.uint8), kernel, dst=lit[c], borderType=cv2.BORDER_REPLICATE)
-    luminance, ratios = brightness_planes(frames, means)
-    _vote_kernel(labels.reshape(n, -1), lit.reshape(n, -1), views.floor_pixel, views.far, views.wide,
-                 ratios.reshape(n, -1), luminance[0].reshape(n, -1), luminance[1].reshape(n, -1), w,
-                 float(params.ratio_tolerance), params.near_tolerance > 0,
-                 float(params.near_tolerance), params.texture_window // 2, float(params.texture_min_ncc),
-                 float(params.texture_min_var), out.reshape(n, -1))
-    return out
+        test.background_changed(c, means[c], every_row.copy())
+    np.right_shift(labels, 1, out=out)  # foreground 1, background and in between 0
+    whole_rows = np.zeros((h, 2), np.int32)
+    whole_rows[:, 1] = w
+    return test.resolve(labels, list(frames), [whole_rows] * n, out)
+
+
+class ShadowTest:
+    """The views' shadow test of :func:`resolve_shadows` for a stream of frames: it keeps each camera's background
+    brightness (the grey of the mean and its 3x3 box, recomputed only on the rows where the mean changed), and visits
+    only the in-between pixels, within each row's span of them.
+
+    The frame's side is computed where it is read: its grey over the box around the in-between pixels (what the
+    texture window and the 3x3 ratio reach), and the brightness ratio at the in-between pixels alone (the only ones
+    the votes read, in every view); "lit" (background over the erosion square) is looked up in the labels. The
+    person and the pixels in between fill a small part of the image, so this costs a fraction of whole-image planes
+    (which :func:`brightness_planes` and :func:`keeps_texture` still compute, and the tests compare with).
+    """
+
+    def __init__(self, views: FloorViews, params: ShadowParams = ShadowParams()) -> None:
+        self.views = views
+        self.params = params
+        n, (w, h) = len(views.names), views.size
+        #: Per camera: the grey of the background's mean (OpenCV's BGR2GRAY) and its 3x3 box (OpenCV's blur, reflected
+        #: edges, floored at _BLACK), ``(C, H, W)`` float32.
+        self.lum_means = np.zeros((n, h, w), np.float32)
+        self.box_means = np.full((n, h, w), np.float32(_BLACK), np.float32)
+        #: The brightness ratio of frame to background over 3x3, ``(C, H W)`` float32, valid at in-between pixels only.
+        self.ratios = np.zeros((n, h * w), np.float32)
+        self._grey = np.empty((n, h * w), np.uint8)
+        self._rows_grey = np.empty((h, w), np.float32)
+        self._boxes = np.empty(4, np.int64)
+
+    def background_changed(self, camera: int, mean: npt.NDArray[np.float32], rows: npt.NDArray[np.uint8]) -> None:
+        """Camera ``camera``'s mean ``(H, W, 3)`` float32 changed on the rows flagged 1 in ``rows`` ``(H,)`` uint8:
+        recompute its brightness there (and the box's within a row of them); ``rows`` is cleared."""
+        changed = np.flatnonzero(rows)
+        if changed.size == 0:
+            return
+        lum = self.lum_means[camera]
+        if changed.size == rows.size:
+            cv2.cvtColor(mean, cv2.COLOR_BGR2GRAY, dst=lum)
+        else:  # the drift's stripes: full rows, as OpenCV computes them in the whole image
+            grey = self._rows_grey[:changed.size]
+            cv2.cvtColor(mean[changed], cv2.COLOR_BGR2GRAY, dst=grey)
+            lum[changed] = grey
+        _box_mean_kernel(lum, rows, self.box_means[camera])
+        rows[:] = 0
+
+    def resolve(self, labels: npt.NDArray[np.uint8], frames: Sequence[npt.NDArray[np.uint8]],
+                row_spans: Sequence[npt.NDArray[np.int32]], out: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+        """Decide the in-between pixels of ``labels`` ``(C, H, W)`` uint8 into ``out`` ``(C, H, W)`` uint8 (1 body, 0
+        shadow), which must already hold the rest (foreground 1, background 0); ``frames[c]`` ``(H, W, 3)`` uint8
+        C-contiguous, ``row_spans[c]`` ``(H, 2)`` int32 the columns (first, last + 1) of each row's in-between pixels
+        ((0, 0) if none; a wider span is fine). The backgrounds must be current (:meth:`background_changed`)."""
+        views, p = self.views, self.params
+        n, (w, h) = len(views.names), views.size
+        half = p.texture_window // 2
+        flat_labels = labels.reshape(n, -1)
+        greys = []
+        for c in range(n):
+            if not _span_box(row_spans[c], max(half, 1), w, self._boxes):
+                greys.append(None)
+                continue
+            y0, y1, x0, x1 = (int(v) for v in self._boxes)
+            grey = self._grey[c, :(y1 - y0) * (x1 - x0)].reshape(y1 - y0, x1 - x0)
+            cv2.cvtColor(frames[c][y0:y1, x0:x1], cv2.COLOR_BGR2GRAY, dst=grey)
+            _ratios_kernel(grey, y0, x0, self.box_means[c], labels[c], row_spans[c], self.ratios[c])
+            greys.append((grey, y0, x0))
+        for c in range(n):
+            if greys[c] is None:
+                continue
+            grey, y0, x0 = greys[c]
+            _vote_kernel(c, flat_labels, views.floor_pixel, views.far, views.wide, self.ratios, grey, y0, x0,
+                         self.lum_means[c].reshape(-1), row_spans[c], p.lit_erode_px // 2,
+                         float(p.ratio_tolerance), p.near_tolerance > 0, float(p.near_tolerance), half,
+                         float(p.texture_min_ncc), float(p.texture_min_var), out[c].reshape(-1))
+        return out
 
 
 def brightness_planes(frames: npt.NDArray[np.uint8], means: npt.NDArray[np.float32]
@@ -317,19 +388,17 @@ def keeps_texture(frame: npt.NDArray[np.uint8], mean: npt.NDArray[np.float32],
 
 
 @numba.njit(cache=True)
-def _keeps_texture_at(lum_frame, lum_mean, p, width, half, min_ncc, min_var):
-    """:func:`keeps_texture` at the one flat pixel p of the brightness planes (N,): the window is the
-    (2 half + 1) square around it, cut at the image's edges (OpenCV's blur reflects them instead, so the two differ
-    within ``half`` of an edge)."""
-    h = lum_frame.size // width
-    r, c = p // width, p % width
+def _keeps_texture_at(grey, y0, x0, lum_mean, r, c, width, height, half, min_ncc, min_var):
+    """:func:`keeps_texture` at the one pixel (r, c): ``grey`` the frame's 8-bit brightness over a box whose corner is
+    (y0, x0) and that holds the window, ``lum_mean`` (H W,) the background's; the window is the (2 half + 1) square
+    around the pixel, cut at the image's edges (OpenCV's blur reflects them instead, so the two differ within
+    ``half`` of an edge)."""
     sf = sb = sff = sbb = sfb = 0.0
     k = 0
-    for rr in range(max(r - half, 0), min(r + half + 1, h)):
+    for rr in range(max(r - half, 0), min(r + half + 1, height)):
         for cc in range(max(c - half, 0), min(c + half + 1, width)):
-            q = rr * width + cc
-            lf = float(lum_frame[q])
-            lb = float(lum_mean[q])
+            lf = float(grey[rr - y0, cc - x0])
+            lb = float(lum_mean[rr * width + cc])
             sf += lf
             sb += lb
             sff += lf * lf
@@ -345,6 +414,90 @@ def _keeps_texture_at(lum_frame, lum_mean, p, width, half, min_ncc, min_var):
     if cov > 0.0:
         return cov * cov > min_ncc * min_ncc * max(var_f * var_b, 0.0) if min_ncc > 0.0 else True
     return min_ncc < 0.0 and cov * cov < min_ncc * min_ncc * var_f * var_b
+
+
+@numba.njit(cache=True)
+def _span_box(row_span, margin, width, box):
+    """box = (y0, y1, x0, x1): the rows and columns of every row's span (first, stop) of ``row_span`` (H, 2), grown by
+    ``margin`` and cut at the image; False (box untouched) if every span is empty."""
+    h = row_span.shape[0]
+    y0, y1, x0, x1 = h, 0, width, 0
+    for r in range(h):
+        first, stop = row_span[r, 0], row_span[r, 1]
+        if stop > first:
+            y0 = min(y0, r)
+            y1 = r + 1
+            x0 = min(x0, first)
+            x1 = max(x1, stop)
+    if y1 == 0:
+        return False
+    box[0], box[1] = max(y0 - margin, 0), min(y1 + margin, h)
+    box[2], box[3] = max(x0 - margin, 0), min(x1 + margin, width)
+    return True
+
+
+@numba.njit(cache=True, inline="always")
+def _reflect(i, n):
+    """OpenCV's default border (BORDER_REFLECT_101) for an index at most one outside 0..n-1."""
+    if i < 0:
+        return min(1, n - 1)
+    if i >= n:
+        return max(n - 2, 0)
+    return i
+
+
+@numba.njit(cache=True)
+def _box_mean_kernel(lum_mean, rows_changed, box_mean):
+    """box_mean = max(3x3 box of lum_mean, _BLACK) (H, W) float32 on the rows whose 3x3 reaches a row flagged in
+    ``rows_changed`` (H,), with OpenCV's blur's arithmetic: a float64 sum (exact for these values) times 1/9."""
+    h, w = lum_mean.shape
+    black = np.float32(_BLACK)
+    for r in range(h):
+        up, down = _reflect(r - 1, h), _reflect(r + 1, h)
+        if rows_changed[up] == 0 and rows_changed[r] == 0 and rows_changed[down] == 0:
+            continue
+        for c in range(w):
+            left, right = _reflect(c - 1, w), _reflect(c + 1, w)
+            s = 0.0
+            for rr in (up, r, down):
+                s += float(lum_mean[rr, left]) + float(lum_mean[rr, c]) + float(lum_mean[rr, right])
+            v = np.float32(s * (1.0 / 9.0))
+            box_mean[r, c] = v if v > black else black
+
+
+@numba.njit(cache=True)
+def _ratios_kernel(grey, y0, x0, box_mean, codes, row_span, ratios):
+    """ratios[row W + col] = (3x3 box of the frame's brightness) / box_mean at the in-between pixels (code 1) of each
+    row's span, with OpenCV's blur and divide arithmetic; ``grey`` is the frame's 8-bit brightness over a box whose
+    corner is (y0, x0) and that reaches one pixel beyond every span (or the image's edge, reflected)."""
+    h, w = codes.shape
+    for r in range(h):
+        first, stop = row_span[r, 0], row_span[r, 1]
+        if stop <= first:
+            continue
+        up, down = _reflect(r - 1, h) - y0, _reflect(r + 1, h) - y0
+        mid = r - y0
+        for c in range(first, stop):
+            if codes[r, c] != 1:
+                continue
+            left, right = _reflect(c - 1, w) - x0, _reflect(c + 1, w) - x0
+            cc = c - x0
+            s = 0
+            for rr in (up, mid, down):
+                s += np.int64(grey[rr, left]) + np.int64(grey[rr, cc]) + np.int64(grey[rr, right])
+            ratios[r * w + c] = np.float32(s * (1.0 / 9.0)) / box_mean[r, c]
+
+
+@numba.njit(cache=True, inline="always")
+def _lit(labels_b, q, width, height, half):
+    """Camera b sees background over the (2 half + 1) square around its flat pixel q, the square cut at the image's
+    edges (the erosion with replicated edges of the labels' background)."""
+    r, c = q // width, q % width
+    for rr in range(max(r - half, 0), min(r + half + 1, height)):
+        for cc in range(max(c - half, 0), min(c + half + 1, width)):
+            if labels_b[rr * width + cc] != 0:
+                return False
+    return True
 
 
 @numba.njit(cache=True, inline="always")
@@ -365,34 +518,37 @@ def _wide_votes(a, p, labels, floor_pixel, wide, ratios, tolerance):
 
 
 @numba.njit(cache=True)
-def _vote_kernel(labels, lit, floor_pixel, far, wide, ratios, lum_frames, lum_means, width, tolerance,
+def _vote_kernel(a, labels, floor_pixel, far, wide, ratios, grey, y0, x0, lum_mean, row_span, lit_half, tolerance,
                  check_near, near_tolerance, half, min_ncc, min_var, out):
-    """out[a, p] = 1 for foreground, and for in-between pixels that another view sees as lit floor, or that are far
-    with no evidence of a shadow (texture kept, or a wide-angle view darkened alike); 0 otherwise.
+    """out[p] = 1 for the in-between pixels p of camera a (within each row's span of ``row_span`` (H, 2)) that another
+    view sees as lit floor, or that are far with no evidence of a shadow (texture kept, or a wide-angle view darkened
+    alike); 0 for the other in-between pixels; the rest of ``out`` (H W,) uint8 is not touched.
 
-    labels, lit, far, out (C, N) uint8; floor_pixel (C, C, N) int32; wide (C, C, N) uint8; ratios (C, N) float32
-    the brightness ratio of frame to background over 3x3; lum_frames, lum_means (C, N) float32 the brightness;
-    width: W of the images; the texture window is (2 half + 1) px."""
-    n, n_pixels = labels.shape
-    for a in range(n):
-        for p in range(n_pixels):
-            code = labels[a, p]
-            if code != 1:
-                out[a, p] = 1 if code == 2 else 0
+    labels, far (C, N) uint8; floor_pixel (C, C, N) int32; wide (C, C, N) uint8; ratios (C, N) float32 the brightness
+    ratio of frame to background over 3x3 (read at in-between pixels only); grey camera a's 8-bit brightness over a
+    box from (y0, x0) that holds every texture window; lum_mean (N,) its background's; "lit": background over the
+    (2 lit_half + 1) square; the texture window is (2 half + 1) px."""
+    n = labels.shape[0]
+    h = row_span.shape[0]
+    width = labels.shape[1] // h
+    for r in range(h):
+        for col in range(row_span[r, 0], row_span[r, 1]):
+            p = r * width + col
+            if labels[a, p] != 1:
                 continue
             body = False
             for b in range(n):
                 q = floor_pixel[a, b, p]
-                if q >= 0 and lit[b, q] != 0:
+                if q >= 0 and _lit(labels[b], q, width, h, lit_half):
                     body = True
                     break
             if not body and far[a, p] == 0 and check_near:
                 # near: wide-angle views that see the floor point in between but darkened otherwise show cloth
                 agree, disagree = _wide_votes(a, p, labels, floor_pixel, wide, ratios, near_tolerance)
                 body = disagree > agree
-            if not body and far[a, p] != 0 and not _keeps_texture_at(lum_frames[a], lum_means[a], p, width, half,
+            if not body and far[a, p] != 0 and not _keeps_texture_at(grey, y0, x0, lum_mean, r, col, width, h, half,
                                                                      min_ncc, min_var):
                 # far and no texture kept: cloth, unless a wide-angle view confirms a shadow
                 agree, _ = _wide_votes(a, p, labels, floor_pixel, wide, ratios, tolerance)
                 body = agree == 0
-            out[a, p] = 1 if body else 0
+            out[p] = 1 if body else 0
