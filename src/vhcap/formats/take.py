@@ -10,14 +10,19 @@ Layout::
 
 ``truth.npz`` (``format_version`` 1) holds:
 
-- ``joints`` (F, J, 3) world metres, ``joint_names`` = :data:`vhcap.JOINT_NAMES`;
+- ``joints`` (F, J, 3) world metres, ``joint_names`` = :data:`vhcap.JOINT_NAMES`, in one convention on every body
+  (:mod:`vhcap.synth.body`): hips, knees, ankles, shoulders, elbows and wrists are joint centres, the pelvis is the
+  mid-point of the hips, the head is the head's centre (the head ellipsoid's), the neck is the neck base;
 - ``fps``, ``init_frames`` (frames at the start in the init pose), ``camera_names``, ``image_size`` (width, height);
 - ``silhouettes`` np.packbits of the true (F, C, H, W) masks along the last axis; ``shadows`` likewise for the room
   pixels in the body's cast shadow; ``part_masks`` (F, C, 5, H, W/8) for the visible skin parts, ``part_names`` =
   :data:`vhcap.PART_NAMES`, ``part_centres`` (F, 5, 3);
 - the body's primitives per frame, ``capsules`` (F, Nc, 7) and ``ellipsoids`` (F, Ne, 15) with ``capsule_part`` /
   ``ellipsoid_part``, from which :func:`vhcap.synth.body.inside_body` gives the true occupancy of any voxel grid;
-- ``points`` / ``point_names`` (the extended skeleton), ``settings`` and ``body_shape`` (JSON).
+- ``points`` / ``point_names`` (the extended skeleton: the joints, then hand ends, toes and ``trunk_base``, where the
+  trunk hangs, a little above the pelvis; takes rendered before the convention had no ``trunk_base`` and their pelvis
+  there), ``settings`` (JSON, with ``body`` the body's name, :data:`vhcap.synth.bodies.BODY_NAMES`) and
+  ``body_shape`` (JSON of the :class:`vhcap.synth.body.BodyShape` the take shows).
 """
 
 from __future__ import annotations

@@ -3,7 +3,26 @@
 A pose is the world position of every point of the *extended* skeleton, ``ndarray of shape (X, 3)`` in metres, z up.
 The first 15 points are vhcap's joints (:data:`vhcap.JOINT_NAMES`, in that order); the rest only shape the hands and
 feet. Bone lengths belong to the body, not to the motion: motions are retargeted by bone *directions*
-(:func:`pose_from_directions`), so every take shows a person of the same, realistic size.
+(:func:`pose_from_directions`), so a take shows the person its settings name (:mod:`vhcap.synth.bodies`: the studio
+body of 1.73 m by default, people of other sizes and proportions, or the clip's own skeleton), whatever the clip's.
+
+The truth joints follow one convention, for built-in motions and BVH clips alike (``tests/test_bodies.py`` checks it
+on every standard body):
+
+- hips, knees, ankles, shoulders, elbows and wrists are **joint centres**: the ends of the limb capsules
+  (thigh = hip to knee, shin = knee to ankle, upper arm = shoulder to elbow, forearm = elbow to wrist). From a BVH
+  clip they are the clip's joints of those names (:func:`vhcap.synth.motions.bvh_points`);
+- the **head** is the head's centre, the centre of the head ellipsoid (and the head part's centre). From a BVH clip it
+  is halfway from the Head joint (the skull base) to its end site (the top of the head);
+- the **neck** is the neck base, the top of the torso's axis;
+- the **pelvis** is the mid-point of the hip joints, on the torso's axis.
+
+The skeleton's root is the extra point ``trunk_base``: the base of the trunk's axis, where the chest and abdomen hang,
+:attr:`BodyShape.hip_drop` above the pelvis (the hip joints hang from it at :data:`HIP_BONE_IN_TORSO`, slope 0.2
+downward: 1.86 cm on the studio body). It is what the studio called the pelvis before the convention, so the bodies
+it draws are those it always drew; the truth's ``joints`` carry the pelvis, ``points`` both. A BVH clip's hips root
+drives ``trunk_base`` when the clip is retargeted; a body built from the clip itself moves it onto the torso's axis
+above the clip's mid-hip (:func:`vhcap.synth.motions.reroot`).
 
 The body is drawn with two primitive kinds, stored per frame in ``truth.npz`` so that the true occupancy of any voxel
 grid can be computed (:func:`inside_body`):
@@ -22,20 +41,26 @@ import numpy.typing as npt
 
 from vhcap import JOINT_NAMES, PART_NAMES
 
-EXTRA_NAMES: tuple[str, ...] = ("l_hand_end", "r_hand_end", "l_toe", "r_toe")
+EXTRA_NAMES: tuple[str, ...] = ("l_hand_end", "r_hand_end", "l_toe", "r_toe", "trunk_base")
 POINT_NAMES: tuple[str, ...] = JOINT_NAMES + EXTRA_NAMES
 P = {name: i for i, name in enumerate(POINT_NAMES)}
 
-#: (child, parent) bones of the extended skeleton, in an order where every parent precedes its children.
+#: (child, parent) bones of the extended skeleton, from its root ``trunk_base``, in an order where every parent
+#: precedes its children.
 BONES: tuple[tuple[str, str], ...] = (
-    ("neck", "pelvis"), ("head", "neck"),
+    ("neck", "trunk_base"), ("head", "neck"),
     ("l_shoulder", "neck"), ("l_elbow", "l_shoulder"), ("l_wrist", "l_elbow"), ("l_hand_end", "l_wrist"),
     ("r_shoulder", "neck"), ("r_elbow", "r_shoulder"), ("r_wrist", "r_elbow"), ("r_hand_end", "r_wrist"),
-    ("l_hip", "pelvis"), ("l_knee", "l_hip"), ("l_ankle", "l_knee"), ("l_toe", "l_ankle"),
-    ("r_hip", "pelvis"), ("r_knee", "r_hip"), ("r_ankle", "r_knee"), ("r_toe", "r_ankle"),
+    ("l_hip", "trunk_base"), ("l_knee", "l_hip"), ("l_ankle", "l_knee"), ("l_toe", "l_ankle"),
+    ("r_hip", "trunk_base"), ("r_knee", "r_hip"), ("r_ankle", "r_knee"), ("r_toe", "r_ankle"),
+    ("pelvis", "trunk_base"),  # straight down the torso's axis to the mid-hip (set by motions.rigid_torso)
 )
 BONE_CHILD = np.array([P[c] for c, _ in BONES])
 BONE_PARENT = np.array([P[p] for _, p in BONES])
+
+#: The left hip bone's direction in the torso frame (the person's left, forward, up); the right one mirrors it. The
+#: mid-hip, the pelvis, then lies ``hip_half_width * 0.2 / sqrt(1.04)`` below the trunk's base.
+HIP_BONE_IN_TORSO = (1.0, 0.0, -0.2)
 
 #: Skin parts in :data:`vhcap.PART_NAMES` order; primitives carry label -1 for clothes.
 PART_INDEX = {name: i for i, name in enumerate(PART_NAMES)}
@@ -43,9 +68,13 @@ PART_INDEX = {name: i for i, name in enumerate(PART_NAMES)}
 
 @dataclass(frozen=True)
 class BodyShape:
-    """Bone lengths and limb radii in metres (an adult of about 1.73 m)."""
+    """Bone lengths and limb radii in metres (an adult of about 1.73 m); :mod:`vhcap.synth.bodies` builds others.
 
-    torso: float = 0.52  # pelvis (mid-hips) to neck base
+    The body's height (the top of the head over the floor, standing in the init pose) is
+    :func:`vhcap.synth.bodies.body_height`.
+    """
+
+    torso: float = 0.52  # trunk base to neck base (the pelvis, the mid-hip, is hip_drop lower on the same axis)
     neck_to_head: float = 0.15  # neck base to head centre
     shoulder_half_width: float = 0.185
     upper_arm: float = 0.29
@@ -67,6 +96,12 @@ class BodyShape:
     shin_radius: float = 0.052
     foot_radius: float = 0.035
 
+    @property
+    def hip_drop(self) -> float:
+        """How far the pelvis (the mid-hip) lies below the trunk's base, metres."""
+        a, b, c = HIP_BONE_IN_TORSO
+        return self.hip_half_width * -c / float(np.linalg.norm((a, b, c)))
+
     def bone_lengths(self) -> npt.NDArray[np.float64]:
         """Lengths of :data:`BONES`, ``ndarray of shape (len(BONES),)``."""
         by_child = {
@@ -78,10 +113,13 @@ class BodyShape:
             "l_hip": self.hip_half_width, "r_hip": self.hip_half_width,
             "l_knee": self.thigh, "r_knee": self.thigh,
             "l_ankle": self.shin, "r_ankle": self.shin,
-            "l_toe": self.foot, "r_toe": self.foot,
+            "l_toe": self.foot, "r_toe": self.foot, "pelvis": self.hip_drop,
         }
         return np.array([by_child[c] for c, _ in BONES])
 
+
+#: The studio body's foot (ankle to toe, m): the heel's place behind and below the ankle scales with a body's foot.
+STUDIO_FOOT = 0.15
 
 #: Albedo (B, G, R), 0..1: skin, and two clothes colours far from skin in hue.
 SKIN_BGR = (0.50, 0.63, 0.86)
@@ -96,16 +134,16 @@ def directions_of(points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.fl
 
 
 def pose_from_directions(
-    pelvis_in_world: npt.NDArray[np.float64], directions: npt.NDArray[np.float64], shape: BodyShape
+    trunk_base_in_world: npt.NDArray[np.float64], directions: npt.NDArray[np.float64], shape: BodyShape
 ) -> npt.NDArray[np.float64]:
-    """Chain bones of ``shape``'s lengths along ``directions``.
+    """Chain bones of ``shape``'s lengths along ``directions`` from the root, ``trunk_base``.
 
-    pelvis_in_world: ``(..., 3)``; directions: ``(..., len(BONES), 3)`` (normalised here). Returns ``(..., X, 3)``.
+    trunk_base_in_world: ``(..., 3)``; directions: ``(..., len(BONES), 3)`` (normalised here). Returns ``(..., X, 3)``.
     """
     directions = directions / np.maximum(np.linalg.norm(directions, axis=-1, keepdims=True), 1e-12)
     lengths = shape.bone_lengths()
-    points = np.zeros(pelvis_in_world.shape[:-1] + (len(POINT_NAMES), 3))
-    points[..., P["pelvis"], :] = pelvis_in_world
+    points = np.zeros(trunk_base_in_world.shape[:-1] + (len(POINT_NAMES), 3))
+    points[..., P["trunk_base"], :] = trunk_base_in_world
     for b, (child, parent) in enumerate(BONES):
         points[..., P[child], :] = points[..., P[parent], :] + lengths[b] * directions[..., b, :]
     return points
@@ -113,7 +151,7 @@ def pose_from_directions(
 
 def torso_frame(points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """``world_from_torso`` rotations ``(..., 3, 3)``: columns = the person's left, forward, up."""
-    up = points_in_world[..., P["neck"], :] - points_in_world[..., P["pelvis"], :]
+    up = points_in_world[..., P["neck"], :] - points_in_world[..., P["trunk_base"], :]
     up = up / np.linalg.norm(up, axis=-1, keepdims=True)
     left = (points_in_world[..., P["l_shoulder"], :] - points_in_world[..., P["r_shoulder"], :]
             + points_in_world[..., P["l_hip"], :] - points_in_world[..., P["r_hip"], :])
@@ -179,6 +217,7 @@ def dress(points_in_world: npt.NDArray[np.float64], shape: BodyShape,
     caps: list[tuple[np.ndarray, np.ndarray, float, tuple, int]] = []
     caps.append((p["neck"], p["neck"] + 0.55 * (p["head"] - p["neck"]), shape.neck_radius, shirt, -1))
     part_centres = np.zeros((len(PART_NAMES), 3))
+    foot_scale = shape.foot / STUDIO_FOOT  # exactly 1 for the studio body, so its heel stays where it always was
     for side in "lr":
         caps.append((p[f"{side}_shoulder"], p[f"{side}_elbow"], shape.upper_arm_radius, shirt, -1))
         caps.append((p[f"{side}_elbow"], p[f"{side}_wrist"], shape.forearm_radius, shirt, -1))
@@ -195,11 +234,11 @@ def dress(points_in_world: npt.NDArray[np.float64], shape: BodyShape,
         shin_dir /= np.linalg.norm(shin_dir)
         toe_dir = p[f"{side}_toe"] - p[f"{side}_ankle"]
         toe_dir /= np.linalg.norm(toe_dir)
-        heel = p[f"{side}_ankle"] + 0.045 * shin_dir - 0.04 * toe_dir
+        heel = p[f"{side}_ankle"] + (0.045 * foot_scale) * shin_dir - (0.04 * foot_scale) * toe_dir
         toe = p[f"{side}_toe"]
         caps.append((heel, toe, shape.foot_radius, skin, PART_INDEX[f"{side}_foot"]))
         part_centres[PART_INDEX[f"{side}_foot"]] = 0.5 * (heel + toe)
-    torso_axis = p["neck"] - p["pelvis"]
+    torso_axis = p["neck"] - p["trunk_base"]
     world_from_head = _frame_with_up(p["head"] - p["neck"], left)
     head_fwd, head_up = world_from_head[:, 1], world_from_head[:, 2]
     if clothing.hair == "long":
@@ -211,8 +250,8 @@ def dress(points_in_world: npt.NDArray[np.float64], shape: BodyShape,
     cap_part = np.array([k for *_, k in caps], np.int8)
 
     ells = [
-        (p["pelvis"] + 0.68 * torso_axis, world_from_torso, shape.chest_radii, shirt, -1),
-        (p["pelvis"] + 0.20 * torso_axis, world_from_torso, shape.abdomen_radii, trousers, -1),
+        (p["trunk_base"] + 0.68 * torso_axis, world_from_torso, shape.chest_radii, shirt, -1),
+        (p["trunk_base"] + 0.20 * torso_axis, world_from_torso, shape.abdomen_radii, trousers, -1),
         (p["head"], world_from_head, shape.head_radii, skin, PART_INDEX["head"]),
     ]
     part_centres[PART_INDEX["head"]] = p["head"]

@@ -23,6 +23,7 @@ from vhcap.synth.appearance import (
     SKIN_TONES,
     Appearance,
 )
+from vhcap.synth.bodies import BODIES, BODY_NAMES, BODY_NOTES, body_summary
 from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_take
 from vhcap.synth.motions import BUILTIN_MOTIONS
 from vhcap.synth.render import Light
@@ -76,10 +77,16 @@ def build_parser() -> argparse.ArgumentParser:
                "  vhcap-synth --look charcoal_navy --out dark --sheet\n"
                "  vhcap-synth --look dim_40 --trousers black --hair cap --camera webcam --out hard\n"
                "  vhcap-synth --list-looks\n"
+               "  vhcap-synth --body child --out child --sheet\n"
+               "  vhcap-synth --motion ../shared/data/bvh/131_01.bvh --body clip --out own\n"
+               "  vhcap-synth --list-bodies\n"
                "  vhcap-synth --sheet-only take\n\n"
                "appearance: --look picks a variant of the standard matrix (vhcap.synth.appearance.MATRIX; default\n"
                "studio, the studio as it always was); the other appearance flags change single items on top of it.\n"
-               "--light moves the base lamp; --light-dir other than default replaces that position.",
+               "--light moves the base lamp; --light-dir other than default replaces that position.\n\n"
+               "body: --body picks the person from the standard set (vhcap.synth.bodies.BODIES; default studio, the\n"
+               "1.73 m body every take had), or 'clip' with a BVH --motion: the clip's own skeleton (bone lengths the\n"
+               "median over its frames), played without retargeting. truth.npz stores the body's shape (body_shape).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--motion", default="mix", metavar="NAME|FILE.bvh",
@@ -123,6 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
                            "balance jitter, chroma noise, vignetting, inter-frame codec)")
     look.add_argument("--codec", choices=CODECS, default=None,
                       help="video codec: mjpg (.avi) or h264 (.mp4; MPEG-4 part 2 where OpenCV has no H.264 encoder)")
+    body = p.add_argument_group("body")
+    body.add_argument("--body", default="studio", metavar="NAME",
+                      help=f"the person: {_choices(BODY_NAMES)} (see --list-bodies; default: studio, 1.73 m); "
+                           "clip = the BVH motion's own skeleton, not retargeted")
+    body.add_argument("--list-bodies", action="store_true",
+                      help="list the standard bodies with their height and main dimensions, and exit")
     p.add_argument("--background-frames", type=int, default=40, help="frames of the empty studio (default: 40)")
     p.add_argument("--init-seconds", type=float, default=1.0, help="length of the init pose (default: 1 s)")
     p.add_argument("--bvh-unit", default=None, help="override the BVH file's detected unit (m, cm, mm, inch, cmu)")
@@ -149,6 +162,11 @@ def main(argv: list[str] | None = None) -> int:
             width = max(map(len, MATRIX))
             console.say("\n".join(f"{name:<{width}}  {MATRIX_NOTES[name]}" for name in MATRIX))
             return 0
+        if args.list_bodies:
+            console.say(_body_table())
+            return 0
+        if args.body not in BODY_NAMES:
+            return console.fail(f"--body: unknown body {args.body!r}; choose from {_choices(BODY_NAMES)}")
         if args.sheet_only is not None:
             png = args.sheet if isinstance(args.sheet, str) else args.sheet_only / "sheet.png"
             console.say(f"contact sheet: {contact_sheet(args.sheet_only, png, scale=args.sheet_scale)}")
@@ -173,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             motion=args.motion, size=args.size, fps=args.fps, frames=args.frames, n_cameras=args.cameras,
             seed=args.seed, init_seconds=args.init_seconds, background_frames=args.background_frames,
             noise=args.noise, exposure_drift=args.exposure_drift, light=light, bvh_unit=args.bvh_unit,
-            appearance=appearance_from_args(args),
+            appearance=appearance_from_args(args), body=args.body,
         )
         t0 = time.perf_counter()
         out = make_take(args.out, settings, progress=console.Progress(f"rendering {args.out}"))
@@ -184,6 +202,23 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, RuntimeError) as exc:
         return console.fail(str(exc))
     return 0
+
+
+def _body_table() -> str:
+    """The standard bodies, one a line: name, main dimensions in metres, and what they are."""
+    columns = (("height", "height"), ("shoulders", "shoulders"), ("hips", "hips"), ("leg", "leg"),
+               ("torso", "torso"), ("head", "head"), ("foot", "foot"), ("thigh_r", "thigh r"),
+               ("chest_depth", "chest d"), ("waist", "waist"))
+    width = max(map(len, BODIES))
+    lines = [f"{'body':<{width}}  " + "  ".join(f"{title:>9}" for _, title in columns) + "  (metres)"]
+    for name, shape in BODIES.items():
+        dims = body_summary(shape)
+        lines.append(f"{name:<{width}}  " + "  ".join(f"{dims[key]:9.3f}" for key, _ in columns)
+                     + f"  {BODY_NOTES[name]}")
+    lines.append(f"{'clip':<{width}}  the BVH motion's own skeleton (--motion FILE.bvh --body clip)")
+    lines.append("shoulders and hips: joint centres apart; leg: hip to ankle; torso: pelvis to neck base; head: its "
+                 "height; foot: ankle to toe; thigh r: thigh radius; chest d: chest depth; waist: abdomen width")
+    return "\n".join(lines)
 
 
 def appearance_from_args(args: argparse.Namespace) -> Appearance:

@@ -7,6 +7,7 @@ the person facing the front cameras (world -y; the person's left is then world +
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ import numpy.typing as npt
 from vhcap.formats import bvh as bvh_io
 from vhcap.synth.body import (
     BONES,
+    HIP_BONE_IN_TORSO,
     POINT_NAMES,
     BodyShape,
     P,
@@ -80,30 +82,82 @@ def _directions(
     return rigid_torso(d)
 
 
-#: Directions of the torso's own bones in the torso frame (the person's left, forward, up): the shoulders a little
-#: below the neck base, the hip joints below the pelvis centre.
-_TORSO_BONES = {"l_shoulder": (1.0, 0.0, -0.12), "r_shoulder": (-1.0, 0.0, -0.12),
-                "l_hip": (1.0, 0.0, -0.2), "r_hip": (-1.0, 0.0, -0.2)}
+#: Directions of a torso's own bones in the torso frame (the person's left, forward, up), by bone (child) name.
+TorsoBones = Mapping[str, tuple[float, float, float]]
+
+#: The studio's torso bones: the shoulders a little below the neck base, the hip joints below the trunk's base (so the
+#: pelvis, their mid-point, lies :attr:`~vhcap.synth.body.BodyShape.hip_drop` below it on the torso's axis).
+STUDIO_TORSO_BONES: TorsoBones = {"l_shoulder": (1.0, 0.0, -0.12), "r_shoulder": (-1.0, 0.0, -0.12),
+                                  "l_hip": HIP_BONE_IN_TORSO,
+                                  "r_hip": (-HIP_BONE_IN_TORSO[0], HIP_BONE_IN_TORSO[1], HIP_BONE_IN_TORSO[2])}
+_SHOULDER_BONES = ("l_shoulder", "r_shoulder")
 
 
-def rigid_torso(directions: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Make the shoulders and hips hang rigidly on the torso, ``(..., len(BONES), 3)`` bone directions.
-
-    A real pelvis and shoulder girdle barely change shape; BVH clips retargeted by direction would otherwise carry
-    the source skeleton's proportions (and the init blend would reshape the torso). The torso frame is the neck bone
-    (up) and the mean left-right direction of the clip's shoulders and hips, made orthogonal to it.
-    """
-    d = directions.copy()
+def _torso_axes(d: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], ...]:
+    """The torso frame of bone directions ``(..., len(BONES), 3)``: the neck bone (up) and the mean left-right
+    direction of the shoulders and hips, made orthogonal to it; returns (left, forward, up), each ``(..., 3)``."""
     up = d[..., BONE_INDEX["neck"], :]
     left = (d[..., BONE_INDEX["l_shoulder"], :] - d[..., BONE_INDEX["r_shoulder"], :]
             + d[..., BONE_INDEX["l_hip"], :] - d[..., BONE_INDEX["r_hip"], :])
     left = left - np.sum(left * up, axis=-1, keepdims=True) * up
     left /= np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-12)
     forward = np.cross(left, up)  # (left, forward, up) right-handed: left = up x forward
-    for bone, (a, b, c) in _TORSO_BONES.items():
+    return left, forward, up
+
+
+def rigid_torso(directions: npt.NDArray[np.float64], torso_bones: TorsoBones | None = None) -> npt.NDArray[np.float64]:
+    """Make the shoulders and hips hang rigidly on the torso, ``(..., len(BONES), 3)`` bone directions.
+
+    A real pelvis and shoulder girdle barely change shape; BVH clips retargeted by direction would otherwise carry
+    the source skeleton's proportions (and the init blend would reshape the torso). The torso frame is the neck bone
+    (up) and the mean left-right direction of the clip's shoulders and hips, made orthogonal to it. The bones hang as
+    :data:`STUDIO_TORSO_BONES`, but for the shoulders ``torso_bones`` gives (a body built from a clip has its own,
+    :func:`torso_bones_of`); the hips always hang the same way, so the pelvis, straight down the torso's axis, is their
+    mid-point.
+    """
+    table = dict(STUDIO_TORSO_BONES)
+    if torso_bones is not None:
+        if set(torso_bones) - set(_SHOULDER_BONES):
+            raise ValueError(f"torso_bones may give the shoulders' directions only, got {', '.join(torso_bones)}")
+        table.update(torso_bones)
+    d = directions.copy()
+    left, forward, up = _torso_axes(d)
+    d[..., BONE_INDEX["pelvis"], :] = -up
+    for bone, (a, b, c) in table.items():
         v = a * left + b * forward + c * up
         d[..., BONE_INDEX[bone], :] = v / np.linalg.norm(v, axis=-1, keepdims=True)
     return d
+
+
+def reroot(points_in_world: npt.NDArray[np.float64], drop: float) -> npt.NDArray[np.float64]:
+    """Poses ``(..., X, 3)`` with the trunk's base moved to the studio's place: ``drop`` metres above the pelvis (the
+    mid-point of the hips), on the line from there to the neck base. A BVH clip's hips root sits wherever its skeleton
+    put it (a CMU skeleton's some 10 cm above its hip joints)."""
+    points = points_in_world.copy()
+    mid_hip = 0.5 * (points[..., P["l_hip"], :] + points[..., P["r_hip"], :])
+    up = points[..., P["neck"], :] - mid_hip
+    up /= np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
+    points[..., P["pelvis"], :] = mid_hip
+    points[..., P["trunk_base"], :] = mid_hip + drop * up
+    return points
+
+
+def torso_bones_of(points_in_world: npt.NDArray[np.float64]) -> dict[str, tuple[float, float, float]]:
+    """The shoulder bones of a skeleton's poses ``(F, X, 3)`` (for :func:`rigid_torso`): each one's median direction
+    in the torso frame, made left-right symmetric (so that :func:`rigid_torso` leaves the torso frame where it was)."""
+    d = directions_of(points_in_world)
+    left, forward, up = _torso_axes(d)
+    frame = np.stack([left, forward, up], axis=-2)  # (F, 3, 3): rows are the torso axes
+    local = {bone: np.median(np.einsum("fij,fj->fi", frame, d[:, BONE_INDEX[bone]]), axis=0)
+             for bone in _SHOULDER_BONES}
+    bones: dict[str, tuple[float, float, float]] = {}
+    for kind in ("shoulder",):
+        mirror = np.array([-1.0, 1.0, 1.0])
+        mean = 0.5 * (local[f"l_{kind}"] + mirror * local[f"r_{kind}"])
+        mean /= np.linalg.norm(mean)
+        bones[f"l_{kind}"] = tuple(float(v) for v in mean)
+        bones[f"r_{kind}"] = tuple(float(v) for v in mirror * mean)
+    return bones
 
 
 def _stand_on_floor(poses: npt.NDArray[np.float64], shape: BodyShape) -> npt.NDArray[np.float64]:
@@ -112,14 +166,18 @@ def _stand_on_floor(poses: npt.NDArray[np.float64], shape: BodyShape) -> npt.NDA
     return poses
 
 
-def init_pose(shape: BodyShape, *, pelvis_xy: tuple[float, float] = (0.0, 0.0)) -> npt.NDArray[np.float64]:
+def init_pose(shape: BodyShape, *, pelvis_xy: tuple[float, float] = (0.0, 0.0),
+              torso_bones: TorsoBones | None = None) -> npt.NDArray[np.float64]:
     """METHOD.md's init pose: facing the front cameras, legs together, arms spread horizontally sideways.
 
-    The legs stand a few degrees apart so that the feet show as two regions in the front views.
+    The legs stand a few degrees apart so that the feet show as two regions in the front views. ``pelvis_xy`` places
+    the trunk's base (above the pelvis); ``torso_bones``: see :func:`rigid_torso`.
     """
     dirs = _directions(
         arms={s: (0.0, 0.0, 0.0, UP) for s in "lr"}, legs={s: (0.0, 3.0, 0.0) for s in "lr"}
     )
+    if torso_bones is not None:
+        dirs = rigid_torso(dirs, torso_bones)
     pose = pose_from_directions(np.array([pelvis_xy[0], pelvis_xy[1], 1.0]), dirs, shape)
     return _stand_on_floor(pose, shape)
 
@@ -213,6 +271,10 @@ _SCHEMES: tuple[dict[str, tuple[str, ...]], ...] = (
 )
 
 
+#: The body points a clip must have joints for: the trunk's base is the clip's hips root, the scheme's "pelvis".
+_MAPPED_POINTS = tuple(n for n in POINT_NAMES if n != "trunk_base")
+
+
 def _source_indices(names: tuple[str, ...], source: str) -> dict[str, int]:
     lookup = {n.split(":")[-1].lower(): i for i, n in enumerate(names)}
     best: dict[str, int] = {}
@@ -223,37 +285,57 @@ def _source_indices(names: tuple[str, ...], source: str) -> dict[str, int]:
                 if c.lower() in lookup:
                     found[point] = lookup[c.lower()]
                     break
-        if len(found) == len(POINT_NAMES):
+        if len(found) == len(_MAPPED_POINTS):
             return found
         if len(found) > len(best):
             best = found
-    missing = sorted(set(POINT_NAMES) - set(best))
+    missing = sorted(set(_MAPPED_POINTS) - set(best))
     raise ValueError(
         f"{source}: cannot map the skeleton onto the body: no joint found for {', '.join(missing)} "
         f"(the file has {', '.join(names)})"
     )
 
 
+def bvh_points(path: str | Path, *, unit: str | float | None = None) -> tuple[npt.NDArray[np.float64], float]:
+    """A BVH clip's joints mapped onto the body's points: ``(F, X, 3)`` world metres (z up, the clip's own place and
+    heading) at the clip's frames, and its frame time in seconds.
+
+    Hips, knees and ankles are the clip's joints of those names (:data:`_SCHEMES`), the pelvis their mid-point and the
+    trunk's base the clip's hips root; the head is the centre of the head, halfway from the Head joint (the skull base)
+    to its end site (the top), where the clip has that end site. Units and up axis as :func:`motion_from_bvh`.
+    """
+    clip = bvh_io.read_bvh(path)
+    world = bvh_io.world_positions(clip, unit=unit)  # (F, J, 3) metres, z up
+    idx = _source_indices(clip.names, str(path))
+    idx["trunk_base"] = idx["pelvis"]
+    src = world[:, [idx[name] for name in POINT_NAMES], :]
+    src[:, P["pelvis"]] = 0.5 * (src[:, P["l_hip"]] + src[:, P["r_hip"]])
+    head_end = [j for j in range(len(clip.names)) if clip.parents[j] == idx["head"] and clip.is_end_site[j]]
+    if head_end:  # the Head joint sits at the skull base; the head's centre is halfway to the top
+        src[:, P["head"]] = 0.5 * (world[:, idx["head"]] + world[:, head_end[0]])
+    return src, float(clip.frame_time)
+
+
 def motion_from_bvh(
     path: str | Path, fps: float, shape: BodyShape, *, unit: str | float | None = None,
-    max_travel: float = 1.4, n_frames: int | None = None,
+    max_travel: float = 1.4, n_frames: int | None = None, torso_bones: TorsoBones | None = None,
+    trunk_drop: float | None = None,
 ) -> npt.NDArray[np.float64]:
     """Retarget a BVH clip onto ``shape`` by bone directions, resampled to ``fps``.
 
     Units and up axis come from the file (:func:`vhcap.formats.bvh.detect_units`, :func:`vhcap.formats.bvh.detect_up_axis`) unless
     ``unit`` is given. The clip is turned about z so that the person faces the front cameras on average, centred on the
     capture volume, its horizontal travel shrunk to at most ``max_travel`` metres (feet then slide a little) and put on
-    the floor (lowest sole over the clip at the floor; jumps stay jumps).
+    the floor (lowest sole over the clip at the floor; jumps stay jumps). The shoulders and hips hang on the torso as
+    ``torso_bones`` say (:func:`rigid_torso`). The clip's hips root drives the trunk's base, unless ``trunk_drop``
+    moves that base this far above the clip's mid-hip first (:func:`reroot`). A body built from the clip itself
+    (:func:`vhcap.synth.bodies.body_from_bvh`, with its torso bones and ``trunk_drop=shape.hip_drop``) is driven
+    without retargeting: its bones are the clip's.
     """
-    clip = bvh_io.read_bvh(path)
-    world = bvh_io.world_positions(clip, unit=unit)  # (F, J, 3) metres, z up
-    idx = _source_indices(clip.names, str(path))
-    src = world[:, [idx[name] for name in POINT_NAMES], :]
-    head_end = [j for j in range(len(clip.names)) if clip.parents[j] == idx["head"] and clip.is_end_site[j]]
-    if head_end:  # the Head joint sits at the skull base; the head's centre is halfway to the top
-        src[:, P["head"]] = 0.5 * (world[:, idx["head"]] + world[:, head_end[0]])
-
-    t_src = np.arange(clip.n_frames) * clip.frame_time
+    src, frame_time = bvh_points(path, unit=unit)
+    if trunk_drop is not None:
+        src = reroot(src, trunk_drop)
+    t_src = np.arange(len(src)) * frame_time
     total = int(np.floor(t_src[-1] * fps + 1e-9)) + 1
     if n_frames is not None:
         total = min(total, n_frames)
@@ -279,14 +361,14 @@ def motion_from_bvh(
             for a, b in (("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("r_hip", "r_knee"), ("r_knee", "r_ankle"))
         )) / 2.0)
 
-    pelvis = pos[:, P["pelvis"]] * ((shape.thigh + shape.shin) / leg_length(pos))
+    pelvis = pos[:, P["trunk_base"]] * ((shape.thigh + shape.shin) / leg_length(pos))
     lo, hi = pelvis[:, :2].min(axis=0), pelvis[:, :2].max(axis=0)
     pelvis[:, :2] -= 0.5 * (lo + hi)
     travel = float((hi - lo).max())
     if travel > max_travel:
         log.warning("%s: the clip travels %.2f m; shrinking its horizontal path to %.2f m", path, travel, max_travel)
         pelvis[:, :2] *= max_travel / travel
-    poses = pose_from_directions(pelvis, rigid_torso(directions_of(pos)), shape)
+    poses = pose_from_directions(pelvis, rigid_torso(directions_of(pos), torso_bones), shape)
     poses[..., 2] -= sole_height(poses, shape).min() - FLOOR_CLEARANCE
     return poses
 
@@ -304,22 +386,23 @@ def _slerp(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], w: float) -> 
 
 def with_init(
     motion: npt.NDArray[np.float64], fps: float, shape: BodyShape, *, init_seconds: float = 1.0,
-    blend_seconds: float = 1.0,
+    blend_seconds: float = 1.0, torso_bones: TorsoBones | None = None,
 ) -> tuple[npt.NDArray[np.float64], int]:
     """Prepend ``init_seconds`` of the init pose and blend smoothly into ``motion``.
 
     The blend turns each bone's direction (slerp with a smoothstep weight, so at an even angular speed) and moves the
     pelvis while the motion already plays, so nothing jumps. Returns the poses and the number of frames that are exactly the init pose.
+    ``torso_bones``: the body's (:func:`rigid_torso`), the same as the motion was made with.
     """
     n_init = max(1, int(np.ceil(init_seconds * fps)))
     n_blend = max(1, int(round(blend_seconds * fps)))
-    start = init_pose(shape, pelvis_xy=tuple(motion[0, P["pelvis"], :2]))
+    start = init_pose(shape, pelvis_xy=tuple(motion[0, P["trunk_base"], :2]), torso_bones=torso_bones)
     init_dirs = directions_of(start)
     blended = motion.copy()
     for f in range(min(n_blend, len(motion))):
         w = float(_smooth01((f + 1) / (n_blend + 1)))
-        dirs = rigid_torso(_slerp(init_dirs, directions_of(motion[f]), w))
-        pelvis = (1 - w) * start[P["pelvis"]] + w * motion[f, P["pelvis"]]
+        dirs = rigid_torso(_slerp(init_dirs, directions_of(motion[f]), w), torso_bones)
+        pelvis = (1 - w) * start[P["trunk_base"]] + w * motion[f, P["trunk_base"]]
         blended[f] = pose_from_directions(pelvis, dirs, shape)
     # Never push the feet through the floor where the blend lowered them.
     low = sole_height(blended, shape)

@@ -6,7 +6,8 @@ board lies on the floor beside the person, and the room's walls are papered with
 structure, as a real studio's does.
 
 What the person wears, the lighting, the floor and the camera model come from the take's
-:class:`~vhcap.synth.appearance.Appearance`; the default is the studio as it always was, pixel for pixel.
+:class:`~vhcap.synth.appearance.Appearance`, and the person's size and proportions from its body
+(:mod:`vhcap.synth.bodies`); the defaults are the studio as it always was, pixel for pixel.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy.typing as npt
 from vhcap import CAMERA_FPS, JOINT_NAMES, PART_NAMES
 from vhcap.calib import Camera, Rig, save_rig
 from vhcap.formats import take as take_io
-from vhcap.synth import motions
+from vhcap.synth import bodies, motions
 from vhcap.synth.appearance import (
     CLOTH_BGR,
     HAIR_BGR,
@@ -197,14 +198,37 @@ class TakeSettings:
     light: Light = field(default_factory=Light)
     bvh_unit: str | None = None
     appearance: Appearance = field(default_factory=Appearance)
+    #: The person (:data:`vhcap.synth.bodies.BODIES`), or "clip": a BVH motion's own skeleton, not retargeted.
+    body: str = "studio"
+
+    def __post_init__(self) -> None:
+        if self.body not in bodies.BODY_NAMES:
+            raise ValueError(f"TakeSettings.body: unknown body {self.body!r}; "
+                             f"choose from {', '.join(bodies.BODY_NAMES)}")
+        if self.body == "clip" and self.motion in motions.BUILTIN_MOTIONS:
+            raise ValueError(f"TakeSettings.body 'clip' is a BVH clip's own skeleton, but the motion {self.motion!r} "
+                             f"is built in; give a .bvh motion or a standard body ({', '.join(bodies.BODIES)})")
 
     def lamps(self) -> tuple[Light, ...]:
         """The lamps the take is lit with."""
         return self.appearance.lighting.lamps(self.light)
 
 
-def take_poses(settings: TakeSettings, shape: BodyShape) -> tuple[npt.NDArray[np.float64], int]:
-    """Poses of the whole take (init pose, blend, motion) and the number of init frames."""
+def take_body(settings: TakeSettings) -> bodies.Body:
+    """The body the take shows (``settings.body``)."""
+    return bodies.body_for(settings.body, motion=settings.motion, unit=settings.bvh_unit)
+
+
+def take_poses(
+    settings: TakeSettings, shape: BodyShape | None = None, *, body: bodies.Body | None = None,
+) -> tuple[npt.NDArray[np.float64], int]:
+    """Poses of the whole take (init pose, blend, motion) and the number of init frames.
+
+    The person is ``body`` (:func:`take_body`), else ``shape`` on the studio's torso bones, else ``settings.body``.
+    """
+    if body is None:
+        body = take_body(settings) if shape is None else bodies.Body("given", shape)
+    shape, torso_bones = body.shape, body.torso_bones
     if settings.motion in motions.BUILTIN_MOTIONS:
         n = settings.frames if settings.frames is not None else int(round(9.0 * settings.fps))
         motion = motions.procedural_motion(settings.motion, settings.fps, n, shape)
@@ -214,8 +238,11 @@ def take_poses(settings: TakeSettings, shape: BodyShape) -> tuple[npt.NDArray[np
             raise ValueError(
                 f"motion {settings.motion!r} is neither a built-in ({', '.join(motions.BUILTIN_MOTIONS)}) nor a file"
             )
-        motion = motions.motion_from_bvh(path, settings.fps, shape, unit=settings.bvh_unit, n_frames=settings.frames)
-    return motions.with_init(motion, settings.fps, shape, init_seconds=settings.init_seconds)
+        own = body.name == "clip"  # the clip's own skeleton: its trunk's base moved as the body was built
+        motion = motions.motion_from_bvh(path, settings.fps, shape, unit=settings.bvh_unit, n_frames=settings.frames,
+                                         torso_bones=torso_bones, trunk_drop=shape.hip_drop if own else None)
+    return motions.with_init(motion, settings.fps, shape, init_seconds=settings.init_seconds,
+                             torso_bones=torso_bones)
 
 
 def look_clothing(look: Look) -> Clothing:
@@ -331,10 +358,16 @@ def _video_path(folder: Path, camera: str, model: CameraModel) -> Path:
 
 
 def make_take(
-    out_dir: str | Path, settings: TakeSettings = TakeSettings(), *, shape: BodyShape = BodyShape(),
+    out_dir: str | Path, settings: TakeSettings = TakeSettings(), *, shape: BodyShape | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
-    """Render a take folder (see :mod:`vhcap.formats.take` for its layout) and return its path."""
+    """Render a take folder (see :mod:`vhcap.formats.take` for its layout) and return its path.
+
+    The person is ``settings.body``; ``shape`` gives another body instead (only with the default body, "studio", so
+    that the settings never name a body the take does not show).
+    """
+    if shape is not None and settings.body != "studio":
+        raise ValueError(f"make_take: give the body as TakeSettings.body ({settings.body!r}) or as shape=, not both")
     out = Path(out_dir)
     w, h = settings.size
     if w < 32 or h < 24 or w % 8:
@@ -346,7 +379,9 @@ def make_take(
     t0 = time.perf_counter()
     appearance = settings.appearance
     rig = studio_rig(settings.size, settings.n_cameras)
-    poses, n_init = take_poses(settings, shape)
+    body = take_body(settings) if shape is None else bodies.Body("given", shape)
+    shape = body.shape
+    poses, n_init = take_poses(settings, body=body)
     lamps = settings.lamps()
     views = trace_studio(rig, lamps, floor=appearance.floor)
     clothing = look_clothing(appearance.look)
@@ -430,7 +465,7 @@ def studio_version() -> str:
     import hashlib
 
     h = hashlib.sha256()
-    for name in ("appearance.py", "body.py", "motions.py", "render.py", "studio.py"):
+    for name in ("appearance.py", "bodies.py", "body.py", "motions.py", "render.py", "studio.py"):
         h.update((Path(__file__).parent / name).read_bytes())
     return h.hexdigest()[:12]
 
@@ -450,8 +485,9 @@ def cached_take(settings: TakeSettings, directory: str | Path | None = None) -> 
     import shutil
 
     key = hashlib.sha256(json.dumps(asdict(settings), sort_keys=True, default=str).encode()).hexdigest()[:12]
-    out = Path(directory if directory is not None else user_cache()) / f"{settings.motion.replace('/', '_')}-{settings.size[0]}x{settings.size[1]}-" \
-                            f"{studio_version()}-{key}"
+    body = "" if settings.body == "studio" else f"{settings.body}-"
+    out = Path(directory if directory is not None else user_cache()) / f"{settings.motion.replace('/', '_')}-{body}" \
+                            f"{settings.size[0]}x{settings.size[1]}-{studio_version()}-{key}"
     if not (out / "truth.npz").is_file():
         tmp = out.with_name(out.name + ".partial")
         shutil.rmtree(tmp, ignore_errors=True)
