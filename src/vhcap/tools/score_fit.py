@@ -163,7 +163,8 @@ def score_user(take, processed: UserPath | None = None) -> list[Row]:
                         "median" if j == 0 else ""))
     rows.append(Row("user_fps", processed.frames_per_second, "fps",
                     f"{processed.n_frames} frames, videos in to files out, this machine "
-                    f"({processed.seconds['total']:.1f} s)"))
+                    f"({processed.seconds['total']:.1f} s; a first run after an install or a change to a kernel "
+                    f"includes compiling it)"))
     return rows
 
 
