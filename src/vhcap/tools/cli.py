@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import platform
 import sys
+import textwrap
 from pathlib import Path
 
 from vhcap import __version__, console
@@ -42,16 +43,18 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--json", action="store_true", help="print the figures as JSON rows")
     pr = sub.add_parser(
         "process", help="recorded videos to a skeleton, offline, in one process",
-        description="The offline path for videos recorded beforehand (as FreeMoCap and Pose2Sim users work): in one "
-                    "process, segment every camera's frames against its empty studio (shadows told from cloth by the "
-                    "other views), carve the visual hull of all cameras on the capture server's grid over the rig's "
-                    "capture box, track head, hands and feet (the offline FeatureTracker: identities from the 3D "
-                    "tracks, swap checks), write OUT/recording.npz (as vhcap-server would, at the videos' frame "
-                    "rate), then fit the two-layer skeleton to it as vhcap-fit does: OUT/body.toml (the body "
-                    "measured from the init pose), OUT/joints.npz (world metres, vhcap's 15 joints, a validity "
-                    "mask), OUT/pose.bvh (Y up, centimetres, Frame Time 1/fps) and OUT/fit.rrd (rerun). The person "
-                    "starts in the init pose (facing cam_0 and cam_1, arms spread sideways) and holds it for a "
-                    "moment. Exit code 2 for bad input, 1 when a stage refuses the take (it says why).",
+        description=textwrap.fill(
+            "The offline path for videos recorded beforehand (as FreeMoCap and Pose2Sim users work): in one "
+            "process, segment every camera's frames against its empty studio (shadows told from cloth by the "
+            "other views), carve the visual hull of all cameras on the capture server's grid over the rig's "
+            "capture box, track head, hands and feet (the offline FeatureTracker: identities from the 3D "
+            "tracks, swap checks), write OUT/recording.npz (as vhcap-server would, at the videos' frame "
+            "rate), then fit the two-layer skeleton to it as vhcap-fit does: OUT/body.toml (the body "
+            "measured from the init pose), OUT/joints.npz (world metres, vhcap's 15 joints, a validity "
+            "mask), OUT/pose.bvh (Y up, centimetres, Frame Time 1/fps) and OUT/fit.rrd (rerun). The person "
+            "starts in the init pose (facing the rig's first two cameras, legs together, arms spread "
+            "sideways) and holds it for a moment. Exit code 2 for bad input, 1 when a stage refuses the "
+            "take (it says why).", 100),
         epilog="the take folder:\n"
                "  TAKE/rig.toml                   the calibrated cameras (vhcap-calib; aniposelib's TOML layout)\n"
                "  TAKE/videos/<camera>.avi        one video per camera of rig.toml, by its name (.mp4, .mkv, .mov\n"

@@ -124,7 +124,8 @@ UserPath = Processed | Exception
 
 def user_path(take) -> UserPath:
     """:func:`vhcap.tools.process.process_take` on ``take`` (into a scratch folder, without fit.rrd; the files are gone
-    afterwards, the arrays kept), or the ``ValueError`` with which a stage refused it (an ``ImportError``: an optional dependency missing)."""
+    afterwards, the arrays kept), or the ``ValueError`` with which a stage refused it (an ``ImportError``: an optional
+    dependency missing)."""
     with tempfile.TemporaryDirectory(prefix="vhcap-process-eval-") as tmp:
         try:
             # track_take looked up here, at the call: the tests stand a truth-fed tracker in for it.
