@@ -203,7 +203,7 @@ def test_ratios_kernel_is_brightness_planes_at_the_in_between_pixels(seed):
     _, want = brightness_planes(frames, means)
     lum_mean = cv2.cvtColor(means[0], cv2.COLOR_BGR2GRAY)
     box_mean = np.empty((h, w), np.float32)
-    _box_mean_kernel(lum_mean, np.ones(h, np.uint8), box_mean)
+    _box_mean_kernel(lum_mean, np.ones(h, np.uint8), box_mean, np.empty(w))
     spans = _spans_of(codes)
     box = np.zeros(4, np.int64)
     assert _span_box(spans, 1, w, box)
@@ -232,13 +232,13 @@ def test_background_brightness_follows_the_rows_that_changed():
 
     box = np.full((h, w), -1.0, np.float32)
     rows = np.ones(h, np.uint8)
-    _box_mean_kernel(lum, rows, box)
+    _box_mean_kernel(lum, rows, box, np.empty(w))
     np.testing.assert_allclose(box, whole(lum), rtol=1e-6)
     for changed in ([0], [h - 1], [3, 11], list(range(2, h, 6))):
         lum[changed] = rng.uniform(0, 200, (len(changed), w))
         rows = np.zeros(h, np.uint8)
         rows[changed] = 1
-        _box_mean_kernel(lum, rows, box)
+        _box_mean_kernel(lum, rows, box, np.empty(w))
         np.testing.assert_allclose(box, whole(lum), rtol=1e-6)
 
 

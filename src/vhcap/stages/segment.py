@@ -249,6 +249,7 @@ class Segmenter:
             self._alpha_lo, self._alpha_hi = (float(v) for v in p.shadow_brightness)
         self._drift = (1.0 - (1.0 - p.drift_rate) ** p.drift_every) if p.drift_rate > 0 else 0.0
         self._scratch = np.empty((h, w), np.uint8)
+        self._range_buffer = np.empty((2, w))
         self._row_flags = np.empty(h, np.uint8)
         self._row_span = np.empty((h, 2), np.int32)
         self._codes = np.empty((h, w), np.uint8)
@@ -339,11 +340,11 @@ class Segmenter:
             # fills a fraction of the box (whose corners reach any stray blob), so both passes follow each row's
             # span of the nearby 1s instead of the box. Outside the spans the coverage is 0, as it is in the box.
             y0, y1 = max(r0 - 3, 0), min(r1 + 3, h)
-            _rows_between_kernel(mask, self._ones_span)
+            _rows_between_kernel(mask[r0:r1], self._ones_span[r0:r1])  # the other rows' spans are not read
             for k, span in ((4, self._cover_span), (3, self._smooth_span), (2, self._mask_span)):
                 _grown_spans_kernel(self._ones_span, k, r0, r1, y0, y1, span)
-            _outline_kernel(frame, self.mean, mask, self._coverage, self._ones_span, self._cover_span, y0, y1,
-                            _EDGE_REACH, _EDGE_MIN_SIN2, _EDGE_MIN_CONTRAST2)
+            _outline_kernel(frame, self.mean, mask, self._coverage, self._ones_span, r0, r1, self._cover_span, y0,
+                            y1, _EDGE_REACH, _EDGE_MIN_SIN2, _EDGE_MIN_CONTRAST2)
             _smooth_threshold_kernel(self._coverage, self._smoothed, self._smooth_span, self._mask_span,
                                      self._edge_weights[0], self._edge_weights[1], float(p.edge_alpha), mask, y0, y1)
             r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
@@ -388,7 +389,7 @@ class Segmenter:
             _drift_kernel(frame, codes, self.mean, self._drift, first, p.drift_every)
             self._mean_rows_changed[first::p.drift_every] = 1
             _stripe_ranges_kernel(self.mean, self.sigma, float(p.tau_lower), float(p.tau_upper), self.ranges, first,
-                                  p.drift_every)
+                                  p.drift_every, self._range_buffer)
         _codes_to_mask(codes, out)
         self.frames_seen += 1
         # the next frame's gain is measured where this one was background: keep the samples' codes (not the image's)
@@ -586,25 +587,38 @@ def _range(mu, t, strict):
 
 
 @numba.njit(cache=True, inline="always")
-def _row_ranges(mean, sigma, tau_lower, tau_upper, ranges, base, n):
+def _row_ranges(mean, sigma, tau_lower, tau_upper, ranges, base, n, buf):
     """Ranges of the flat pixels base .. base + n - 1 from the flat (3 N) mean and floored sigma (the upper ones only
-    if ``ranges`` has 12 planes). Channel by channel (not pixel by pixel): that loop order runs twice as fast."""
-    for c in range(3):
-        for k in range(ranges.shape[0] // 6):
-            tau = tau_lower if k == 0 else tau_upper
-            at = 2 * c + 6 * k
-            strict = k == 0  # background: strictly within tau_lower sigma; not foreground: within tau_upper sigma
-            for q in range(n):
-                p = base + q
-                lo, width = _range(float(mean[3 * p + c]), tau * float(sigma[3 * p + c]), strict)
-                ranges[at, p] = lo
-                ranges[at + 1, p] = width
+    if ``ranges`` has 12 planes). Channel by channel (not pixel by pixel): that loop order runs twice as fast; and
+    each channel's mean and threshold are first copied out of the interleaved pixels into ``buf`` (2, K) float64,
+    K pixels at a time, so that the range's loop runs over contiguous arrays and vectorises (measured 2.5x faster
+    again)."""
+    size = buf.shape[1]
+    for start in range(0, n, size):
+        count = min(size, n - start)
+        first = base + start
+        for c in range(3):
+            for k in range(ranges.shape[0] // 6):
+                tau = tau_lower if k == 0 else tau_upper
+                at = 2 * c + 6 * k
+                strict = k == 0  # background: strictly within tau_lower sigma; not foreground: within tau_upper sigma
+                for q in range(count):
+                    p = first + q
+                    buf[0, q] = float(mean[3 * p + c])
+                    buf[1, q] = tau * float(sigma[3 * p + c])
+                lo_plane = ranges[at, first: first + count]
+                width_plane = ranges[at + 1, first: first + count]
+                for q in range(count):
+                    lo, width = _range(buf[0, q], buf[1, q], strict)
+                    lo_plane[q] = lo
+                    width_plane[q] = width
 
 
 @numba.njit(cache=True)
 def _ranges_kernel(mean, sigma, tau_lower, tau_upper, ranges):
     """ranges (12 or 6, N) from mean and sigma (H, W, 3), N = H W."""
-    _row_ranges(mean.reshape(-1), sigma.reshape(-1), tau_lower, tau_upper, ranges, 0, ranges.shape[1])
+    buf = np.empty((2, 1024))
+    _row_ranges(mean.reshape(-1), sigma.reshape(-1), tau_lower, tau_upper, ranges, 0, ranges.shape[1], buf)
 
 
 # The kernels are serial on purpose: written branch-free over flat arrays, LLVM vectorises them and they run at
@@ -665,8 +679,10 @@ def _rows_between_kernel(codes, row_span):
 
 @numba.njit(cache=True)
 def _hue_kernel(frame, mean, cos2_hue, hue_min2, alpha_lo, alpha_hi, codes, row_span):
-    """The in-between pixels (code 1) become shadow (1) or foreground (2) by the hue and brightness tests; computed
-    branch-free on every pixel of each row's span of in-between pixels (vectorised), kept where the code is 1."""
+    """The in-between pixels (code 1) become shadow (1) or foreground (2) by the hue and brightness tests, within each
+    row's span of in-between pixels. Only the code-1 pixels are computed: with a webcam's noise they are a quarter
+    of the spans' pixels, and skipping the rest ran faster than the span's branch-free vectorised form (measured
+    0.095 against 0.114 ms at 640x480)."""
     h, w = codes.shape
     f = frame.reshape(-1)
     m = mean.reshape(-1)
@@ -674,8 +690,10 @@ def _hue_kernel(frame, mean, cos2_hue, hue_min2, alpha_lo, alpha_hi, codes, row_
     for row in range(h):
         first, stop = row_span[row, 0], row_span[row, 1]
         base = row * w + first
-        for q in range(stop - first):  # not range(base, ...): LLVM does not vectorise that form
+        for q in range(stop - first):
             p = base + q
+            if code[p] != 1:
+                continue
             m0, m1, m2 = float(m[3 * p]), float(m[3 * p + 1]), float(m[3 * p + 2])
             i0, i1, i2 = float(f[3 * p]), float(f[3 * p + 1]), float(f[3 * p + 2])
             dot = i0 * m0 + i1 * m1 + i2 * m2
@@ -685,8 +703,8 @@ def _hue_kernel(frame, mean, cos2_hue, hue_min2, alpha_lo, alpha_hi, codes, row_
             # angle > tau_hue (dot >= 0 for colours) and |I|^2 sin^2(angle) = (ni2 nb2 - dot^2) / nb2 > hue_min^2
             hue = (dot2 < cos2_hue * ni2 * nb2) & (ni2 * nb2 - dot2 > hue_min2[p] * nb2)
             brightness = (nb2 > 0.0) & ((dot < alpha_lo * nb2) | (dot > alpha_hi * nb2))
-            k = code[p]
-            code[p] = k + np.uint8((k == 1) & (hue | brightness))
+            if hue or brightness:
+                code[p] = 2
 
 
 @numba.njit(cache=True)
@@ -761,14 +779,14 @@ def _drift_kernel(frame, codes, mean, drift, first_row, row_step):
 
 
 @numba.njit(cache=True)
-def _stripe_ranges_kernel(mean, sigma, tau_lower, tau_upper, ranges, first_row, row_step):
+def _stripe_ranges_kernel(mean, sigma, tau_lower, tau_upper, ranges, first_row, row_step, buf):
     """Recompute the ranges of rows first_row, first_row + row_step, ... (all their pixels: unchanged means give
-    the same ranges back)."""
+    the same ranges back); ``buf`` (2, K) float64 is scratch."""
     h, w = mean.shape[0], mean.shape[1]
     m = mean.reshape(-1)
     s = sigma.reshape(-1)
     for row in range(first_row, h, row_step):
-        _row_ranges(m, s, tau_lower, tau_upper, ranges, row * w, w)
+        _row_ranges(m, s, tau_lower, tau_upper, ranges, row * w, w, buf)
 
 
 @numba.njit(cache=True)
@@ -804,11 +822,12 @@ def _grown_spans_kernel(ones_span, k, r0, r1, y0, y1, span):
 
 
 @numba.njit(cache=True)
-def _outline_kernel(frame, mean, mask, coverage, ones_span, cover_span, y0, y1, reach, min_sin2, min_contrast2):
+def _outline_kernel(frame, mean, mask, coverage, ones_span, r0, r1, cover_span, y0, y1, reach, min_sin2,
+                    min_contrast2):
     """Foreground coverage in rows y0..y1-1 of ``coverage`` (H, W) float32, on each row's columns ``cover_span`` (H, 2)
     (first, last + 1; cut at the width here): the mask's 0/1, except on its outline, where it is estimated. The
     outline is looked for within a column of the 1s of the row and its two neighbours (``ones_span``, each row's
-    1s), where every outline pixel is; ``cover_span`` must hold those columns.
+    1s, all of them in rows r0..r1-1), where every outline pixel is; ``cover_span`` must hold those columns.
 
     An outline pixel (one with a 4-neighbour of the other value) mixes the foreground colour F, sampled ``reach`` px
     further inside, with the background B: the model's mean at the pixel scaled by the brightness ratio seen
@@ -824,7 +843,7 @@ def _outline_kernel(frame, mean, mask, coverage, ones_span, cover_span, y0, y1, 
         for c in range(cover_span[r, 0], min(cover_span[r, 1], w)):
             cov[c] = m[c]
         lo, hi = w, 0
-        for rr in range(max(r - 1, 0), min(r + 2, h)):
+        for rr in range(max(r - 1, r0), min(r + 2, r1)):
             if ones_span[rr, 1] > ones_span[rr, 0]:
                 lo = min(lo, ones_span[rr, 0])
                 hi = max(hi, ones_span[rr, 1])

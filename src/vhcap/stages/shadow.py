@@ -297,6 +297,7 @@ class ShadowTest:
         self._grey = np.empty((n, h * w), np.uint8)
         self._rows_grey = np.empty((h, w), np.float32)
         self._boxes = np.empty(4, np.int64)
+        self._column_sums = np.empty(w)
 
     def background_changed(self, camera: int, mean: npt.NDArray[np.float32], rows: npt.NDArray[np.uint8]) -> None:
         """Camera ``camera``'s mean ``(H, W, 3)`` float32 changed on the rows flagged 1 in ``rows`` ``(H,)`` uint8:
@@ -311,7 +312,7 @@ class ShadowTest:
             grey = self._rows_grey[:changed.size]
             cv2.cvtColor(mean[changed], cv2.COLOR_BGR2GRAY, dst=grey)
             lum[changed] = grey
-        _box_mean_kernel(lum, rows, self.box_means[camera])
+        _box_mean_kernel(lum, rows, self.box_means[camera], self._column_sums)
         rows[:] = 0
 
     def resolve(self, labels: npt.NDArray[np.uint8], frames: Sequence[npt.NDArray[np.uint8]],
@@ -447,22 +448,24 @@ def _reflect(i, n):
 
 
 @numba.njit(cache=True)
-def _box_mean_kernel(lum_mean, rows_changed, box_mean):
+def _box_mean_kernel(lum_mean, rows_changed, box_mean, column_sums):
     """box_mean = max(3x3 box of lum_mean, _BLACK) (H, W) float32 on the rows whose 3x3 reaches a row flagged in
-    ``rows_changed`` (H,), with OpenCV's blur's arithmetic: a float64 sum (exact for these values) times 1/9."""
+    ``rows_changed`` (H,), with OpenCV's blur's arithmetic: a float64 sum (exact for these values, so in any order)
+    times 1/9; edges reflected. ``column_sums`` (W,) float64 is scratch."""
     h, w = lum_mean.shape
     black = np.float32(_BLACK)
+    left, right = _reflect(-1, w), _reflect(w, w)
     for r in range(h):
         up, down = _reflect(r - 1, h), _reflect(r + 1, h)
         if rows_changed[up] == 0 and rows_changed[r] == 0 and rows_changed[down] == 0:
             continue
         for c in range(w):
-            left, right = _reflect(c - 1, w), _reflect(c + 1, w)
-            s = 0.0
-            for rr in (up, r, down):
-                s += float(lum_mean[rr, left]) + float(lum_mean[rr, c]) + float(lum_mean[rr, right])
+            column_sums[c] = float(lum_mean[up, c]) + float(lum_mean[r, c]) + float(lum_mean[down, c])
+        row = box_mean[r]
+        for c in range(w):
+            s = column_sums[left if c == 0 else c - 1] + column_sums[c] + column_sums[right if c == w - 1 else c + 1]
             v = np.float32(s * (1.0 / 9.0))
-            box_mean[r, c] = v if v > black else black
+            row[c] = v if v > black else black
 
 
 @numba.njit(cache=True)
