@@ -35,7 +35,7 @@ SEGMENT = [f"tests/test_segment.py::{name}" for name in (
     "test_labels_agree_exactly_with_the_reference", "test_range_ends_are_exact_on_ties",
     "test_ranges_match_trying_every_value", "test_drift_update_agrees_with_the_reference",
     "test_component_filter_agrees_with_scipy", "test_gain_samples_kernel_matches_numpy",
-    "test_outline_refinement_kernels_match_the_whole_image_reference")]
+    "test_outline_refinement_kernels_match_the_whole_image_reference", "test_row_spans_kernel_matches_numpy")]
 SHADOW = [f"tests/test_shadow.py::{name}" for name in (
     "test_vote_kernel_matches_the_plain_loop", "test_kernel_texture_test_is_the_whole_image_one_away_from_edges",
     "test_hull_refiner_kernels_match_plain_loops", "test_ratios_kernel_is_brightness_planes_at_the_in_between_pixels",

@@ -466,6 +466,25 @@ def test_outline_refinement_kernels_match_the_whole_image_reference(seed):
     assert (seg.clean(np.zeros((h, w), np.uint8), frame) == 0).all()
 
 
+def test_row_spans_kernel_matches_numpy():
+    from vhcap.stages.segment import _rows_between_kernel
+
+    rng = np.random.default_rng(8)
+    codes = rng.choice(3, (40, 37), p=[0.9, 0.03, 0.07]).astype(np.uint8)
+    codes[0] = 0
+    codes[1] = 2  # foreground only: no span
+    codes[2, :] = 0
+    codes[2, 0] = codes[2, -1] = 1  # both ends
+    codes[3, :] = 0
+    codes[3, 17] = 1  # one pixel
+    spans = np.full((40, 2), -1, np.int32)
+    _rows_between_kernel(codes, spans)
+    for r, row in enumerate(codes):
+        cols = np.flatnonzero(row == 1)
+        assert tuple(spans[r]) == ((cols[0], cols[-1] + 1) if cols.size else (0, 0)), r
+    assert tuple(spans[2]) == (0, 37) and tuple(spans[3]) == (17, 18) and tuple(spans[1]) == (0, 0)
+
+
 def test_views_segmenter_keeps_the_background_brightness_current(tiny_take):
     # Drift (a stripe of rows a frame), a folded gain and a relearned jump all change the means: the shadow test's
     # brightness of each background must follow them (OpenCV's grey and 3x3 blur of the current mean).
