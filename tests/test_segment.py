@@ -323,10 +323,16 @@ def test_component_filter_agrees_with_scipy(seed, value, eight, holes_only):
     assert not np.array_equal(expected, mask), "the case must change something"
     h, w = mask.shape
     n = h * ((w + 1) // 2) + 1
-    got = mask.copy()
-    _drop_small_components(got, value, eight, below, holes_only, 0, h, 0, w, np.empty((n, 3), np.int32),
-                           np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.uint8))
-    np.testing.assert_array_equal(got, expected)
+    whole_rows = np.array([[0, w]] * h, np.int32)
+    spans = whole_rows.copy()  # the spans of the value's pixels (what the blobs' pass is given): the same result
+    for r, row in enumerate(mask):
+        cols = np.flatnonzero(row == value)
+        spans[r] = (cols[0], cols[-1] + 1) if cols.size else (0, 0)
+    for row_span in (whole_rows, spans):
+        got = mask.copy()
+        _drop_small_components(got, value, eight, below, holes_only, 0, h, 0, w, row_span, np.empty((n, 3), np.int32),
+                               np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.uint8))
+        np.testing.assert_array_equal(got, expected)
 
 
 def test_blobs_and_holes_by_size_with_the_border_rule():

@@ -273,6 +273,8 @@ class Segmenter:
         self._cover_span = np.empty((h, 2), np.int32)
         self._smooth_span = np.empty((h, 2), np.int32)
         self._mask_span = np.empty((h, 2), np.int32)
+        self._whole_rows = np.zeros((h, 2), np.int32)
+        self._whole_rows[:, 1] = w
         self.frames_seen = 0
         # gain samples: a sparse grid of about 1500 pixels (a median of that many ratios is good to ~0.1 %)
         step = max(3, int(math.sqrt(h * w / 1500)))
@@ -351,15 +353,16 @@ class Segmenter:
             if r1 <= r0:
                 return mask
         if p.min_blob_px > 1:
-            _drop_small_components(mask, 1, True, p.min_blob_px, False, r0, r1, c0, c1, self._cc_runs,
-                                   self._cc_parent, self._cc_area, self._cc_edge)
+            _rows_between_kernel(mask[r0:r1], self._ones_span[r0:r1])
+            _drop_small_components(mask, 1, True, p.min_blob_px, False, r0, r1, c0, c1, self._ones_span,
+                                   self._cc_runs, self._cc_parent, self._cc_area, self._cc_edge)
             r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
             if r1 <= r0:
                 return mask
         if p.max_hole_px > 1:
             # background pixels on the box's border are connected to the outside: those components are no holes
-            _drop_small_components(mask, 0, False, p.max_hole_px, True, r0, r1, c0, c1, self._cc_runs,
-                                   self._cc_parent, self._cc_area, self._cc_edge)
+            _drop_small_components(mask, 0, False, p.max_hole_px, True, r0, r1, c0, c1, self._whole_rows,
+                                   self._cc_runs, self._cc_parent, self._cc_area, self._cc_edge)
         return mask
 
     def _frame_in(self, frame: np.ndarray) -> np.ndarray:
@@ -971,10 +974,13 @@ def _join(parent, a, b):
 
 
 @numba.njit(cache=True)
-def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1, runs, parent, area, edge):
+def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1, row_span, runs, parent, area,
+                           edge):
     """Flip the pixels of every connected component of ``value`` pixels inside the box (rows r0..r1-1, cols
     c0..c1-1) that has fewer than ``below`` pixels; 8- or 4-connected. With ``holes_only``, components touching the
-    box's border are kept.
+    box's border are kept. Each row r is scanned on the columns row_span[r] = (first, last + 1) only (``row_span``
+    (H, 2) int32), which must hold all its ``value`` pixels in the box: the 1s' spans for the blobs (a fraction of
+    the box, whose corners reach every stray blob), whole rows for the holes.
 
     Labels runs, not pixels (union-find over the runs of each row joined to the overlapping runs of the row above),
     so the cost is one pass over the box plus a little per run. ``runs`` (K, 3) int32 (row, start, end),
@@ -985,13 +991,14 @@ def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1
     reach = 1 if eight else 0  # 8-connected runs also touch diagonally
     for r in range(r0, r1):
         first = n
-        c = c0
-        while c < c1:
+        c = max(c0, row_span[r, 0])
+        stop = min(c1, row_span[r, 1])
+        while c < stop:
             if mask[r, c] != value:
                 c += 1
                 continue
             start = c
-            while c < c1 and mask[r, c] == value:
+            while c < stop and mask[r, c] == value:
                 c += 1
             runs[n, 0], runs[n, 1], runs[n, 2] = r, start, c
             parent[n] = n

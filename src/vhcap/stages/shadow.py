@@ -510,6 +510,8 @@ def _wide_votes(a, p, labels, floor_pixel, wide, ratios, tolerance):
     agree = 0
     disagree = 0
     for b in range(labels.shape[0]):
+        if b == a:  # the diagonal of the tables is NOT_SEEN: not read (a plane less to fetch)
+            continue
         q = floor_pixel[a, b, p]
         if q < 0 or wide[a, b, p] == 0 or labels[b, q] != 1:
             continue
@@ -527,7 +529,7 @@ def _vote_kernel(a, labels, floor_pixel, far, wide, ratios, grey, y0, x0, lum_me
     view sees as lit floor, or that are far with no evidence of a shadow (texture kept, or a wide-angle view darkened
     alike); 0 for the other in-between pixels; the rest of ``out`` (H W,) uint8 is not touched.
 
-    labels, far (C, N) uint8; floor_pixel (C, C, N) int32; wide (C, C, N) uint8; ratios (C, N) float32 the brightness
+    labels, far (C, N) uint8; floor_pixel (C, C, N) int32 (its diagonal is not read); wide (C, C, N) uint8; ratios (C, N) float32 the brightness
     ratio of frame to background over 3x3 (read at in-between pixels only); grey camera a's 8-bit brightness over a
     box from (y0, x0) that holds every texture window; lum_mean (N,) its background's; "lit": background over the
     (2 lit_half + 1) square; the texture window is (2 half + 1) px."""
@@ -541,6 +543,8 @@ def _vote_kernel(a, labels, floor_pixel, far, wide, ratios, grey, y0, x0, lum_me
                 continue
             body = False
             for b in range(n):
+                if b == a:
+                    continue
                 q = floor_pixel[a, b, p]
                 if q >= 0 and _lit(labels[b], q, width, h, lit_half):
                     body = True
@@ -549,9 +553,10 @@ def _vote_kernel(a, labels, floor_pixel, far, wide, ratios, grey, y0, x0, lum_me
                 # near: wide-angle views that see the floor point in between but darkened otherwise show cloth
                 agree, disagree = _wide_votes(a, p, labels, floor_pixel, wide, ratios, near_tolerance)
                 body = disagree > agree
-            if not body and far[a, p] != 0 and not _keeps_texture_at(grey, y0, x0, lum_mean, r, col, width, h, half,
-                                                                     min_ncc, min_var):
-                # far and no texture kept: cloth, unless a wide-angle view confirms a shadow
+            if not body and far[a, p] != 0:
+                # far and no texture kept: cloth, unless a wide-angle view confirms a shadow (asked first: it is
+                # the cheaper test, and either one keeps the shadow)
                 agree, _ = _wide_votes(a, p, labels, floor_pixel, wide, ratios, tolerance)
-                body = agree == 0
+                body = agree == 0 and not _keeps_texture_at(grey, y0, x0, lum_mean, r, col, width, h, half, min_ncc,
+                                                            min_var)
             out[p] = 1 if body else 0
