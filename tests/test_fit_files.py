@@ -10,7 +10,16 @@ import numpy as np
 import pytest
 
 from vhcap import JOINT_NAMES
-from vhcap.fitter.body import BodyDims, BodyError, format_body, read_body, write_body
+from vhcap.fitter.body import (
+    BodyDims,
+    BodyError,
+    apply_fixed,
+    fixed_fields,
+    format_body,
+    read_body,
+    read_body_file,
+    write_body,
+)
 from vhcap.fitter.skeleton import (
     BONE_NAMES,
     FILE_FROM_WORLD,
@@ -33,13 +42,44 @@ def test_body_toml_round_trip(tmp_path):
     assert "# test body" in path.read_text()
 
 
+def test_body_toml_keeps_uncertainty_and_source(tmp_path):
+    body = BodyDims()
+    path = tmp_path / "body.toml"
+    write_body(path, body, uncertainty={"thigh": 0.004, "height": float("nan")}, sources={"thigh": "refined"})
+    read, uncertainty, sources = read_body_file(path)
+    assert read == body and uncertainty == {"thigh": 0.004} and sources == {"thigh": "refined"}
+
+
+def test_body_toml_version_1_still_reads(tmp_path):
+    """A body.toml of the previous release (format_version 1, no head_top) reads; head_top follows the stature."""
+    fields = {k: v for k, v in BodyDims().as_dict().items() if k != "head_top"}
+    text = "format_version = 1\n[body]\n" + "".join(f"{k} = {v!r}\n" for k, v in fields.items())
+    (tmp_path / "old.toml").write_text(text)
+    body = read_body(tmp_path / "old.toml")
+    assert body.thigh == BodyDims().thigh
+    assert body.head_top == pytest.approx(0.065 * body.height)
+
+
+def test_fixed_dimensions_apply_by_name():
+    body = BodyDims()
+    fixed = apply_fixed(body, {"leg": 1.0, "height": 1.9})
+    assert fixed.thigh + fixed.shin == pytest.approx(1.0) and fixed.height == 1.9
+    assert fixed.thigh / fixed.leg == pytest.approx(body.thigh / body.leg)
+    assert fixed_fields({"leg": 1.0, "height": 1.9}) == {"thigh", "shin", "height"}
+    with pytest.raises(BodyError, match="no dimension 'knee'"):
+        apply_fixed(body, {"knee": 0.5})
+
+
 @pytest.mark.parametrize("edit, message", [
-    (lambda t: t.replace("format_version = 1", "format_version = 2"), "format_version"),
+    (lambda t: t.replace("format_version = 2", "format_version = 3"), "format_version"),
     (lambda t: t.replace("[body]", "[bodies]"), r"no \[body\]"),
     (lambda t: "\n".join(ln for ln in t.splitlines() if not ln.startswith("thigh ")), "missing thigh"),
     (lambda t: t.replace("shin = 0.42\n", "shin = -0.42\n"), "shin must be positive"),
     (lambda t: t + "elbow = 1.0\n", "unknown fields elbow"),
-    (lambda t: t.replace("torso = 0.52\n", "torso = 'long'\n"), "torso must be a finite number"),
+    (lambda t: t.replace("torso = 0.539\n", "torso = 'long'\n"), "torso must be a finite number"),
+    (lambda t: t + "[uncertainty]\nthigh = -0.01\n", r"\[uncertainty\] thigh must be"),
+    (lambda t: t + "[source]\nthigh = 'guessed'\n", r"\[source\] thigh must be one of"),
+    (lambda t: t + "[source]\nknee = 'rule'\n", r"\[source\] has unknown fields knee"),
     (lambda t: t + "[[[", "not TOML"),
 ])
 def test_body_toml_refusals_name_the_file_and_field(tmp_path, edit, message):

@@ -120,7 +120,11 @@ def true_body_motion():
     poses, n_init = with_init(procedural_motion("squat", 15.0, 30, shape), 15.0, shape, init_seconds=0.2,
                               blend_seconds=0.4)
     occupancies, features = body_frames(poses, shape, grid)
-    return grid, occupancies, features, poses[:, : len(JOINT_NAMES)], n_init, shape
+    joints = poses[:, : len(JOINT_NAMES)].copy()
+    # vhcap's convention: the pelvis joint is the hips' mid-point (the synthetic skeleton's own sits 2 cm above)
+    joints[:, JOINT_NAMES.index("pelvis")] = 0.5 * (joints[:, JOINT_NAMES.index("l_hip")]
+                                                    + joints[:, JOINT_NAMES.index("r_hip")])
+    return grid, occupancies, features, joints, n_init, shape
 
 
 def _fit(grid, body, occupancies, features, params):
@@ -133,7 +137,8 @@ def test_body_estimate_from_the_init_pose_is_close_to_the_true_body(true_body_mo
     body = estimate_body(features[:n_init], occupancies[:n_init], grid)
     assert abs(body.arm - (shape.upper_arm + shape.forearm)) < 0.03
     assert abs(body.leg - (shape.thigh + shape.shin)) < 0.03
-    assert abs(body.torso + body.neck_to_head - shape.torso - shape.neck_to_head) < 0.03
+    head_over_pelvis = joints[0, JOINT_NAMES.index("head"), 2] - joints[0, JOINT_NAMES.index("pelvis"), 2]
+    assert abs(body.torso + body.neck_to_head - head_over_pelvis) < 0.03
     assert abs(body.shoulder_half_width - shape.shoulder_half_width) < 0.04
 
 

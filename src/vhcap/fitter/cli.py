@@ -34,7 +34,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recording", nargs="?", type=Path, help="recording.npz written by vhcap-server")
     p.add_argument("--out", type=Path, default=Path("fit"), help="output folder (default: fit)")
     p.add_argument("--body", type=Path, help="body.toml with the body dimensions (default: estimated from the init "
-                                             "pose)")
+                                             "pose, then refined from the motion)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=METRES", dest="fixed",
+                   help="fix one body dimension you measured, e.g. --set height=1.82 --set leg=0.93 (repeatable; "
+                        "leg is hip joint to ankle, arm shoulder joint to wrist; any field of body.toml's [body]); "
+                        "the rest is estimated around it")
+    p.add_argument("--no-refine", action="store_true",
+                   help="keep the init pose's body: do not refine the hip height, the shoulder and hip widths and "
+                        "the splits of the legs and arms from the motion (a few seconds)")
     p.add_argument("--init-frames", type=int, default=None,
                    help="frames of the init pose at the start (default: from the recording, else detected)")
     p.add_argument("--samples", type=int, default=d.layer2.samples, help=f"layer-2 volume samples per limb "
@@ -80,6 +87,17 @@ def main(argv: list[str] | None = None) -> int:
                            exponent=args.exponent, bent_ratio=args.bent_ratio))
     except ValueError as exc:
         return console.fail(str(exc))
+    fixed: dict[str, float] = {}
+    for item in args.fixed:
+        name, sep, value = item.partition("=")
+        try:
+            fixed[name.strip()] = float(value)
+        except ValueError:
+            return console.fail(f"--set {item!r}: expected NAME=METRES, e.g. --set height=1.82")
+        if not sep or not 0 < fixed[name.strip()] < 3:
+            return console.fail(f"--set {item!r}: expected NAME=METRES with 0 < METRES < 3, e.g. --set height=1.82")
+    if fixed and args.body is not None:
+        return console.fail("--set and --body: give the whole body in body.toml, or fix single dimensions, not both")
     if args.init_frames is not None and args.init_frames < 1:
         return console.fail(f"--init-frames must be at least 1, got {args.init_frames}")
     path = args.recording
@@ -100,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             return console.fail(f"{path}: the recording has no frames")
         body = read_body(args.body) if args.body is not None else None
         fit = fit_recording(recording, body=body, params=params, init_frames=args.init_frames,
-                            progress=console.Progress("fitting"), fps=args.fps)
+                            progress=console.Progress("fitting"), fps=args.fps, refine=not args.no_refine,
+                            fixed=fixed, refine_progress=console.Progress("body from the motion"))
         paths = write_outputs(args.out, fit, recording, bvh_unit=0.01 if args.bvh_unit == "cm" else 1.0,
                               rerun=not args.no_rrd)
     except ValueError as exc:

@@ -14,7 +14,7 @@ Outputs in the folder given (METHOD.md step 11):
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -22,9 +22,10 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap import JOINT_NAMES, PART_NAMES
-from vhcap.fitter.body import BodyDims, detect_init_frames, estimate_body, write_body
+from vhcap.fitter.body import BodyDims, BodyEstimate, detect_init_frames, estimate_body_report, write_body
 from vhcap.fitter.fit import FitParams, FitResult, Fitter
 from vhcap.fitter.layer2 import LIMB_NAMES
+from vhcap.fitter.refine import RefineParams, refine_body
 from vhcap.fitter.skeleton import rest_skeleton, to_bvh
 from vhcap.fitter.view import write_rrd
 from vhcap.formats.bvh import write_bvh
@@ -55,6 +56,8 @@ class FitOutput:
     torso_angles: npt.NDArray[np.float64]  # (F, 3)
     features: npt.NDArray[np.float64]  # (F, 5, 3)
     fps_source: str = ""  # where ``fps`` came from (see recording_fps)
+    body_uncertainty: dict = field(default_factory=dict)  # field -> 1 sd, metres
+    body_sources: dict = field(default_factory=dict)  # field -> vhcap.fitter.body.SOURCES
 
 
 def _is_rate(value) -> bool:
@@ -85,10 +88,17 @@ def recording_fps(recording: Recording, fps: float | None = None) -> tuple[float
     return rate, "the server's trigger intervals (no camera rate recorded)"
 
 
-def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int | None = None
-                        ) -> tuple[BodyDims, int]:
+def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int | None = None, *,
+                        fixed: dict[str, float] | None = None) -> tuple[BodyDims, int]:
     """The body estimated from the recording's init-pose frames, and their count (from the recording's settings,
     else detected: :func:`vhcap.fitter.body.detect_init_frames`)."""
+    estimate, init_frames = init_body_of(recording, grid, init_frames, fixed=fixed)
+    return estimate.body, init_frames
+
+
+def init_body_of(recording: Recording, grid: VoxelGrid, init_frames: int | None = None, *,
+                 fixed: dict[str, float] | None = None) -> tuple[BodyEstimate, int]:
+    """:func:`body_from_recording` with the estimate's uncertainties and sources."""
     feats = recording["features3d"]
     if init_frames is None:
         given = recording.settings.get("init_frames")
@@ -100,28 +110,45 @@ def body_from_recording(recording: Recording, grid: VoxelGrid, init_frames: int 
         h = recording.hull(f, out=scratch)
         if h is not None:
             hulls.append(h.copy())
-    return estimate_body(feats[:init_frames], hulls, grid), init_frames
+    return estimate_body_report(feats[:init_frames], hulls, grid, fixed=fixed), init_frames
 
 
 def fit_recording(recording: Recording, *, body: BodyDims | None = None, params: FitParams | None = None,
                   init_frames: int | None = None, progress: Callable[[int, int], None] | None = None,
-                  frames: slice | None = None, fps: float | None = None) -> FitOutput:
-    """Fit every frame of ``recording`` (or ``frames``); the body is estimated from the init pose unless given. The
-    frame rate (the motion filter's, and the BVH's frame time) is :func:`recording_fps`'s."""
+                  frames: slice | None = None, fps: float | None = None, refine: RefineParams | bool = True,
+                  fixed: dict[str, float] | None = None,
+                  refine_progress: Callable[[int, int], None] | None = None) -> FitOutput:
+    """Fit every frame of ``recording`` (or ``frames``); the body is estimated from the init pose unless given, and
+    then refined from the motion (:mod:`vhcap.fitter.refine`; ``refine=False`` skips it, a
+    :class:`~vhcap.fitter.refine.RefineParams` tunes it). ``fixed``: body values the user measured, kept as given.
+    The frame rate (the motion filter's, and the BVH's frame time) is :func:`recording_fps`'s."""
     grid = recording.grid
     fps, fps_source = recording_fps(recording, fps)
     log.info("%s: %g fps, from %s", recording.path, fps, fps_source)
+    params = params or FitParams()
+    if params.fps != fps:
+        params = replace(params, fps=fps)
+    uncertainty: dict[str, float] = {}
+    sources: dict[str, str] = {}
     if body is None:
-        body, init_frames = body_from_recording(recording, grid, init_frames)
+        estimate, init_frames = init_body_of(recording, grid, init_frames, fixed=fixed)
+        body, uncertainty, sources = estimate.body, dict(estimate.uncertainty), dict(estimate.sources)
         source = f"estimated from init frames 0..{init_frames - 1} of {recording.path}"
+        if refine is not False:
+            scratch = np.empty(grid.shape, bool)
+            refined = refine_body(
+                body, grid, lambda f: recording.hull(f, out=scratch), recording["features3d"],
+                recording["confidence3d"], init_frames=init_frames, fps=fps, fit_params=params,
+                params=refine if isinstance(refine, RefineParams) else None,
+                fixed=sorted(name for name, s in sources.items() if s == "given"), progress=refine_progress)
+            if refined.uncertainty:
+                body = refined.body
+                uncertainty.update(refined.uncertainty)
+                sources.update({name: "refined" for name in refined.uncertainty})
+                source += f", refined from {refined.frames} frames of its motion"
     else:
         source = "given"
         init_frames = init_frames or 0
-    params = params or FitParams()
-    if params.fps != fps:
-        from dataclasses import replace
-
-        params = replace(params, fps=fps)
     fitter = Fitter(body, grid, params)
     indices = range(recording.n_frames)[frames] if frames is not None else range(recording.n_frames)
     results: list[FitResult] = []
@@ -139,7 +166,7 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
         global_rotations=np.stack([r.global_rotations for r in results]),
         pelvis=np.stack([r.pelvis for r in results]), theta=np.stack([r.theta for r in results]),
         bent=np.stack([r.bent for r in results]), torso_angles=np.stack([r.torso_angles for r in results]),
-        features=np.stack([r.features for r in results]),
+        features=np.stack([r.features for r in results]), body_uncertainty=uncertainty, body_sources=sources,
     )
 
 
@@ -172,7 +199,8 @@ def write_outputs(out_dir: str | Path, fit: FitOutput, recording: Recording | No
     bvh = to_bvh(rest_skeleton(fit.body), fit.global_rotations, fit.pelvis, frame_time=1.0 / fit.fps, unit=bvh_unit)
     write_bvh(paths["bvh"], bvh)
     write_joints(paths["joints"], fit)
-    write_body(paths["body"], fit.body, comment=fit.body_source)
+    write_body(paths["body"], fit.body, comment=fit.body_source, uncertainty=fit.body_uncertainty,
+               sources=fit.body_sources)
     if rerun and recording is not None:
         paths["rrd"] = out / "fit.rrd"
         write_rrd(paths["rrd"], recording, fit)

@@ -74,7 +74,7 @@ class RestSkeleton:
 def rest_skeleton(body: BodyDims) -> RestSkeleton:
     b = body
     half = 0.5 * b.torso
-    top = max(b.height * (1.0 - 0.935), 0.05)
+    top = b.head_top
     off = {
         "Hips": (0, 0, 0),
         "LeftUpLeg": (b.hip_half_width, 0, -b.hip_drop), "LeftLeg": (0, 0, -b.thigh), "LeftFoot": (0, 0, -b.shin),

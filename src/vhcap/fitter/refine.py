@@ -1,0 +1,275 @@
+"""The body refined from the motion: what the init pose cannot show (METHOD.md step 7, beyond the paper).
+
+In the init pose the limbs are straight, so neither the elbow nor the knee shows where it splits its chain, and the
+hip joints hide inside the trousers: :func:`vhcap.fitter.body.estimate_body` takes those from anthropometric ratios of
+stature, which miss a long-legged or a short-legged person by several centimetres. Once the person moves, the hull
+shows them: a thigh hung from a hip joint that is too low, or a knee placed too far down the chain, leaves part of the
+layer-2 volume samples of a bent leg outside the hull.
+
+:func:`refine_body` fits a sample of the recording's frames (those after the init pose, at an even stride) with
+candidate bodies and keeps, one dimension after another, the candidate whose bent limbs fill the hull best:
+
+- ``pelvis_shift``: the pelvis moved down the torso's axis (the torso longer and the legs shorter by the same amount,
+  since the init pose's straight legs fix the hip-to-ankle distance as the leg's length);
+- ``leg_share``: the thigh's share of the leg;
+- ``hip_half_width``;
+- ``shoulder_half_width`` (the arm's length shrinks by as much as the shoulder moves out: the init pose's horizontal
+  arms fix the shoulder-to-wrist span);
+- ``arm_share``: the upper arm's share of the arm.
+
+The score of a candidate is the mean, over the sampled frames and the limbs of its group (legs or arms), of the
+fraction of the limb's volume samples inside the hull (:attr:`vhcap.fitter.fit.FitResult.filled`), counted only in the
+frames where the first fit found that limb bent: a straight limb scores alike for every split. Each dimension's best
+value comes from a parabola through the best candidate and its neighbours. Its uncertainty is the standard deviation
+of that best value over bootstrap resamples of the frames, with a quarter voxel added in quadrature for the hull's own
+error. A dimension the motion does not show (a flat score, a best at the search's edge, or an uncertainty over the
+search's step) keeps the init pose's value, and the log says why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap.fitter.body import BodyDims
+from vhcap.fitter.fit import FitParams, Fitter
+from vhcap.formats.grid import VoxelGrid
+
+log = logging.getLogger(__name__)
+
+#: The refined quantities, the limbs (LIMB_NAMES indices) whose fill scores them, and their search grid: offsets from
+#: the init pose's value (metres) or absolute shares.
+_SEARCH = (
+    ("pelvis_shift", (2, 3), np.linspace(-0.08, 0.08, 9)),
+    ("leg_share", (2, 3), np.linspace(0.44, 0.56, 7)),
+    ("hip_half_width", (2, 3), np.linspace(-0.04, 0.04, 5)),
+    ("shoulder_half_width", (0, 1), np.linspace(-0.04, 0.04, 5)),
+    ("arm_share", (0, 1), np.linspace(0.47, 0.59, 7)),
+)
+#: The quantities searched again in the second round (the legs' two interact: a lower pelvis and a longer thigh both
+#: move the knee down).
+_SECOND_ROUND = ("pelvis_shift", "leg_share")
+#: Which body fields each refined quantity moves (a user-fixed field keeps its quantity out of the search).
+MOVES = {
+    "pelvis_shift": ("torso", "thigh", "shin"),
+    "leg_share": ("thigh", "shin"),
+    "hip_half_width": ("hip_half_width",),
+    "shoulder_half_width": ("shoulder_half_width", "upper_arm", "forearm"),
+    "arm_share": ("upper_arm", "forearm"),
+}
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    frames: int = 72  # frames sampled at an even stride over the motion after the init pose
+    eval_frames: int = 36  # of those, the ones where a group's limbs bend, fitted per candidate
+    max_voxels: int = 40_000_000  # frames x voxels kept decoded at once (bounds the memory at fine grids)
+    min_bent_frames: int = 8  # a group's limbs must be found bent in this many sampled frames to be refined
+    bootstrap: int = 200
+    rounds: int = 2  # passes over the quantities (the second over _SECOND_ROUND only)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """What :func:`refine_body` found: the body, each refined field's uncertainty (1 sd, metres) and, per
+    quantity, its value, uncertainty and a note (why it was not refined, when it was not)."""
+
+    body: BodyDims
+    uncertainty: dict[str, float]
+    quantities: dict[str, tuple[float, float, str]] = field(default_factory=dict)
+    frames: int = 0
+
+
+def _apply(base: BodyDims, values: dict[str, float]) -> BodyDims:
+    """The candidate body for quantity ``values`` (missing ones at the base body's own)."""
+    leg0, arm0 = base.thigh + base.shin, base.upper_arm + base.forearm
+    shift = values.get("pelvis_shift", 0.0)
+    leg_share = values.get("leg_share", base.thigh / leg0)
+    arm_share = values.get("arm_share", base.upper_arm / arm0)
+    shoulder = base.shoulder_half_width + values.get("shoulder_half_width", 0.0)
+    leg = leg0 - shift
+    arm = arm0 - (shoulder - base.shoulder_half_width)
+    return dataclasses.replace(
+        base, torso=base.torso + shift, thigh=leg_share * leg, shin=(1.0 - leg_share) * leg,
+        hip_half_width=base.hip_half_width + values.get("hip_half_width", 0.0), shoulder_half_width=shoulder,
+        upper_arm=arm_share * arm, forearm=(1.0 - arm_share) * arm)
+
+
+_STATE = ("torso_angles", "theta", "was_bent", "limb_dir", "limb_bend", "previous")
+
+
+def _fill(body: BodyDims, grid: VoxelGrid, params: FitParams, hulls, features, confidence, *,
+          states: list[dict] | None = None, keep_states: bool = False
+          ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], list[dict]]:
+    """Per frame and limb: the fraction of volume samples in the hull, and whether the limb is bent. Frames are
+    fitted in sequence; with ``states`` each starts from the fitter's state that the sequence had before it (so a
+    candidate body meets every frame as the whole fit would, with its torso turned and its limbs' last twist),
+    and ``keep_states`` returns those states."""
+    fitter = Fitter(body, grid, params)
+    filled = np.zeros((len(hulls), 4))
+    bent = np.zeros((len(hulls), 4), bool)
+    kept: list[dict] = []
+    for i, (occ, feats, conf) in enumerate(zip(hulls, features, confidence)):
+        if states is not None:
+            for name, value in states[i].items():
+                setattr(fitter, name, value.copy() if isinstance(value, np.ndarray) else value)
+        elif keep_states:
+            kept.append({name: (v.copy() if isinstance(v := getattr(fitter, name), np.ndarray) else v)
+                         for name in _STATE})
+        r = fitter.fit_frame(occ, feats, conf)
+        filled[i], bent[i] = r.filled, r.bent
+    return filled, bent, kept
+
+
+def _peak(grid_values: npt.NDArray[np.float64], scores: npt.NDArray[np.float64]) -> float:
+    """The best value: a parabola's vertex through the best score and its two neighbours (the grid's end if the
+    best is there)."""
+    k = int(np.argmax(scores))
+    if k == 0 or k == len(scores) - 1:
+        return float(grid_values[k])
+    y0, y1, y2 = scores[k - 1], scores[k], scores[k + 1]
+    denom = y0 - 2.0 * y1 + y2
+    step = grid_values[k + 1] - grid_values[k]
+    offset = 0.5 * (y0 - y2) / denom if denom < 0 else 0.0
+    return float(grid_values[k] + np.clip(offset, -0.5, 0.5) * step)
+
+
+def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.NDArray[np.bool_] | None],
+                features3d: npt.ArrayLike, confidence3d: npt.ArrayLike, *, init_frames: int, fps: float,
+                fit_params: FitParams | None = None, params: RefineParams | None = None,
+                fixed: Sequence[str] = (), progress: Callable[[int, int], None] | None = None) -> Refinement:
+    """Refine ``body`` (the init pose's estimate) from the frames after the init pose (see the module docstring).
+
+    ``hull_of(f)`` returns frame f's hull (bool of ``grid.shape``, or None); ``features3d`` (F, 5, 3) and
+    ``confidence3d`` (F, 5) are the recording's. ``fixed``: body fields the user gave, which stay as they are."""
+    params = params or RefineParams()
+    feats = np.asarray(features3d, np.float64)
+    conf = np.asarray(confidence3d, np.float64)
+    n_total = len(feats)
+    budget = max(1, min(params.frames, params.max_voxels // max(grid.n_voxels, 1)))
+    motion = np.arange(init_frames, n_total)
+    quantities: dict[str, tuple[float, float, str]] = {}
+    if len(motion) < params.min_bent_frames:
+        note = f"only {len(motion)} frames after the init pose"
+        return Refinement(body, {}, {name: (0.0, float("nan"), note) for name, _, _ in _SEARCH}, 0)
+    stride = max(1, len(motion) // budget)
+    chosen = motion[::stride][:budget]
+    hulls = []
+    for f in chosen:  # copied one by one: hull_of may decode into one scratch array
+        h = hull_of(int(f))
+        hulls.append(None if h is None else h.copy())
+    fit_params = dataclasses.replace(fit_params or FitParams(), fps=fps / stride)
+    sub_feats, sub_conf = feats[chosen], conf[chosen]
+
+    _, bent0, states = _fill(body, grid, fit_params, hulls, sub_feats, sub_conf, keep_states=True)
+    # Candidates are fitted on the frames where their limbs bend, each from the first pass's state before it, and
+    # without the motion filter, which would smooth across the gaps.
+    candidate_params = dataclasses.replace(fit_params, filter=dataclasses.replace(fit_params.filter, enabled=False))
+    fixed = set(fixed)
+    values: dict[str, float] = {}
+    plan = [q for r in range(params.rounds) for q in _SEARCH if r == 0 or q[0] in _SECOND_ROUND]
+    per_frame: dict[str, tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = {}
+    total = sum(len(g) for _, _, g in plan)
+    done = 0
+    for name, limbs, values_grid in plan:
+        mask = bent0[:, list(limbs)]
+        rows = np.flatnonzero(mask.any(axis=1))
+        if len(rows) > params.eval_frames:  # spread over the motion
+            rows = rows[np.unique(np.linspace(0, len(rows) - 1, params.eval_frames).round().astype(int))]
+        if set(MOVES[name]) & fixed:
+            quantities[name] = (values.get(name, 0.0), 0.0, "fixed by the user")
+            done += len(values_grid)
+            continue
+        if len(rows) < params.min_bent_frames:
+            quantities[name] = (values.get(name, 0.0), float("nan"),
+                                f"the limbs bend in only {int(mask.any(axis=1).sum())} of {len(chosen)} sampled "
+                                "frames")
+            done += len(values_grid)
+            continue
+        mask = mask[rows]
+        frame_scores = np.zeros((len(values_grid), len(rows)))  # per candidate: sum of fills over bent limbs
+        for c, v in enumerate(values_grid):
+            filled, _, _ = _fill(_apply(body, {**values, name: float(v)}), grid, candidate_params,
+                                 [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
+                                 states=[states[i] for i in rows])
+            frame_scores[c] = np.where(mask, filled[:, list(limbs)], 0.0).sum(axis=1)
+            done += 1
+            if progress is not None:
+                progress(done, total)
+        counts = mask.sum(axis=1).astype(np.float64)
+        scores = frame_scores.sum(axis=1) / counts.sum()
+        k = int(np.argmax(scores))
+        if k in (0, len(values_grid) - 1):
+            # The best candidate at the search's edge: the hull does not tell this dimension (a visual hull
+            # fattened between the arms and the torso, say), so the init pose's value stays.
+            values.pop(name, None)
+            per_frame.pop(name, None)
+            quantities[name] = (float(values_grid[k]), float("nan"),
+                                f"the best fill lies at the search's edge ({values_grid[k]:+.3f}); kept the init "
+                                "pose's value")
+            continue
+        best = _peak(values_grid, scores)
+        values[name] = best
+        per_frame[name] = (frame_scores, counts)
+        quantities[name] = (best, float("nan"), "")
+    if progress is not None:
+        progress(total, total)
+    rng = np.random.default_rng(params.seed)
+    for name, (frame_scores, counts) in list(per_frame.items()):
+        values_grid = next(g for n, _, g in _SEARCH if n == name)
+        picks = []
+        for _ in range(params.bootstrap):
+            idx = rng.integers(0, len(counts), len(counts))
+            picks.append(_peak(values_grid, frame_scores[:, idx].sum(axis=1) / max(counts[idx].sum(), 1.0)))
+        sd = float(np.std(picks))
+        step = float(values_grid[1] - values_grid[0])
+        if sd > step:
+            values.pop(name)
+            quantities[name] = (float(np.mean(picks)), sd, f"uncertain (+-{sd:.3f} over a {step:.3f} grid); kept the "
+                                "init pose's value")
+        else:
+            quantities[name] = (values[name], sd, "")
+    refined = _apply(body, values)
+    accepted = {name: quantities[name] for name in values}
+    uncertainty = _field_uncertainty(body, refined, accepted, systematic=0.25 * float(grid.voxel_size.mean()))
+    for name, (value, sd, note) in quantities.items():
+        log.info("body refined from the motion: %s %.3f +- %.3f %s", name, value, sd, note)
+    return Refinement(refined, uncertainty, quantities, len(chosen))
+
+
+def _field_uncertainty(base: BodyDims, refined: BodyDims, quantities: dict[str, tuple[float, float, str]], *,
+                       systematic: float) -> dict[str, float]:
+    """Each moved field's uncertainty (1 sd, metres) from its quantities' (shares converted by the chain's length),
+    combined in quadrature where several quantities move one field, and with ``systematic`` (the hull's own error,
+    which resampling the frames does not show: a quarter voxel)."""
+    leg, arm = refined.thigh + refined.shin, refined.upper_arm + refined.forearm
+    var: dict[str, float] = {}
+
+    def add(name: str, sd: float) -> None:
+        var[name] = var.get(name, 0.0) + sd * sd
+
+    for name, (_, sd, _) in quantities.items():
+        if not np.isfinite(sd):
+            continue
+        if name == "pelvis_shift":
+            for f in ("torso", "thigh", "shin"):
+                add(f, sd if f == "torso" else sd * (getattr(refined, f) / leg))
+        elif name == "leg_share":
+            add("thigh", sd * leg)
+            add("shin", sd * leg)
+        elif name == "arm_share":
+            add("upper_arm", sd * arm)
+            add("forearm", sd * arm)
+        elif name == "shoulder_half_width":
+            add("shoulder_half_width", sd)
+            add("upper_arm", sd * refined.upper_arm / arm)
+            add("forearm", sd * refined.forearm / arm)
+        else:
+            add(name, sd)
+    return {k: float(np.sqrt(v + systematic ** 2)) for k, v in var.items()}
