@@ -77,6 +77,8 @@ _FOLD_GAIN = 0.05
 #: A global gain nearer 1 than this is left uncorrected: the background's sigma, learned from frames that jitter too,
 #: already covers it, and correcting it costs a pass over the frame (~1 ms at 640x480).
 _CORRECT_GAIN = 0.02
+#: The 8-bit levels as a column, for the gain's lookup table (256, 3).
+_LEVELS = np.arange(256, dtype=np.float64)[:, None]
 
 #: Codes of the three-way labels (:meth:`Segmenter.segment` with ``labels=``).
 LABEL_BACKGROUND, LABEL_SHADOW, LABEL_FOREGROUND = 0, 1, 2
@@ -285,6 +287,7 @@ class Segmenter:
         self._gain_buffer = np.ones(3)
         self._gain_histogram = np.zeros(_GAIN_BINS, np.int64)
         self._gain_lut = np.empty((1, 256, 3), np.uint8)
+        self._gain_table = np.empty((256, 3))
         self._scaled = np.empty((h, w, 3), np.uint8)
         self._have_codes = False
         #: Global gain of the last frame against the background, per channel (B, G, R).
@@ -427,9 +430,11 @@ class Segmenter:
             return frame
         if np.abs(gain - 1.0).max() < _CORRECT_GAIN:
             return frame
-        levels = np.arange(256, dtype=np.float64)
-        for c in range(3):
-            self._gain_lut[0, :, c] = np.clip(levels / gain[c] + 0.5, 0, 255).astype(np.uint8)
+        table = self._gain_table  # levels / gain, rounded: in place, no temporaries
+        np.divide(_LEVELS, gain, out=table)
+        np.add(table, 0.5, out=table)
+        np.clip(table, 0, 255, out=table)
+        self._gain_lut[0] = table  # truncated to uint8, as astype(np.uint8) does
         cv2.LUT(frame, self._gain_lut, dst=self._scaled)
         return self._scaled
 
@@ -747,13 +752,19 @@ def _gain_kernel(frame, mean, sample_codes, pixels, ratios, min_samples, histogr
             return False
     top = histogram.size - 1
     for c in range(3):
-        histogram[:] = 0
+        # only the bins the samples reach are cleared and scanned (a gain near 1 fills a few dozen of the 4096)
+        lowest, highest = top, 0
+        for k in range(counts[c]):
+            b = min(max(int(ratios[c, k] * _GAIN_BINS_PER_UNIT), 0), top)
+            lowest = min(lowest, b)
+            highest = max(highest, b)
+        histogram[lowest: highest + 1] = 0
         for k in range(counts[c]):
             b = int(ratios[c, k] * _GAIN_BINS_PER_UNIT)
             histogram[min(max(b, 0), top)] += 1
         rank = counts[c] // 2
         seen = 0
-        for b in range(histogram.size):
+        for b in range(lowest, highest + 1):
             seen += histogram[b]
             if seen > rank:
                 gain[c] = (b + 0.5) / _GAIN_BINS_PER_UNIT
