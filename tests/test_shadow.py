@@ -181,6 +181,10 @@ def test_vote_kernel_matches_the_plain_loop(seed):
         between = labels.reshape(n, -1) == 1
         np.testing.assert_array_equal(out[between & ~undecided], expected[between & ~undecided])
         assert (out[~between] == 7).all()
+    # the whole test as the public function runs it (the frame's brightness from OpenCV into its buffers)
+    tables = FloorViews(names=("a", "b", "c"), size=(w, h), floor_pixel=floor_pixel, far=far, wide=wide)
+    got = resolve_shadows(labels, frames, means, tables, p).reshape(n, -1)
+    np.testing.assert_array_equal(got[~undecided], expected[~undecided])
     # the case exercises every rule: some in-between pixels end as shadow, some as body, near and far, and lit floor
     for where in (far == 1, far == 0):
         assert 0 < expected[between & where].mean() < 1

@@ -346,8 +346,8 @@ class Segmenter:
             # span of the nearby 1s instead of the box. Outside the spans the coverage is 0, as it is in the box.
             y0, y1 = max(r0 - 3, 0), min(r1 + 3, h)
             _rows_between_kernel(mask[r0:r1], self._ones_span[r0:r1])  # the other rows' spans are not read
-            for k, span in ((4, self._cover_span), (3, self._smooth_span), (2, self._mask_span)):
-                _grown_spans_kernel(self._ones_span, k, r0, r1, y0, y1, span)
+            _grown_spans_kernel(self._ones_span, r0, r1, y0, y1, self._cover_span, self._smooth_span,
+                                self._mask_span)
             _outline_kernel(frame, self.mean, mask, self._coverage, self._ones_span, r0, r1, self._cover_span, y0,
                             y1, _EDGE_REACH, _EDGE_MIN_SIN2, _EDGE_MIN_CONTRAST2)
             _smooth_threshold_kernel(self._coverage, self._smoothed, self._smooth_span, self._mask_span,
@@ -511,7 +511,8 @@ class ViewsSegmenter:
     each, resolve, clean.
 
     It keeps the cameras' background means stacked: each segmenter's ``mean`` becomes a slice of :attr:`means` (it
-    drifts and is relearned in place, and the shadow test's copy of its brightness follows the rows that changed).
+    drifts and is relearned in place, and the shadow test's copy of its brightness follows the rows that changed:
+    change a mean through its segmenter, e.g. :meth:`Segmenter.reset`, so that the change is seen).
     """
 
     def __init__(self, segmenters: Sequence[Segmenter], views: FloorViews,
@@ -818,11 +819,8 @@ _EDGE_MIN_SIN2 = 0.02
 _EDGE_MIN_CONTRAST2 = 100.0
 
 
-@numba.njit(cache=True)
-def _grown_spans_kernel(ones_span, k, r0, r1, y0, y1, span):
-    """span[r] (rows y0..y1-1) = the columns (first, last + 1) of the 1s of rows r - k .. r + k, grown by k columns
-    and cut at 0 on the left (the caller cuts at the width); (0, 0) where there are none. ``ones_span`` (H, 2) int32
-    holds each row's 1s (as :func:`_rows_between_kernel` gives them), rows r0..r1-1 all there are."""
+@numba.njit(cache=True, inline="always")
+def _grown_span(ones_span, k, r0, r1, y0, y1, span):
     for r in range(y0, y1):
         lo, hi = 1 << 30, 0
         for rr in range(max(r - k, r0), min(r + k + 1, r1)):
@@ -833,6 +831,16 @@ def _grown_spans_kernel(ones_span, k, r0, r1, y0, y1, span):
             span[r, 0], span[r, 1] = 0, 0
         else:
             span[r, 0], span[r, 1] = max(lo - k, 0), hi + k
+
+
+@numba.njit(cache=True)
+def _grown_spans_kernel(ones_span, r0, r1, y0, y1, span4, span3, span2):
+    """span_k[r] (rows y0..y1-1; k = 4, 3, 2) = the columns (first, last + 1) of the 1s of rows r - k .. r + k, grown
+    by k columns and cut at 0 on the left (the caller cuts at the width); (0, 0) where there are none. ``ones_span``
+    (H, 2) int32 holds each row's 1s (as :func:`_rows_between_kernel` gives them), rows r0..r1-1 all there are."""
+    _grown_span(ones_span, 4, r0, r1, y0, y1, span4)
+    _grown_span(ones_span, 3, r0, r1, y0, y1, span3)
+    _grown_span(ones_span, 2, r0, r1, y0, y1, span2)
 
 
 @numba.njit(cache=True)
