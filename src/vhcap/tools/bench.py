@@ -330,8 +330,8 @@ def bench_segment() -> list[Row]:
 
             cv2.setNumThreads(1)
             ours_ms = best_ms(lambda: seg.segment(next_frame(), out=out))
-            views_ms = best_ms(lambda: pair.segment(pair_frames(), out=pair_out))
-            views_ms /= len(names)
+            views_pair_ms = best_ms(lambda: pair.segment(pair_frames(), out=pair_out))
+            views_ms = views_pair_ms / len(names)
             classify_ms = best_ms(lambda: seg.classify(next_frame(), out=out))
             mog_ms = best_ms(lambda: sub.apply(next_frame(), mog_out))
             cv2.setNumThreads(threads)
@@ -343,8 +343,12 @@ def bench_segment() -> list[Row]:
                 Row(f"segment_classify_ms_{size}", classify_ms, "ms", "classification only (no cleanup), one thread"),
                 Row(f"segment_views_ms_{size}", views_ms, "ms",
                     "per camera, the views' shadow test over a pair of cameras, one thread"),
+                Row(f"segment_views_pair_ms_{size}", views_pair_ms, "ms",
+                    "a client's pair of cameras, the views' shadow test, one thread"),
                 Row(f"mog2_ms_{size}", mog_ms, "ms", "cv2 MOG2 with shadow detection, one thread"),
                 Row(f"speedup_vs_mog2_{size}", mog_ms / ours_ms, "x", "one thread each"),
+                Row(f"speedup_views_vs_mog2_{size}", mog_ms / views_ms, "x",
+                    "MOG2 per camera / the views' test per camera, one thread each"),
                 Row(f"segment_ms_{size}_all_threads", ours_all_ms, "ms", f"cv2 on {threads} threads"),
                 Row(f"mog2_ms_{size}_all_threads", mog_all_ms, "ms", f"cv2 on {threads} threads"),
             ]
