@@ -414,9 +414,12 @@ class Segmenter:
             # the person (or a change) fills the view, or it is dark: too little background to measure the gain on
             return frame
         gain = gain.copy()
-        sudden = np.abs(gain / self.gain - 1.0).max() > self.params.relearn_gain
+        # three numbers: plain floats (the same float64 arithmetic, a tenth of numpy's per-call cost)
+        g, before = gain.tolist(), self.gain.tolist()
+        sudden = max(abs(g[c] / before[c] - 1.0) for c in range(3)) > self.params.relearn_gain
+        off = max(abs(v - 1.0) for v in g)
         self.gain = gain
-        if update and (sudden or np.abs(gain - 1.0).max() > _FOLD_GAIN):
+        if update and (sudden or off > _FOLD_GAIN):
             # fold the gain into the background: at once after a jump, quietly once a creep has added up
             self.mean *= gain.astype(np.float32)
             self._mean_rows_changed[:] = 1
@@ -428,7 +431,7 @@ class Segmenter:
                 log.warning("camera %s: the light changed at once (gain %s against the background): background "
                             "relearned", self.camera, np.round(gain, 3).tolist())
             return frame
-        if np.abs(gain - 1.0).max() < _CORRECT_GAIN:
+        if off < _CORRECT_GAIN:
             return frame
         table = self._gain_table  # levels / gain, rounded: in place, no temporaries
         np.divide(_LEVELS, gain, out=table)
@@ -753,19 +756,13 @@ def _gain_kernel(frame, mean, sample_codes, pixels, ratios, min_samples, histogr
             return False
     top = histogram.size - 1
     for c in range(3):
-        # only the bins the samples reach are cleared and scanned (a gain near 1 fills a few dozen of the 4096)
-        lowest, highest = top, 0
-        for k in range(counts[c]):
-            b = min(max(int(ratios[c, k] * _GAIN_BINS_PER_UNIT), 0), top)
-            lowest = min(lowest, b)
-            highest = max(highest, b)
-        histogram[lowest: highest + 1] = 0
+        histogram[:] = 0
         for k in range(counts[c]):
             b = int(ratios[c, k] * _GAIN_BINS_PER_UNIT)
             histogram[min(max(b, 0), top)] += 1
         rank = counts[c] // 2
         seen = 0
-        for b in range(lowest, highest + 1):
+        for b in range(histogram.size):
             seen += histogram[b]
             if seen > rank:
                 gain[c] = (b + 0.5) / _GAIN_BINS_PER_UNIT
