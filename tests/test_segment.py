@@ -324,14 +324,21 @@ def test_component_filter_agrees_with_scipy(seed, value, eight, holes_only):
     h, w = mask.shape
     n = h * ((w + 1) // 2) + 1
     whole_rows = np.array([[0, w]] * h, np.int32)
-    spans = whole_rows.copy()  # the spans of the value's pixels (what the blobs' pass is given): the same result
-    for r, row in enumerate(mask):
-        cols = np.flatnonzero(row == value)
-        spans[r] = (cols[0], cols[-1] + 1) if cols.size else (0, 0)
-    for row_span in (whole_rows, spans):
+
+    def spans_of(v):
+        spans = np.zeros((h, 2), np.int32)
+        for r, row in enumerate(mask):
+            cols = np.flatnonzero(row == v)
+            spans[r] = (cols[0], cols[-1] + 1) if cols.size else (0, 0)
+        return spans
+
+    # the whole rows; the spans of the value's pixels (nothing outside them to scan); the spans of the other value's
+    # pixels (all of the value outside them): the same result
+    for row_span, outside in ((whole_rows, False), (spans_of(value), False), (spans_of(1 - value), True)):
         got = mask.copy()
-        _drop_small_components(got, value, eight, below, holes_only, 0, h, 0, w, row_span, np.empty((n, 3), np.int32),
-                               np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.uint8))
+        _drop_small_components(got, value, eight, below, holes_only, 0, h, 0, w, row_span, outside,
+                               np.empty((n, 3), np.int32), np.empty(n, np.int32), np.empty(n, np.int32),
+                               np.empty(n, np.uint8))
         np.testing.assert_array_equal(got, expected)
 
 
@@ -484,11 +491,18 @@ def test_row_spans_kernel_matches_numpy():
     codes[3, :] = 0
     codes[3, 17] = 1  # one pixel
     spans = np.full((40, 2), -1, np.int32)
-    _rows_between_kernel(codes, spans)
+    _rows_between_kernel(codes, 0, 40, 0, 37, spans)
     for r, row in enumerate(codes):
         cols = np.flatnonzero(row == 1)
         assert tuple(spans[r]) == ((cols[0], cols[-1] + 1) if cols.size else (0, 0)), r
     assert tuple(spans[2]) == (0, 37) and tuple(spans[3]) == (17, 18) and tuple(spans[1]) == (0, 0)
+    # within a box: its rows only, and columns counted from the image's left edge
+    spans[:] = -1
+    _rows_between_kernel(codes, 2, 30, 5, 20, spans)
+    assert (spans[:2] == -1).all() and (spans[30:] == -1).all()
+    for r in range(2, 30):
+        cols = 5 + np.flatnonzero(codes[r, 5:20] == 1)
+        assert tuple(spans[r]) == ((cols[0], cols[-1] + 1) if cols.size else (0, 0)), r
 
 
 def test_views_segmenter_keeps_the_background_brightness_current(tiny_take):

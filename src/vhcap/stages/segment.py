@@ -275,8 +275,6 @@ class Segmenter:
         self._cover_span = np.empty((h, 2), np.int32)
         self._smooth_span = np.empty((h, 2), np.int32)
         self._mask_span = np.empty((h, 2), np.int32)
-        self._whole_rows = np.zeros((h, 2), np.int32)
-        self._whole_rows[:, 1] = w
         self.frames_seen = 0
         # gain samples: a sparse grid of about 1500 pixels (a median of that many ratios is good to ~0.1 %)
         step = max(3, int(math.sqrt(h * w / 1500)))
@@ -345,7 +343,7 @@ class Segmenter:
             # fills a fraction of the box (whose corners reach any stray blob), so both passes follow each row's
             # span of the nearby 1s instead of the box. Outside the spans the coverage is 0, as it is in the box.
             y0, y1 = max(r0 - 3, 0), min(r1 + 3, h)
-            _rows_between_kernel(mask[r0:r1], self._ones_span[r0:r1])  # the other rows' spans are not read
+            _rows_between_kernel(mask, r0, r1, c0, c1, self._ones_span)  # the other rows' spans are not read
             _grown_spans_kernel(self._ones_span, r0, r1, y0, y1, self._cover_span, self._smooth_span,
                                 self._mask_span)
             _outline_kernel(frame, self.mean, mask, self._coverage, self._ones_span, r0, r1, self._cover_span, y0,
@@ -356,15 +354,16 @@ class Segmenter:
             if r1 <= r0:
                 return mask
         if p.min_blob_px > 1:
-            _rows_between_kernel(mask[r0:r1], self._ones_span[r0:r1])
-            _drop_small_components(mask, 1, True, p.min_blob_px, False, r0, r1, c0, c1, self._ones_span,
+            _rows_between_kernel(mask, r0, r1, c0, c1, self._ones_span)
+            _drop_small_components(mask, 1, True, p.min_blob_px, False, r0, r1, c0, c1, self._ones_span, False,
                                    self._cc_runs, self._cc_parent, self._cc_area, self._cc_edge)
             r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
             if r1 <= r0:
                 return mask
         if p.max_hole_px > 1:
             # background pixels on the box's border are connected to the outside: those components are no holes
-            _drop_small_components(mask, 0, False, p.max_hole_px, True, r0, r1, c0, c1, self._whole_rows,
+            _rows_between_kernel(mask, r0, r1, c0, c1, self._ones_span)
+            _drop_small_components(mask, 0, False, p.max_hole_px, True, r0, r1, c0, c1, self._ones_span, True,
                                    self._cc_runs, self._cc_parent, self._cc_area, self._cc_edge)
         return mask
 
@@ -386,7 +385,8 @@ class Segmenter:
             _range_codes_kernel(frame, self.ranges, codes)
         else:
             _lower_codes_kernel(frame, self.ranges, codes)
-        _rows_between_kernel(codes, self._row_span)
+        h, w = codes.shape
+        _rows_between_kernel(codes, 0, h, 0, w, self._row_span)
         _hue_kernel(frame, self.mean, self._cos2_hue, self._hue_min2, self._alpha_lo, self._alpha_hi, codes,
                     self._row_span)
         if update and self._drift > 0:
@@ -668,25 +668,26 @@ def _lower_codes_kernel(frame, ranges, codes):
 
 
 @numba.njit(cache=True)
-def _rows_between_kernel(codes, row_span):
-    """row_span[row] = (first, last + 1) columns of the row's in-between (code 1) pixels; (0, 0) if none. Codes are
-    0, 1, 2 (or a 0/1 mask), so bit 0 is code 1. The ends are branch-free min and max reductions over the row, which
-    vectorise (measured 0.035 ms at 640x480, against 0.086 for an OR pass and a search from each end)."""
-    h, w = codes.shape
-    for row in range(h):
-        r = codes[row]
-        lo = np.int32(w)
+def _rows_between_kernel(codes, r0, r1, c0, c1, row_span):
+    """row_span[row] (rows r0..r1-1) = (first, last + 1) columns of the row's in-between (code 1) pixels among columns
+    c0..c1-1; (0, 0) if none. Codes are 0, 1, 2 (or a 0/1 mask), so bit 0 is code 1. The ends are branch-free min
+    and max reductions over the row, which vectorise (measured 0.035 ms at 640x480, against 0.086 for an OR pass and
+    a search from each end)."""
+    for row in range(r0, r1):
+        r = codes[row, c0:c1]
+        n = c1 - c0
+        lo = np.int32(n)
         hi = np.int32(0)
-        for col in range(w):
-            one = (r[col] & 1) != 0
-            lo = min(lo, np.int32(col) if one else np.int32(w))
-            hi = max(hi, np.int32(col + 1) if one else np.int32(0))
+        for q in range(n):  # from 0: LLVM does not vectorise a loop from c0
+            one = (r[q] & 1) != 0
+            lo = min(lo, np.int32(q) if one else np.int32(n))
+            hi = max(hi, np.int32(q + 1) if one else np.int32(0))
         if hi == 0:
             row_span[row, 0] = 0
             row_span[row, 1] = 0
         else:
-            row_span[row, 0] = lo
-            row_span[row, 1] = hi
+            row_span[row, 0] = c0 + lo
+            row_span[row, 1] = c0 + hi
 
 
 @numba.njit(cache=True)
@@ -989,14 +990,28 @@ def _join(parent, a, b):
     return rb
 
 
+@numba.njit(cache=True, inline="always")
+def _add_run(runs, parent, n, r, start, stop, prev_first, prev_end, reach):
+    """Append the run (r, start, stop) as label n, joined to the previous row's runs it touches; returns n + 1."""
+    runs[n, 0], runs[n, 1], runs[n, 2] = r, start, stop
+    parent[n] = n
+    root = n
+    for k in range(prev_first, prev_end):  # the previous row's runs overlapping this one
+        if runs[k, 2] + reach > start and runs[k, 1] < stop + reach:
+            root = _join(parent, root, k)
+    return n + 1
+
+
 @numba.njit(cache=True)
-def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1, row_span, runs, parent, area,
-                           edge):
+def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1, row_span, outside, runs, parent,
+                           area, edge):
     """Flip the pixels of every connected component of ``value`` pixels inside the box (rows r0..r1-1, cols
     c0..c1-1) that has fewer than ``below`` pixels; 8- or 4-connected. With ``holes_only``, components touching the
     box's border are kept. Each row r is scanned on the columns row_span[r] = (first, last + 1) only (``row_span``
-    (H, 2) int32), which must hold all its ``value`` pixels in the box: the 1s' spans for the blobs (a fraction of
-    the box, whose corners reach every stray blob), whole rows for the holes.
+    (H, 2) int32): without ``outside`` they must hold all the row's ``value`` pixels in the box (the blobs' pass is
+    given the spans of the 1s: a fraction of the box, whose corners reach every stray blob); with ``outside``, the
+    pixels outside them are all ``value`` (the holes' pass is given the spans of the 1s too: a row's 0s left and
+    right of them are one run each, added without a scan, and a row without 1s is one run).
 
     Labels runs, not pixels (union-find over the runs of each row joined to the overlapping runs of the row above),
     so the cost is one pass over the box plus a little per run. ``runs`` (K, 3) int32 (row, start, end),
@@ -1009,6 +1024,11 @@ def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1
         first = n
         c = max(c0, row_span[r, 0])
         stop = min(c1, row_span[r, 1])
+        if outside:
+            if stop <= c:
+                c, stop = c1, c1  # nothing to scan: the whole row is one run
+            if c > c0:
+                n = _add_run(runs, parent, n, r, c0, c, prev_first, prev_end, reach)
         while c < stop:
             if mask[r, c] != value:
                 c += 1
@@ -1016,13 +1036,9 @@ def _drop_small_components(mask, value, eight, below, holes_only, r0, r1, c0, c1
             start = c
             while c < stop and mask[r, c] == value:
                 c += 1
-            runs[n, 0], runs[n, 1], runs[n, 2] = r, start, c
-            parent[n] = n
-            root = n
-            for k in range(prev_first, prev_end):  # the previous row's runs overlapping this one
-                if runs[k, 2] + reach > start and runs[k, 1] < c + reach:
-                    root = _join(parent, root, k)
-            n += 1
+            n = _add_run(runs, parent, n, r, start, c, prev_first, prev_end, reach)
+        if outside and stop < c1:
+            n = _add_run(runs, parent, n, r, stop, c1, prev_first, prev_end, reach)
         prev_first, prev_end = first, n
     if n == 0:
         return
