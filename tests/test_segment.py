@@ -406,13 +406,13 @@ def reference_refine(frame, mean, mask, p: SegmentParams, reach=2, min_sin2=0.02
     h, w = mask.shape
     frame, mean = frame.astype(np.float64), mean.astype(np.float64)
     coverage = mask.astype(np.float64)
+    padded = np.pad(mask, 1, constant_values=7)
     for r in range(h):
         for c in range(w):
             v = mask[r, c]
-            def other(rr, cc):
-                return 0 <= rr < h and 0 <= cc < w and mask[rr, cc] != v
-            dr = int(other(r + 1, c)) - int(other(r - 1, c))
-            dc = int(other(r, c + 1)) - int(other(r, c - 1))
+            # a 4-neighbour of the other value (beyond the image there is none: 7 is neither value)
+            dr = int(padded[r + 2, c + 1] == 1 - v) - int(padded[r, c + 1] == 1 - v)
+            dc = int(padded[r + 1, c + 2] == 1 - v) - int(padded[r + 1, c] == 1 - v)
             if dr == 0 and dc == 0:
                 continue
             if v == 1:

@@ -331,7 +331,7 @@ class Segmenter:
         # Every step after the majority vote works in the box around the foreground (the rest is 0 and stays 0):
         # the cost follows the person's size, not the image's.
         p = self.params
-        h, w = self.shape
+        h = self.shape[0]
         if p.majority:
             cv2.medianBlur(mask, 3, dst=self._scratch)  # on 0/1 pixels the 3x3 median is the majority vote
             np.copyto(mask, self._scratch)

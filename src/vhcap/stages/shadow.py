@@ -322,7 +322,7 @@ class ShadowTest:
         C-contiguous, ``row_spans[c]`` ``(H, 2)`` int32 the columns (first, last + 1) of each row's in-between pixels
         ((0, 0) if none; a wider span is fine). The backgrounds must be current (:meth:`background_changed`)."""
         views, p = self.views, self.params
-        n, (w, h) = len(views.names), views.size
+        n, w = len(views.names), views.size[0]
         half = p.texture_window // 2
         flat_labels = labels.reshape(n, -1)
         greys = []
@@ -465,7 +465,7 @@ def _box_mean_kernel(lum_mean, rows_changed, box_mean, column_sums):
         for c in range(w):
             s = column_sums[left if c == 0 else c - 1] + column_sums[c] + column_sums[right if c == w - 1 else c + 1]
             v = np.float32(s * (1.0 / 9.0))
-            row[c] = v if v > black else black
+            row[c] = max(black, v)
 
 
 @numba.njit(cache=True)
