@@ -168,8 +168,11 @@ def _break(take: Path, how: str) -> str:
         return "rig.toml"
     if how == "bad matrix":
         text = (take / "rig.toml").read_text()
-        (take / "rig.toml").write_text(re.sub(r"^matrix = .*$", "matrix = [[1.0, 2.0], [3.0]]", text, count=1,
-                                              flags=re.MULTILINE))
+        # the first camera's matrix, whether written on one line or one number per line
+        bad = re.sub(r"^matrix = (\[\[.*?\]\]$|\[\n.*?^\]$)", "matrix = [[1.0, 2.0], [3.0]]", text, count=1,
+                     flags=re.MULTILINE | re.DOTALL)
+        assert bad != text
+        (take / "rig.toml").write_text(bad)
         return "matrix"
     if how == "different lengths":
         _rewrite_shorter(take / "videos" / "cam_1.avi", 3)

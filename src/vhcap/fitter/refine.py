@@ -73,6 +73,12 @@ class RefineParams:
     bootstrap: int = 200
     rounds: int = 2  # passes over the quantities (the second over _SECOND_ROUND only)
     seed: int = 0
+    #: A quantity moves only when its best candidate fills the bent limbs' samples better than the init pose's value
+    #: by this fraction. A visual hull's phantom volume and the features' bias shift a flat score's peak by a few
+    #: centimetres: measured on the studio body through vhcap process, +3.2 cm for a gain of 0.006, where real errors
+    #: of 4-6 cm gained 0.010 (a short-legged body), 0.042 (the tall one) and 0.09 (exact occupancy). A threshold
+    #: between them, chosen on those five takes: read it as such.
+    min_gain: float = 0.008
 
 
 @dataclass(frozen=True)
@@ -84,6 +90,7 @@ class Refinement:
     uncertainty: dict[str, float]
     quantities: dict[str, tuple[float, float, str]] = field(default_factory=dict)
     frames: int = 0
+    gains: dict[str, float] = field(default_factory=dict)  # per searched quantity: the best fill less the init's
 
 
 def _apply(base: BodyDims, values: dict[str, float]) -> BodyDims:
@@ -125,6 +132,15 @@ def _fill(body: BodyDims, grid: VoxelGrid, params: FitParams, hulls, features, c
         r = fitter.fit_frame(occ, feats, conf)
         filled[i], bent[i] = r.filled, r.bent
     return filled, bent, kept
+
+
+def _current(body: BodyDims, name: str) -> float:
+    """A quantity's value in ``body`` itself (offsets are 0, shares the body's own)."""
+    if name == "leg_share":
+        return body.thigh / (body.thigh + body.shin)
+    if name == "arm_share":
+        return body.upper_arm / (body.upper_arm + body.forearm)
+    return 0.0
 
 
 def _peak(grid_values: npt.NDArray[np.float64], scores: npt.NDArray[np.float64]) -> float:
@@ -175,6 +191,7 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
     values: dict[str, float] = {}
     plan = [q for r in range(params.rounds) for q in _SEARCH if r == 0 or q[0] in _SECOND_ROUND]
     per_frame: dict[str, tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = {}
+    gains: dict[str, float] = {}
     total = sum(len(g) for _, _, g in plan)
     done = 0
     for name, limbs, values_grid in plan:
@@ -205,6 +222,18 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
         counts = mask.sum(axis=1).astype(np.float64)
         scores = frame_scores.sum(axis=1) / counts.sum()
         k = int(np.argmax(scores))
+        if name not in gains:  # leaving the init pose's value must pay: the gate, in the first round only
+            current = _current(body, name)
+            filled, _, _ = _fill(_apply(body, {**values, name: current}), grid, candidate_params,
+                                 [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
+                                 states=[states[i] for i in rows])
+            gains[name] = float(scores[k] - np.where(mask, filled[:, list(limbs)], 0.0).sum() / counts.sum())
+            if gains[name] < params.min_gain:
+                quantities[name] = (current, float("nan"), f"no clear gain ({gains[name]:+.3f} of the samples at "
+                                    f"{values_grid[k]:+.3f}); kept the init pose's value")
+                continue
+        elif name not in values:  # refused in the first round
+            continue
         if k in (0, len(values_grid) - 1):
             # The best candidate at the search's edge: the hull does not tell this dimension (a visual hull
             # fattened between the arms and the torso, say), so the init pose's value stays.
@@ -239,8 +268,9 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
     accepted = {name: quantities[name] for name in values}
     uncertainty = _field_uncertainty(body, refined, accepted, systematic=0.25 * float(grid.voxel_size.mean()))
     for name, (value, sd, note) in quantities.items():
-        log.info("body refined from the motion: %s %.3f +- %.3f %s", name, value, sd, note)
-    return Refinement(refined, uncertainty, quantities, len(chosen))
+        log.info("body refined from the motion: %s %.3f +- %.3f (fill gain %+.3f) %s", name, value, sd,
+                 gains.get(name, float("nan")), note)
+    return Refinement(refined, uncertainty, quantities, len(chosen), gains)
 
 
 def _field_uncertainty(base: BodyDims, refined: BodyDims, quantities: dict[str, tuple[float, float, str]], *,
