@@ -1,71 +1,141 @@
-"""The body refined from the motion (vhcap.fitter.refine): on the true occupancy of bodies whose legs the init
-pose's ratios misjudge, the refinement finds the hip height and the legs' length."""
+"""The body measured from the init pose and refined from the motion (vhcap.fitter.body, vhcap.fitter.refine), on
+the true occupancy of the standard bodies (vhcap.synth.bodies), dimension by dimension, and the fit of a 1.55 m and a
+1.90 m person."""
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
 
 from vhcap import JOINT_NAMES
-from vhcap.fitter.body import estimate_body_report
-from vhcap.fitter.refine import RefineParams, refine_body
+from vhcap.fitter.body import BodyDims, estimate_body_report
+from vhcap.fitter.fit import FitParams, Fitter
+from vhcap.fitter.refine import RefineParams, _apply, refine_body
 from vhcap.formats.grid import VoxelGrid, floor_box
 from vhcap.synth.bodies import BODIES
-from vhcap.synth.motions import procedural_motion, with_init
+from vhcap.synth.body import dress
+from vhcap.synth.motions import init_pose, procedural_motion, with_init
 from vhcap.synth.studio import studio_rig
+from vhcap.tools.score_body import body_dimensions, true_dimensions
 from vhcap.tools.synthetic import body_frames
 
 J = {name: i for i, name in enumerate(JOINT_NAMES)}
 
 
-@pytest.fixture(scope="module", params=["long_torso", pytest.param("tall", marks=pytest.mark.slow)])
-def stepping(request):
-    """A body stepping on the spot (knee lifts) at 10 fps: the true occupancy of a 64^3 grid, and its features."""
-    shape = BODIES[request.param]
+def _grid():
     lo, hi = floor_box(studio_rig())
-    grid = VoxelGrid(np.array(lo), np.array(hi), 64)
+    return VoxelGrid(np.array(lo), np.array(hi), 64)
+
+
+class _Truth:
+    """The two things true_dimensions reads of a take's truth, for poses made here."""
+
+    def __init__(self, poses, shape):
+        self.joints = poses[:, : len(JOINT_NAMES)]
+        prims = dress(poses[0], shape)
+        self._arrays = {"ellipsoids": prims.ellipsoids[None], "ellipsoid_part": prims.ellipsoid_part}
+
+    def __getitem__(self, key):
+        return self._arrays[key]
+
+
+def _errors(body, poses, shape) -> dict[str, float]:
+    true = true_dimensions(_Truth(poses, shape))
+    ours = body_dimensions(body, float(poses[0, J["head"], 2]))
+    return {name: ours[name] - true[name] for name in true}
+
+
+#: What the init pose measures directly, and how close it comes on every standard body (measured: at most 2.0 cm for
+#: the height and the crown, a 64^3 hull's top voxel; 0.4 cm for neck to head; 3.4 cm for the arm, whose shoulder
+#: joint is a ratio of stature; the broad body is the worst).
+INIT_POSE_TOLERANCE_M = {"height": 0.025, "head_top": 0.025, "neck_to_head": 0.01, "arm": 0.04}
+
+
+@pytest.mark.parametrize("name", list(BODIES))
+def test_init_pose_measures_stature_head_and_arm_span_on_every_body(name):
+    shape = BODIES[name]
+    grid = _grid()
+    pose = init_pose(shape)
+    occupancies, features = body_frames(pose[None], shape, grid)
+    estimate = estimate_body_report(features, occupancies, grid)
+    errors = _errors(estimate.body, pose[None], shape)
+    for dimension, tolerance in INIT_POSE_TOLERANCE_M.items():
+        assert abs(errors[dimension]) < tolerance, f"{name}: {dimension} off by {errors[dimension] * 100:+.1f} cm"
+    assert estimate.sources["height"] == "measured" and estimate.sources["thigh"] == "rule"
+    assert all(0 <= estimate.uncertainty[k] < 0.1 for k in estimate.uncertainty)
+
+
+@functools.lru_cache(maxsize=None)
+def _stepping(name):
+    shape = BODIES[name]
+    grid = _grid()
     poses, n_init = with_init(procedural_motion("step", 10.0, 32, shape), 10.0, shape, init_seconds=0.4,
                               blend_seconds=0.3)
     occupancies, features = body_frames(poses, shape, grid)
-    return request.param, grid, occupancies, features, poses[:, : len(JOINT_NAMES)], n_init
+    return shape, grid, occupancies, features, poses, n_init
 
 
-def _leg(joints):
-    return 0.5 * sum(np.linalg.norm(joints[J[f"{s}_hip"]] - joints[J[f"{s}_ankle"]]) for s in "lr")
+@pytest.fixture(scope="module", params=["short", "tall", pytest.param("child", marks=pytest.mark.slow),
+                                        pytest.param("long_torso", marks=pytest.mark.slow)])
+def stepping(request):
+    """A body stepping on the spot (knee lifts) at 10 fps: the true occupancy of a 64^3 grid, and its features."""
+    return (request.param,) + _stepping(request.param)
 
 
-def test_refinement_finds_the_legs_the_ratios_miss(stepping):
-    name, grid, occupancies, features, joints, n_init = stepping
+def _refine(grid, occupancies, features, n_init, body, **kw):
+    return refine_body(body, grid, lambda f: occupancies[f], features, np.ones(features.shape[:2]),
+                       init_frames=n_init, fps=10.0, params=RefineParams(frames=30), **kw)
+
+
+#: The hip height and the leg after the refinement, on the stepping bodies (measured, cm: short -1.2 / +0.2 (the
+#: init pose's own, no clear gain), tall +0.3 / +1.9, child -0.7 / +0.3, long_torso -0.2 / +1.2; the init pose's
+#: ratios had missed tall by -5.4 / -3.7, child by +4.3 / +5.3, long_torso by +4.3 / +5.7).
+REFINED_TOLERANCE_M = {"pelvis_height": 0.02, "leg": 0.025, "torso": 0.025}
+
+
+def test_refinement_finds_the_hips_and_legs_the_ratios_miss(stepping):
+    name, shape, grid, occupancies, features, poses, n_init = stepping
     estimate = estimate_body_report(features[:n_init], occupancies[:n_init], grid)
-    refined = refine_body(estimate.body, grid, lambda f: occupancies[f], features, np.ones(features.shape[:2]),
-                          init_frames=n_init, fps=10.0, params=RefineParams(frames=30))
-    true_leg, true_pelvis = _leg(joints[0]), joints[0, J["pelvis"], 2]
-    head = joints[0, J["head"], 2]
-    before = abs(estimate.body.leg - true_leg)
-    after = abs(refined.body.leg - true_leg)
-    # the hip height: the head's over the floor less head-to-neck and torso (the fitter's chain)
-    hip_after = head - refined.body.neck_to_head - refined.body.torso
-    assert refined.quantities["pelvis_shift"][2] == "", refined.quantities["pelvis_shift"]
-    # measured: long_torso 5.7 -> 0.8 cm too long, tall 3.7 cm too short -> 1.9 cm too long (the split of the leg
-    # is the rule's; its length is the refinement's)
-    assert after < 0.6 * before and after < 0.025, (
-        f"{name}: leg {refined.body.leg:.3f} m, true {true_leg:.3f} m (init pose: {before:.3f} off)")
-    assert abs(hip_after - true_pelvis) < 0.02, f"{name}: hips at {hip_after:.3f} m, true {true_pelvis:.3f} m"
-    assert 0 < refined.uncertainty["torso"] < 0.03
+    refined = _refine(grid, occupancies, features, n_init, estimate.body)
+    before, after = _errors(estimate.body, poses, shape), _errors(refined.body, poses, shape)
+    for dimension, tolerance in REFINED_TOLERANCE_M.items():
+        assert abs(after[dimension]) < tolerance, (
+            f"{name}: {dimension} off by {after[dimension] * 100:+.1f} cm (init pose {before[dimension] * 100:+.1f})")
+    if abs(before["pelvis_height"]) > 0.03:  # a clear error is corrected, and its uncertainty reported
+        assert abs(after["pelvis_height"]) < 0.5 * abs(before["pelvis_height"])
+        assert 0 < refined.uncertainty["torso"] < 0.03
 
 
-def test_refinement_keeps_what_the_user_fixed_and_what_the_motion_does_not_show(stepping):
-    name, grid, occupancies, features, joints, n_init = stepping
+#: MPJPE of the fit on the true occupancy and the true features (measured: short 1.46 cm, tall 0.92, child 1.18,
+#: long_torso 1.15; the worst joint's median 3.1 cm, short's).
+FIT_MPJPE_M = 0.025
+
+
+def test_a_short_and_a_tall_person_are_fitted(stepping):
+    name, shape, grid, occupancies, features, poses, n_init = stepping
+    estimate = estimate_body_report(features[:n_init], occupancies[:n_init], grid)
+    body = _refine(grid, occupancies, features, n_init, estimate.body).body
+    fitter = Fitter(body, grid, FitParams(fps=10.0))
+    joints = np.stack([fitter.fit_frame(o, f, np.ones(5)).joints for o, f in zip(occupancies, features)])
+    err = np.linalg.norm(joints - poses[:, : len(JOINT_NAMES)], axis=-1)[n_init:]
+    assert err.mean() < FIT_MPJPE_M, f"{name}: MPJPE {err.mean() * 100:.2f} cm"
+    assert np.median(err, axis=0).max() < 0.04, f"{name}: a joint's median error over 4 cm"
+
+
+def test_refinement_keeps_what_the_user_fixed_and_what_the_motion_does_not_show():
+    shape, grid, occupancies, features, poses, n_init = _stepping("short")
     body = estimate_body_report(features[:n_init], occupancies[:n_init], grid).body
     conf = np.ones(features.shape[:2])
-    params = RefineParams(frames=12, rounds=1)
+    params = RefineParams(frames=12, rounds=1, min_gain=0.0)
     fixed = refine_body(body, grid, lambda f: occupancies[f], features, conf, init_frames=n_init, fps=10.0,
                         params=params, fixed=["torso", "thigh", "shin", "upper_arm"])
     assert (fixed.body.torso, fixed.body.thigh, fixed.body.upper_arm) == (body.torso, body.thigh, body.upper_arm)
     assert fixed.quantities["pelvis_shift"][2] == "fixed by the user"
     # an empty hull fills alike for every candidate: nothing is refined, and the notes say why
     empty = np.zeros(grid.shape, bool)
-    flat = refine_body(body, grid, lambda f: empty, features, conf, init_frames=n_init, fps=10.0, params=params)
+    flat = refine_body(body, grid, lambda f: empty, features, conf, init_frames=n_init, fps=10.0,
+                       params=RefineParams(frames=12, rounds=1))
     assert flat.body == body and not flat.uncertainty
     assert all(note for _, _, note in flat.quantities.values()), flat.quantities
     short = refine_body(body, grid, lambda f: occupancies[f], features[: n_init + 3], conf[: n_init + 3],
@@ -73,11 +143,7 @@ def test_refinement_keeps_what_the_user_fixed_and_what_the_motion_does_not_show(
     assert short.body == body and "frames after the init pose" in short.quantities["leg_share"][2]
 
 
-def test_refined_fields_are_marked_in_the_estimate_sources():
-    """dataclasses.replace keeps the fields the refinement does not move."""
-    from vhcap.fitter.refine import _apply
-    from vhcap.fitter.body import BodyDims
-
+def test_a_candidate_moves_only_its_own_fields():
     base = BodyDims()
     moved = _apply(base, {"pelvis_shift": 0.03, "leg_share": 0.5, "shoulder_half_width": 0.01})
     assert moved.torso == pytest.approx(base.torso + 0.03)

@@ -264,7 +264,7 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
                                 "init pose's value")
         else:
             quantities[name] = (values[name], sd, "")
-    refined = _apply(body, values)
+    refined = _apply(body, values) if values else body
     accepted = {name: quantities[name] for name in values}
     uncertainty = _field_uncertainty(body, refined, accepted, systematic=0.25 * float(grid.voxel_size.mean()))
     for name, (value, sd, note) in quantities.items():

@@ -14,7 +14,6 @@ Errors are over the frames after the init pose and the joints the fit marks vali
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from dataclasses import replace
@@ -36,6 +35,7 @@ from vhcap.synth.body import BodyShape
 from vhcap.synth.motions import procedural_motion
 from vhcap.synth.studio import studio_rig
 from vhcap.tools.process import Processed, process_take
+from vhcap.tools.score_body import body_rows
 from vhcap.tools.synthetic import body_frames, recording_from_take
 from vhcap.tools.timing import best_ms
 
@@ -166,6 +166,10 @@ def score_user(take, processed: UserPath | None = None) -> list[Row]:
                     f"{processed.n_frames} frames, videos in to files out, this machine "
                     f"({processed.seconds['total']:.1f} s; a first run after an install or a change to a kernel "
                     f"includes compiling it)"))
+    try:
+        rows += body_rows(fit.body, truth, prefix="user_", uncertainty=fit.body_uncertainty)
+    except (KeyError, ValueError):  # a truth without the head ellipsoid (an older take)
+        pass
     return rows
 
 
@@ -206,19 +210,11 @@ def score_fit_tracked(take, processed: UserPath | None = None) -> list[Row]:
 
 
 def _body_rows(body, truth) -> list[Row]:
-    """The estimated body against the synthetic body's true dimensions."""
+    """The estimated body against the synthetic body's true dimensions (:mod:`vhcap.tools.score_body`)."""
     try:
-        shape = json.loads(str(truth["body_shape"]))
-    except (KeyError, json.JSONDecodeError):
+        return body_rows(body, truth)
+    except (KeyError, ValueError):  # a truth without the head ellipsoid (an older take)
         return []
-    pairs = {
-        "upper_arm": (body.upper_arm, shape["upper_arm"]), "forearm": (body.forearm, shape["forearm"]),
-        "thigh": (body.thigh, shape["thigh"]), "shin": (body.shin, shape["shin"]),
-        "shoulder_half_width": (body.shoulder_half_width, shape["shoulder_half_width"]),
-        "torso_plus_neck": (body.torso + body.neck_to_head, shape["torso"] + shape["neck_to_head"]),
-    }
-    return [Row(f"body_err_cm_{k}", (ours - true) * 100, "cm", f"estimated {ours:.3f} m, true {true:.3f} m")
-            for k, (ours, true) in pairs.items()]
 
 
 # -- bench ------------------------------------------------------------------------------------------------------------
