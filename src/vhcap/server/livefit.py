@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 
@@ -54,6 +55,20 @@ class LiveFit:
         fitter = self._make(body)
         for _ in range(2):
             fitter.fit_frame(occupancy, record.features3d, record.confidence3d)
+
+    def camera_rate(self, fps: float) -> None:
+        """Fit at the rate the clients' cameras deliver (the server tells it when they say it, and no trigger rate
+        was fixed): the motion filter's time step. A fit already under way keeps its rate."""
+        if fps == self._params.fps:
+            return
+        if self.fitted:
+            log.warning("live fit: the cameras say %g fps after %d frames were fitted at %g; keeping %g", fps,
+                        self.fitted, self._params.fps, self._params.fps)
+            return
+        log.info("live fit: fitting at the cameras' %g fps", fps)
+        self._params = replace(self._params, fps=fps)
+        if self.fitter is not None:
+            self.fitter = self._make(self.fitter.body)
 
     def _occupancy(self, record: FrameRecord) -> np.ndarray | None:
         return rle.decode(record.hull_rle, self.grid) if record.hull_rle else None
@@ -103,6 +118,11 @@ class _Chain:
         for h in self.hooks:
             if hasattr(h, "warm_up"):
                 h.warm_up(record)
+
+    def camera_rate(self, fps: float) -> None:
+        for h in self.hooks:
+            if hasattr(h, "camera_rate"):
+                h.camera_rate(fps)
 
 
 def chain(*hooks):

@@ -295,6 +295,7 @@ class CaptureServer:
                 self.writer.update_settings(camera_fps=fps, camera_fps_source=source)
             except OSError as exc:  # a full disk: the frames matter more; the fit can be told the rate
                 log.warning("could not record the cameras' frame rate (%s); give vhcap-fit --fps %g", exc, fps)
+        self._predict_at_camera_rate()  # also for a client that joins once the capture runs
 
     def _refuse(self, identity: bytes, name: str, reason: str) -> None:
         self.stats.refused += 1
@@ -555,6 +556,9 @@ class CaptureServer:
             self._predict_fps = fps
             if self.predictor is not None:
                 self.predictor = FeaturePredictor(fps=fps)
+            camera_rate = getattr(self.on_frame, "camera_rate", None)  # the live fit's motion filter
+            if camera_rate is not None:
+                camera_rate(fps)
 
     def run(self) -> CaptureStats:
         """Capture until ``frames``, the end of every client's files, or SIGINT/SIGTERM; then close the recording."""
