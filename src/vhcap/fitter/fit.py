@@ -24,6 +24,7 @@ part is lost beyond the filter's prediction (:data:`vhcap.LOST`) holds its last 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field, replace
@@ -86,6 +87,10 @@ class FitParams:
     #: Layer-2 samples inside a capsule along the torso of this fraction of its half-width count for nothing.
     torso_exclusion: float = 0.8
     fps: float = 30.0
+    #: A knee bent more than this from its natural forward bend (theta from the rest bend, degrees) is searched again
+    #: around the natural bend: a knee cannot point backwards, but the whole-circle search can find the standing
+    #: leg's volume behind a lifted one (measured: knees 28-58 cm off in a stepping take). 0: no limit.
+    knee_limit_deg: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -234,6 +239,9 @@ class Fitter:
             theta = limbs.theta.copy()
             theta[carry] = twist_of(limbs.bend[carry], segments[carry], REST_DIR[carry], REST_BEND[carry])
             limbs = replace(limbs, theta=theta)
+        limbs = self._unflip_knees(limbs, occupancy if have_hull else None, roots, limb_parts, side_ref,
+                                   torso_capsule)
+        segments = limbs.end - roots
         self.limb_dir = (segments / np.linalg.norm(segments, axis=1, keepdims=True)) @ r_torso
         self.limb_bend = limbs.bend @ r_torso
         self.theta = limbs.theta
@@ -259,6 +267,28 @@ class Fitter:
                            filled=limbs.filled.copy(), features=features_used, feature_status=status)
         self.previous = result
         return result
+
+    def _unflip_knees(self, limbs: LimbResult, occupancy, roots, parts, side_ref, torso_capsule) -> LimbResult:
+        """Search a knee bent backwards (``knee_limit_deg`` from its rest bend) again, locally about the natural
+        bend; ``limbs.theta`` is measured from the rest bend here."""
+        p = self.params
+        if p.knee_limit_deg <= 0 or occupancy is None:
+            return limbs
+        flipped = np.zeros(4, bool)
+        flipped[2:] = limbs.bent[2:] & (np.abs(limbs.theta[2:]) > math.radians(p.knee_limit_deg))
+        if not flipped.any():
+            return limbs
+        search = np.where(flipped, SEARCH_LOCAL, SEARCH_NONE).astype(np.int8)
+        again = fit_limbs(occupancy, self.grid, roots=roots, parts=parts, side_ref=side_ref,
+                          part_offsets=self.part_offsets, lengths=self.lengths, rest_dir=REST_DIR, rest_bend=REST_BEND,
+                          theta_prev=np.zeros(4), search=search, was_bent=np.ones(4, bool), samples=self.samples,
+                          params=p.layer2, torso=torso_capsule)
+        merged = {}
+        for f in dataclasses.fields(LimbResult):
+            mine, theirs = getattr(limbs, f.name), getattr(again, f.name)
+            pick = flipped.reshape((4,) + (1,) * (mine.ndim - 1))
+            merged[f.name] = np.where(pick, theirs, mine)
+        return LimbResult(**merged)
 
     def _knee_yaw_error(self, limbs: LimbResult, yaw: float) -> float:
         """The wrapped angle from the torso's front to the mean horizontal direction of the clearly bent knees."""
