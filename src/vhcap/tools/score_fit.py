@@ -35,7 +35,7 @@ from vhcap.synth.body import BodyShape
 from vhcap.synth.motions import procedural_motion
 from vhcap.synth.studio import studio_rig
 from vhcap.tools.process import Processed, process_take
-from vhcap.tools.score_body import body_rows
+from vhcap.tools.score_body import DIMENSIONS, body_rows
 from vhcap.tools.synthetic import body_frames, recording_from_take
 from vhcap.tools.timing import best_ms
 
@@ -135,7 +135,8 @@ def user_path(take) -> UserPath:
 
 
 USER_ROWS = ("user_mpjpe_cm", "user_pa_mpjpe_cm", "user_pck5", "user_elbow_knee_err_cm",
-             *(f"user_joint_err_cm_{name}" for name in JOINT_NAMES), "user_fps")
+             *(f"user_joint_err_cm_{name}" for name in JOINT_NAMES), "user_fps",
+             *(f"user_body_err_cm_{name}" for name in (*DIMENSIONS, "worst")))
 
 
 def score_user(take, processed: UserPath | None = None) -> list[Row]:
