@@ -134,6 +134,22 @@ def test_process_frames_and_fps_flags(processed, tmp_path):
     assert not (out / "fit.rrd").exists()
 
 
+def test_process_fps_reaches_the_tracker(processed, tmp_path):
+    """--fps is the cameras' rate for every stage: the tracker's motion filter too, not only the fit's."""
+    from vhcap.stages.features import track_take  # the real tracker, wrapped to see what it is given
+    from vhcap.tools.process import process_take
+
+    videos, _ = processed
+    given = {}
+
+    def tracker(*args, **kwargs):
+        given.update(kwargs)
+        return track_take(*args, **kwargs)
+
+    process_take(Take(videos), tmp_path / "out", fps=25.0, n_frames=12, rerun=False, track=tracker)
+    assert given["fps"] == 25.0
+
+
 def test_process_help_says_what_it_does_and_the_layout(capsys):
     with pytest.raises(SystemExit) as exc:
         vhcap_cli.main(["process", "--help"])

@@ -735,15 +735,16 @@ class TakeFeatures:
 
 
 def track_take(take, masks: Iterator[tuple[int, np.ndarray]], *, params: FeatureParams | None = None,
-               init_frames: int = 5, frames: Iterator | None = None) -> TakeFeatures:
+               init_frames: int = 5, frames: Iterator | None = None, fps: float | None = None) -> TakeFeatures:
     """Run the feature pipeline over a take. ``masks`` yields (frame_index, masks (C, H, W)) in rig order, like
-    :func:`vhcap.stages.segment.segment_take`; the first ``init_frames`` frames are the init pose."""
+    :func:`vhcap.stages.segment.segment_take`; the first ``init_frames`` frames are the init pose. ``fps``: the
+    cameras' rate, for the motion filter (default: the videos' own)."""
 
     rig = take.rig
     cameras = list(rig.cameras)
     names = [cam.name for cam in cameras]
     streams = [iter_frames(take.video_path(n)) for n in names] if frames is None else None
-    fps = _take_fps(take)
+    fps = fps if fps is not None else _take_fps(take)
     tracker = FeatureTracker(cameras, fps=fps, params=params)
 
     def frame_sets():

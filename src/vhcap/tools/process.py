@@ -191,9 +191,6 @@ def process_take(take: Take | str | Path, out_dir: str | Path, *, resolution: in
     if init_frames is not None and init_frames < 1:
         raise ProcessInputError(f"--init-frames must be at least 1, got {init_frames}")
     videos = check_videos(take, fps=fps)
-    if videos.fps_source.startswith("given"):
-        log.info("%s: the tracker's motion filter runs at the videos' own rate; the fit and pose.bvh at %g fps",
-                 take.root, videos.fps)
     count = videos.n_frames if n_frames is None else min(n_frames, videos.n_frames or n_frames)
     tell = progress or (lambda phase, done, total: None)
     rig = take.rig
@@ -226,7 +223,7 @@ def process_take(take: Take | str | Path, out_dir: str | Path, *, resolution: in
 
     t0 = time.perf_counter()
     tracker_init = TRACKER_INIT_FRAMES if init_frames is None else min(TRACKER_INIT_FRAMES, init_frames)
-    tracked = track(take, carved(), params=feature_params, init_frames=tracker_init)
+    tracked = track(take, carved(), params=feature_params, init_frames=tracker_init, fps=videos.fps)
     seconds[phase] = time.perf_counter() - t0 - seconds.get("empty studio", 0.0)
     n = min(len(tracked.points), len(hulls))
     points = np.asarray(tracked.points[:n], np.float64)
