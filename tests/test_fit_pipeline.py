@@ -271,3 +271,38 @@ def test_fitted_pose_bvh_drives_a_synthetic_take(tmp_path):
     assert poses.shape[0] == n
     arm = poses[0, JOINT_NAMES.index("l_wrist")] - poses[0, JOINT_NAMES.index("l_shoulder")]
     assert arm[0] > 0.5 and abs(arm[2]) < 0.01  # the T-pose: left arm straight out along +x
+
+
+def _standing_leg_fit(straighten_ratio):
+    """A straight leg's hull (a vertical capsule, hip at 0.93 m, ankle at 0.08 m), fitted from a hip 3 cm low: the
+    layer-1 segment is then 0.965 of the leg, and the cosine law alone bends the knee about 10 cm off the line."""
+    from vhcap.fitter.layer2 import SEARCH_NONE, fit_limbs
+
+    grid = VoxelGrid(np.array([-0.5, -0.5, 0.0]), np.array([0.5, 0.5, 1.2]), (50, 50, 60))
+    body = BodyDims()
+    centres = grid.centres().reshape(grid.shape + (3,))
+    hip, ankle = np.array([0.1, 0.0, 0.93]), np.array([0.1, 0.0, 0.08])
+    t = np.clip((centres[..., 2] - ankle[2]) / (hip[2] - ankle[2]), 0, 1)[..., None]
+    axis = ankle + t * (hip - ankle)
+    occupancy = np.linalg.norm(centres - axis, axis=-1) < 0.07
+    fitter = Fitter(body, grid, FitParams(straighten_ratio=straighten_ratio))
+    roots = np.tile(hip - [0, 0, 0.03], (4, 1))
+    parts = np.tile(ankle + [0, -body.foot_offset_forward, -body.foot_offset_down], (4, 1))
+    torso = (np.array([0.0, 0.0, 5.0]), np.array([0.0, 0.0, 5.1]), 0.01)  # far away: no sample excluded
+    rest_dir = np.tile([0.0, 0.0, -1.0], (4, 1))
+    rest_bend = np.tile([0.0, -1.0, 0.0], (4, 1))
+    limbs = fit_limbs(occupancy, grid, roots=roots, parts=parts, side_ref=np.tile([1.0, 0, 0], (4, 1)),
+                      part_offsets=fitter.part_offsets, lengths=fitter.lengths, rest_dir=rest_dir,
+                      rest_bend=rest_bend, theta_prev=np.zeros(4), search=np.full(4, SEARCH_NONE, np.int8),
+                      was_bent=np.zeros(4, bool), samples=fitter.samples, params=fitter.params.layer2, torso=torso)
+    limbs = fitter._straighten_legs(limbs, occupancy, roots, torso)
+    line = hip - [0, 0, 0.03] + body.thigh * np.array([0.0, 0.0, -1.0])
+    return np.linalg.norm(limbs.middle[2] - line), limbs
+
+
+def test_a_straight_standing_leg_stays_straight_when_the_hip_is_low():
+    bent_off, _ = _standing_leg_fit(1.0)
+    straight_off, limbs = _standing_leg_fit(0.9)
+    assert bent_off > 0.07, f"the cosine law's knee is only {bent_off * 100:.1f} cm off: the case does not test it"
+    assert straight_off < 0.02, f"knee {straight_off * 100:.1f} cm off the straight leg"
+    assert limbs.filled[2] > 0.9

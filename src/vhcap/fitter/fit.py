@@ -40,6 +40,7 @@ from vhcap.fitter.layer2 import (
     SEARCH_NONE,
     Layer2Params,
     LimbResult,
+    chain_count,
     fit_limbs,
     sample_cylinders,
     twist_of,
@@ -91,6 +92,10 @@ class FitParams:
     #: around the natural bend: a knee cannot point backwards, but the whole-circle search can find the standing
     #: leg's volume behind a lifted one (measured: knees 28-58 cm off in a stepping take). 0: no limit.
     knee_limit_deg: float = 100.0
+    #: A leg whose layer-1 length is at least this fraction of its full length is also tried straight, and kept
+    #: straight when that fills more of its samples: a hip a few centimetres low otherwise bends a straight standing
+    #: leg's knee by 10 cm (d = 0.97 (a + b) puts the knee 10 cm off the line). 1: never.
+    straighten_ratio: float = 0.9
 
 
 @dataclass(frozen=True)
@@ -241,6 +246,7 @@ class Fitter:
             limbs = replace(limbs, theta=theta)
         limbs = self._unflip_knees(limbs, occupancy if have_hull else None, roots, limb_parts, side_ref,
                                    torso_capsule)
+        limbs = self._straighten_legs(limbs, occupancy if have_hull else None, roots, torso_capsule)
         segments = limbs.end - roots
         self.limb_dir = (segments / np.linalg.norm(segments, axis=1, keepdims=True)) @ r_torso
         self.limb_bend = limbs.bend @ r_torso
@@ -289,6 +295,31 @@ class Fitter:
             pick = flipped.reshape((4,) + (1,) * (mine.ndim - 1))
             merged[f.name] = np.where(pick, theirs, mine)
         return LimbResult(**merged)
+
+    def _straighten_legs(self, limbs: LimbResult, occupancy, roots, torso_capsule) -> LimbResult:
+        """Keep a nearly straight leg straight (its bones along the segment, the ankle where they reach) when the
+        straight chain fills more of its volume samples than the cosine law's bent one."""
+        ratio = self.params.straighten_ratio
+        if ratio >= 1.0 or occupancy is None:
+            return limbs
+        full = self.lengths.sum(axis=1)
+        out = None
+        for k in (2, 3):
+            d = float(limbs.length[k])
+            if not ratio * full[k] <= d < full[k]:
+                continue
+            a, b = self.lengths[k]
+            straight = chain_count(occupancy, self.grid, roots[k], limbs.target[k], (a * d / full[k], b * d / full[k]),
+                                   limbs.bend[k], self.samples[k], torso_capsule)
+            if straight <= limbs.filled[k] * self.samples.shape[1]:
+                continue
+            if out is None:
+                out = {f.name: getattr(limbs, f.name).copy() for f in dataclasses.fields(LimbResult)}
+            direction = (limbs.target[k] - roots[k]) / d
+            out["middle"][k] = roots[k] + a * direction
+            out["end"][k] = roots[k] + full[k] * direction
+            out["filled"][k] = straight / self.samples.shape[1]
+        return limbs if out is None else LimbResult(**out)
 
     def _knee_yaw_error(self, limbs: LimbResult, yaw: float) -> float:
         """The wrapped angle from the torso's front to the mean horizontal direction of the clearly bent knees."""

@@ -133,6 +133,22 @@ def fit_limbs(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, *, roots: npt.N
     return LimbResult(theta=out_theta, length=out_d, bent=out_bent, filled=out_filled, **out)
 
 
+def chain_count(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, root, end, lengths: tuple[float, float], bend,
+                samples: npt.NDArray[np.float64], torso: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float],
+                theta: float = 0.0) -> int:
+    """How many of one limb's ``samples`` lie in the hull (outside the torso capsule) for the chain root -> end of
+    bone ``lengths`` bent towards ``bend`` (a unit vector perpendicular to the segment) turned by ``theta``."""
+    occ = np.ascontiguousarray(grid.check_occupancy(occupancy, "layer 2: occupancy")).view(np.uint8)
+    root, end, bend = (np.ascontiguousarray(v, np.float64) for v in (root, end, bend))
+    seg = end - root
+    seg = seg / max(float(np.linalg.norm(seg)), 1e-12)
+    e1 = np.cross(seg, bend)
+    return int(_count(occ, grid.lower, 1.0 / grid.voxel_size, root, end, float(lengths[0]), float(lengths[1]), bend,
+                      e1, float(theta), np.ascontiguousarray(samples, np.float64),
+                      np.ascontiguousarray(torso[0], np.float64), np.ascontiguousarray(torso[1], np.float64),
+                      float(torso[2])))
+
+
 def twist_of(bend: npt.NDArray[np.float64], segment: npt.NDArray[np.float64], rest_dir: npt.NDArray[np.float64],
              rest_bend: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """The twist theta (L,) radians of bend directions ``bend`` (L, 3) about layer-1 segments ``segment`` (L, 3, any

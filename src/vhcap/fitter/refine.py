@@ -180,10 +180,12 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
     for f in chosen:  # copied one by one: hull_of may decode into one scratch array
         h = hull_of(int(f))
         hulls.append(None if h is None else h.copy())
-    # The candidates are scored without the knees' limit: a knee flipped into the standing leg's volume fills its
-    # samples whichever body is tried, and the limit then moves the score's plateau, not its peak (measured on the
-    # tall body: the peak went from -4.7 cm to the search's edge).
-    fit_params = dataclasses.replace(fit_params or FitParams(), fps=fps / stride, knee_limit_deg=0.0)
+    # The candidates are scored without the knees' limit and without straightening the legs: a knee flipped into the
+    # standing leg's volume fills its samples whichever body is tried, and the limit then moves the score's plateau,
+    # not its peak (measured on the tall body: the peak went from -4.7 cm to the search's edge); the score and its
+    # gate were measured without either.
+    fit_params = dataclasses.replace(fit_params or FitParams(), fps=fps / stride, knee_limit_deg=0.0,
+                                     straighten_ratio=1.0)
     sub_feats, sub_conf = feats[chosen], conf[chosen]
 
     _, bent0, states = _fill(body, grid, fit_params, hulls, sub_feats, sub_conf, keep_states=True)
