@@ -73,6 +73,9 @@ _LIMBS = (
 REST_DIR = np.array([limb[7] for limb in _LIMBS], np.float64)
 REST_BEND = np.array([limb[8] for limb in _LIMBS], np.float64)
 _REST_HINGE = np.cross(REST_DIR, REST_BEND)
+#: The limbs tried straight (LIMB_NAMES indices): the legs. The arms too measured no better (2.30 -> 2.29 cm on the
+#: studio body through vhcap process, elbows unchanged).
+STRAIGHTEN_LIMBS = (2, 3)
 _TORSO_JOINTS = [J[n] for n in ("head", "neck", "pelvis", "l_shoulder", "r_shoulder", "l_hip", "r_hip")]
 
 
@@ -304,7 +307,7 @@ class Fitter:
             return limbs
         full = self.lengths.sum(axis=1)
         out = None
-        for k in (2, 3):
+        for k in STRAIGHTEN_LIMBS:
             d = float(limbs.length[k])
             if not ratio * full[k] <= d < full[k]:
                 continue
