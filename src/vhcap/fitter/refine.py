@@ -200,6 +200,9 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
     total = sum(len(g) for _, _, g in plan)
     done = 0
     for name, limbs, values_grid in plan:
+        if name in gains and name not in values:  # refused in the first round: not searched again
+            done += len(values_grid)
+            continue
         mask = bent0[:, list(limbs)]
         rows = np.flatnonzero(mask.any(axis=1))
         if len(rows) > params.eval_frames:  # spread over the motion
@@ -237,8 +240,6 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
                 quantities[name] = (current, float("nan"), f"no clear gain ({gains[name]:+.3f} of the samples at "
                                     f"{values_grid[k]:+.3f}); kept the init pose's value")
                 continue
-        elif name not in values:  # refused in the first round
-            continue
         if k in (0, len(values_grid) - 1):
             # The best candidate at the search's edge: the hull does not tell this dimension (a visual hull
             # fattened between the arms and the torso, say), so the init pose's value stays.
