@@ -213,11 +213,10 @@ def read_body_file(path: str | Path) -> tuple[BodyDims, dict[str, float], dict[s
     return body, {k: float(v) for k, v in uncertainty.items()}, dict(sources)
 
 
-#: Fields a user may fix by hand (``vhcap-fit --set NAME=METRES``): every body field, and ``leg`` / ``arm`` (the whole
-#: chain, split by the usual shares).
 def apply_fixed(body: BodyDims, fixed: Mapping[str, float]) -> BodyDims:
-    """``body`` with the user's values: body fields by name, ``leg`` (hip to ankle) and ``arm`` (shoulder to wrist)
-    split in the body's own proportions. BodyError for an unknown name."""
+    """``body`` with the values a user fixed by hand (``vhcap-fit --set NAME=METRES``): body fields by name, ``leg``
+    (hip to ankle) and ``arm`` (shoulder to wrist) split in the body's own proportions. BodyError for an unknown
+    name."""
     names = {f.name for f in dataclasses.fields(BodyDims)}
     changes: dict[str, float] = {}
     for name, value in fixed.items():

@@ -94,18 +94,15 @@ class Refinement:
 
 
 def _apply(base: BodyDims, values: dict[str, float]) -> BodyDims:
-    """The candidate body for quantity ``values`` (missing ones at the base body's own)."""
-    leg0, arm0 = base.thigh + base.shin, base.upper_arm + base.forearm
-    shift = values.get("pelvis_shift", 0.0)
-    leg_share = values.get("leg_share", base.thigh / leg0)
-    arm_share = values.get("arm_share", base.upper_arm / arm0)
-    shoulder = base.shoulder_half_width + values.get("shoulder_half_width", 0.0)
-    leg = leg0 - shift
-    arm = arm0 - (shoulder - base.shoulder_half_width)
+    """The candidate body for quantity ``values`` (missing ones at the base body's own, :func:`_current`)."""
+    v = {name: values.get(name, _current(base, name)) for name in MOVES}
+    leg = base.thigh + base.shin - v["pelvis_shift"]
+    arm = base.upper_arm + base.forearm - v["shoulder_half_width"]
     return dataclasses.replace(
-        base, torso=base.torso + shift, thigh=leg_share * leg, shin=(1.0 - leg_share) * leg,
-        hip_half_width=base.hip_half_width + values.get("hip_half_width", 0.0), shoulder_half_width=shoulder,
-        upper_arm=arm_share * arm, forearm=(1.0 - arm_share) * arm)
+        base, torso=base.torso + v["pelvis_shift"], thigh=v["leg_share"] * leg, shin=(1.0 - v["leg_share"]) * leg,
+        hip_half_width=base.hip_half_width + v["hip_half_width"],
+        shoulder_half_width=base.shoulder_half_width + v["shoulder_half_width"],
+        upper_arm=v["arm_share"] * arm, forearm=(1.0 - v["arm_share"]) * arm)
 
 
 _STATE = ("torso_angles", "theta", "was_bent", "limb_dir", "limb_bend", "previous")
@@ -232,10 +229,15 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
         k = int(np.argmax(scores))
         if name not in gains:  # leaving the init pose's value must pay: the gate, in the first round only
             current = _current(body, name)
-            filled, _, _ = _fill(_apply(body, {**values, name: current}), grid, candidate_params,
-                                 [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
-                                 states=[states[i] for i in rows])
-            gains[name] = float(scores[k] - np.where(mask, filled[:, list(limbs)], 0.0).sum() / counts.sum())
+            on_grid = np.flatnonzero(np.isclose(values_grid, current, rtol=0.0, atol=1e-9))
+            if on_grid.size:  # already fitted as a candidate
+                current_score = float(scores[on_grid[0]])
+            else:
+                filled, _, _ = _fill(_apply(body, {**values, name: current}), grid, candidate_params,
+                                     [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
+                                     states=[states[i] for i in rows])
+                current_score = float(np.where(mask, filled[:, list(limbs)], 0.0).sum() / counts.sum())
+            gains[name] = float(scores[k]) - current_score
             if gains[name] < params.min_gain:
                 quantities[name] = (current, float("nan"), f"no clear gain ({gains[name]:+.3f} of the samples at "
                                     f"{values_grid[k]:+.3f}); kept the init pose's value")
@@ -272,14 +274,14 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
             quantities[name] = (values[name], sd, "")
     refined = _apply(body, values) if values else body
     accepted = {name: quantities[name] for name in values}
-    uncertainty = _field_uncertainty(body, refined, accepted, systematic=0.25 * float(grid.voxel_size.mean()))
+    uncertainty = _field_uncertainty(refined, accepted, systematic=0.25 * float(grid.voxel_size.mean()))
     for name, (value, sd, note) in quantities.items():
         log.info("body refined from the motion: %s %.3f +- %.3f (fill gain %+.3f) %s", name, value, sd,
                  gains.get(name, float("nan")), note)
     return Refinement(refined, uncertainty, quantities, len(chosen), gains)
 
 
-def _field_uncertainty(base: BodyDims, refined: BodyDims, quantities: dict[str, tuple[float, float, str]], *,
+def _field_uncertainty(refined: BodyDims, quantities: dict[str, tuple[float, float, str]], *,
                        systematic: float) -> dict[str, float]:
     """Each moved field's uncertainty (1 sd, metres) from its quantities' (shares converted by the chain's length),
     combined in quadrature where several quantities move one field, and with ``systematic`` (the hull's own error,

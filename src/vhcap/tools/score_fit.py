@@ -167,11 +167,7 @@ def score_user(take, processed: UserPath | None = None) -> list[Row]:
                     f"{processed.n_frames} frames, videos in to files out, this machine "
                     f"({processed.seconds['total']:.1f} s; a first run after an install or a change to a kernel "
                     f"includes compiling it)"))
-    try:
-        rows += body_rows(fit.body, truth, prefix="user_", uncertainty=fit.body_uncertainty)
-    except (KeyError, ValueError):  # a truth without the head ellipsoid (an older take)
-        pass
-    return rows
+    return rows + _body_rows(fit.body, truth, prefix="user_", uncertainty=fit.body_uncertainty)
 
 
 TRACKED_ROWS = ("mpjpe_cm_tracked", "elbow_knee_err_cm_tracked", "mpjpe_cm_tracked_true_hulls",
@@ -210,10 +206,11 @@ def score_fit_tracked(take, processed: UserPath | None = None) -> list[Row]:
     ]
 
 
-def _body_rows(body, truth) -> list[Row]:
-    """The estimated body against the synthetic body's true dimensions (:mod:`vhcap.tools.score_body`)."""
+def _body_rows(body, truth, **kwargs) -> list[Row]:
+    """The estimated body against the synthetic body's true dimensions (:func:`vhcap.tools.score_body.body_rows`,
+    which ``kwargs`` go to); none for a truth that cannot say them."""
     try:
-        return body_rows(body, truth)
+        return body_rows(body, truth, **kwargs)
     except (KeyError, ValueError):  # a truth without the head ellipsoid (an older take)
         return []
 
