@@ -36,7 +36,7 @@ def _angle_deg(a, b):
 def test_a_turned_foot_keeps_its_axis():
     cams = list(studio_rig((320, 240), 4).cameras)
     tracker = FeatureTracker(cams, fps=30.0, params=FeatureParams())
-    forward = tracker._forward
+    forward = tracker.solver.forward
     left = np.cross([0.0, 0.0, 1.0], forward)
     # The person turned by 60 degrees about the vertical: the foot points between forward and the person's left, and
     # slopes down to the toes as a standing foot does.
@@ -44,7 +44,7 @@ def test_a_turned_foot_keeps_its_axis():
     axis = turned - 0.35 * np.array([0.0, 0.0, 1.0])
     axis /= np.linalg.norm(axis)
     centre = np.array([0.1, 0.2, 0.06])
-    found = tracker._part_axis(_L_FOOT, _observations(cams, centre, axis), np.ones(len(cams), bool))
+    found = tracker.solver._part_axis(_L_FOOT, _observations(cams, centre, axis), np.ones(len(cams), bool))
     assert found is not None
     # With the sagittal plane weighted above the views (and the front views left out) this came out 48 degrees off.
     assert _angle_deg(found, axis) < 10.0
@@ -53,8 +53,8 @@ def test_a_turned_foot_keeps_its_axis():
 def test_a_forward_foot_stays_forward():
     cams = list(studio_rig((320, 240), 4).cameras)
     tracker = FeatureTracker(cams, fps=30.0, params=FeatureParams())
-    axis = tracker._forward - 0.35 * np.array([0.0, 0.0, 1.0])
+    axis = tracker.solver.forward - 0.35 * np.array([0.0, 0.0, 1.0])
     axis /= np.linalg.norm(axis)
-    found = tracker._part_axis(_L_FOOT, _observations(cams, np.array([-0.1, 0.1, 0.06]), axis),
+    found = tracker.solver._part_axis(_L_FOOT, _observations(cams, np.array([-0.1, 0.1, 0.06]), axis),
                                np.ones(len(cams), bool))
     assert found is not None and _angle_deg(found, axis) < 3.0

@@ -53,14 +53,14 @@ def _step_forward(side_guide: bool):
     tracker.trackers = [_Recorder(cam) for cam in cams]
     tracker.init = True  # the stubs need no initialisation
     frames = [None] * len(cams)
-    side = np.cross([0.0, 0.0, 1.0], tracker._forward)
-    velocity = 2.5 * tracker._forward + 1.0 * side + np.array([0.0, 0.0, -1.3])  # about 3 m/s
+    side = np.cross([0.0, 0.0, 1.0], tracker.solver.forward)
+    velocity = 2.5 * tracker.solver.forward + 1.0 * side + np.array([0.0, 0.0, -1.3])  # about 3 m/s
     for f in range(13):  # moving on frames 6-11, stopped on frame 12
         parts = PARTS.copy()
         parts[_L_FOOT] += np.array([0.0, 0.0, 0.26]) + np.clip(f - 5, 0, 6) / 30.0 * velocity
         for rec in tracker.trackers:
             rec.truth = parts
-        predicted = tracker.filters.predicted()
+        predicted = tracker.solver.predicted()
         tracker.update(frames, frames)
     guided, plain = [], []
     for c in range(2, len(cams)):

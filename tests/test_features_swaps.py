@@ -7,7 +7,8 @@ import numpy as np
 from test_track import START, disc_centre, draw, make_tracker
 
 from vhcap import LOST, MEASURED, PART_NAMES
-from vhcap.stages.features import FeatureParams, FeatureTracker, _swap_observation
+from vhcap.stages.features import FeatureParams, FeatureTracker
+from vhcap.stages.parts3d import apply_corrections, swap_observation
 from vhcap.stages.track import ViewObservation
 from vhcap.synth.studio import studio_rig
 
@@ -94,7 +95,9 @@ def test_parts_swapped_in_both_front_views_are_swapped_back():
         if c in (0, 1):
             uv[[_L_HAND, _R_HAND, _L_FOOT, _R_FOOT]] = uv[[_R_HAND, _L_HAND, _R_FOOT, _L_FOOT]]
         observations.append(_observation(cam.name, uv))
-    fixed = tracker._resolve_swaps(observations, predicted)
+    corrections = []
+    fixed = tracker.solver._resolve_swaps(observations, predicted, corrections)
+    apply_corrections(tracker.trackers, corrections)  # as FeatureTracker.update does (and a live client, next frame)
     for c, cam in enumerate(cams):
         np.testing.assert_allclose(fixed[c].centres_uv, cam.project(PARTS), atol=1e-9)
         assert sorted(tracker.trackers[c].swaps) == ([(_L_HAND, _R_HAND), (_L_FOOT, _R_FOOT)] if c in (0, 1) else [])
@@ -107,7 +110,9 @@ def test_a_pair_close_together_is_not_swapped_on_noise():
     rng = np.random.default_rng(3)
     predicted = parts + rng.normal(0.0, 0.02, parts.shape)
     observations = [_observation(cam.name, cam.project(parts) + rng.normal(0.0, 0.7, (5, 2))) for cam in cams]
-    fixed = tracker._resolve_swaps(observations, predicted)
+    corrections = []
+    fixed = tracker.solver._resolve_swaps(observations, predicted, corrections)
+    assert corrections == []
     for c in range(len(cams)):
         np.testing.assert_array_equal(fixed[c].centres_uv, observations[c].centres_uv)
         assert tracker.trackers[c].swaps == []
@@ -117,7 +122,7 @@ def test_swap_observation_exchanges_every_field():
     uv = np.arange(10.0).reshape(5, 2)
     ob = _observation("cam_0", uv)
     ob = ViewObservation(**{**ob.__dict__, "status": np.array([MEASURED, MEASURED, LOST, MEASURED, MEASURED], np.int8)})
-    swapped = _swap_observation(ob, _L_HAND, _R_HAND)
+    swapped = swap_observation(ob, _L_HAND, _R_HAND)
     np.testing.assert_array_equal(swapped.centres_uv[[1, 2]], uv[[2, 1]])
     assert swapped.status[_L_HAND] == LOST and swapped.status[_R_HAND] == MEASURED
     np.testing.assert_array_equal(ob.centres_uv, uv)  # the original is left alone

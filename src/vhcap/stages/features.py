@@ -55,14 +55,15 @@ from typing import Iterator, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import JOINT_NAMES, LOST, MEASURED, PART_NAMES, PREDICTED, UNTRACKED
+from vhcap import JOINT_NAMES, PART_NAMES, UNTRACKED
 from vhcap.calib import Camera
 from vhcap.formats.video import iter_frames
 from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
-from vhcap.stages.motion_filter import FilterParams, TrackFilters
+from vhcap.stages.motion_filter import FilterParams
+from vhcap.stages.parts3d import PartSolver, apply_corrections, guidance_uv
 from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
 from vhcap.stages.track import TrackParams, ViewObservation, ViewTracker
-from vhcap.stages.triangulate import Triangulation, triangulate, triangulate_consistent
+from vhcap.stages.triangulate import triangulate
 
 log = logging.getLogger(__name__)
 
@@ -196,12 +197,10 @@ class FeatureTracker:
             raise FeatureError(f"front views {front} are not two different cameras of the {len(self.cameras)}")
         self.fps = float(fps)
         self.trackers: list[ViewTracker | None] = [None] * len(self.cameras)
-        self.filters = TrackFilters(len(PART_NAMES), self.fps, self.params.filter)
+        #: The 3D half (:mod:`vhcap.stages.parts3d`), the one the live server runs.
+        self.solver = PartSolver(self.cameras, fps=self.fps, params=self.params, front=self.front)
         self.init: InitResult | None = None
         self._frame = 0
-        self._axes = np.full((len(PART_NAMES), 3), np.nan)  # last 3D axis per part (towards wrist / toes)
-        self._last_points = np.full((len(PART_NAMES), 3), np.nan)
-        self._forward = self._forward_direction()
 
     # -- init -------------------------------------------------------------------------------------------------------
 
@@ -263,7 +262,7 @@ class FeatureTracker:
                     skins[c], self.trackers[c] = None, None
         self.init = InitResult(decompositions=(dec_a, dec_b), init_frame=chosen, skins=tuple(skins),
                                points=tri.points_in_world, reprojection_px=tri.reprojection_px)
-        self._last_points = tri.points_in_world.copy()
+        self.solver.start(tri.points_in_world)
         self._frame = 0
         return self.init
 
@@ -299,18 +298,10 @@ class FeatureTracker:
                                      params=self.params, prior=prior,
                                      person_left_is_image_right=self._personleft_is_image_right(cam))
 
-    def _forward_direction(self) -> np.ndarray:
-        """The person's forward direction: horizontal, towards the front cameras (from the capture volume's centre)."""
-        a, b = self.front
-        mid = 0.5 * (self.cameras[a].centre_in_world + self.cameras[b].centre_in_world)
-        forward = np.array([mid[0], mid[1], 0.0])
-        n = np.linalg.norm(forward)
-        return forward / n if n > 0 else np.array([0.0, -1.0, 0.0])
-
     def _personleft_is_image_right(self, cam: Camera) -> bool:
         """Whether the person's left (forward x up) appears on the image's right in ``cam``, for views the person
         roughly faces; for side views it only decides re-acquisition preferences."""
-        left = np.cross(np.array([0.0, 0.0, 1.0]), self._forward)
+        left = np.cross(np.array([0.0, 0.0, 1.0]), self.solver.forward)
         image_right_in_world = cam.R[0]
         return bool(left @ image_right_in_world >= 0)
 
@@ -321,9 +312,11 @@ class FeatureTracker:
         if self.init is None:
             raise FeatureError("update before initialise")
         p = self.params
-        n_views, n_parts = len(self.cameras), len(PART_NAMES)
-        predicted = self.filters.predicted() if p.use_filter else self._last_points
+        n_views = len(self.cameras)
+        solver = self.solver
+        predicted = solver.predicted()
         observations: list[ViewObservation | None] = [None] * n_views
+        tracked = [t is not None for t in self.trackers]
         a, b = self.front
         # The front views first; the other views then follow the prediction corrected by the front pair's point.
         order = [a, b] + [c for c in range(n_views) if c not in self.front]
@@ -331,321 +324,21 @@ class FeatureTracker:
         for c in order:
             tracker = self.trackers[c]
             if c not in self.front and guide is predicted and p.side_guide_from_front and p.use_filter:
-                guide = self._front_guide(observations, predicted)
+                guide = solver.front_guide(observations, predicted, tracked)
             if tracker is None:
                 continue
-            target = predicted if c in self.front else guide
-            pred_uv = ident_uv = None
-            have = np.isfinite(target).all(axis=1)
-            if have.any():
-                uv = np.full((n_parts, 2), np.nan)
-                uv[have] = self.cameras[c].project(target[have])
-                ident_uv = uv.copy() if p.identity_from_3d else None
-                if c in self.front:
-                    # The front views keep their own 2D prediction while they hold a part.
-                    uv[tracker.frames_since_seen == 0] = np.nan
-                pred_uv = uv
+            pred_uv, ident_uv = guidance_uv(self.cameras[c], tracker, predicted if c in self.front else guide,
+                                            own_prediction=c in self.front, identity_from_3d=p.identity_from_3d)
             observations[c] = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv,
                                              identity_uv=ident_uv)
-        if p.swap_check:
-            observations = self._resolve_swaps(observations, predicted)
-        hidden = self._hidden(predicted) if p.occlusion_check else np.zeros((n_views, n_parts), bool)
-        pixels = np.full((n_views, n_parts, 2), np.nan)
-        for c, ob in enumerate(observations):
-            if ob is not None:
-                pixels[c] = ob.centres_uv
-        # A part hidden behind another in a view: what that view's tracker holds is the other part.
-        pixels[hidden] = np.nan
-        a, b = self.front
-        front_tri = _expand(triangulate(pixels[[a, b]], [self.cameras[a], self.cameras[b]]), (a, b), n_views)
-        if p.use_side_views:
-            # A part both front views cannot see may be triangulated from the other views alone (their trackers
-            # follow its 3D track, which the front views started).
-            anchored = np.isfinite(pixels[[a, b]]).all(axis=-1).any(axis=0)
-            if not p.unanchored_when_front_blind:
-                anchored[:] = True
-            tri = triangulate_consistent(pixels, self.cameras, gate_px=p.gate_px, anchors=self.front,
-                                         anchored=anchored, max_sigma_m=None)
-            tri = self._agree_with_front(tri, front_tri)
-        else:
-            tri = front_tri
-        measured = tri.points_in_world.copy()
-        lo, hi = np.asarray(p.capture_box[0]), np.asarray(p.capture_box[1])
-        outside = np.isfinite(measured).all(axis=1) & ((measured < lo) | (measured > hi)).any(axis=1)
-        measured[outside] = np.nan  # rays paired wrongly meet far away: that is no measurement
-        duplicates = self._duplicates(measured, predicted)
-        measured[duplicates] = np.nan
-        if p.use_filter:
-            trusted = (tri.used.sum(axis=0) >= p.gate_free_views) if p.gate_free_views > 0 else None
-            points, status, accepted = self.filters.step(measured, tri.covariance, trusted=trusted)
-        else:
-            points = measured.copy()
-            status = np.where(np.isfinite(measured).all(axis=1), MEASURED, LOST).astype(np.int8)
-        self._feedback(observations, tri.used, points, status)
-        self._restart_duplicates(observations, duplicates, measured, predicted)
-        for c, k in zip(*np.nonzero(hidden)):
-            if self.trackers[c] is not None and observations[c] is not None and observations[c].status[k] != LOST:
-                self.trackers[c].restart_part(int(k), self.cameras[c].project(points[k])
-                                              if np.isfinite(points[k]).all() else None)
-        self._last_points = np.where(np.isfinite(points), points, self._last_points)
-        confidence = self._confidence(tri, status)
-        centres, joints = self._centres_and_joints(points, observations, tri.used)
+        solved = solver.solve(observations, predicted=predicted)
+        apply_corrections(self.trackers, solved.corrections)
         frame = self._frame
         self._frame += 1
-        return FrameFeatures(frame=frame, observations=tuple(observations), points_measured=measured,
-                             views_used=tri.used, reprojection_px=tri.reprojection_px, points_visible=points,
-                             points=centres, status=status, confidence=confidence, joints=joints)
-
-    def _front_guide(self, observations, predicted) -> np.ndarray:
-        """(5, 3): the 3D predictions corrected by this frame's front-pair points (the filter's update, previewed).
-
-        A foot that steps towards the front cameras moves along their depth, where the front pair is weak but not
-        blind; the prediction alone lags a step's acceleration by the time the side views, which follow it, lose the
-        foot behind the other leg and take the other foot's blob (CMU 131_01, frames 196-200)."""
-        a, b = self.front
-        pixels = np.full((2, len(PART_NAMES), 2), np.nan)
-        for i, c in enumerate((a, b)):
-            if observations[c] is not None:
-                pixels[i] = observations[c].centres_uv
-        if self.params.occlusion_check:
-            pixels[:, self._hidden(predicted)[[a, b]].any(axis=0)] = np.nan
-        if not np.isfinite(pixels).all(axis=-1).all(axis=0).any():
-            return predicted
-        front = triangulate(pixels, [self.cameras[a], self.cameras[b]])
-        return self.filters.preview(front.points_in_world, front.covariance)
-
-    def _agree_with_front(self, tri, front_tri):
-        """Where both front views see a part, the other views may sharpen its depth but not move it outside the front
-        pair's own uncertainty (``front_agreement_chi2`` on the front-pair covariance): a side view's tracker between
-        two feet agrees with the front rays (it only shifts the depth) and would otherwise carry the point off."""
-        p = self.params
-        points = tri.points_in_world.copy()
-        used, residuals = tri.used.copy(), tri.residuals_px.copy()
-        reprojection, covariance = tri.reprojection_px.copy(), tri.covariance.copy()
-        for k in range(len(PART_NAMES)):
-            front_point = front_tri.points_in_world[k]
-            if not np.isfinite(front_point).all() or not np.isfinite(front_tri.covariance[k]).all():
-                continue
-            if not np.isfinite(points[k]).all():
-                continue
-            cov = (p.filter.pixel_sigma ** 2) * front_tri.covariance[k] + (p.filter.min_sigma_m ** 2) * np.eye(3)
-            delta = points[k] - front_point
-            if delta @ np.linalg.solve(cov, delta) > p.front_agreement_chi2:
-                points[k], used[:, k], residuals[:, k] = front_point, front_tri.used[:, k], front_tri.residuals_px[:, k]
-                reprojection[k], covariance[k] = front_tri.reprojection_px[k], front_tri.covariance[k]
-        return Triangulation(points_in_world=points, reprojection_px=reprojection, residuals_px=residuals, used=used,
-                             covariance=covariance)
-
-    def _resolve_swaps(self, observations, predicted):
-        """The part-swap check: for each pair (hands, feet) whose 3D tracks both predict, triangulate the pair as
-        labelled and with the labels exchanged in every view; when the exchanged labels land much nearer the two
-        predictions, the trackers swapped parts (after the parts crossed or touched) and are swapped back. Then, per
-        view, each pair's labels are set to the ones nearer the projections of the chosen 3D points, so that a view
-        that swapped alone is corrected too. Returns the observations, relabelled where needed."""
-        p = self.params
-        cams = self.cameras
-        out = list(observations)
-        tracked = [c for c, ob in enumerate(out) if ob is not None]
-        if len(tracked) < 2:
-            return out
-        anchors = self.front if p.use_side_views else ()
-        views = tracked if p.use_side_views else [c for c in tracked if c in self.front]
-        for pair in (_HANDS, _FEET):
-            pa, pb = pair
-            if not np.isfinite(predicted[[pa, pb]]).all():
-                continue
-            pixels = np.full((len(cams), 2, 2), np.nan)
-            for c in views:
-                pixels[c] = out[c].centres_uv[[pa, pb]]
-            costs, points = [], []
-            for crossed in (False, True):
-                px = pixels[:, ::-1] if crossed else pixels
-                tri = triangulate_consistent(px, cams, gate_px=p.gate_px, anchors=anchors)
-                pts = tri.points_in_world
-                err = np.linalg.norm(pts - predicted[[pa, pb]], axis=1)
-                costs.append(float(np.sum(np.where(np.isfinite(err), np.minimum(err, p.swap_cap_m), p.swap_cap_m))))
-                points.append(pts)
-            crossed = costs[1] < p.swap_ratio * costs[0] and costs[0] - costs[1] > p.swap_margin_m
-            target = points[1] if crossed else points[0]
-            target = np.where(np.isfinite(target), target, predicted[[pa, pb]])
-            for c in views:
-                ob = out[c]
-                if ob.status[pa] == LOST or ob.status[pb] == LOST:
-                    continue
-                uv = cams[c].project(target)
-                here = ob.centres_uv[[pa, pb]]
-                straight = np.hypot(*(here - uv).T).sum()
-                other = np.hypot(*(here[::-1] - uv).T).sum()
-                if other < p.swap_ratio * straight and straight - other > p.swap_margin_px:
-                    out[c] = _swap_observation(ob, pa, pb)
-                    self.trackers[c].swap_parts(pa, pb)
-                    log.debug("frame %d: %s and %s swapped back in camera %r", self._frame, PART_NAMES[pa],
-                              PART_NAMES[pb], cams[c].name)
-        return out
-
-    def _hidden(self, predicted) -> np.ndarray:
-        """(V, 5) bool: by the 3D predictions, part k is hidden in view c behind another part j -- its projection lies
-        within ``occlusion_fraction`` of its own image radius of j's and it is ``occlusion_depth_m`` further away
-        (a foot behind the other one in the front views, as the person walks across them)."""
-        p = self.params
-        n_views, n_parts = len(self.cameras), len(PART_NAMES)
-        hidden = np.zeros((n_views, n_parts), bool)
-        have = np.isfinite(predicted).all(axis=1)
-        if have.sum() < 2:
-            return hidden
-        radius_m = np.asarray(p.part_radius_m)
-        for c, cam in enumerate(self.cameras):
-            if self.trackers[c] is None or (p.occlusion_front_only and c not in self.front):
-                continue
-            uv = np.full((n_parts, 2), np.nan)
-            depth = np.full(n_parts, np.nan)
-            uv[have] = cam.project(predicted[have])
-            depth[have] = cam.depth(predicted[have])
-            for k in np.flatnonzero(have):
-                radius_px = radius_m[k] * cam.matrix[0, 0] / max(depth[k], 1e-6)
-                for j in np.flatnonzero(have):
-                    if j == k or depth[k] - depth[j] < p.occlusion_depth_m:
-                        continue
-                    if np.hypot(*(uv[k] - uv[j])) < p.occlusion_fraction * radius_px:
-                        hidden[c, k] = True
-        return hidden
-
-    def _duplicates(self, measured, predicted) -> np.ndarray:
-        """Parts measured at one place (closer than ``min_separation_m``: two trackers on one blob in every view) are
-        one part: the other one, further from its own prediction (or with none), is no measurement. (5,) bool."""
-        p = self.params
-        out = np.zeros(len(PART_NAMES), bool)
-        ok = np.isfinite(measured).all(axis=1)
-        for i in range(len(PART_NAMES)):
-            for j in range(i + 1, len(PART_NAMES)):
-                if not (ok[i] and ok[j]) or out[i] or out[j]:
-                    continue
-                if np.linalg.norm(measured[i] - measured[j]) >= p.min_separation_m:
-                    continue
-                di = np.linalg.norm(measured[i] - predicted[i]) if np.isfinite(predicted[i]).all() else np.inf
-                dj = np.linalg.norm(measured[j] - predicted[j]) if np.isfinite(predicted[j]).all() else np.inf
-                out[j if dj >= di else i] = True
-        return out
-
-    def _restart_duplicates(self, observations, duplicates, measured, predicted) -> None:
-        """The trackers of a part dropped as a duplicate search afresh (about its prediction, if it has one) in every
-        view where they sit on the other part."""
-        if not duplicates.any():
-            return
-        for k in np.flatnonzero(duplicates):
-            for c, (tracker, ob) in enumerate(zip(self.trackers, observations)):
-                if tracker is None or ob is None or ob.status[k] == LOST:
-                    continue
-                uv = self.cameras[c].project(predicted[k]) if np.isfinite(predicted[k]).all() else None
-                tracker.restart_part(int(k), uv)
-
-    def _feedback(self, observations, used, points, status) -> None:
-        """A view whose observation of a part disagreed with the views that triangulated it restarts that part's
-        tracker at the projection of the 3D point next frame (it holds another part or clutter)."""
-        for c, (tracker, ob) in enumerate(zip(self.trackers, observations)):
-            if tracker is None or ob is None:
-                continue
-            for k in range(len(PART_NAMES)):
-                if status[k] != MEASURED or used[c, k] or ob.status[k] == LOST:
-                    continue
-                uv = self.cameras[c].project(points[k])
-                tracker.centres[k] = uv
-                tracker.velocity[k] = 0.0
-                tracker.frames_since_seen[k] = 1  # next frame predicts from 3D and may re-acquire
-                tracker.was_found[k] = False
-
-    def _confidence(self, tri, status) -> np.ndarray:
-        n_views = np.sum([t is not None for t in self.trackers])
-        used = tri.used.sum(axis=0)
-        err = np.nan_to_num(tri.reprojection_px, nan=np.inf)
-        conf = (used / max(n_views, 1)) * np.exp(-((err / max(self.params.gate_px, 1e-6)) ** 2))
-        conf = np.where(status == MEASURED, conf, np.where(status == PREDICTED, 0.25 * conf.clip(0, 1), 0.0))
-        return np.clip(np.nan_to_num(conf), 0.0, 1.0)
-
-    # -- joints -----------------------------------------------------------------------------------------------------
-
-    def _centres_and_joints(self, visible: np.ndarray, observations, used: np.ndarray
-                            ) -> tuple[np.ndarray, np.ndarray]:
-        """Part centres and joints (both (5, 3)) from the visible-skin points, along each part's axis."""
-        p = self.params
-        up = np.array([0.0, 0.0, 1.0])
-        centres = np.full_like(visible, np.nan)
-        joints = np.full_like(visible, np.nan)
-        head = visible[_HEAD]
-        shoulder_guess = head - 0.25 * up if np.isfinite(head).all() else None
-        for k in range(len(PART_NAMES)):
-            if not np.isfinite(visible[k]).all():
-                continue
-            along, lift = p.visible_offset[k]
-            if k == _HEAD:
-                centres[k] = visible[k] - lift * up
-                joints[k] = centres[k]
-                continue
-            axis = self._part_axis(k, observations, used[:, k])
-            if axis is None and np.isfinite(self._axes[k]).all():
-                axis = self._axes[k]
-            if k in _HANDS:
-                # Towards the finger tips: away from the shoulder where that is clear (the axis within 60 degrees of
-                # the line from the shoulder), else the side the last frame's axis was on.
-                away = visible[k] - shoulder_guess if shoulder_guess is not None else -up
-                away = away / max(np.linalg.norm(away), 1e-9)
-                if axis is None:
-                    axis = away
-                else:
-                    last = self._axes[k]
-                    if abs(axis @ away) >= 0.5 or not np.isfinite(last).all():
-                        axis = axis if axis @ away >= 0 else -axis
-                    else:
-                        axis = axis if axis @ last >= 0 else -axis
-                self._axes[k] = axis
-                centres[k] = visible[k] - along * axis - lift * up
-                joints[k] = centres[k] - p.hand_centre_to_wrist * axis
-            else:
-                # Towards the toes: forward (and down, as a standing foot slopes from ankle to toes).
-                if axis is None:
-                    axis = self._forward - p.foot_slope * up
-                    axis /= np.linalg.norm(axis)
-                elif axis @ self._forward < 0:
-                    axis = -axis
-                self._axes[k] = axis
-                back, rise = p.foot_centre_to_ankle
-                centres[k] = visible[k] - along * axis - lift * up
-                joints[k] = centres[k] - back * axis + rise * up
-        return centres, joints
-
-    def _part_axis(self, k: int, observations, used: np.ndarray) -> np.ndarray | None:
-        """The part's 3D axis from the blob axes of the views where it looks elongated and that agreed on its position
-        (``used``, per view); sign arbitrary."""
-        normals, weights = [], []
-        p = self.params
-        if k in _FEET and p.foot_sagittal_weight > 0:
-            # A foot points forward: its axis lies in the person's sagittal plane (normal: the person's left), and the
-            # front views, which see it end-on, say nothing more about it.
-            normals.append(np.cross(np.array([0.0, 0.0, 1.0]), self._forward))
-            weights.append(p.foot_sagittal_weight)
-        for c, ob in enumerate(observations):
-            if ob is None or ob.status[k] == LOST or ob.elongation[k] < self.params.min_elongation:
-                continue
-            if not used[c] or (k in _FEET and c in self.front and not p.foot_axis_front_views):
-                continue
-            cam = self.cameras[c]
-            centre = ob.centres_uv[k]
-            ends = np.stack([centre - 2.0 * ob.axis_uv[k], centre + 2.0 * ob.axis_uv[k]])
-            rays = cam.rays(ends)
-            normal = np.cross(rays[0], rays[1])
-            n = np.linalg.norm(normal)
-            if n < 1e-12:
-                continue
-            normals.append(normal / n)
-            weights.append(ob.elongation[k] - 1.0)
-        if len(normals) < 2:
-            return None
-        a = np.array(normals) * np.array(weights)[:, None]
-        _, s, vt = np.linalg.svd(a)
-        if s[1] < 0.05 * s[0]:  # the planes are (nearly) the same one: no intersection line
-            return None
-        axis = vt[-1]
-        return axis / np.linalg.norm(axis)
+        return FrameFeatures(frame=frame, observations=solved.observations, points_measured=solved.points_measured,
+                             views_used=solved.views_used, reprojection_px=solved.reprojection_px,
+                             points_visible=solved.points_visible, points=solved.points, status=solved.status,
+                             confidence=solved.confidence, joints=solved.joints)
 
 
 def view_from_projections(cam: Camera, points_in_world: npt.NDArray[np.float64],
@@ -693,26 +386,6 @@ def view_from_projections(cam: Camera, points_in_world: npt.NDArray[np.float64],
                           image_size=cam.size, person_left_is_image_right=person_left_is_image_right,
                           params=side_params)
     return skin, tracker
-
-
-def _swap_observation(ob: ViewObservation, a: int, b: int) -> ViewObservation:
-    """The observation with parts ``a`` and ``b`` exchanged."""
-    fields = {}
-    for name in ("centres_uv", "status", "windows", "mass_px", "axis_uv", "elongation", "length_px"):
-        array = getattr(ob, name).copy()
-        array[[a, b]] = array[[b, a]]
-        fields[name] = array
-    return replace(ob, **fields)
-
-
-def _expand(tri, views: tuple[int, int], n_views: int):
-    """A two-view Triangulation padded to all views (views not used are empty)."""
-    residuals = np.full((n_views,) + tri.residuals_px.shape[1:], np.nan)
-    used = np.zeros((n_views,) + tri.used.shape[1:], bool)
-    for i, c in enumerate(views):
-        residuals[c], used[c] = tri.residuals_px[i], tri.used[i]
-    return Triangulation(points_in_world=tri.points_in_world, reprojection_px=tri.reprojection_px,
-                         residuals_px=residuals, used=used, covariance=tri.covariance)
 
 
 # --- a whole take ----------------------------------------------------------------------------------------------------

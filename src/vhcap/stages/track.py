@@ -279,6 +279,14 @@ class ViewTracker:
         else:
             self.frames_since_seen[k] = self.params.memory_frames + 1
 
+    def reseat_part(self, k: int, centre_uv: npt.ArrayLike) -> None:
+        """Part ``k``'s tracker disagreed with the 3D point the other views agreed on: next frame it predicts from
+        ``centre_uv`` (the point's projection) and may re-acquire there."""
+        self.centres[k] = np.asarray(centre_uv, np.float64)
+        self.velocity[k] = 0.0
+        self.frames_since_seen[k] = 1
+        self.was_found[k] = False
+
     def _camshift(self, prob, start, size, limit: int, max_jump: float):
         """CamShift from ``start`` (u, v) with a window of ``size`` (w, h) grown by ``search_scale``: (window,
         moments) of the converged window, or None when it holds too little skin or ends more than ``max_jump`` from

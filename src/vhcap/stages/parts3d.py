@@ -1,0 +1,539 @@
+"""The feature pipeline's 3D half: from every view's 2D observation of head, hands and feet to the parts in 3D, and
+what each view's trackers must correct (METHOD.md step 5).
+
+One implementation for every path: the offline :class:`vhcap.stages.features.FeatureTracker` drives it with all views
+at once, and the live server (:class:`vhcap.server.merge.LiveParts`) with what the clients send. The 2D half (the
+views' CamShift trackers, :mod:`vhcap.stages.track`) runs where the frames are; :class:`PartSolver` needs only each
+view's observation (centres, status, blob axis and elongation) and hands back, with the frame's 3D parts, the
+corrections the views' trackers apply before their next frame (:data:`CORRECTION_COLUMNS`: swap two parts' labels,
+restart a part at a pixel, or re-seat it there). Applied before the next frame, a correction has the same effect
+whether the solver ran in the same process or on the server one trigger earlier.
+
+Per frame (:meth:`PartSolver.solve`; the module notes of :mod:`vhcap.stages.features` give the reasons):
+
+1. the part-swap check on hands and feet against the 3D predictions, and each view's labels set the way the chosen
+   points say (corrections: swaps);
+2. parts hidden behind another part by the predictions are no observation in the front views;
+3. triangulation from the largest set of agreeing views, anchored in a front view, kept within the front pair's own
+   uncertainty; nothing outside the capture box; two parts measured at one place are one;
+4. the constant-velocity filter per part (:mod:`vhcap.stages.motion_filter`);
+5. corrections: a view that disagreed with a measured point re-seats that part at its projection; a duplicate's
+   trackers and a hidden part's restart;
+6. part centres (``visible_offset``) and joints along each part's 3D axis, from the views' blob axes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+from vhcap import LOST, MEASURED, PART_NAMES, PREDICTED, REACQUIRED
+from vhcap.calib import Camera
+from vhcap.stages.motion_filter import TrackFilters
+from vhcap.stages.track import ViewObservation, ViewTracker
+from vhcap.stages.triangulate import Triangulation, triangulate, triangulate_consistent
+
+if TYPE_CHECKING:
+    from vhcap.stages.features import FeatureParams
+
+log = logging.getLogger(__name__)
+
+_HEAD, _L_HAND, _R_HAND, _L_FOOT, _R_FOOT = range(len(PART_NAMES))
+_HANDS, _FEET = (_L_HAND, _R_HAND), (_L_FOOT, _R_FOOT)
+
+#: A correction is one row (float64) of these columns: the view (rig index), the kind, the part, the other part (a
+#: swap's; else -1) and a pixel (u, v; NaN for none).
+CORRECTION_COLUMNS = ("view", "kind", "part", "other", "u", "v")
+#: Kinds: exchange two parts' labels and tracker state; restart a part's search about (u, v) (or, with NaN, from the
+#: silhouette's extremities); re-seat a part at (u, v), predicting from there next frame.
+SWAP, RESTART, RESEAT = 0, 1, 2
+#: Confidence a view's part carries in the wire format (:class:`vhcap.formats.messages.ClientFrame`): tracked on,
+#: re-acquired by a search, lost.
+CONFIDENCE_MEASURED, CONFIDENCE_REACQUIRED = 1.0, 0.7
+#: Pixel coordinates beyond this (either axis) are no observation (they come from the network).
+MAX_PIXEL = 1e5
+
+
+def no_corrections() -> npt.NDArray[np.float64]:
+    return np.zeros((0, len(CORRECTION_COLUMNS)), np.float64)
+
+
+@dataclass(frozen=True)
+class SolvedParts:
+    """One frame's parts from every view. Views in rig order; PART_NAMES order."""
+
+    observations: tuple[ViewObservation | None, ...]  # per view, relabelled by the swap check (None: not tracked)
+    points_measured: npt.NDArray[np.float64]  # (5, 3) triangulated this frame, nan where no agreeing views
+    views_used: npt.NDArray[np.bool_]  # (V, 5)
+    reprojection_px: npt.NDArray[np.float64]  # (5,)
+    points_visible: npt.NDArray[np.float64]  # (5, 3) filtered (or measured) visible-skin points, nan where lost
+    points: npt.NDArray[np.float64]  # (5, 3) the parts' centres (visible_offset applied)
+    status: npt.NDArray[np.int8]  # (5,) vhcap.MEASURED / PREDICTED / LOST (the motion filter's)
+    confidence: npt.NDArray[np.float64]  # (5,) 0..1
+    joints: npt.NDArray[np.float64]  # (5, 3) PART_JOINTS, nan where lost
+    corrections: npt.NDArray[np.float64]  # (N, 6) CORRECTION_COLUMNS, to apply in order before the next frame
+
+
+class PartSolver:
+    """The parts' 3D state over a take: a motion filter per part, the last axes, the frame count.
+
+    ``front``: the two views the person faces (the anchors of every triangulation); ``fps``: the cameras' rate (the
+    motion filter's time step).
+    """
+
+    def __init__(self, cameras: Sequence[Camera], *, fps: float, params: FeatureParams,
+                 front: tuple[int, int] = (0, 1)) -> None:
+        self.cameras = tuple(cameras)
+        self.params = params
+        self.front = tuple(int(i) for i in front)
+        self.fps = float(fps)
+        self.filters = TrackFilters(len(PART_NAMES), self.fps, params.filter)
+        self.frame = 0
+        self._axes = np.full((len(PART_NAMES), 3), np.nan)  # last 3D axis per part (towards wrist / toes)
+        self._last_points = np.full((len(PART_NAMES), 3), np.nan)
+        self.forward = forward_direction(self.cameras, self.front)
+
+    def start(self, points_in_world: npt.ArrayLike) -> None:
+        """Begin at the init pose's parts (5, 3) (the prediction without the filter)."""
+        self._last_points = np.array(points_in_world, np.float64).reshape(len(PART_NAMES), 3)
+        self.frame = 0
+
+    def predicted(self) -> npt.NDArray[np.float64]:
+        """(5, 3): where the parts' visible skin will be in the next frame, NaN where unknown."""
+        return self.filters.predicted() if self.params.use_filter else self._last_points.copy()
+
+    def front_guide(self, observations: Sequence[ViewObservation | None], predicted: npt.NDArray[np.float64],
+                    tracked: Sequence[bool]) -> np.ndarray:
+        """(5, 3): the 3D predictions corrected by this frame's front-pair points (the filter's update, previewed).
+
+        A foot that steps towards the front cameras moves along their depth, where the front pair is weak but not
+        blind; the prediction alone lags a step's acceleration by the time the side views, which follow it, lose the
+        foot behind the other leg and take the other foot's blob (CMU 131_01, frames 196-200). Only where the front
+        views' observations of the frame are at hand before the other views track (one process)."""
+        a, b = self.front
+        pixels = np.full((2, len(PART_NAMES), 2), np.nan)
+        for i, c in enumerate((a, b)):
+            if observations[c] is not None:
+                pixels[i] = observations[c].centres_uv
+        if self.params.occlusion_check:
+            pixels[:, self._hidden(predicted, tracked)[[a, b]].any(axis=0)] = np.nan
+        if not np.isfinite(pixels).all(axis=-1).all(axis=0).any():
+            return predicted
+        front = triangulate(pixels, [self.cameras[a], self.cameras[b]])
+        return self.filters.preview(front.points_in_world, front.covariance)
+
+    def solve(self, observations: Sequence[ViewObservation | None], *,
+              predicted: npt.NDArray[np.float64] | None = None) -> SolvedParts:
+        """One frame: every view's observation (None for a view that is not tracked) -> its 3D parts and the views'
+        corrections. ``predicted``: :meth:`predicted` as it stood before the views tracked (default: now)."""
+        p = self.params
+        n_views, n_parts = len(self.cameras), len(PART_NAMES)
+        if len(observations) != n_views:
+            raise ValueError(f"solve: {len(observations)} observations for {n_views} views")
+        if predicted is None:
+            predicted = self.predicted()
+        tracked = [ob is not None for ob in observations]
+        corrections: list[tuple[float, ...]] = []
+        observations = list(observations)
+        if p.swap_check:
+            observations = self._resolve_swaps(observations, predicted, corrections)
+        hidden = self._hidden(predicted, tracked) if p.occlusion_check else np.zeros((n_views, n_parts), bool)
+        pixels = np.full((n_views, n_parts, 2), np.nan)
+        for c, ob in enumerate(observations):
+            if ob is not None:
+                pixels[c] = ob.centres_uv
+        # A part hidden behind another in a view: what that view's tracker holds is the other part.
+        pixels[hidden] = np.nan
+        a, b = self.front
+        front_tri = _expand(triangulate(pixels[[a, b]], [self.cameras[a], self.cameras[b]]), (a, b), n_views)
+        if p.use_side_views:
+            # A part both front views cannot see may be triangulated from the other views alone (their trackers
+            # follow its 3D track, which the front views started).
+            anchored = np.isfinite(pixels[[a, b]]).all(axis=-1).any(axis=0)
+            if not p.unanchored_when_front_blind:
+                anchored[:] = True
+            tri = triangulate_consistent(pixels, self.cameras, gate_px=p.gate_px, anchors=self.front,
+                                         anchored=anchored, max_sigma_m=None)
+            tri = self._agree_with_front(tri, front_tri)
+        else:
+            tri = front_tri
+        measured = tri.points_in_world.copy()
+        lo, hi = np.asarray(p.capture_box[0]), np.asarray(p.capture_box[1])
+        outside = np.isfinite(measured).all(axis=1) & ((measured < lo) | (measured > hi)).any(axis=1)
+        measured[outside] = np.nan  # rays paired wrongly meet far away: that is no measurement
+        duplicates = self._duplicates(measured, predicted)
+        measured[duplicates] = np.nan
+        if p.use_filter:
+            trusted = (tri.used.sum(axis=0) >= p.gate_free_views) if p.gate_free_views > 0 else None
+            points, status, _ = self.filters.step(measured, tri.covariance, trusted=trusted)
+        else:
+            points = measured.copy()
+            status = np.where(np.isfinite(measured).all(axis=1), MEASURED, LOST).astype(np.int8)
+        self._feedback(observations, tri.used, points, status, corrections)
+        self._restart_duplicates(observations, duplicates, predicted, corrections)
+        for c, k in zip(*np.nonzero(hidden)):
+            if observations[c] is not None and observations[c].status[k] != LOST:
+                uv = self.cameras[c].project(points[k]) if np.isfinite(points[k]).all() else (np.nan, np.nan)
+                corrections.append((c, RESTART, k, -1, *uv))
+        self._last_points = np.where(np.isfinite(points), points, self._last_points)
+        confidence = self._confidence(tri, status, sum(tracked))
+        centres, joints = self._centres_and_joints(points, observations, tri.used)
+        self.frame += 1
+        rows = np.array(corrections, np.float64).reshape(-1, len(CORRECTION_COLUMNS))
+        return SolvedParts(observations=tuple(observations), points_measured=measured, views_used=tri.used,
+                           reprojection_px=tri.reprojection_px, points_visible=points, points=centres, status=status,
+                           confidence=confidence, joints=joints, corrections=rows)
+
+    # -- the steps ------------------------------------------------------------------------------------------------
+
+    def _agree_with_front(self, tri, front_tri):
+        """Where both front views see a part, the other views may sharpen its depth but not move it outside the front
+        pair's own uncertainty (``front_agreement_chi2`` on the front-pair covariance): a side view's tracker between
+        two feet agrees with the front rays (it only shifts the depth) and would otherwise carry the point off."""
+        p = self.params
+        points = tri.points_in_world.copy()
+        used, residuals = tri.used.copy(), tri.residuals_px.copy()
+        reprojection, covariance = tri.reprojection_px.copy(), tri.covariance.copy()
+        for k in range(len(PART_NAMES)):
+            front_point = front_tri.points_in_world[k]
+            if not np.isfinite(front_point).all() or not np.isfinite(front_tri.covariance[k]).all():
+                continue
+            if not np.isfinite(points[k]).all():
+                continue
+            cov = (p.filter.pixel_sigma ** 2) * front_tri.covariance[k] + (p.filter.min_sigma_m ** 2) * np.eye(3)
+            delta = points[k] - front_point
+            if delta @ np.linalg.solve(cov, delta) > p.front_agreement_chi2:
+                points[k], used[:, k], residuals[:, k] = front_point, front_tri.used[:, k], front_tri.residuals_px[:, k]
+                reprojection[k], covariance[k] = front_tri.reprojection_px[k], front_tri.covariance[k]
+        return Triangulation(points_in_world=points, reprojection_px=reprojection, residuals_px=residuals, used=used,
+                             covariance=covariance)
+
+    def _resolve_swaps(self, observations, predicted, corrections):
+        """The part-swap check: for each pair (hands, feet) whose 3D tracks both predict, triangulate the pair as
+        labelled and with the labels exchanged in every view; when the exchanged labels land much nearer the two
+        predictions, the trackers swapped parts (after the parts crossed or touched) and are swapped back. Then, per
+        view, each pair's labels are set to the ones nearer the projections of the chosen 3D points, so that a view
+        that swapped alone is corrected too. Returns the observations, relabelled where needed."""
+        p = self.params
+        cams = self.cameras
+        out = list(observations)
+        tracked = [c for c, ob in enumerate(out) if ob is not None]
+        if len(tracked) < 2:
+            return out
+        anchors = self.front if p.use_side_views else ()
+        views = tracked if p.use_side_views else [c for c in tracked if c in self.front]
+        for pair in (_HANDS, _FEET):
+            pa, pb = pair
+            if not np.isfinite(predicted[[pa, pb]]).all():
+                continue
+            pixels = np.full((len(cams), 2, 2), np.nan)
+            for c in views:
+                pixels[c] = out[c].centres_uv[[pa, pb]]
+            costs, points = [], []
+            for crossed in (False, True):
+                px = pixels[:, ::-1] if crossed else pixels
+                tri = triangulate_consistent(px, cams, gate_px=p.gate_px, anchors=anchors)
+                pts = tri.points_in_world
+                err = np.linalg.norm(pts - predicted[[pa, pb]], axis=1)
+                costs.append(float(np.sum(np.where(np.isfinite(err), np.minimum(err, p.swap_cap_m), p.swap_cap_m))))
+                points.append(pts)
+            crossed = costs[1] < p.swap_ratio * costs[0] and costs[0] - costs[1] > p.swap_margin_m
+            target = points[1] if crossed else points[0]
+            target = np.where(np.isfinite(target), target, predicted[[pa, pb]])
+            for c in views:
+                ob = out[c]
+                if ob.status[pa] == LOST or ob.status[pb] == LOST:
+                    continue
+                uv = cams[c].project(target)
+                here = ob.centres_uv[[pa, pb]]
+                straight = np.hypot(*(here - uv).T).sum()
+                other = np.hypot(*(here[::-1] - uv).T).sum()
+                if other < p.swap_ratio * straight and straight - other > p.swap_margin_px:
+                    out[c] = swap_observation(ob, pa, pb)
+                    corrections.append((c, SWAP, pa, pb, np.nan, np.nan))
+                    log.debug("frame %d: %s and %s swapped back in camera %r", self.frame, PART_NAMES[pa],
+                              PART_NAMES[pb], cams[c].name)
+        return out
+
+    def _hidden(self, predicted, tracked) -> np.ndarray:
+        """(V, 5) bool: by the 3D predictions, part k is hidden in view c behind another part j -- its projection lies
+        within ``occlusion_fraction`` of its own image radius of j's and it is ``occlusion_depth_m`` further away
+        (a foot behind the other one in the front views, as the person walks across them)."""
+        p = self.params
+        n_views, n_parts = len(self.cameras), len(PART_NAMES)
+        hidden = np.zeros((n_views, n_parts), bool)
+        have = np.isfinite(predicted).all(axis=1)
+        if have.sum() < 2:
+            return hidden
+        radius_m = np.asarray(p.part_radius_m)
+        for c, cam in enumerate(self.cameras):
+            if not tracked[c] or (p.occlusion_front_only and c not in self.front):
+                continue
+            uv = np.full((n_parts, 2), np.nan)
+            depth = np.full(n_parts, np.nan)
+            uv[have] = cam.project(predicted[have])
+            depth[have] = cam.depth(predicted[have])
+            for k in np.flatnonzero(have):
+                radius_px = radius_m[k] * cam.matrix[0, 0] / max(depth[k], 1e-6)
+                for j in np.flatnonzero(have):
+                    if j == k or depth[k] - depth[j] < p.occlusion_depth_m:
+                        continue
+                    if np.hypot(*(uv[k] - uv[j])) < p.occlusion_fraction * radius_px:
+                        hidden[c, k] = True
+        return hidden
+
+    def _duplicates(self, measured, predicted) -> np.ndarray:
+        """Parts measured at one place (closer than ``min_separation_m``: two trackers on one blob in every view) are
+        one part: the other one, further from its own prediction (or with none), is no measurement. (5,) bool."""
+        p = self.params
+        out = np.zeros(len(PART_NAMES), bool)
+        ok = np.isfinite(measured).all(axis=1)
+        for i in range(len(PART_NAMES)):
+            for j in range(i + 1, len(PART_NAMES)):
+                if not (ok[i] and ok[j]) or out[i] or out[j]:
+                    continue
+                if np.linalg.norm(measured[i] - measured[j]) >= p.min_separation_m:
+                    continue
+                di = np.linalg.norm(measured[i] - predicted[i]) if np.isfinite(predicted[i]).all() else np.inf
+                dj = np.linalg.norm(measured[j] - predicted[j]) if np.isfinite(predicted[j]).all() else np.inf
+                out[j if dj >= di else i] = True
+        return out
+
+    def _restart_duplicates(self, observations, duplicates, predicted, corrections) -> None:
+        """The trackers of a part dropped as a duplicate search afresh (about its prediction, if it has one) in every
+        view where they sit on the other part."""
+        for k in np.flatnonzero(duplicates):
+            for c, ob in enumerate(observations):
+                if ob is None or ob.status[k] == LOST:
+                    continue
+                uv = self.cameras[c].project(predicted[k]) if np.isfinite(predicted[k]).all() else (np.nan, np.nan)
+                corrections.append((c, RESTART, k, -1, *uv))
+
+    def _feedback(self, observations, used, points, status, corrections) -> None:
+        """A view whose observation of a part disagreed with the views that triangulated it re-seats that part's
+        tracker at the projection of the 3D point next frame (it holds another part or clutter)."""
+        for c, ob in enumerate(observations):
+            if ob is None:
+                continue
+            for k in range(len(PART_NAMES)):
+                if status[k] != MEASURED or used[c, k] or ob.status[k] == LOST:
+                    continue
+                corrections.append((c, RESEAT, k, -1, *self.cameras[c].project(points[k])))
+
+    def _confidence(self, tri, status, n_views: int) -> np.ndarray:
+        used = tri.used.sum(axis=0)
+        err = np.nan_to_num(tri.reprojection_px, nan=np.inf)
+        conf = (used / max(n_views, 1)) * np.exp(-((err / max(self.params.gate_px, 1e-6)) ** 2))
+        conf = np.where(status == MEASURED, conf, np.where(status == PREDICTED, 0.25 * conf.clip(0, 1), 0.0))
+        return np.clip(np.nan_to_num(conf), 0.0, 1.0)
+
+    # -- centres and joints -----------------------------------------------------------------------------------------
+
+    def _centres_and_joints(self, visible: np.ndarray, observations, used: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Part centres and joints (both (5, 3)) from the visible-skin points, along each part's axis."""
+        p = self.params
+        up = np.array([0.0, 0.0, 1.0])
+        centres = np.full_like(visible, np.nan)
+        joints = np.full_like(visible, np.nan)
+        head = visible[_HEAD]
+        shoulder_guess = head - 0.25 * up if np.isfinite(head).all() else None
+        for k in range(len(PART_NAMES)):
+            if not np.isfinite(visible[k]).all():
+                continue
+            along, lift = p.visible_offset[k]
+            if k == _HEAD:
+                centres[k] = visible[k] - lift * up
+                joints[k] = centres[k]
+                continue
+            axis = self._part_axis(k, observations, used[:, k])
+            if axis is None and np.isfinite(self._axes[k]).all():
+                axis = self._axes[k]
+            if k in _HANDS:
+                # Towards the finger tips: away from the shoulder where that is clear (the axis within 60 degrees of
+                # the line from the shoulder), else the side the last frame's axis was on.
+                away = visible[k] - shoulder_guess if shoulder_guess is not None else -up
+                away = away / max(np.linalg.norm(away), 1e-9)
+                if axis is None:
+                    axis = away
+                else:
+                    last = self._axes[k]
+                    if abs(axis @ away) >= 0.5 or not np.isfinite(last).all():
+                        axis = axis if axis @ away >= 0 else -axis
+                    else:
+                        axis = axis if axis @ last >= 0 else -axis
+                self._axes[k] = axis
+                centres[k] = visible[k] - along * axis - lift * up
+                joints[k] = centres[k] - p.hand_centre_to_wrist * axis
+            else:
+                # Towards the toes: forward (and down, as a standing foot slopes from ankle to toes).
+                if axis is None:
+                    axis = self.forward - p.foot_slope * up
+                    axis /= np.linalg.norm(axis)
+                elif axis @ self.forward < 0:
+                    axis = -axis
+                self._axes[k] = axis
+                back, rise = p.foot_centre_to_ankle
+                centres[k] = visible[k] - along * axis - lift * up
+                joints[k] = centres[k] - back * axis + rise * up
+        return centres, joints
+
+    def _part_axis(self, k: int, observations, used: np.ndarray) -> np.ndarray | None:
+        """The part's 3D axis from the blob axes of the views where it looks elongated and that agreed on its position
+        (``used``, per view); sign arbitrary."""
+        normals, weights = [], []
+        p = self.params
+        if k in _FEET and p.foot_sagittal_weight > 0:
+            # A foot points forward: its axis lies in the person's sagittal plane (normal: the person's left), and the
+            # front views, which see it end-on, say nothing more about it.
+            normals.append(np.cross(np.array([0.0, 0.0, 1.0]), self.forward))
+            weights.append(p.foot_sagittal_weight)
+        for c, ob in enumerate(observations):
+            if ob is None or ob.status[k] == LOST or not ob.elongation[k] >= p.min_elongation:
+                continue
+            if not used[c] or (k in _FEET and c in self.front and not p.foot_axis_front_views):
+                continue
+            cam = self.cameras[c]
+            centre = ob.centres_uv[k]
+            ends = np.stack([centre - 2.0 * ob.axis_uv[k], centre + 2.0 * ob.axis_uv[k]])
+            rays = cam.rays(ends)
+            normal = np.cross(rays[0], rays[1])
+            n = np.linalg.norm(normal)
+            if not n >= 1e-12:
+                continue
+            normals.append(normal / n)
+            weights.append(ob.elongation[k] - 1.0)
+        if len(normals) < 2:
+            return None
+        a = np.array(normals) * np.array(weights)[:, None]
+        _, s, vt = np.linalg.svd(a)
+        if s[1] < 0.05 * s[0]:  # the planes are (nearly) the same one: no intersection line
+            return None
+        axis = vt[-1]
+        return axis / np.linalg.norm(axis)
+
+
+# --- the 2D half's side: corrections, and observations in the wire format ---------------------------------------------
+
+def apply_corrections(trackers: Sequence[ViewTracker | None], corrections: npt.ArrayLike,
+                      views: Sequence[int] | None = None) -> int:
+    """Apply a solver's corrections (N, 6) to ``trackers``, in order. ``views``: the rig index of each tracker (default:
+    their positions); rows for other views are skipped, as are malformed ones (the rows may come from the network).
+    Returns how many were applied."""
+    rows = np.asarray(corrections, np.float64).reshape(-1, len(CORRECTION_COLUMNS))
+    index = {int(v): i for i, v in enumerate(views if views is not None else range(len(trackers)))}
+    n_parts = len(PART_NAMES)
+    applied = 0
+    for view, kind, part, other, u, v in rows:
+        if not (np.isfinite(view) and np.isfinite(kind) and np.isfinite(part)):
+            continue
+        i = index.get(int(view))
+        k = int(part)
+        if i is None or trackers[i] is None or not 0 <= k < n_parts:
+            continue
+        tracker = trackers[i]
+        if kind == SWAP:
+            if not (np.isfinite(other) and 0 <= int(other) < n_parts and int(other) != k):
+                continue
+            tracker.swap_parts(k, int(other))
+        elif kind == RESTART:
+            tracker.restart_part(k, (u, v) if np.isfinite(u) and np.isfinite(v) else None)
+        elif kind == RESEAT:
+            if not (np.isfinite(u) and np.isfinite(v)):
+                continue
+            tracker.reseat_part(k, (u, v))
+        else:
+            continue
+        applied += 1
+    return applied
+
+
+def guidance_uv(cam: Camera, tracker: ViewTracker, target: npt.NDArray[np.float64], *, own_prediction: bool,
+                identity_from_3d: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """What a view's tracker is handed from the 3D state: ``(predicted_uv, identity_uv)`` for
+    :meth:`ViewTracker.update`, the projections of ``target`` (5, 3) (NaN where unknown or behind the camera). With
+    ``own_prediction`` (a view that labelled its own parts) the tracker keeps its own 2D prediction for the parts it
+    holds."""
+    have = np.isfinite(target).all(axis=1)
+    if not have.any():
+        return None, None
+    uv = np.full((len(PART_NAMES), 2), np.nan)
+    got = cam.project(target[have])
+    got[~(cam.depth(target[have]) > 0)] = np.nan
+    uv[have] = got
+    ident = uv.copy() if identity_from_3d else None
+    if own_prediction:
+        uv[tracker.frames_since_seen == 0] = np.nan
+    return uv, ident
+
+
+def wire_arrays(observation: ViewObservation | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A view's observation as a client sends it: features (5, 2), confidence (5,), axis (5, 2), elongation (5,)
+    float32; an untracked view (None) has NaN features and zero confidence and elongation."""
+    n = len(PART_NAMES)
+    if observation is None:
+        return (np.full((n, 2), np.nan, np.float32), np.zeros(n, np.float32), np.full((n, 2), np.nan, np.float32),
+                np.zeros(n, np.float32))
+    status = observation.status
+    confidence = np.where(status == LOST, 0.0, np.where(status == REACQUIRED, CONFIDENCE_REACQUIRED,
+                                                          CONFIDENCE_MEASURED))
+    return (np.asarray(observation.centres_uv, np.float32), confidence.astype(np.float32),
+            np.asarray(observation.axis_uv, np.float32), np.asarray(observation.elongation, np.float32))
+
+
+def observation_from_wire(camera: str, features: npt.ArrayLike, confidence: npt.ArrayLike,
+                          axis: npt.ArrayLike | None = None, elongation: npt.ArrayLike | None = None
+                          ) -> ViewObservation:
+    """The inverse of :func:`wire_arrays` for the solver: a part with confidence 0, a non-finite pixel or one beyond
+    :data:`MAX_PIXEL` is lost; without ``axis``/``elongation`` (an older client) no part gives an axis."""
+    n = len(PART_NAMES)
+    centres = np.array(features, np.float64).reshape(n, 2)
+    conf = np.nan_to_num(np.asarray(confidence, np.float64).reshape(n), nan=0.0, posinf=0.0, neginf=0.0)
+    with np.errstate(invalid="ignore"):
+        ok = (conf > 0) & (np.abs(centres) <= MAX_PIXEL).all(axis=1)
+    centres[~ok] = np.nan
+    status = np.where(ok, np.where(conf >= 0.5 * (CONFIDENCE_MEASURED + CONFIDENCE_REACQUIRED), MEASURED,
+                                   REACQUIRED), LOST).astype(np.int8)
+    ax = np.tile([1.0, 0.0], (n, 1)) if axis is None else np.array(axis, np.float64).reshape(n, 2)
+    el = np.ones(n) if elongation is None else np.array(elongation, np.float64).reshape(n)
+    bad_axis = ~np.isfinite(ax).all(axis=1) | ~(np.hypot(ax[:, 0], ax[:, 1]) > 1e-6)
+    ax[bad_axis] = (1.0, 0.0)
+    el[bad_axis | ~np.isfinite(el)] = 1.0
+    return ViewObservation(camera=camera, centres_uv=centres, status=status, windows=np.zeros((n, 4), np.int64),
+                           mass_px=np.zeros(n), axis_uv=ax, elongation=el, length_px=np.zeros(n))
+
+
+# --- helpers ---------------------------------------------------------------------------------------------------------
+
+def forward_direction(cameras: Sequence[Camera], front: tuple[int, int]) -> np.ndarray:
+    """The person's forward direction: horizontal, towards the front cameras (from the capture volume's centre)."""
+    a, b = front
+    mid = 0.5 * (cameras[a].centre_in_world + cameras[b].centre_in_world)
+    forward = np.array([mid[0], mid[1], 0.0])
+    n = np.linalg.norm(forward)
+    return forward / n if n > 0 else np.array([0.0, -1.0, 0.0])
+
+
+def swap_observation(ob: ViewObservation, a: int, b: int) -> ViewObservation:
+    """The observation with parts ``a`` and ``b`` exchanged."""
+    fields = {}
+    for name in ("centres_uv", "status", "windows", "mass_px", "axis_uv", "elongation", "length_px"):
+        array = getattr(ob, name).copy()
+        array[[a, b]] = array[[b, a]]
+        fields[name] = array
+    return replace(ob, **fields)
+
+
+def _expand(tri, views: tuple[int, int], n_views: int):
+    """A two-view Triangulation padded to all views (views not used are empty)."""
+    residuals = np.full((n_views,) + tri.residuals_px.shape[1:], np.nan)
+    used = np.zeros((n_views,) + tri.used.shape[1:], bool)
+    for i, c in enumerate(views):
+        residuals[c], used[c] = tri.residuals_px[i], tri.used[i]
+    return Triangulation(points_in_world=tri.points_in_world, reprojection_px=tri.reprojection_px,
+                         residuals_px=residuals, used=used, covariance=tri.covariance)
