@@ -78,8 +78,17 @@ def test_skin_coloured_clothes_are_refused():
         fit_skin_model([frame], [parts], [body], camera="cam_1")
 
 
+def test_very_dark_skin_is_told_from_clothes_by_brightness():
+    # Skin VI at 65 % light on a webcam is about RGB (15, 10, 5): almost no hue, but far darker than the shirt.
+    frame, parts, body, sil = scene(skin_hsv=(10, 170, 15), clothes_hsv=(12, 40, 60), noise=2.0, seed=3)
+    model = fit_skin_model([frame], [parts], [body], camera="cam_0")
+    assert model.part_fraction > 0.9 and model.clothes_fraction < 0.02
+    prob = model.probability(frame, sil)
+    assert prob[parts.any(axis=0)].mean() > 200 and prob[body].mean() < 5
+
+
 def test_no_usable_skin_is_refused():
-    frame, parts, body, _ = scene(skin_hsv=(12, 5, 10))  # black, greyish: no hue
+    frame, parts, body, _ = scene(skin_hsv=(12, 5, 2), noise=1.0)  # black: no colour to learn
     with pytest.raises(SkinError, match="bright and coloured"):
         fit_skin_model([frame], [parts], [body], camera="cam_0")
     frame, parts, body, _ = scene()
@@ -88,8 +97,10 @@ def test_no_usable_skin_is_refused():
 
 
 def test_parameters_are_checked():
-    with pytest.raises(SkinError, match="hue_bins"):
-        SkinParams(hue_bins=1)
+    with pytest.raises(SkinError, match="chroma_bins"):
+        SkinParams(chroma_bins=1)
+    with pytest.raises(SkinError, match="operating_point"):
+        SkinParams(operating_point=1.0)
 
 
 def test_tiny_take_skin_from_the_gvd_regions(tiny_take):

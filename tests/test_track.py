@@ -183,8 +183,9 @@ def test_features_on_a_rendered_take(take_factory):
     error = np.linalg.norm(shipped.points - target, axis=-1)
     front_error = np.linalg.norm(front.points - target, axis=-1)
     assert np.median(error) < 0.03 and np.percentile(error, 95) < 0.08
-    # The side views fix the front pair's depth.
-    assert np.median(error) < 0.7 * np.median(front_error)
+    # The side views fix the front pair's depth (1.56 against 1.92 cm with the skin learned against the clothes,
+    # whose front pair alone is much better than the HSV histogram's 2.81 cm).
+    assert np.median(error) < 0.9 * np.median(front_error)
     joints = np.linalg.norm(shipped.joints - truth.joints[:, joint_indices()], axis=-1)
     centroid_as_joint = np.linalg.norm(shipped.points_visible - truth.joints[:, joint_indices()], axis=-1)
     assert np.median(joints) < 0.04 and np.median(joints[:, 1:]) < 0.7 * np.median(centroid_as_joint[:, 1:])
@@ -254,7 +255,7 @@ def test_front_views_must_agree(tiny_take):
 
 def test_client_trackers_and_the_server_triangulator(tiny_take):
     from vhcap.clients.tracking import tracker_factory
-    from vhcap.server.merge import triangulate_features
+    from vhcap.server.merge import LiveParts
 
     take = Take(tiny_take)
     truth = take.truth
@@ -263,12 +264,14 @@ def test_client_trackers_and_the_server_triangulator(tiny_take):
     frames = [read_video(take.video_path(name)) for name in take.rig.names]
     sil = truth.silhouettes().astype(np.uint8)
     for f in range(truth.init_frames):
-        features2d, confidence2d = client.update(f, [frames[c][f] for c in range(4)], list(sil[f]))
+        got = client.update(f, [frames[c][f] for c in range(4)], list(sil[f]))
+    features2d, confidence2d = got.features2d, got.confidence2d
     assert features2d.shape == (4, 5, 2) and confidence2d.shape == (4, 5)
+    assert got.axes2d.shape == (4, 5, 2) and (got.elongation2d[:2] >= 1).all() and (got.elongation2d[2:] == 0).all()
     # The front views decompose and track; the side views, with no init pose to decompose, report nothing.
     assert client.trackers[0] is not None and client.trackers[1] is not None
     assert client.trackers[2] is None and np.isnan(features2d[2]).all() and (confidence2d[2] == 0).all()
-    points, confidence = triangulate_features(cameras, features2d, confidence2d)
+    points, confidence = LiveParts(cameras).solve(features2d, confidence2d, got.axes2d, got.elongation2d)
     error = np.linalg.norm(points - truth["part_centres"][truth.init_frames - 1], axis=-1)
     assert np.nanmedian(error) < 0.06 and (confidence[np.isfinite(error)] > 0).all()
 
