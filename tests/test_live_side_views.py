@@ -15,7 +15,9 @@ from vhcap.clients.tracking import tracker_factory
 from vhcap.formats import rle, wire
 from vhcap.formats.grid import VoxelGrid, floor_box
 from vhcap.formats.take import Take
-from vhcap.server.merge import FeaturePredictor, triangulate_features
+from vhcap.server.merge import LiveParts, live_parts
+from vhcap.stages.parts3d import forward_direction
+from vhcap.synth.studio import studio_rig
 from vhcap.tools.single_process import process_take
 
 
@@ -42,13 +44,20 @@ def demo_take(take_factory) -> Take:
 
 def _run(take: Take, *, predict: bool) -> list:
     grid = VoxelGrid(lower=np.array(floor_box(take.rig)[0]), upper=np.array(floor_box(take.rig)[1]), shape=16)
-    return list(process_take(take, grid, tracker_factory=tracker_factory(), triangulate=triangulate_features,
+    return list(process_take(take, grid, tracker_factory=tracker_factory(), triangulate=live_parts,
                              predict=predict))
 
 
 def _feature_errors_cm(take: Take, records) -> np.ndarray:
     features3d = np.stack([r.features3d for r in records])
     return np.linalg.norm(features3d - take.truth["part_centres"][: len(records)], axis=-1) * 100
+
+
+def _depth_errors_cm(take: Take, records) -> np.ndarray:
+    """(F, 5) the features' error along the front cameras' viewing direction (horizontal), cm."""
+    forward = forward_direction(list(take.rig.cameras), (0, 1))
+    delta = np.stack([r.features3d for r in records]) - take.truth["part_centres"][: len(records)]
+    return np.abs(delta @ forward) * 100
 
 
 def test_the_side_client_tracks_from_the_servers_prediction(demo_take):
@@ -64,13 +73,17 @@ def test_the_side_client_tracks_from_the_servers_prediction(demo_take):
     # are the worst (the offline tracker's side views: about 2-3 px median on the feet, 6 px p95).
     assert np.nanmedian(errors) < 1.5 and np.nanpercentile(errors, 95) < 6.0, np.nanpercentile(errors, [50, 95])
     # Depth from the side views: the 3D features beat the front pair's alone (the side client sending nothing).
+    front_records = _run(demo_take, predict=False)
     with_side = _feature_errors_cm(demo_take, records)
-    front_only = _feature_errors_cm(demo_take, _run(demo_take, predict=False))
+    front_only = _feature_errors_cm(demo_take, front_records)
     assert np.isfinite(with_side[2:]).all()
-    # Measured: 2.98 against 3.37 cm with the paper's shadow test, 2.92 against 3.18 cm with the views' (which
-    # improves the front pair's masks, and so its features, more than the side views add).
-    assert np.median(with_side) < 0.95 * np.median(front_only), (np.median(with_side), np.median(front_only))
-    assert np.percentile(with_side, 95) < np.percentile(front_only, 95)
+    # Measured with the server running the offline tracker's 3D half (swap checks, corrections, part centres): 1.44
+    # against 3.23 cm (before it, with raw triangulated skin centroids: 2.92 against 3.19).
+    assert np.median(with_side) < 0.7 * np.median(front_only), (np.median(with_side), np.median(front_only))
+    # And along the front cameras' depth, where the front pair is weak: p95 4.3 against 6.6 cm. (The whole error's
+    # p95 is the right foot's height, 7 cm either way: its centre is placed along a foot axis the views get wrong.)
+    depth = [_depth_errors_cm(demo_take, r) for r in (records, front_records)]
+    assert np.percentile(depth[0], 95) < 0.8 * np.percentile(depth[1], 95), [np.percentile(d, 95) for d in depth]
 
 
 def test_without_a_prediction_the_side_views_report_nothing(tiny_take):
@@ -83,37 +96,39 @@ def test_without_a_prediction_the_side_views_report_nothing(tiny_take):
     frames = [read_video(take.video_path(name)) for name in take.rig.names]
     sil = truth.silhouettes().astype(np.uint8)
     for f in range(truth.n_frames):
-        features2d, _ = client.update(f, [frames[c][f] for c in range(4)], list(sil[f]))
+        features2d = client.update(f, [frames[c][f] for c in range(4)], list(sil[f])).features2d
         assert np.isnan(features2d[2:]).all()
     assert np.isfinite(features2d[:2]).all()
     # The same frames with the truth's part centres for prediction: the side views start from them.
     client = tracker_factory()(list(take.rig.cameras))
     for f in range(truth.n_frames):
-        features2d, _ = client.update(f, [frames[c][f] for c in range(4)], list(sil[f]),
-                                      predicted_in_world=truth["part_centres"][f])
+        features2d = client.update(f, [frames[c][f] for c in range(4)], list(sil[f]),
+                                   predicted_in_world=truth["part_centres"][f]).features2d
     # (At 160x120 a side view's hands are a few pixels: one of them may find too little skin and keep trying.)
     assert client.from_3d[:2] == [False, False] and any(client.from_3d[2:])
     started = [c for c in (2, 3) if client.from_3d[c]]
     assert np.isfinite(features2d[started]).all(axis=-1).mean() >= 0.6
 
 
-def test_the_predictor_extrapolates_a_constant_velocity_and_ignores_bad_points():
-    predictor = FeaturePredictor(fps=30.0)
-    assert np.isnan(predictor.predicted()).all()  # nothing seen yet
+def test_the_prediction_extrapolates_a_constant_velocity_and_ignores_bad_pixels():
+    cameras = list(studio_rig((320, 240), 4).cameras)
+    parts = LiveParts(cameras, fps=30.0)
+    assert np.isnan(parts.predicted()).all()  # nothing seen yet
     start = np.array([[0.0, 0.0, 1.7], [0.8, 0.0, 1.4], [-0.8, 0.0, 1.4], [0.1, 0.0, 0.05], [-0.1, 0.0, 0.05]])
     step = np.array([0.0, 0.01, 0.0])  # 1 cm per frame along y
-    confidence = np.ones(len(PART_NAMES))
+    confidence = np.ones((len(cameras), len(PART_NAMES)))
     for f in range(6):
-        predictor.update(start + f * step, confidence)
+        parts.solve(np.stack([cam.project(start + f * step) for cam in cameras]), confidence, frame=f)
     # The filter smooths, so the extrapolation lags an exact one by well under a millimetre after six frames.
-    np.testing.assert_allclose(predictor.predicted(), start + 6 * step, atol=2e-3)
-    bad = start + 6 * step
-    bad[0] = np.inf
-    bad[1] = 1e300
-    bad[2] = np.nan
-    confidence[3] = 0.0  # a part triangulated with no confidence is no measurement
-    predictor.update(bad, confidence)
-    predicted = predictor.predicted()
+    np.testing.assert_allclose(parts.predicted(), start + 6 * step, atol=2e-3)
+    bad = np.stack([cam.project(start + 6 * step) for cam in cameras])
+    bad[:, 0] = np.inf
+    bad[:, 1] = 1e300
+    bad[:, 2] = np.nan
+    confidence[:, 3] = 0.0  # a part a client did not find is no measurement
+    features3d, confidence3d = parts.solve(bad, confidence, frame=6)
+    assert np.isfinite(features3d[4]).all() and confidence3d[4] > 0.5
+    predicted = parts.predicted()
     assert np.isfinite(predicted).all()  # the parts without a measurement are bridged, not lost or poisoned
     np.testing.assert_allclose(predicted[4], start[4] + 7 * step, atol=2e-3)
 
@@ -145,7 +160,7 @@ def test_a_trigger_prediction_is_checked_before_use(buffer, expect):
 def triangulating_server():
     """A real CaptureServer with the triangulator (so with the 3D prediction) and a DEALER as its one client."""
     ctx = zmq.Context()
-    server, dealer = registered_server(ctx, "front", triangulate=triangulate_features, timeout=0.5,
+    server, dealer = registered_server(ctx, "front", triangulate=live_parts, timeout=0.5,
                                        first_frame_timeout=0.5, drop_after=10 ** 9)
     yield server, dealer
     dealer.close()

@@ -13,6 +13,7 @@ from vhcap.formats import rle, wire
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.messages import Refuse, Result, Trigger, Welcome
 from vhcap.server.cli import build_parser
+from vhcap.server.merge import live_parts
 from vhcap.server.server import DEFAULT_WAIT_CLIENTS_S, CaptureServer, ServerSettings
 from vhcap.synth.studio import studio_rig
 
@@ -198,7 +199,7 @@ def test_the_clients_camera_rates_go_into_the_recording_and_the_prediction(tmp_p
     record = tmp_path / "rec.npz"
     live_fit = LiveFit(grid, fps=30.0)
     server = CaptureServer(studio_rig((160, 120)), grid, ServerSettings(bind="tcp://127.0.0.1:*", clients=2),
-                           context=ctx, record=record, predict=True, on_frame=chain(live_fit))
+                           context=ctx, record=record, triangulate=live_parts, on_frame=chain(live_fit))
     try:
         server._note_rates(Hello(client="front", views=("cam_0", "cam_1"), sizes=((160, 120),) * 2,
                                  rates=(25.0, 0.0)))  # cam_1 does not say: not counted
@@ -208,7 +209,7 @@ def test_the_clients_camera_rates_go_into_the_recording_and_the_prediction(tmp_p
         assert meta["settings"]["camera_fps"] == 25.0
         assert meta["settings"]["camera_fps_source"] == "the clients' cameras: cam_0 25, cam_2 25, cam_3 25"
         server._predict_at_camera_rate()  # no --fps: the parts are predicted at the cameras' rate
-        assert server._predict_fps == 25.0 and server.predictor.filters.dt == 1 / 25.0
+        assert server._predict_fps == 25.0 and server.triangulate.solver.filters.dt == 1 / 25.0
         assert live_fit._params.fps == 25.0  # and the live fit's motion filter runs at it too
     finally:
         server.writer.close()

@@ -383,7 +383,8 @@ class CaptureClient:
         if any(f is None for f in frames):
             self._send(Result.end_of_files(s.name, frame, self.views, capture_times).pack())
             return
-        part = self.pipeline.process(frame, frames, predicted_in_world=trigger.predicted3d)
+        part = self.pipeline.process(frame, frames, predicted_in_world=trigger.predicted3d,
+                                     corrections=trigger.corrections, corrections_frame=trigger.corrections_frame)
         shown = previews(frames, self.pipeline.masks) if s.preview_every and frame % s.preview_every == 0 else None
         self._send(Result.of_part(s.name, frame, capture_times, part,
                                   timings_ms={"decode": decode_ms, **part.timings_ms}, previews=shown).pack())

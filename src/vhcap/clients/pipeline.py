@@ -27,9 +27,9 @@ log = logging.getLogger(__name__)
 N_PARTS = len(PART_NAMES)
 
 #: Makes a 2D feature tracker for some cameras: ``factory(cameras) -> tracker`` with
-#: ``tracker.update(frame_index, frames, masks) -> (features2d (V, 5, 2) float32, confidence2d (V, 5) float32)``;
-#: when the server sends a 3D prediction with the trigger, it is passed on as the keyword ``predicted_in_world``
-#: (ndarray of shape (5, 3), world metres, NaN where unknown).
+#: ``tracker.update(frame_index, frames, masks, *, predicted_in_world=None, corrections=None, corrections_frame=-1)
+#: -> TrackedViews`` (:class:`vhcap.clients.tracking.TrackedViews`: features2d, confidence2d, axes2d, elongation2d);
+#: the keywords are what the server's trigger brought (:class:`vhcap.formats.messages.Trigger`).
 TrackerFactory = Callable[[Sequence[Camera]], object]
 
 
@@ -93,21 +93,23 @@ class ClientPipeline:
             seg.segment(frame, out=self.masks[c], update=update)
 
     def process(self, frame_index: int, frames: Sequence[np.ndarray], *,
-                predicted_in_world: npt.NDArray[np.float64] | None = None) -> ClientFrame:
+                predicted_in_world: npt.NDArray[np.float64] | None = None,
+                corrections: npt.NDArray[np.float64] | None = None, corrections_frame: int = -1) -> ClientFrame:
         """One frame of this client's views; ``predicted_in_world`` (5, 3) is the server's 3D prediction of the parts
-        for this frame (:class:`FeaturePredictor`), None when the trigger brought none."""
+        for this frame and ``corrections`` what the trackers must correct after frame ``corrections_frame``
+        (:class:`vhcap.server.merge.LiveParts`), None when the trigger brought none."""
         timings: dict[str, float] = {}
         t = time.perf_counter()
         self._segment(frames)
         t = _lap(timings, "segment", t)
         self.carver(self.masks, out=self.hull)
         t = _lap(timings, "carve", t)
+        axes2d = elongation2d = None
         if self.tracker is not None:
-            if predicted_in_world is None:  # as before: trackers that know no prediction keep working
-                features2d, confidence2d = self.tracker.update(frame_index, frames, self.masks)
-            else:
-                features2d, confidence2d = self.tracker.update(frame_index, frames, self.masks,
-                                                               predicted_in_world=predicted_in_world)
+            got = self.tracker.update(frame_index, frames, self.masks, predicted_in_world=predicted_in_world,
+                                      corrections=corrections, corrections_frame=corrections_frame)
+            features2d, confidence2d = got.features2d, got.confidence2d
+            axes2d, elongation2d = got.axes2d, got.elongation2d
             t = _lap(timings, "track", t)
         else:
             features2d = np.full((len(frames), N_PARTS, 2), np.nan, np.float32)
@@ -115,7 +117,7 @@ class ClientPipeline:
         hull_rle = rle.encode(self.hull, self.grid)
         _lap(timings, "encode", t)
         return ClientFrame(self.views, hull_rle, np.asarray(features2d, np.float32),
-                           np.asarray(confidence2d, np.float32), timings)
+                           np.asarray(confidence2d, np.float32), timings, axes2d, elongation2d)
 
 
 def _lap(timings: dict[str, float], name: str, t0: float) -> float:

@@ -9,42 +9,55 @@ of one capture PC; the offline :class:`vhcap.stages.features.FeatureTracker` see
 from __future__ import annotations
 
 import logging
-from typing import Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import LOST, PART_NAMES, REACQUIRED
+from vhcap import PART_NAMES
 from vhcap.calib import Camera
 from vhcap.stages.features import (
     FeatureError,
     FeatureParams,
     left_is_image_right,
-    projections,
     view_from_projections,
 )
 from vhcap.stages.gvd import LABEL_BODY, GvdError, decompose
+from vhcap.stages.parts3d import apply_corrections, guidance_uv, wire_arrays
 from vhcap.stages.skin import SkinError, fit_skin_model
 from vhcap.stages.track import ViewTracker
 
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class TrackedViews:
+    """What a client's tracker measured in its views for one frame, in the wire format of
+    :class:`vhcap.formats.messages.ClientFrame` (:func:`vhcap.stages.parts3d.wire_arrays` per view)."""
+
+    features2d: npt.NDArray[np.float32]  # (V, 5, 2) pixels (u, v), NaN where lost
+    confidence2d: npt.NDArray[np.float32]  # (V, 5) 1 tracked, 0.7 re-acquired, 0 lost or not tracked
+    axes2d: npt.NDArray[np.float32]  # (V, 5, 2) the blobs' major axes
+    elongation2d: npt.NDArray[np.float32]  # (V, 5), 0 in a view that is not tracked
+
+
 class ClientFeatureTracker:
-    """2D tracking in one capture client's views (METHOD.md step 4), for :class:`vhcap.clients.pipeline.ClientPipeline`.
+    """2D tracking in one capture client's views (METHOD.md step 4), for :class:`vhcap.clients.pipeline.ClientPipeline`:
+    the 2D half of :class:`vhcap.stages.features.FeatureTracker`, whose 3D half (:class:`vhcap.stages.parts3d.PartSolver`)
+    runs on the server (:class:`vhcap.server.merge.LiveParts`).
 
     A view that decomposes into the five parts on one of the first ``init_attempts`` frames (the init pose; the front
     views) gets its skin model and trackers from the decomposition. The server sends with each trigger its 3D
-    prediction of the parts for that frame (``predicted_in_world``, see :class:`vhcap.server.merge.FeaturePredictor`):
-    a view the decomposition cannot label (the side views) starts from the projections of that prediction once it
-    holds all five parts (:func:`view_from_projections`, as :class:`FeatureTracker` starts its other views), and
-    every view is handed the projections as the parts' identities and, where its own trackers hold nothing (the
-    views started from 3D: always), as where to search -- as in :meth:`FeatureTracker.update`, with the prediction
-    alone for guide (this client does not see the other client's views of the frame). Without a prediction (an older
-    server, or none yet) the views track as before and the side views report nothing.
-
-    ``update`` returns ``features2d`` (V, 5, 2) float32 (u, v), NaN where lost, and ``confidence2d`` (V, 5): 1 tracked,
-    0.7 re-acquired, 0 lost or not tracked.
+    prediction of the parts for that frame (``predicted_in_world``) and what the views' trackers must correct after the
+    frame before (``corrections``: swapped labels, a part re-seated at the point the other views agreed on, a
+    duplicate's or a hidden part's restart), exactly as the offline tracker corrects its views between two frames. A
+    view the decomposition cannot label (the side views) starts from the projections of the prediction once it holds
+    all five parts (:func:`view_from_projections`, as :class:`FeatureTracker` starts its other views); every view is
+    handed the projections as the parts' identities and, where its own trackers hold nothing (the views started from
+    3D: always), as where to search -- as in :meth:`FeatureTracker.update`, with the prediction alone for guide (this
+    client does not see the other client's views of the frame). Without a prediction (an older server, or none yet)
+    the views track as before and the side views report nothing.
     """
 
     def __init__(self, cameras: Sequence[Camera], *, params: FeatureParams | None = None,
@@ -59,16 +72,21 @@ class ClientFeatureTracker:
         self.from_3d = [False] * len(self.cameras)
         self._tries = 0
         self._next_start = [0] * len(self.cameras)
+        #: The frame these trackers last tracked (corrections are for that frame's state only).
+        self.last_frame = -1
 
     def update(self, frame_index: int, frames: Sequence[npt.NDArray[np.uint8]], masks: Sequence[npt.NDArray], *,
-               predicted_in_world: npt.ArrayLike | None = None
-               ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+               predicted_in_world: npt.ArrayLike | None = None, corrections: npt.ArrayLike | None = None,
+               corrections_frame: int = -1) -> TrackedViews:
         """One frame of this client's views. ``predicted_in_world``: ndarray of shape (5, 3), the server's 3D
-        prediction of the parts for this frame (world metres, PART_NAMES order), NaN where it has none."""
+        prediction of the parts for this frame (world metres, PART_NAMES order), NaN where it has none;
+        ``corrections``: (N, 6) rows of :data:`vhcap.stages.parts3d.CORRECTION_COLUMNS` (the view counted in this
+        client's views), for the trackers' state after frame ``corrections_frame`` -- applied when that is the frame
+        they last tracked, ignored otherwise (frames skipped in between: the state they correct is gone)."""
         p = self.params
         n_views, n_parts = len(self.cameras), len(PART_NAMES)
-        features = np.full((n_views, n_parts, 2), np.nan, np.float32)
-        confidence = np.zeros((n_views, n_parts), np.float32)
+        if corrections is not None and corrections_frame == self.last_frame >= 0:
+            apply_corrections(self.trackers, corrections)
         predicted = None
         if predicted_in_world is not None:
             predicted = np.array(predicted_in_world, np.float64).reshape(n_parts, 3)
@@ -92,22 +110,19 @@ class ClientFeatureTracker:
             for c in range(n_views):
                 if self.trackers[c] is None and frame_index >= self._next_start[c]:
                     self._start_from_3d(c, frame_index, frames[c], masks[c], predicted)
+        out = [wire_arrays(None) for _ in range(n_views)]
         for c, tracker in enumerate(self.trackers):
             if tracker is None:
                 continue
             pred_uv = ident_uv = None
             if predicted is not None:
-                uv = projections(self.cameras[c], predicted)
-                ident_uv = uv.copy() if p.identity_from_3d else None
-                if not self.from_3d[c]:
-                    # A view started from its own decomposition keeps its own 2D prediction while it holds a part.
-                    uv[tracker.frames_since_seen == 0] = np.nan
-                pred_uv = uv
+                # A view started from its own decomposition keeps its own 2D prediction while it holds a part.
+                pred_uv, ident_uv = guidance_uv(self.cameras[c], tracker, predicted, own_prediction=not self.from_3d[c],
+                                                identity_from_3d=p.identity_from_3d)
             ob = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv, identity_uv=ident_uv)
-            features[c] = ob.centres_uv
-            # A part found again by a search is less sure than one tracked on: it counts less in the 3D confidence.
-            confidence[c] = np.where(ob.status == LOST, 0.0, np.where(ob.status == REACQUIRED, 0.7, 1.0))
-        return features, confidence
+            out[c] = wire_arrays(ob)
+        self.last_frame = frame_index
+        return TrackedViews(*(np.stack([o[i] for o in out]) for i in range(4)))
 
     def _start_from_3d(self, c: int, frame_index: int, frame: npt.NDArray[np.uint8], mask: npt.NDArray,
                        predicted: npt.NDArray[np.float64]) -> None:

@@ -12,11 +12,14 @@ The protocol, over one DEALER socket per client to the server's ROUTER:
   :class:`Ready` {client}: only then does the server trigger it. A client says hello again when it hears no trigger
   for a while; ``instance`` tells the server a hello again from the same process (keep it as it is) from a restarted
   one.
-- server -> :class:`Trigger` {frame, time}, with the buffer ``predicted3d`` (5, 3) float64 (the parts' predicted 3D
-  positions for the frame, world metres, NaN where unknown) from a server that triangulates; client ->
-  :class:`Result` {client, frame, views, capture_times, eof, timings_ms} with the buffers ``hull`` (the run-length
-  partial hull, :mod:`vhcap.formats.rle`), ``features2d`` (V, 5, 2) float32 and ``confidence2d`` (V, 5) float32,
-  and every few frames ``preview_jpeg_<k>`` / ``silhouette_png_<k>`` (uint8 bytes) of view k for the live view. At
+- server -> :class:`Trigger` {frame, time, corrections_frame}, with the buffers ``predicted3d`` (5, 3) float64 (the
+  parts' predicted 3D positions for the frame, world metres, NaN where unknown) and ``corrections`` (N, 6) float64
+  (what the receiving client's trackers must correct after frame ``corrections_frame``: rows of
+  :data:`vhcap.stages.parts3d.CORRECTION_COLUMNS`, the view counted in that client's own views) from a server that
+  triangulates; client -> :class:`Result` {client, frame, views, capture_times, eof, timings_ms} with the buffers
+  ``hull`` (the run-length partial hull, :mod:`vhcap.formats.rle`), ``features2d`` (V, 5, 2) float32,
+  ``confidence2d`` (V, 5) float32, from a tracking client ``axes2d`` (V, 5, 2) float32 and ``elongation2d`` (V, 5)
+  float32 (each part's blob axis and elongation, 0 for a view that is not tracked), and every few frames ``preview_jpeg_<k>`` / ``silhouette_png_<k>`` (uint8 bytes) of view k for the live view. At
   the end of its files a client answers ``eof`` true, with no buffers.
 - server -> :class:`Bye` {}: the capture is over (a client may say :class:`Bye` {client} to leave).
 
@@ -42,6 +45,9 @@ from vhcap.formats.grid import GridError, VoxelGrid
 MAX_RANGE_M = 100.0
 
 _N_PARTS = len(PART_NAMES)
+#: A trigger's corrections: columns (vhcap.stages.parts3d.CORRECTION_COLUMNS) and at most this many rows.
+_CORRECTION_WIDTH = 6
+_MAX_CORRECTIONS = 256
 
 
 @dataclass
@@ -54,6 +60,10 @@ class ClientFrame:
     features2d: npt.NDArray[np.float32]  # (V, 5, 2) pixels (u, v), NaN where not tracked
     confidence2d: npt.NDArray[np.float32]  # (V, 5)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: The blobs' major axes (V, 5, 2) unit (u, v) and elongations (V, 5) (1 = round; 0 for a view that is not
+    #: tracked); None from a client that does not track (or an older one).
+    axes2d: npt.NDArray[np.float32] | None = None
+    elongation2d: npt.NDArray[np.float32] | None = None
 
 
 # -- the records -------------------------------------------------------------------------------------------------------
@@ -199,24 +209,42 @@ class Trigger:
     frame: int
     time: float  # the server's time.time() at the trigger, seconds
     predicted3d: npt.NDArray[np.float64] | None = None
+    #: What the receiving client's trackers must correct, (N, 6) rows of
+    #: :data:`vhcap.stages.parts3d.CORRECTION_COLUMNS` (the view: an index into that client's views), after they
+    #: tracked frame ``corrections_frame``; None: none.
+    corrections: npt.NDArray[np.float64] | None = None
+    corrections_frame: int = -1
 
     def pack(self) -> list[bytes | memoryview]:
         arrays = {} if self.predicted3d is None else {"predicted3d": np.ascontiguousarray(self.predicted3d, np.float64)}
-        return wire.pack(self.KIND, {"frame": int(self.frame), "time": float(self.time)}, arrays)
+        header: dict[str, Any] = {"frame": int(self.frame), "time": float(self.time)}
+        if self.corrections is not None and len(self.corrections):
+            arrays["corrections"] = np.ascontiguousarray(self.corrections, np.float64)
+            header["corrections_frame"] = int(self.corrections_frame)
+        return wire.pack(self.KIND, header, arrays)
 
     @classmethod
     def from_message(cls, msg: wire.Message) -> Trigger:
         _expect_kind(msg, cls.KIND)
         frame = _count(msg, "frame")
         when = _number(msg, "time")
+        corrections, corrections_frame = None, -1
+        rows = msg.arrays.get("corrections")
+        if rows is not None:
+            if not (rows.ndim == 2 and rows.shape[1] == _CORRECTION_WIDTH and len(rows) <= _MAX_CORRECTIONS
+                    and rows.dtype.kind == "f"):
+                raise _bad_buffer(msg, "corrections", rows, f"float (N, {_CORRECTION_WIDTH}), N <= {_MAX_CORRECTIONS}")
+            corrections = np.array(rows, np.float64)
+            corrections_frame = _count(msg, "corrections_frame")
         array = msg.arrays.get("predicted3d")
         if array is None:
-            return cls(frame=frame, time=when)
+            return cls(frame=frame, time=when, corrections=corrections, corrections_frame=corrections_frame)
         _check_array(msg, "predicted3d", array, (_N_PARTS, 3), "f")
         points = np.array(array, np.float64)
         with np.errstate(invalid="ignore"):
             points[~(np.abs(points) <= MAX_RANGE_M).all(axis=1)] = np.nan  # NaN and inf too
-        return cls(frame=frame, time=when, predicted3d=points if np.isfinite(points).any() else None)
+        return cls(frame=frame, time=when, predicted3d=points if np.isfinite(points).any() else None,
+                   corrections=corrections, corrections_frame=corrections_frame)
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,6 +261,8 @@ class Result:
     features2d: npt.NDArray[np.float32] | None = None  # (V, 5, 2) pixels (u, v), NaN where not tracked
     confidence2d: npt.NDArray[np.float32] | None = None  # (V, 5)
     timings_ms: Mapping[str, float] = field(default_factory=dict)  # the client's stages, milliseconds
+    axes2d: npt.NDArray[np.float32] | None = None  # (V, 5, 2), from a tracking client (ClientFrame.axes2d)
+    elongation2d: npt.NDArray[np.float32] | None = None  # (V, 5)
     previews: Mapping[int, tuple[bytes, bytes]] = field(default_factory=dict)  # view k -> (JPEG image, PNG silhouette)
     eof: bool = False
 
@@ -243,7 +273,8 @@ class Result:
         """The result that sends ``part`` (``timings_ms``: default the part's own)."""
         return cls(client=client, frame=frame, views=tuple(part.views), capture_times=tuple(capture_times),
                    hull_rle=part.hull_rle, features2d=part.features2d, confidence2d=part.confidence2d,
-                   timings_ms=dict(part.timings_ms if timings_ms is None else timings_ms), previews=previews or {})
+                   timings_ms=dict(part.timings_ms if timings_ms is None else timings_ms), previews=previews or {},
+                   axes2d=part.axes2d, elongation2d=part.elongation2d)
 
     @classmethod
     def end_of_files(cls, client: str, frame: int, views: Sequence[str], capture_times: Sequence[float]) -> Result:
@@ -255,7 +286,7 @@ class Result:
         if self.eof:
             return None
         return ClientFrame(self.views, self.hull_rle, self.features2d, self.confidence2d,  # type: ignore[arg-type]
-                           dict(self.timings_ms))
+                           dict(self.timings_ms), self.axes2d, self.elongation2d)
 
     def pack(self) -> list[bytes | memoryview]:
         header: dict[str, Any] = {"client": self.client, "frame": int(self.frame), "views": list(self.views),
@@ -266,6 +297,9 @@ class Result:
         arrays: dict[str, npt.ArrayLike] = {"hull": np.frombuffer(self.hull_rle, np.uint8),
                                             "features2d": np.asarray(self.features2d, np.float32),
                                             "confidence2d": np.asarray(self.confidence2d, np.float32)}
+        if self.axes2d is not None and self.elongation2d is not None:
+            arrays["axes2d"] = np.asarray(self.axes2d, np.float32)
+            arrays["elongation2d"] = np.asarray(self.elongation2d, np.float32)
         for k in sorted(self.previews):
             jpeg, png = self.previews[k]
             arrays[f"preview_jpeg_{k}"] = np.frombuffer(jpeg, np.uint8)
@@ -301,6 +335,10 @@ class Result:
             raise wire.WireError(f"result: buffer 'hull' is no hull of this grid: {exc}") from None
         features2d = _array(msg, "features2d", (n, _N_PARTS, 2), "f").astype(np.float32, copy=False)
         confidence2d = _array(msg, "confidence2d", (n, _N_PARTS), "f").astype(np.float32, copy=False)
+        axes2d = elongation2d = None
+        if "axes2d" in a or "elongation2d" in a:  # from a tracking client; both or neither
+            axes2d = _array(msg, "axes2d", (n, _N_PARTS, 2), "f").astype(np.float32, copy=False)
+            elongation2d = _array(msg, "elongation2d", (n, _N_PARTS), "f").astype(np.float32, copy=False)
         timings = msg.header.get("timings_ms", {})
         if not (isinstance(timings, dict) and all(_is_finite_number(v) for v in timings.values())):
             raise _bad(msg, "timings_ms", timings, "milliseconds by stage name")
@@ -315,7 +353,8 @@ class Result:
             previews[k] = (jpeg.tobytes(), png.tobytes())  # type: ignore[union-attr]
         return cls(client=client, frame=frame, views=views, capture_times=capture_times, hull_rle=hull.tobytes(),
                    features2d=features2d, confidence2d=confidence2d,
-                   timings_ms={str(k): float(v) for k, v in timings.items()}, previews=previews)
+                   timings_ms={str(k): float(v) for k, v in timings.items()}, previews=previews,
+                   axes2d=axes2d, elongation2d=elongation2d)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from vhcap.fitter.body import BodyError, read_body
 from vhcap.formats.grid import VoxelGrid, floor_box
 from vhcap.formats.recording import RecordingError, journal_dir, read_recording, recover
 from vhcap.server.livefit import LiveFit, chain
-from vhcap.server.merge import triangulate_features
+from vhcap.server.merge import live_parts
 from vhcap.server.server import (
     DEFAULT_WAIT_CLIENTS_S,
     CaptureServer,
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = ServerSettings(bind=args.bind, clients=args.clients, wait_clients=args.wait_clients, fps=args.fps,
                               frames=args.frames, timeout=args.timeout)
     try:
-        server = CaptureServer(rig, grid, settings, record=args.record, triangulate=triangulate_features,
+        server = CaptureServer(rig, grid, settings, record=args.record, triangulate=live_parts,
                                on_frame=on_frame, on_preview=view.preview if view is not None else None,
                                keys=args.keys)
     except (RecordingError, ValueError) as exc:

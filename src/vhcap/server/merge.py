@@ -1,68 +1,113 @@
-"""The server's per-frame work on what the clients sent: the AND of their partial hulls, the 2D features of all views
-and their triangulation into 3D (:func:`merge_frame`, :func:`triangulate_features`), and the parts' 3D prediction
-sent with each trigger (:class:`FeaturePredictor`); plus a made-up frame to warm the kernels up with
-(:func:`warm_up_parts`)."""
+"""The server's per-frame work on what the clients sent: the AND of their partial hulls, and the 2D features of all
+views into the parts in 3D (:func:`merge_frame`) by the feature pipeline's 3D half (:class:`LiveParts`), which also
+gives the parts' prediction and the trackers' corrections sent with each trigger; plus a made-up frame to warm the
+kernels up with (:func:`warm_up_parts`)."""
 
 from __future__ import annotations
 
 import logging
-from typing import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
 
-from vhcap import PART_NAMES
+from vhcap import CAMERA_FPS, PART_NAMES
 from vhcap.calib import Camera, Rig
 from vhcap.formats import rle
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.messages import MAX_RANGE_M, ClientFrame
 from vhcap.formats.recording import STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRecord
-from vhcap.stages.motion_filter import FilterParams, TrackFilters
-from vhcap.stages.triangulate import triangulate_consistent
+from vhcap.stages.features import FeatureParams
+from vhcap.stages.parts3d import PartSolver, no_corrections, observation_from_wire
 
 log = logging.getLogger(__name__)
 N_PARTS = len(PART_NAMES)
 
 
-#: Combines 2D features of all views into 3D: ``f(rig_cameras, features2d (V,5,2), confidence2d (V,5)) ->
-#: (features3d (5, 3), confidence3d (5,))``.
-Triangulator = Callable[[Sequence[Camera], np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+class LiveParts:
+    """The server's 3D half of the feature pipeline: :class:`vhcap.stages.parts3d.PartSolver`, the offline
+    :class:`vhcap.stages.features.FeatureTracker`'s own, over the 2D observations the clients send.
 
-
-class FeaturePredictor:
-    """The server's 3D state for the clients' trackers: a constant-velocity filter per part
-    (:class:`vhcap.stages.motion_filter.TrackFilters`) over the triangulated features of the frames merged so far.
-
-    :meth:`predicted` is where the parts will be in the next frame; the server sends it with that frame's trigger, so
-    that a client's views the GVD decomposition does not label (the side views) can start and follow the parts from
-    their projections, as the offline :class:`vhcap.stages.features.FeatureTracker` does with its own filter.
+    Each merged frame, :meth:`solve` turns every view's features (with their blob axes and elongations from a tracking
+    client) into the parts' centres and confidences (what the recording holds, as ``vhcap process`` records them), and
+    keeps the corrections the views' trackers must apply before their next frame; :meth:`predicted` is where the
+    parts' visible skin will be in the next frame. The server sends both with the next trigger (per client,
+    :meth:`corrections_for`), so that the clients' trackers are corrected between two frames exactly as the offline
+    tracker corrects its views; only the front pair's guide for the other views within one frame
+    (``FeatureParams.side_guide_from_front``) needs every view in one process.
     """
 
     #: Triangulated points further than this from the world origin (metres) are no measurements.
     MAX_RANGE_M = MAX_RANGE_M
 
-    def __init__(self, *, fps: float = 30.0, params: FilterParams | None = None) -> None:
-        self.filters = TrackFilters(N_PARTS, fps, params)
+    def __init__(self, cameras: Sequence[Camera], *, fps: float = CAMERA_FPS, params: FeatureParams | None = None,
+                 front: tuple[int, int] = (0, 1)) -> None:
+        self.cameras = tuple(cameras)
+        self.params = params if params is not None else FeatureParams()
+        self.front = front
+        self.solver = PartSolver(self.cameras, fps=fps, params=self.params, front=front)
+        self.corrections = no_corrections()
+        #: The frame the corrections are for (-1: none yet).
+        self.corrections_frame = -1
+
+    @property
+    def fps(self) -> float:
+        return self.solver.fps
+
+    def afresh(self, fps: float | None = None) -> LiveParts:
+        """A new 3D state with the same settings (``fps``: another camera rate)."""
+        return LiveParts(self.cameras, fps=self.fps if fps is None else fps, params=self.params, front=self.front)
 
     def predicted(self) -> npt.NDArray[np.float64]:
-        """ndarray of shape (5, 3): the parts' positions expected in the next frame, NaN where a part is lost."""
-        return self.filters.predicted()
+        """ndarray of shape (5, 3): the parts' visible skin expected in the next frame, NaN where unknown."""
+        return self.solver.predicted()
 
-    def update(self, features3d: npt.ArrayLike, confidence3d: npt.ArrayLike) -> None:
-        """Advance by one merged frame: features3d (5, 3) world metres, confidence3d (5,); a part with no finite
-        point, confidence 0 or a point beyond ``MAX_RANGE_M`` is not measured in this frame."""
-        points = np.array(features3d, np.float64).reshape(N_PARTS, 3)
-        conf = np.array(confidence3d, np.float64).reshape(N_PARTS)
+    def solve(self, features2d: npt.ArrayLike, confidence2d: npt.ArrayLike, axes2d: npt.ArrayLike | None = None,
+              elongation2d: npt.ArrayLike | None = None, *, frame: int = -1
+              ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """features2d (V, 5, 2) and confidence2d (V, 5) of the rig's views, and where a tracking client sent them
+        axes2d (V, 5, 2) and elongation2d (V, 5) (a row of zeros: the view is not tracked; NaN: not sent) ->
+        features3d (5, 3) part centres (NaN where lost) and confidence3d (5,) 0..1. The corrections it finds are
+        kept for ``frame``'s trigger-after."""
+        n_views = len(self.cameras)
+        features = np.asarray(features2d, np.float64).reshape(n_views, N_PARTS, 2)
+        conf = np.asarray(confidence2d, np.float64).reshape(n_views, N_PARTS)
+        axes = None if axes2d is None else np.asarray(axes2d, np.float64).reshape(n_views, N_PARTS, 2)
+        elong = None if elongation2d is None else np.asarray(elongation2d, np.float64).reshape(n_views, N_PARTS)
+        observations = []
+        for c, cam in enumerate(self.cameras):
+            sent_shape = elong is not None and np.isfinite(elong[c]).all()
+            with np.errstate(invalid="ignore"):
+                tracked = (elong[c] > 0).all() if sent_shape else bool((np.nan_to_num(conf[c]) > 0).any())
+            if not tracked:
+                observations.append(None)
+                continue
+            observations.append(observation_from_wire(cam.name, features[c], conf[c],
+                                                      axes[c] if sent_shape else None,
+                                                      elong[c] if sent_shape else None))
+        solved = self.solver.solve(observations)
+        self.corrections, self.corrections_frame = solved.corrections, frame
+        points = solved.points.copy()
         with np.errstate(invalid="ignore"):
-            bad = ~(np.isfinite(points).all(axis=1) & (conf > 0)
-                    & (np.abs(points) <= self.MAX_RANGE_M).all(axis=1))
-        points[bad] = np.nan
-        self.filters.step(points)
+            points[~(np.abs(points) <= self.MAX_RANGE_M).all(axis=1)] = np.nan
+        return points, np.where(np.isfinite(points).all(axis=1), solved.confidence, 0.0)
+
+    def corrections_for(self, view_indices: Sequence[int]) -> npt.NDArray[np.float64]:
+        """The corrections for one client, whose views are the rig's ``view_indices``, with each row's view counted in
+        that client's views (:attr:`vhcap.formats.messages.Trigger.corrections`)."""
+        rows = self.corrections
+        out = []
+        for local, view in enumerate(view_indices):
+            mine = rows[rows[:, 0] == view].copy()
+            mine[:, 0] = local
+            out.append(mine)
+        return np.concatenate(out) if out else no_corrections()
 
 
 def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, parts: Sequence[ClientFrame],
-                capture_times: dict[str, float], *, triangulate: Triangulator | None = None) -> FrameRecord:
-    """The server's frame from what the clients sent: AND of the partial hulls, features of all views, 3D features.
+                capture_times: dict[str, float], *, triangulate: LiveParts | None = None) -> FrameRecord:
+    """The server's frame from what the clients sent: AND of the partial hulls, features of all views, 3D features
+    (the parts, by ``triangulate``, whose state it advances).
 
     The frame is complete when every camera of the rig is present; otherwise its hull is the AND of the views that
     are (a looser hull, since fewer views carve), and it is marked incomplete.
@@ -71,16 +116,22 @@ def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, part
     features2d = np.full((len(names), N_PARTS, 2), np.nan, np.float32)
     confidence2d = np.zeros((len(names), N_PARTS), np.float32)
     times = np.full(len(names), np.nan)
+    # The blobs' shapes, from tracking clients; NaN for views whose client sent none (it counts as tracked where it
+    # sent a feature).
+    axes2d = np.full((len(names), N_PARTS, 2), np.nan, np.float32)
+    elongation2d = np.full((len(names), N_PARTS), np.nan, np.float32)
     present: set[str] = set()
     for part in parts:
         for k, view in enumerate(part.views):
             i = names.index(view)
             features2d[i], confidence2d[i] = part.features2d[k], part.confidence2d[k]
+            if part.axes2d is not None and part.elongation2d is not None:
+                axes2d[i], elongation2d[i] = part.axes2d[k], part.elongation2d[k]
             times[i] = capture_times.get(view, np.nan)
             present.add(view)
     hull_rle = rle.merge_encoded([p.hull_rle for p in parts], grid) if parts else b""
     if triangulate is not None and parts:
-        features3d, confidence3d = triangulate(rig.cameras, features2d, confidence2d)
+        features3d, confidence3d = triangulate.solve(features2d, confidence2d, axes2d, elongation2d, frame=frame)
     else:
         features3d, confidence3d = np.full((N_PARTS, 3), np.nan), np.zeros(N_PARTS)
     status = STATUS_COMPLETE if present == set(names) else STATUS_INCOMPLETE
@@ -142,26 +193,7 @@ def default_client_views(rig: Rig) -> list[list[str]]:
     return [names[i: i + 2] for i in range(0, len(names), 2)]
 
 
-#: Pixel coordinates beyond this (either axis) are no observation for :func:`triangulate_features`.
-MAX_PIXEL = 1e5
-
-
-def triangulate_features(cameras: Sequence[Camera], features2d: npt.ArrayLike, confidence2d: npt.ArrayLike, *,
-                         gate_px: float = 3.0, anchors: Sequence[int] = (0, 1)
-                         ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """The server's ``Triangulator`` (:data:`vhcap.server.merge.Triangulator`): features2d (V, 5, 2) and confidence2d
-    (V, 5) of the rig's views -> features3d (5, 3) (NaN where fewer than two agreeing views, one of them an anchor
-    view) and confidence3d (5,) 0..1."""
-    pixels = np.array(features2d, np.float64)
-    conf = np.clip(np.nan_to_num(np.asarray(confidence2d, np.float64), nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-    # The clients' pixels come from the network: a point far off every image is no observation (and huge finite
-    # values would break the SVD of the triangulation).
-    with np.errstate(invalid="ignore"):
-        off = ~(np.abs(pixels) <= MAX_PIXEL).all(axis=-1)
-    pixels[(conf <= 0) | off] = np.nan
-    tri = triangulate_consistent(pixels, list(cameras), gate_px=gate_px,
-                                 anchors=[a for a in anchors if a < len(cameras)])
-    used_conf = np.where(tri.used, conf, 0.0).sum(axis=0) / max(len(cameras), 1)
-    err = np.nan_to_num(tri.reprojection_px, nan=np.inf)
-    confidence = np.clip(used_conf * np.exp(-(err / gate_px) ** 2), 0.0, 1.0)
-    return tri.points_in_world, confidence
+def live_parts(cameras: Sequence[Camera], *, fps: float = CAMERA_FPS) -> LiveParts:
+    """The server's default 3D half (``CaptureServer(triangulate=live_parts)``): :class:`LiveParts` with the feature
+    pipeline's defaults."""
+    return LiveParts(cameras, fps=fps)

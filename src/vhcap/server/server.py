@@ -6,10 +6,11 @@ to every active client, collect their results until all have answered or ``timeo
 dropped, never mixed into another frame. A client that misses ``drop_after`` frames in a row is no longer waited for
 (its views are missing, so frames are incomplete) until it says hello again.
 
-With a triangulator, the server also keeps the parts' 3D state (:class:`vhcap.server.merge.FeaturePredictor`) and sends
-each trigger with the parts' predicted 3D positions for that frame (buffer ``predicted3d``, float64 (5, 3), NaN where
-unknown): the clients start and guide their views' trackers from its projections. A client that does not know the
-buffer ignores it.
+With a triangulator, the server also keeps the parts' 3D state (:class:`vhcap.server.merge.LiveParts`, the feature
+pipeline's 3D half) and sends each trigger with the parts' predicted 3D positions for that frame (buffer
+``predicted3d``, float64 (5, 3), NaN where unknown) and, to each client, what its views' trackers must correct after
+the frame before (buffer ``corrections``): the clients start, guide and correct their views' trackers from them. A
+client that does not know the buffers ignores them.
 """
 
 from __future__ import annotations
@@ -57,8 +58,7 @@ from vhcap.formats.recording import (
     room_for,
 )
 from vhcap.server.merge import (
-    FeaturePredictor,
-    Triangulator,
+    LiveParts,
     merge_frame,
     warm_up_parts,
 )
@@ -162,19 +162,20 @@ class CaptureStats:
 
 class CaptureServer:
     def __init__(self, rig: Rig, grid: VoxelGrid, settings: ServerSettings, *, record: str | Path | None = None,
-                 triangulate: Triangulator | None = None, on_frame: Callable[[FrameRecord], None] | None = None,
+                 triangulate: Callable[..., LiveParts] | None = None, on_frame: Callable[[FrameRecord], None] | None = None,
                  on_preview: Callable[[int, str, bytes, bytes], None] | None = None,
                  keys: str | Path | None = None, context: zmq.Context | None = None,
                  predict: bool | None = None) -> None:
         self.rig, self.grid, self.settings = rig, grid, settings
-        self.triangulate, self.on_frame, self.on_preview = triangulate, on_frame, on_preview
-        #: The 3D prediction sent with every trigger (``predict``; default: when there is a triangulator). Its motion
-        #: model runs at the trigger rate (a camera's, CAMERA_FPS, when the server triggers as fast as the clients
-        #: answer).
-        if predict is None:
-            predict = triangulate is not None
+        self.on_frame, self.on_preview = on_frame, on_preview
+        #: The parts' 3D state (``triangulate(cameras, fps=...)``, e.g. :func:`vhcap.server.merge.live_parts`), and
+        #: whether its prediction and corrections go with every trigger (``predict``; default: when there is one).
+        #: Its motion model runs at the trigger rate, or the cameras' when the server triggers as fast as the
+        #: clients answer.
+        self._parts_factory = triangulate
+        self._predict = triangulate is not None if predict is None else bool(predict) and triangulate is not None
         self._predict_fps = settings.fps if settings.fps > 0 else CAMERA_FPS
-        self.predictor = FeaturePredictor(fps=self._predict_fps) if predict else None
+        self.triangulate = triangulate(rig.cameras, fps=self._predict_fps) if triangulate is not None else None
         self.ctx = context or zmq.Context.instance()
         self.socket = self.ctx.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.MAXMSGSIZE, max(SERVER_MAX_MESSAGE_FLOOR, 2 * grid.n_voxels))
@@ -353,13 +354,13 @@ class CaptureServer:
         compiles them on first use, 16-30 s on two cores: inside the capture that stalled the first frame until the
         clients gave up. Returns the seconds it took."""
         t0 = time.perf_counter()
-        record = merge_frame(self.rig, self.grid, -1, 0.0, warm_up_parts(self.rig, self.grid), {},
-                             triangulate=self.triangulate)
-        if self.predictor is not None:
-            predictor = FeaturePredictor(fps=self._predict_fps)
-            for _ in range(3):
-                predictor.update(record.features3d, record.confidence3d)
-                predictor.predicted()
+        parts = self.triangulate.afresh() if self.triangulate is not None else None  # the capture's own stays
+        for _ in range(3 if parts is not None else 1):
+            record = merge_frame(self.rig, self.grid, -1, 0.0, warm_up_parts(self.rig, self.grid), {},
+                                 triangulate=parts)
+            if parts is not None:
+                parts.predicted()
+                parts.corrections_for(range(len(self.rig.names)))
         hook_warm_up = getattr(self.on_frame, "warm_up", None)
         if hook_warm_up is not None:
             hook_warm_up(record)
@@ -407,9 +408,16 @@ class CaptureServer:
             return None
         # Dropped clients still get triggers (a slow one can catch up), but only active ones are waited for; with
         # none active, the whole timeout is theirs to come back in, which also paces the loop.
-        trigger = Trigger(frame=frame, time=trigger_time, predicted3d=self._prediction()).pack()
+        predicted = self._prediction()
+        trigger = Trigger(frame=frame, time=trigger_time, predicted3d=predicted).pack()
         for name in targets:
-            self._send(self.clients[name].identity, trigger)
+            corrections = self._corrections(self.clients[name].views)
+            if corrections is None:
+                self._send(self.clients[name].identity, trigger)
+            else:
+                self._send(self.clients[name].identity, Trigger(
+                    frame=frame, time=trigger_time, predicted3d=predicted, corrections=corrections,
+                    corrections_frame=self.triangulate.corrections_frame).pack())
         waiting = {n for n in targets if self.clients[n].active}
         idle = not waiting
         # A dropped client that is still sending (late) results gets a short while after the active ones have
@@ -459,22 +467,31 @@ class CaptureServer:
         if not parts and any(c.eof for c in triggered) and all(c.eof or not c.active for c in triggered):
             return None  # the files have ended: no frame, rather than an empty one
         t_merge = time.perf_counter()
-        record = merge_frame(self.rig, self.grid, frame, trigger_time, parts, capture_times,
-                             triangulate=self.triangulate)
-        if self.predictor is not None:
-            try:
-                self.predictor.update(record.features3d, record.confidence3d)
-            except Exception:  # the features come from the network: a bad frame must not end the capture
-                log.exception("frame %d: the 3D prediction could not be updated; starting it afresh", frame)
-                self.predictor = FeaturePredictor(fps=self._predict_fps)
+        try:
+            record = merge_frame(self.rig, self.grid, frame, trigger_time, parts, capture_times,
+                                 triangulate=self.triangulate)
+        except Exception:  # the features come from the network: a bad frame must not end the capture
+            if self.triangulate is None:
+                raise
+            log.exception("frame %d: the parts' 3D state could not be updated; starting it afresh", frame)
+            self.triangulate = self.triangulate.afresh()
+            record = merge_frame(self.rig, self.grid, frame, trigger_time, parts, capture_times)
         self._lap("merge", t_merge)
         return record
 
     def _prediction(self) -> np.ndarray | None:
-        """The parts' predicted 3D positions for the frame, (5, 3) world metres (None without a predictor)."""
-        if self.predictor is None:
+        """The parts' predicted 3D positions for the frame, (5, 3) world metres (None without a prediction)."""
+        if self.triangulate is None or not self._predict:
             return None
-        return np.ascontiguousarray(self.predictor.predicted(), np.float64)
+        return np.ascontiguousarray(self.triangulate.predicted(), np.float64)
+
+    def _corrections(self, views: Sequence[str]) -> np.ndarray | None:
+        """What a client's trackers (of ``views``) must correct after the frame before; None when nothing."""
+        if self.triangulate is None or not self._predict or not len(self.triangulate.corrections):
+            return None
+        names = list(self.rig.names)
+        rows = self.triangulate.corrections_for([names.index(v) for v in views if v in names])
+        return rows if len(rows) else None
 
     def _handle(self, identity: bytes, msg: wire.Message, *, frame: int, t_trigger: float):
         """:meth:`_dispatch`, but a bug in handling one message must not end hours of capture: it is logged with its
@@ -554,8 +571,8 @@ class CaptureServer:
         if fps != self._predict_fps:
             log.info("predicting the parts at the cameras' %g fps", fps)
             self._predict_fps = fps
-            if self.predictor is not None:
-                self.predictor = FeaturePredictor(fps=fps)
+            if self.triangulate is not None:
+                self.triangulate = self.triangulate.afresh(fps)
             camera_rate = getattr(self.on_frame, "camera_rate", None)  # the live fit's motion filter
             if camera_rate is not None:
                 camera_rate(fps)

@@ -2,7 +2,7 @@
 
 The one motion filter of vhcap: the feature tracker's (:class:`vhcap.stages.features.FeatureTracker`, switchable with
 ``FeatureParams.use_filter``; the paper names a dynamic motion model as future work), the server's prediction for the
-clients' trackers (:class:`vhcap.server.merge.FeaturePredictor`), and the fitter's (:class:`vhcap.fitter.fit.Fitter`).
+clients' trackers (:class:`vhcap.stages.parts3d.PartSolver` on the server, :class:`vhcap.server.merge.LiveParts`), and the fitter's (:class:`vhcap.fitter.fit.Fitter`).
 They differ only in their :class:`FilterParams`: ``FilterParams()`` for the first two, :meth:`FilterParams.for_fitter`
 for the fitter.
 

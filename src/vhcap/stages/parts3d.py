@@ -25,8 +25,8 @@ Per frame (:meth:`PartSolver.solve`; the module notes of :mod:`vhcap.stages.feat
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, replace
 from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np

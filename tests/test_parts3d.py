@@ -1,0 +1,167 @@
+"""One tracker (issue 16): the feature pipeline's 3D half (:mod:`vhcap.stages.parts3d`) is the same code offline and on
+the live server. The server's :class:`LiveParts`, fed what the clients send (the wire's float32 arrays), must give the
+offline tracker's parts and corrections; the corrections must reach the clients' trackers through the trigger and do
+there what they do offline."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from vhcap import LOST, MEASURED, PART_NAMES, REACQUIRED
+from vhcap.formats import wire
+from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.messages import _CORRECTION_WIDTH, ClientFrame, Result, Trigger
+from vhcap.formats.take import Take
+from vhcap.formats.video import read_video
+from vhcap.server.merge import LiveParts
+from vhcap.stages.features import FeatureParams, FeatureTracker
+from vhcap.stages.parts3d import (
+    CORRECTION_COLUMNS,
+    RESEAT,
+    RESTART,
+    SWAP,
+    apply_corrections,
+    observation_from_wire,
+    wire_arrays,
+)
+from vhcap.stages.track import ViewObservation, ViewTracker
+
+
+def test_the_wire_and_the_stage_agree_on_a_correction_row():
+    assert len(CORRECTION_COLUMNS) == _CORRECTION_WIDTH
+
+
+def test_the_server_solves_what_the_offline_tracker_solves(take_factory):
+    # The offline tracker on a rendered take's true silhouettes (its side views guided by the prediction alone, as a
+    # live side client is); every frame, the same observations go through the wire format into a LiveParts. (The
+    # take of test_track's rendered-take tests, rendered once for both.)
+    take = Take(take_factory(motion="wave", frames=36, init_seconds=0.5))
+    truth = take.truth
+    cameras = list(take.rig.cameras)
+    params = replace(FeatureParams(), side_guide_from_front=False)
+    offline = FeatureTracker(cameras, fps=truth.fps, params=params)
+    frames = [read_video(take.video_path(name)) for name in take.rig.names]
+    sil = truth.silhouettes().astype(np.uint8)
+    n = truth.n_frames
+    offline.initialise([[frames[c][f] for c in range(4)] for f in range(5)], [list(sil[f]) for f in range(5)])
+    live = LiveParts(cameras, fps=truth.fps, params=params)
+    compared = corrected = 0
+    for f in range(n):
+        # The observations the trackers make this frame, captured on their way into the solver.
+        seen: dict = {}
+        solve = offline.solver.solve
+
+        def spy(observations, seen=seen, solve=solve, **kw):
+            seen["obs"] = observations
+            out = solve(observations, **kw)
+            seen["corrections"] = out.corrections
+            return out
+
+        offline.solver.solve = spy
+        result = offline.update([frames[c][f] for c in range(4)], list(sil[f]))
+        offline.solver.solve = solve
+        arrays = [wire_arrays(ob) for ob in seen["obs"]]
+        features3d, confidence3d = live.solve(*(np.stack([a[i] for a in arrays]) for i in range(4)), frame=f)
+        both = np.isfinite(result.points).all(axis=1)
+        np.testing.assert_array_equal(np.isfinite(features3d).all(axis=1), both)
+        # float32 pixels on the wire: the same points to well under a millimetre
+        np.testing.assert_allclose(features3d[both], result.points[both], atol=2e-4)
+        np.testing.assert_allclose(confidence3d[both], result.confidence[both], atol=1e-3)
+        np.testing.assert_allclose(live.predicted(), offline.solver.predicted(), atol=2e-4, equal_nan=True)
+        assert live.corrections.shape == seen["corrections"].shape
+        np.testing.assert_allclose(live.corrections, seen["corrections"], atol=1e-3, equal_nan=True)
+        compared += int(both.sum())
+        corrected += len(live.corrections)
+    assert compared >= 0.9 * n * len(PART_NAMES)
+    assert corrected > 0  # the take makes the solver correct some view (measured: 7 rows over 51 frames)
+
+
+def _tracker() -> ViewTracker:
+    from test_track import make_tracker
+
+    return make_tracker()
+
+
+def test_corrections_do_to_a_tracker_what_they_say():
+    tracker = _tracker()
+    before = tracker.centres.copy()
+    rows = np.array([
+        [0, SWAP, 1, 2, np.nan, np.nan],
+        [0, RESEAT, 3, -1, 50.0, 60.0],
+        [0, RESTART, 4, -1, np.nan, np.nan],
+        [1, SWAP, 3, 4, np.nan, np.nan],  # another view's: not this tracker's
+        [0, SWAP, 1, 1, np.nan, np.nan],  # malformed: skipped
+        [0, 7, 0, -1, 1.0, 1.0],  # an unknown kind: skipped
+        [0, RESEAT, 9, -1, 1.0, 1.0],  # no such part
+        [np.nan, SWAP, 1, 2, np.nan, np.nan],
+    ])
+    assert apply_corrections([tracker], rows) == 3
+    np.testing.assert_array_equal(tracker.centres[[1, 2]], before[[2, 1]])
+    np.testing.assert_array_equal(tracker.centres[3], (50.0, 60.0))
+    assert tracker.frames_since_seen[3] == 1 and not tracker.was_found[3]
+    assert tracker.frames_since_seen[4] > tracker.params.memory_frames  # searched afresh from the extremities
+    # With the rig's view indices of a client's trackers: rows of view 1 are this tracker's.
+    assert apply_corrections([tracker], rows[3:4], views=[1]) == 1
+
+
+def test_a_trigger_carries_corrections_and_refuses_bad_ones():
+    rows = np.array([[0, SWAP, 1, 2, np.nan, np.nan], [1, RESEAT, 3, -1, 10.0, 20.0]])
+    msg = wire.unpack(Trigger(frame=5, time=1.0, corrections=rows, corrections_frame=4).pack())
+    got = Trigger.from_message(msg)
+    np.testing.assert_array_equal(got.corrections, rows)
+    assert got.corrections_frame == 4
+    assert Trigger.from_message(wire.unpack(Trigger(frame=5, time=1.0).pack())).corrections is None
+    for bad in (np.zeros((2, 5)), np.zeros(6), np.zeros((300, 6)), np.zeros((2, 6), np.int32)):
+        msg = wire.unpack(wire.pack("trigger", {"frame": 5, "time": 1.0, "corrections_frame": 4},
+                                    {"corrections": bad}))
+        with pytest.raises(wire.WireError, match="corrections"):
+            Trigger.from_message(msg)
+    msg = wire.unpack(wire.pack("trigger", {"frame": 5, "time": 1.0}, {"corrections": rows}))
+    with pytest.raises(wire.WireError, match="corrections_frame"):
+        Trigger.from_message(msg)
+
+
+def test_a_result_carries_the_blobs_shapes():
+    grid = VoxelGrid(lower=np.zeros(3), upper=np.ones(3), shape=4)
+    from vhcap.formats import rle
+
+    hull = rle.encode(np.ones(grid.shape, bool), grid)
+    n = len(PART_NAMES)
+    part = ClientFrame(("cam_0", "cam_1"), hull, np.zeros((2, n, 2), np.float32), np.ones((2, n), np.float32), {},
+                       np.tile(np.float32([0.6, 0.8]), (2, n, 1)), np.full((2, n), 1.7, np.float32))
+    msg = wire.unpack(Result.of_part("front", 3, (0.0, 0.0), part).pack())
+    got = Result.from_message(msg, views=("cam_0", "cam_1"), grid=grid).part
+    np.testing.assert_array_equal(got.axes2d, part.axes2d)
+    np.testing.assert_array_equal(got.elongation2d, part.elongation2d)
+    # An older client sends neither; one without the other is refused.
+    plain = ClientFrame(("cam_0", "cam_1"), hull, part.features2d, part.confidence2d)
+    msg = wire.unpack(Result.of_part("front", 3, (0.0, 0.0), plain).pack())
+    assert Result.from_message(msg, views=("cam_0", "cam_1"), grid=grid).part.axes2d is None
+    frames = Result.of_part("front", 3, (0.0, 0.0), part).pack()
+    msg = wire.unpack(frames)
+    msg.arrays.pop("elongation2d")
+    with pytest.raises(wire.WireError, match="elongation2d"):
+        Result.from_message(msg, views=("cam_0", "cam_1"), grid=grid)
+
+
+def test_an_observation_survives_the_wire():
+    n = len(PART_NAMES)
+    ob = ViewObservation(camera="cam_0", centres_uv=np.arange(10.0).reshape(5, 2),
+                         status=np.array([MEASURED, REACQUIRED, LOST, MEASURED, MEASURED], np.int8),
+                         windows=np.zeros((n, 4), np.int64), mass_px=np.zeros(n),
+                         axis_uv=np.tile([0.0, 1.0], (n, 1)), elongation=np.full(n, 2.0), length_px=np.zeros(n))
+    ob.centres_uv[2] = np.nan
+    back = observation_from_wire("cam_0", *wire_arrays(ob))
+    np.testing.assert_array_equal(back.status, ob.status)
+    np.testing.assert_array_equal(back.centres_uv, ob.centres_uv)
+    np.testing.assert_array_equal(back.axis_uv, ob.axis_uv)
+    # Pixels from the network far off any image, or not finite, are lost; a zero axis gives no axis.
+    features, confidence, axis, elongation = wire_arrays(ob)
+    features[0] = 1e30
+    axis[1] = 0.0
+    back = observation_from_wire("cam_0", features, confidence, axis, elongation)
+    assert back.status[0] == LOST and np.isnan(back.centres_uv[0]).all()
+    assert back.elongation[1] == 1.0
