@@ -399,10 +399,12 @@ def test_outline_refinement_puts_the_edge_where_pixels_are_half_covered():
 
 
 def reference_refine(frame, mean, mask, p: SegmentParams, reach=2, min_sin2=0.02, min_contrast2=100.0):
-    """The outline refinement over the whole image, plainly: the coverage of every outline pixel from the colours
+    """The outline refinement over the whole image, plainly: the coverage of every outline pixel from the luma
+    against the pixel 1 px inside (foreground pixels, where the luma differs by ``p.edge_luma``) or the colours
     ``reach`` px inside and outside (as the module docstring says), the 3x3 Gaussian with replicated edges, the
     threshold. Returns the mask and where the blurred coverage lies within 1e-5 of the threshold (the kernels keep
     the coverage in float32: either side is right there)."""
+    luma = np.array([0.114, 0.587, 0.299])  # BT.601 weights of B, G, R
     h, w = mask.shape
     frame, mean = frame.astype(np.float64), mean.astype(np.float64)
     coverage = mask.astype(np.float64)
@@ -425,6 +427,11 @@ def reference_refine(frame, mean, mask, p: SegmentParams, reach=2, min_sin2=0.02
             nb = mean[br, bc] @ mean[br, bc]
             ratio = frame[br, bc] @ mean[br, bc] / nb if nb > 0 else 1.0
             b, f, i = ratio * mean[r, c], frame[fr, fc], frame[r, c]
+            if p.edge_luma > 0 and v == 1 and mask[r + dr, c + dc] == 1:
+                y_contrast = luma @ (frame[r + dr, c + dc] - b)
+                if abs(y_contrast) >= p.edge_luma:
+                    coverage[r, c] = min(1.0, max(0.0, luma @ (i - b) / y_contrast))
+                    continue
             det = (f @ f) * (b @ b) - (f @ b) ** 2
             if det > min_sin2 * (f @ f) * (b @ b):
                 alpha = 1.0 - ((f @ f) * (b @ i) - (f @ b) * (f @ i)) / det
@@ -459,8 +466,9 @@ def _blobs(rng, h, w, n):
     return mask.astype(np.uint8)
 
 
+@pytest.mark.parametrize("edge_luma", [20.0, 0.0])
 @pytest.mark.parametrize("seed", range(4))
-def test_outline_refinement_kernels_match_the_whole_image_reference(seed):
+def test_outline_refinement_kernels_match_the_whole_image_reference(seed, edge_luma):
     # The kernels visit each row's span of nearby 1s, not the image: the result must be the whole image's.
     rng = np.random.default_rng(seed)
     h, w = (29, 41) if seed < 3 else (12, 9)
@@ -469,7 +477,7 @@ def test_outline_refinement_kernels_match_the_whole_image_reference(seed):
     body = rng.uniform(0, 255, 3)
     frame = np.where(mask[..., None] == 1, body, mean) + rng.normal(0, 12, (h, w, 3))
     frame = np.clip(np.round(frame), 0, 255).astype(np.uint8)
-    params = SegmentParams(majority=False, min_blob_px=0, max_hole_px=0)
+    params = SegmentParams(majority=False, min_blob_px=0, max_hole_px=0, edge_luma=edge_luma)
     seg = Segmenter(BackgroundModel("cam_t", mean, np.full((h, w, 3), 2.0, np.float32), 30), params)
     got = seg.clean(mask.copy(), frame)
     want, undecided = reference_refine(frame, mean, mask, params)

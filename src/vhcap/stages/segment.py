@@ -30,7 +30,8 @@ around the foreground):
    the colours a little inside and outside (:func:`_outline_kernel`), smoothed over 3x3, and thresholded at
    ``edge_alpha``, which puts the outline where a pixel is half covered instead of where a few percent of body first
    shows above the noise (the classification alone makes the silhouette a third of a pixel too fat all round, which
-   at 320x240 costs ~10 % IoU);
+   at 320x240 costs ~10 % IoU). The coverage comes from the luma where the body and the background differ in it
+   (``edge_luma``): MJPG and H.264 halve the chroma's resolution, which smears the outline's colours by a pixel;
 3. dropping 8-connected foreground blobs below ``min_blob_px`` (union-find over runs, :func:`_drop_small_components`);
 4. filling 4-connected background holes below ``max_hole_px`` that do not touch the border.
 
@@ -119,6 +120,14 @@ class SegmentParams:
     edge_alpha: float = 0.5
     #: Sigma (px) of the 3x3 Gaussian that smooths the coverage before the threshold (0: none).
     edge_smoothing: float = 1.2
+    #: The foreground's outline pixels take their coverage from the luma against the pixel 1 px inside where the two
+    #: differ in luma by at least this many 8-bit levels, from the colour fit elsewhere (0: the colour fit
+    #: everywhere, the behaviour before issue 15's outline work). See :func:`_outline_kernel`.
+    edge_luma: float = 20.0
+    #: Outline refinements in a row: each one looks at the outline the last one left (where the silhouette was two
+    #: pixels too fat, the second finds the inner one). A pass costs ~0.25 ms a camera at 640x480; on the
+    #: appearance matrix a second one gained 0.000-0.014 IoU a look (see BENCHMARKS.md), so the live default is one.
+    edge_passes: int = 1
     #: Drop 8-connected foreground blobs with fewer pixels than this (0: off).
     min_blob_px: int = 8
     #: Fill 4-connected holes with fewer pixels than this that do not touch the border (0: off). Small: the gap
@@ -166,6 +175,10 @@ class SegmentParams:
             raise bad("edge_alpha", "need 0 < edge_alpha < 1")
         if not self.edge_smoothing >= 0:
             raise bad("edge_smoothing", "must be >= 0")
+        if not self.edge_luma >= 0:
+            raise bad("edge_luma", "must be >= 0 (0: off)")
+        if self.edge_passes < 1:
+            raise bad("edge_passes", "must be >= 1 (refine_edges switches the refinement off)")
         if self.min_blob_px < 0:
             raise bad("min_blob_px", "must be >= 0")
         if self.max_hole_px < 0:
@@ -262,6 +275,7 @@ class Segmenter:
         self._cc_area = np.empty(n_runs, np.int32)
         self._cc_edge = np.empty(n_runs, np.uint8)
         self._coverage = np.empty((h, w), np.float32)
+        self._edge_luma_min = float(p.edge_luma)
         if p.edge_smoothing > 0:  # the 3-tap Gaussian (centre, side), normalised
             side = math.exp(-1.0 / (2.0 * p.edge_smoothing**2))
             self._edge_weights = (1.0 / (1.0 + 2.0 * side), side / (1.0 + 2.0 * side))
@@ -338,7 +352,7 @@ class Segmenter:
         r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
         if r1 <= r0:
             return mask
-        if p.refine_edges:
+        for _ in range(p.edge_passes if p.refine_edges else 0):
             # The outline lies within 1 px of the 1s, its blur within 2, and the blur reads 2 px further: the person
             # fills a fraction of the box (whose corners reach any stray blob), so both passes follow each row's
             # span of the nearby 1s instead of the box. Outside the spans the coverage is 0, as it is in the box.
@@ -347,7 +361,7 @@ class Segmenter:
             _grown_spans_kernel(self._ones_span, r0, r1, y0, y1, self._cover_span, self._smooth_span,
                                 self._mask_span)
             _outline_kernel(frame, self.mean, mask, self._coverage, self._ones_span, r0, r1, self._cover_span, y0,
-                            y1, _EDGE_REACH, _EDGE_MIN_SIN2, _EDGE_MIN_CONTRAST2)
+                            y1, _EDGE_REACH, _EDGE_MIN_SIN2, _EDGE_MIN_CONTRAST2, self._edge_luma_min)
             _smooth_threshold_kernel(self._coverage, self._smoothed, self._smooth_span, self._mask_span,
                                      self._edge_weights[0], self._edge_weights[1], float(p.edge_alpha), mask, y0, y1)
             r0, r1, c0, c1 = _foreground_box(mask, self._row_flags, self._col_flags)
@@ -815,6 +829,11 @@ def _codes_to_mask(codes, mask):
 _EDGE_REACH = 2
 _EDGE_MIN_SIN2 = 0.02
 _EDGE_MIN_CONTRAST2 = 100.0
+#: Luma weights of BGR (ITU-R BT.601, the Y of JPEG and of H.264's YCbCr). Both codecs keep luma at full resolution
+#: and chroma at half (4:2:0): the chroma of an outline pixel is partly its neighbours', so a coverage from the colours
+#: is pulled towards the pixel's 2x2 block. On the appearance matrix the outline pixels' luma is off its uncompressed
+#: value by 4-5 levels RMS, their chroma by 5-10 (1.3-2.2 away from it).
+_LUMA_B, _LUMA_G, _LUMA_R = 0.114, 0.587, 0.299
 
 
 @numba.njit(cache=True, inline="always")
@@ -843,7 +862,7 @@ def _grown_spans_kernel(ones_span, r0, r1, y0, y1, span4, span3, span2):
 
 @numba.njit(cache=True)
 def _outline_kernel(frame, mean, mask, coverage, ones_span, r0, r1, cover_span, y0, y1, reach, min_sin2,
-                    min_contrast2):
+                    min_contrast2, luma_min):
     """Foreground coverage in rows y0..y1-1 of ``coverage`` (H, W) float32, on each row's columns ``cover_span`` (H, 2)
     (first, last + 1; cut at the width here): the mask's 0/1, except on its outline, where it is estimated. The
     outline is looked for within a column of the 1s of the row and its two neighbours (``ones_span``, each row's
@@ -855,6 +874,11 @@ def _outline_kernel(frame, mean, mask, coverage, ones_span, r0, r1, cover_span, 
     I is fitted as u F + v B (least squares over the channels), and the coverage is 1 - v; where F and B have
     nearly the same hue, it is the projection of I - B on F - B. Clipped to 0..1. Pixels whose samples fall off the
     image or on the wrong side, or whose F and B are too alike, keep their 0/1.
+
+    With ``luma_min`` > 0 (``SegmentParams.edge_luma``), the coverage of an outline pixel of the foreground is
+    first taken from the luma alone, Y(I - B) / Y(F1 - B), with F1 the pixel 1 px inside (a foreground pixel, so
+    shaded as the outline is), wherever |Y(F1 - B)| >= luma_min 8-bit levels; elsewhere, and on the background's
+    outline, the colour fit above decides (see ``_LUMA_B``).
     """
     h, w = mask.shape
     for r in range(y0, y1):
@@ -887,8 +911,19 @@ def _outline_kernel(frame, mean, mask, coverage, ones_span, r0, r1, cover_span, 
             nb = m0 * m0 + m1 * m1 + m2 * m2
             ratio = (frame[br, bc, 0] * m0 + frame[br, bc, 1] * m1 + frame[br, bc, 2] * m2) / nb if nb > 0.0 else 1.0
             b0, b1, b2 = ratio * mean[r, c, 0], ratio * mean[r, c, 1], ratio * mean[r, c, 2]
-            f0, f1, f2 = float(frame[fr, fc, 0]), float(frame[fr, fc, 1]), float(frame[fr, fc, 2])
             i0, i1, i2 = float(frame[r, c, 0]), float(frame[r, c, 1]), float(frame[r, c, 2])
+            # the luma decides whether a foreground pixel stays, never whether a background one joins: a cast shadow
+            # darkens the luma as dark cloth does (a shadow beside a dark trouser leg would join), the colour fit
+            # tells them apart by hue (measured: the tiny take's shadow as background 0.9984 with both, 0.9995 so)
+            if luma_min > 0.0 and v == 1 and mask[r + dr, c + dc] == 1:
+                yb = _LUMA_B * b0 + _LUMA_G * b1 + _LUMA_R * b2
+                yf = _LUMA_B * frame[r + dr, c + dc, 0] + _LUMA_G * frame[r + dr, c + dc, 1] \
+                    + _LUMA_R * frame[r + dr, c + dc, 2]
+                if abs(yf - yb) >= luma_min:
+                    yi = _LUMA_B * i0 + _LUMA_G * i1 + _LUMA_R * i2
+                    cov[c] = min(1.0, max(0.0, (yi - yb) / (yf - yb)))
+                    continue
+            f0, f1, f2 = float(frame[fr, fc, 0]), float(frame[fr, fc, 1]), float(frame[fr, fc, 2])
             ff = f0 * f0 + f1 * f1 + f2 * f2
             bb = b0 * b0 + b1 * b1 + b2 * b2
             fb = f0 * b0 + f1 * b1 + f2 * b2
