@@ -80,6 +80,9 @@ class SkinParams:
     other_density: float = 0.02
     #: A pixel is skin at this probability (the separability is measured there).
     operating_point: float = 0.5
+    #: The classes' priors: 0 for equal ones, 1 for their pixel counts in the init frames (clothes outnumber skin by
+    #: ten or so, which keeps a colour between them, a shaded sleeve say, out of the skin), or in between (exponent).
+    prior_weight: float = 1.0
     #: Skin samples: the part pixels within this many robust standard deviations (1.4826 * MAD) of the parts' median
     #: colour ...
     interval_sigmas: float = 3.0
@@ -94,7 +97,7 @@ class SkinParams:
     #: ... the interval half-width is at least this much (hue, saturation, value).
     min_half_width: tuple[float, float, float] = (5.0, 30.0, 60.0)
     #: A skin model fails when the model keeps fewer of the skin samples than this ...
-    min_part_fraction: float = 0.6
+    min_part_fraction: float = 0.4
     #: ... or calls more of the clothes pixels (the silhouette outside head, hands and feet) skin than this.
     max_clothes_fraction: float = 0.12
 
@@ -129,6 +132,7 @@ class SkinModel:
     part_fraction: float  # of the skin samples the model keeps at the operating point
     clothes_fraction: float  # of the clothes pixels the model calls skin at the operating point
     head_hand_foot_fraction: float  # of all the parts' pixels (hair, sleeves and all) the model calls skin
+    overlap_fraction: float  # of the clothes pixels whose colour is as typical of skin as of clothes (equal priors)
     interval_clothes_fraction: float  # of the clothes pixels inside the HSV intervals (the paper's test)
     params: SkinParams
 
@@ -232,7 +236,7 @@ def fit_skin_model(
     """
     p = params if params is not None else SkinParams()
     where = f"camera {camera!r}" if camera else "skin model"
-    if not (len(frames_bgr) == len(part_masks) == len(clothes_masks)) or not frames_bgr:
+    if not (len(frames_bgr) == len(part_masks) == len(clothes_masks)) or len(frames_bgr) == 0:
         raise SkinError(f"{where}: need the same number (>= 1) of frames, part masks and clothes masks, got "
                         f"{len(frames_bgr)}, {len(part_masks)}, {len(clothes_masks)}")
     per_part: list[list[np.ndarray]] = [[] for _ in PART_NAMES]
@@ -272,6 +276,11 @@ def fit_skin_model(
     part_fraction = float((_lookup(table, skin) >= cut).mean())
     clothes_fraction = float((_lookup(table, clothes_pixels) >= cut).mean()) if len(clothes_pixels) else 0.0
     all_parts_fraction = float((_lookup(table, pixels) >= cut).mean())
+    # The classes' overlap whatever the priors: the clothes pixels of a colour at least as typical of skin as of
+    # clothes (equal priors).
+    even = _probability_table(skin, clothes_pixels, p, prior_weight=0.0)
+    skin_coloured = _lookup(even, clothes_pixels) >= cut
+    overlap_fraction = float(skin_coloured.mean()) if len(clothes_pixels) else 0.0
 
     # The paper's HSV intervals about the skin samples (mode="interval").
     skin_hsv = _hsv(skin)
@@ -294,15 +303,15 @@ def fit_skin_model(
 
     skin_text = _colour_text(skin)
     if part_fraction < p.min_part_fraction or clothes_fraction > p.max_clothes_fraction:
-        called = clothes_pixels[_lookup(table, clothes_pixels) >= cut]
-        overlap = f" (around {_colour_text(called)})" if len(called) else ""
+        like = f" (around {_colour_text(clothes_pixels[skin_coloured])})" if skin_coloured.any() else ""
         raise SkinError(
-            f"{where}: skin and clothes overlap in colour: the model learned from the head, hands and feet "
-            f"({skin_text}) against the rest of the silhouette keeps only {part_fraction:.0%} of the skin samples "
-            f"(at least {p.min_part_fraction:.0%} needed) and calls {clothes_fraction:.0%} of the clothes pixels skin "
-            f"colour{overlap} (at most {p.max_clothes_fraction:.0%} may), so the trackers cannot tell the parts from "
-            f"the clothes: wear clothes that differ from skin in colour or brightness, or light the person so that "
-            f"they do")
+            f"{where}: skin and clothes overlap in colour: {overlap_fraction:.0%} of the clothes pixels (the "
+            f"silhouette outside head, hands and feet) have the skin colour{like} of the head, hands and feet "
+            f"({skin_text}), so the model learned against the clothes keeps only {part_fraction:.0%} of the skin "
+            f"(at least {p.min_part_fraction:.0%} needed) and calls {clothes_fraction:.0%} of the clothes skin (at "
+            f"most {p.max_clothes_fraction:.0%} may): the trackers cannot tell the parts from the clothes. Wear "
+            f"clothes that differ from the skin in colour or brightness (not skin-coloured beige, brown or khaki), "
+            f"or light the person so that they do")
 
     part_mean = np.full((len(PART_NAMES), 3), np.nan)
     for k, px in enumerate(part_pixels):
@@ -310,13 +319,15 @@ def fit_skin_model(
         if ok.any():
             part_mean[k] = _robust_hsv(_hsv(px[ok]))[0]
     mean = _circular_mean_hsv(skin_hsv)
-    log.info("%s: skin %s against the clothes: %s (%.0f%% of all head, hand and foot pixels); the paper's intervals "
-             "%s hold %.1f%% of the clothes pixels", where, skin_text,
-             f"keeps {part_fraction:.0%} of the skin samples, calls {clothes_fraction:.1%} of the clothes skin",
-             100 * all_parts_fraction, interval, 100 * interval_clothes_fraction)
+    log.info("%s: skin %s against the clothes: keeps %.0f%% of the skin samples (%.0f%% of all head, hand and foot "
+             "pixels), calls %.1f%% of the clothes skin; %.1f%% of the clothes have a skin colour; the paper's "
+             "intervals %s hold %.1f%% of the clothes", where, skin_text, 100 * part_fraction,
+             100 * all_parts_fraction, 100 * clothes_fraction, 100 * overlap_fraction, interval,
+             100 * interval_clothes_fraction)
     return SkinModel(camera=camera, mean_hsv=mean, lower=lower, upper=upper, table=table, part_mean_hsv=part_mean,
                      part_fraction=part_fraction, clothes_fraction=clothes_fraction,
-                     head_hand_foot_fraction=all_parts_fraction, interval_clothes_fraction=interval_clothes_fraction,
+                     head_hand_foot_fraction=all_parts_fraction, overlap_fraction=overlap_fraction,
+                     interval_clothes_fraction=interval_clothes_fraction,
                      params=p)
 
 
@@ -372,10 +383,13 @@ def _density(pixels_bgr: np.ndarray, p: SkinParams) -> np.ndarray:
     return hist
 
 
-def _probability_table(skin_bgr: np.ndarray, clothes_bgr: np.ndarray, p: SkinParams) -> np.ndarray:
-    """(LUT_LEVELS,) * 3 float32: 255 * p_skin / (p_skin + p_clothes + p_other) at each BGR cell."""
+def _probability_table(skin_bgr: np.ndarray, clothes_bgr: np.ndarray, p: SkinParams, *,
+                       prior_weight: float | None = None) -> np.ndarray:
+    """(LUT_LEVELS,) * 3 float32: 255 * P_skin p_skin / (P_skin p_skin + P_clothes p_clothes + P_skin p_other) at
+    each BGR cell, P the priors (``prior_weight``, default the parameters')."""
+    weight = p.prior_weight if prior_weight is None else prior_weight
     skin = _density(skin_bgr, p)
-    cloth = _density(clothes_bgr, p)
+    cloth = _density(clothes_bgr, p) * (max(len(clothes_bgr), 1) / max(len(skin_bgr), 1)) ** weight
     ratio = skin / (skin + cloth + p.other_density * skin.max())
     ci, cj, ck = _cell_bins(p.chroma_bins, p.luma_bins)
     return np.ascontiguousarray(255.0 * ratio[ci, cj, ck], np.float32)
