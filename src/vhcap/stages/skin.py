@@ -12,17 +12,22 @@ cloth of the same hue, or dark skin and black trousers, are told apart by how br
   and shifts w: the model keeps chromaticity finely binned and brightness coarsely (a factor of about 1.3 a bin).
 - **Classifier**: a 3D histogram ratio (Jones and Rehg's Bayes skin detector, learned per person). Each class's
   histogram over (u, v, w) is blurred a little (a few hundred skin pixels leave holes that real skin fills) and
-  normalised to a density; the skin probability of a colour is p_skin / (p_skin + p_clothes + p_other), with equal
-  priors for skin and clothes and a uniform "neither" density (``other_density`` times the skin density's peak) that
-  keeps colours neither class showed (the floor, a shadow) at 0.
+  normalised to a density; the skin probability of a colour is N_s p_s / (N_s p_s + N_c p_c + N_s p_other), the
+  priors N the classes' pixel counts (``prior_weight``: clothes outnumber skin ten to one, so a colour both show, a
+  shaded white sleeve by a light hand, counts as clothes), and a uniform "neither" density p_other
+  (``other_density`` times the skin density's peak) that keeps colours neither class showed (the floor, a shadow)
+  at 0.
 - **Skin samples**: the part pixels within ``interval_sigmas`` robust standard deviations (median and MAD) of the
   parts' median colour in (u, v, w): a region cut at an expected length rather than at a constriction also holds
   sleeve or trouser pixels, and hair or a cap covers part of the head. **Clothes samples**: the rest of the
   silhouette, less a pixel's ring about the parts (colours mixed at the cut).
 - **Separability** at the operating point (probability >= ``operating_point``): the fraction of the skin samples the
-  model keeps and of the clothes pixels it calls skin, measured on the init frames, logged and kept on the model. A
+  model keeps and of the clothes pixels it calls skin, measured on the init frames, logged and kept on the model,
+  with the classes' overlap (the clothes pixels of a colour as typical of skin as of clothes, equal priors). A
   model is refused only when the classes overlap: fewer skin samples kept than ``min_part_fraction`` or more clothes
-  pixels called skin than ``max_clothes_fraction``.
+  pixels called skin than ``max_clothes_fraction``. The message names the camera, both colours, the overlap and
+  what to wear. (Beige, khaki and brown cloth have the chroma of every skin tone; only brightness, beyond the
+  shading, can tell them apart.)
 - **Lookup**: the probability of every BGR colour is baked once into a (64, 64, 64) table (4 levels a cell), so a
   frame costs one 3-channel ``cv2.calcBackProject`` inside the region of interest and no colour conversion.
 
