@@ -85,6 +85,9 @@ class SkinParams:
     other_density: float = 0.02
     #: A pixel is skin at this probability (the separability is measured there).
     operating_point: float = 0.5
+    #: Below this probability a colour is 0 in the image: the faint probability a histogram ratio leaves over the
+    #: clothes would otherwise add up, in a tracker's window, to the mass of a part that has gone.
+    min_probability: float = 0.25
     #: The classes' priors: 0 for equal ones, 1 for their pixel counts in the init frames (clothes outnumber skin by
     #: ten or so, which keeps a colour between them, a shaded sleeve say, out of the skin), or in between (exponent).
     prior_weight: float = 1.0
@@ -112,9 +115,9 @@ class SkinParams:
                             f"{self.luma_bins} in 2..256")
         if not 0 < self.max_clothes_fraction < 1 or not 0 < self.min_part_fraction < 1:
             raise SkinError("skin parameters: min_part_fraction and max_clothes_fraction must be in (0, 1)")
-        if not 0 < self.operating_point < 1 or not self.other_density > 0:
-            raise SkinError(f"skin parameters: operating_point {self.operating_point} must be in (0, 1) and "
-                            f"other_density {self.other_density} positive")
+        if not 0 <= self.min_probability <= self.operating_point < 1 or not self.other_density > 0:
+            raise SkinError(f"skin parameters: need 0 <= min_probability {self.min_probability} <= operating_point "
+                            f"{self.operating_point} < 1 and other_density {self.other_density} > 0")
         if len(self.blur_bins) != 3 or min(self.blur_bins) < 0:
             raise SkinError(f"skin parameters: blur_bins {self.blur_bins} must be three sigmas >= 0")
 
@@ -396,6 +399,7 @@ def _probability_table(skin_bgr: np.ndarray, clothes_bgr: np.ndarray, p: SkinPar
     skin = _density(skin_bgr, p)
     cloth = _density(clothes_bgr, p) * (max(len(clothes_bgr), 1) / max(len(skin_bgr), 1)) ** weight
     ratio = skin / (skin + cloth + p.other_density * skin.max())
+    ratio[ratio < p.min_probability] = 0.0
     ci, cj, ck = _cell_bins(p.chroma_bins, p.luma_bins)
     return np.ascontiguousarray(255.0 * ratio[ci, cj, ck], np.float32)
 
