@@ -29,7 +29,9 @@ cloth of the same hue, or dark skin and black trousers, are told apart by how br
   what to wear. (Beige, khaki and brown cloth have the chroma of every skin tone; only brightness, beyond the
   shading, can tell them apart.)
 - **Lookup**: the probability of every BGR colour is baked once into a (64, 64, 64) table (4 levels a cell), so a
-  frame costs one 3-channel ``cv2.calcBackProject`` inside the region of interest and no colour conversion.
+  frame costs one 3-channel ``cv2.calcBackProject`` inside the region of interest and no colour conversion. The
+  image is 255 * probability, and 0 below ``min_probability``: the trackers' loss test counts the skin mass in a
+  window, which a faint probability spread over the clothes would fill.
 
 With ``mode="interval"`` :meth:`SkinModel.probability` is the paper's faster alternative, unchanged: 255 where the
 pixel lies in all three HSV tolerance intervals about the average skin colour. It does not see the clothes: its own
@@ -81,7 +83,7 @@ class SkinParams:
     #: The histograms' Gaussian blur, in bins (u, v, w).
     blur_bins: tuple[float, float, float] = (1.0, 1.0, 1.0)
     #: The "neither" class's density, relative to the skin density's peak: a colour whose skin density is below it
-    #: (one neither class showed much of) has a probability under 1/2.
+    #: has a probability under 1/2 even where the clothes showed none of it.
     other_density: float = 0.02
     #: A pixel is skin at this probability (the separability is measured there).
     operating_point: float = 0.5
