@@ -88,6 +88,15 @@ def _refine(grid, occupancies, features, n_init, body, **kw):
                        init_frames=n_init, fps=10.0, params=RefineParams(frames=30), **kw)
 
 
+@functools.lru_cache(maxsize=None)
+def _estimated_and_refined(name):
+    """The init pose's estimate of a stepping body and its refinement over the motion: the two tests below check
+    the one refinement (it was run once for each)."""
+    _, grid, occupancies, features, _, n_init = _stepping(name)
+    estimate = estimate_body_report(features[:n_init], occupancies[:n_init], grid)
+    return estimate, _refine(grid, occupancies, features, n_init, estimate.body)
+
+
 #: The hip height and the leg after the refinement, on the stepping bodies (measured, cm: short -1.2 / +0.2 (the
 #: init pose's own, no clear gain), tall +0.3 / +1.9, child -0.7 / +0.3, long_torso -0.2 / +1.2; the init pose's
 #: ratios had missed tall by -5.4 / -3.7, child by +4.3 / +5.3, long_torso by +4.3 / +5.7).
@@ -95,9 +104,8 @@ REFINED_TOLERANCE_M = {"pelvis_height": 0.02, "leg": 0.025, "torso": 0.025}
 
 
 def test_refinement_finds_the_hips_and_legs_the_ratios_miss(stepping):
-    name, shape, grid, occupancies, features, poses, n_init = stepping
-    estimate = estimate_body_report(features[:n_init], occupancies[:n_init], grid)
-    refined = _refine(grid, occupancies, features, n_init, estimate.body)
+    name, shape, *_, poses, _ = stepping
+    estimate, refined = _estimated_and_refined(name)
     before, after = _errors(estimate.body, poses, shape), _errors(refined.body, poses, shape)
     for dimension, tolerance in REFINED_TOLERANCE_M.items():
         assert abs(after[dimension]) < tolerance, (
@@ -114,8 +122,7 @@ FIT_MPJPE_M = 0.025
 
 def test_a_short_and_a_tall_person_are_fitted(stepping):
     name, shape, grid, occupancies, features, poses, n_init = stepping
-    estimate = estimate_body_report(features[:n_init], occupancies[:n_init], grid)
-    body = _refine(grid, occupancies, features, n_init, estimate.body).body
+    body = _estimated_and_refined(name)[1].body
     fitter = Fitter(body, grid, FitParams(fps=10.0))
     joints = np.stack([fitter.fit_frame(o, f, np.ones(5)).joints for o, f in zip(occupancies, features)])
     err = np.linalg.norm(joints - poses[:, : len(JOINT_NAMES)], axis=-1)[n_init:]
