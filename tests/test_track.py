@@ -59,6 +59,9 @@ def disc_centre(centre: np.ndarray) -> np.ndarray:
 
 
 def make_tracker(**params) -> ViewTracker:
+    """A tracker of the drawn scene. Its head is a skin disc of the others' size, not a head: the tracker reports the
+    disc's centroid, not a head centre from the silhouette (tests/test_head_centre.py tests that)."""
+    params.setdefault("head_from_silhouette", False)
     frame, sil = draw(START)
     parts = np.zeros((5, H, W), bool)
     for k in range(5):

@@ -111,8 +111,10 @@ class FeatureParams:
     #: Where the centroid of a part's *visible* skin lies from the part's centre (metres, PART_NAMES order): along the
     #: part towards its tip, and up. The limb it joins hides the part's base from the cameras (the forearm's cuff the
     #: wrist, the shin the heel, the collar the chin), so the skin the trackers see is the tip's end of the part.
-    #: Measured on the synthetic studio's body; ``(0, 0)`` for all reports the visible centroids themselves.
-    visible_offset: tuple[tuple[float, float], ...] = ((0.0, 0.013), (0.025, 0.0), (0.025, 0.0), (0.05, -0.017),
+    #: Measured on the synthetic studio's body; ``(0, 0)`` for all reports the visible centroids themselves. The
+    #: head's is (0, 0): its trackers report the head's centre from the silhouette (``TrackParams.head_from_silhouette``;
+    #: (0, 0.013) without it, for a bare head).
+    visible_offset: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.025, 0.0), (0.025, 0.0), (0.05, -0.017),
                                                        (0.05, -0.017))
     #: A foot's slope (drop per unit forward) from ankle to toes, for feet whose axis the images do not give.
     foot_slope: float = 0.35

@@ -100,6 +100,14 @@ class TrackParams:
     swap_margin_fraction: float = 0.03
     #: ... and by this factor.
     swap_ratio: float = 0.6
+    #: Report the head's centre from the silhouette rather than the centroid of its visible skin (hair or a cap
+    #: covers the top and back of the head, so the skin is the face, in front: 4-5 cm off the centre): the crown is
+    #: the top of the silhouette above the face, and the centre lies ``head_radius_fraction`` of the person's
+    #: (init-pose) height below it (the studio adult's head: 0.112 m of 1.73 m), midway across the head's rows there.
+    #: Falls back to the skin's centroid where the silhouette above the face does not end within reach (an arm raised
+    #: over the head; a hand resting on the crown is not caught, and lifts the centre by its thickness).
+    head_from_silhouette: bool = True
+    head_radius_fraction: float = 0.0647
 
     def __post_init__(self) -> None:
         if self.mode not in ("histogram", "interval"):
@@ -258,6 +266,11 @@ class ViewTracker:
         self.reference_mass = np.where(first, mass, np.where(alone, 0.9 * self.reference_mass + 0.1 * mass,
                                                              self.reference_mass))
         self._mass_seen |= alone
+        if p.head_from_silhouette and status[_HEAD] != LOST:
+            head = head_centre(sil8, centres[_HEAD], p.head_radius_fraction * self.person_height_px)
+            if head is not None:
+                centres = centres.copy()
+                centres[_HEAD] = head
         return ViewObservation(camera=self.camera, centres_uv=centres, status=status, windows=windows, mass_px=mass,
                                axis_uv=axis, elongation=elong, length_px=length)
 
@@ -514,6 +527,55 @@ class ViewTracker:
             win, m = candidates[best]
             centres[k], status[k], windows[k], mass[k] = m[1:3], REACQUIRED, win, m[0]
             axis[k], elong[k], length[k] = m[3:5], m[5], m[6]
+
+
+def head_centre(silhouette: npt.NDArray, skin_uv: npt.ArrayLike, radius_px: float) -> npt.NDArray[np.float64] | None:
+    """The head's centre (u, v) in a view from its silhouette: the crown is the top of the silhouette's column band
+    (half a head radius either side) that runs up unbroken from the face's centroid ``skin_uv``; the centre lies
+    ``radius_px`` below the crown, at the median midpoint of the silhouette runs through the band across the head's
+    rows there (a run is cut at 1.8 radii from the band, so an arm beside the head does not pull it). None where the
+    silhouette runs up further than 2.6 radii above the face (an arm raised over the head) or the face is not on
+    the silhouette."""
+    h, w = silhouette.shape
+    u0, v0 = float(skin_uv[0]), float(skin_uv[1])  # type: ignore[index]
+    r = float(radius_px)
+    if not (r >= 1.0 and np.isfinite(u0) and np.isfinite(v0)):
+        return None
+    vi, ui = int(round(v0)), int(round(u0))
+    if not (0 <= vi < h and 0 <= ui < w):
+        return None
+    half = max(int(round(0.5 * r)), 1)
+    b0, b1 = max(ui - half, 0), min(ui + half + 1, w)
+    band = silhouette[:, b0:b1] != 0
+    rows = band.any(axis=1)
+    if not rows[vi]:
+        return None
+    reach = int(np.ceil(2.6 * r))
+    top = vi
+    while top - 1 >= 0 and rows[top - 1]:
+        top -= 1
+        if vi - top > reach:
+            return None
+    crown = top - 0.5  # the top pixel's upper edge
+    centre_v = crown + r
+    reach_u = int(np.ceil(1.8 * r))
+    mids = []
+    for v in range(top, min(int(np.floor(crown + 1.5 * r)), h - 1) + 1):
+        line = silhouette[v] != 0
+        inside = np.flatnonzero(line[b0:b1])
+        if not len(inside):
+            continue
+        start = b0 + int(inside[0])
+        left, right = start, start
+        lo, hi = max(b0 - reach_u, 0), min(b1 - 1 + reach_u, w - 1)
+        while left - 1 >= lo and line[left - 1]:
+            left -= 1
+        while right + 1 <= hi and line[right + 1]:
+            right += 1
+        mids.append(0.5 * (left + right))
+    if not mids:
+        return None
+    return np.array([float(np.median(mids)), centre_v])
 
 
 def _moments(prob: np.ndarray, win, *, labels=None, label: int = 0, offset=(0, 0)):
