@@ -11,6 +11,12 @@ from pathlib import Path
 
 import pytest
 
+# One BLAS thread, here and in the servers and clients the tests start (they inherit the environment): the tests'
+# numpy work is small matrix-vector products (the true occupancy of a grid, projections), for which OpenBLAS's second
+# thread doubled the CPU time (8 frames of a true occupancy at 64^3: 5.3 s CPU with two threads, 2.6 s with one) and
+# spun against the tests' own processes on the 2 cores. Set before numpy is imported; an explicit setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 REPO = Path(__file__).resolve().parents[1]
 TINY_TAKE = REPO / "fixtures" / "tiny_take"
 SHARED_BVH = REPO.parent / "shared" / "data" / "bvh"
