@@ -125,8 +125,9 @@ class SegmentParams:
     #: everywhere, the behaviour before issue 15's outline work). See :func:`_outline_kernel`.
     edge_luma: float = 20.0
     #: Outline refinements in a row: each one looks at the outline the last one left (where the silhouette was two
-    #: pixels too fat, the second finds the inner one). A pass costs ~0.25 ms a camera at 640x480; on the
-    #: appearance matrix a second one gained 0.000-0.014 IoU a look (see BENCHMARKS.md), so the live default is one.
+    #: pixels too fat, the second finds the inner one). A pass costs ~0.3-0.5 ms a camera at 640x480; on the
+    #: appearance matrix a second one moved IoU by -0.010..+0.013 a look (median +0.001) and cost most looks a
+    #: little hull (see BENCHMARKS.md), so the default is one.
     edge_passes: int = 1
     #: Drop 8-connected foreground blobs with fewer pixels than this (0: off).
     min_blob_px: int = 8
