@@ -10,6 +10,7 @@ from vhcap import LOST, MEASURED, PREDICTED
 from vhcap.stages.motion_filter import FilterError, FilterParams, TrackFilters
 from vhcap.stages.triangulate import (
     TriangulationError,
+    rays_in_world,
     triangulate,
     triangulate_consistent,
 )
@@ -218,3 +219,21 @@ def test_points_marked_unanchored_may_go_without_an_anchor_view():
     assert np.isnan(result.points_in_world[0]).all()
     np.testing.assert_allclose(result.points_in_world[1:], points[1:], atol=1e-9)
     assert not result.used[[0, 1], 1:3].any()
+
+
+def test_rays_in_world_are_the_cameras_rays():
+    # The kernel's undistortion against Camera.rays (NumPy's Newton iteration, the reference): both iterate to 1e-15
+    # in normalised coordinates, so directions agree far below 1e-9 (a micro-radian).
+    from dataclasses import replace
+
+    cams = [replace(cam, distortions=np.array([-0.2, 0.05, 0.001, -0.002, 0.0])) for cam in CAMERAS]
+    rng = np.random.default_rng(4)
+    pixels = rng.uniform([0, 0], cams[0].size, (len(cams), 7, 2))
+    pixels[1, 3] = np.nan
+    got = rays_in_world(pixels, cams)
+    for c, cam in enumerate(cams):
+        ok = np.isfinite(pixels[c]).all(axis=1)
+        np.testing.assert_allclose(got[c, ok], cam.rays(pixels[c, ok]), atol=1e-9)
+        assert np.isnan(got[c, ~ok]).all()
+    with pytest.raises(TriangulationError):
+        rays_in_world(pixels[:2], cams)

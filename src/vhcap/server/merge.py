@@ -6,6 +6,7 @@ kernels up with (:func:`warm_up_parts`)."""
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -49,6 +50,8 @@ class LiveParts:
         self.corrections = no_corrections()
         #: The frame the corrections are for (-1: none yet).
         self.corrections_frame = -1
+        #: What the last :meth:`solve` took, milliseconds (the server's "parts" stage).
+        self.last_solve_ms = 0.0
 
     @property
     def fps(self) -> float:
@@ -69,6 +72,7 @@ class LiveParts:
         axes2d (V, 5, 2) and elongation2d (V, 5) (a row of zeros: the view is not tracked; NaN: not sent) ->
         features3d (5, 3) part centres (NaN where lost) and confidence3d (5,) 0..1. The corrections it finds are
         kept for ``frame``'s trigger-after."""
+        t0 = time.perf_counter()
         n_views = len(self.cameras)
         features = np.asarray(features2d, np.float64).reshape(n_views, N_PARTS, 2)
         conf = np.asarray(confidence2d, np.float64).reshape(n_views, N_PARTS)
@@ -87,6 +91,7 @@ class LiveParts:
                                                       elong[c] if sent_shape else None))
         solved = self.solver.solve(observations)
         self.corrections, self.corrections_frame = solved.corrections, frame
+        self.last_solve_ms = (time.perf_counter() - t0) * 1e3
         points = solved.points.copy()
         with np.errstate(invalid="ignore"):
             points[~(np.abs(points) <= self.MAX_RANGE_M).all(axis=1)] = np.nan

@@ -476,7 +476,11 @@ class CaptureServer:
             log.exception("frame %d: the parts' 3D state could not be updated; starting it afresh", frame)
             self.triangulate = self.triangulate.afresh()
             record = merge_frame(self.rig, self.grid, frame, trigger_time, parts, capture_times)
-        self._lap("merge", t_merge)
+        # The parts' 3D (the feature pipeline's 3D half) is its own stage; "merge" is the hulls' AND and the rest.
+        parts_ms = self.triangulate.last_solve_ms if self.triangulate is not None and parts else 0.0
+        self.stats.note("merge", (time.perf_counter() - t_merge) * 1e3 - parts_ms)
+        if self.triangulate is not None and parts:
+            self.stats.note("parts", parts_ms)
         return record
 
     def _prediction(self) -> np.ndarray | None:

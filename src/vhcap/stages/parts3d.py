@@ -36,7 +36,12 @@ from vhcap import LOST, MEASURED, PART_NAMES, PREDICTED, REACQUIRED
 from vhcap.calib import Camera
 from vhcap.stages.motion_filter import TrackFilters
 from vhcap.stages.track import ViewObservation, ViewTracker
-from vhcap.stages.triangulate import Triangulation, triangulate, triangulate_consistent
+from vhcap.stages.triangulate import (
+    Triangulation,
+    rays_in_world,
+    triangulate,
+    triangulate_consistent,
+)
 
 if TYPE_CHECKING:
     from vhcap.stages.features import FeatureParams
@@ -227,29 +232,36 @@ class PartSolver:
             return out
         anchors = self.front if p.use_side_views else ()
         views = tracked if p.use_side_views else [c for c in tracked if c in self.front]
-        for pair in (_HANDS, _FEET):
-            pa, pb = pair
-            if not np.isfinite(predicted[[pa, pb]]).all():
-                continue
-            pixels = np.full((len(cams), 2, 2), np.nan)
-            for c in views:
-                pixels[c] = out[c].centres_uv[[pa, pb]]
+        pairs = [pair for pair in (_HANDS, _FEET) if np.isfinite(predicted[list(pair)]).all()]
+        if not pairs:
+            return out
+        # Every pair as labelled and crossed, in one triangulation (each point's views are chosen on their own).
+        pixels = np.full((len(cams), 4 * len(pairs), 2), np.nan)
+        for c in views:
+            for i, (pa, pb) in enumerate(pairs):
+                pixels[c, 4 * i: 4 * i + 4] = out[c].centres_uv[[pa, pb, pb, pa]]
+        solved = triangulate_consistent(pixels, cams, gate_px=p.gate_px, anchors=anchors).points_in_world
+        targets = []
+        for i, (pa, pb) in enumerate(pairs):
             costs, points = [], []
             for crossed in (False, True):
-                px = pixels[:, ::-1] if crossed else pixels
-                tri = triangulate_consistent(px, cams, gate_px=p.gate_px, anchors=anchors)
-                pts = tri.points_in_world
+                pts = solved[4 * i + 2 * crossed: 4 * i + 2 * crossed + 2]
                 err = np.linalg.norm(pts - predicted[[pa, pb]], axis=1)
                 costs.append(float(np.sum(np.where(np.isfinite(err), np.minimum(err, p.swap_cap_m), p.swap_cap_m))))
                 points.append(pts)
             crossed = costs[1] < p.swap_ratio * costs[0] and costs[0] - costs[1] > p.swap_margin_m
             target = points[1] if crossed else points[0]
-            target = np.where(np.isfinite(target), target, predicted[[pa, pb]])
-            for c in views:
+            targets.append(np.where(np.isfinite(target), target, predicted[[pa, pb]]))
+        targets_in_world = np.concatenate(targets)  # (2 * pairs, 3)
+        for c in views:
+            uv_all = None
+            for i, (pa, pb) in enumerate(pairs):
                 ob = out[c]
                 if ob.status[pa] == LOST or ob.status[pb] == LOST:
                     continue
-                uv = cams[c].project(target)
+                if uv_all is None:  # every pair's targets in this view at once
+                    uv_all = cams[c].project(targets_in_world)
+                uv = uv_all[2 * i: 2 * i + 2]
                 here = ob.centres_uv[[pa, pb]]
                 straight = np.hypot(*(here - uv).T).sum()
                 other = np.hypot(*(here[::-1] - uv).T).sum()
@@ -343,6 +355,7 @@ class PartSolver:
         joints = np.full_like(visible, np.nan)
         head = visible[_HEAD]
         shoulder_guess = head - 0.25 * up if np.isfinite(head).all() else None
+        planes = self._axis_planes(observations)
         for k in range(len(PART_NAMES)):
             if not np.isfinite(visible[k]).all():
                 continue
@@ -351,7 +364,7 @@ class PartSolver:
                 centres[k] = visible[k] - lift * up
                 joints[k] = centres[k]
                 continue
-            axis = self._part_axis(k, observations, used[:, k])
+            axis = self._part_axis(k, observations, used[:, k], planes)
             if axis is None and np.isfinite(self._axes[k]).all():
                 axis = self._axes[k]
             if k in _HANDS:
@@ -383,11 +396,35 @@ class PartSolver:
                 joints[k] = centres[k] - back * axis + rise * up
         return centres, joints
 
-    def _part_axis(self, k: int, observations, used: np.ndarray) -> np.ndarray | None:
+    def _axis_planes(self, observations) -> np.ndarray:
+        """(V, 5, 3): per view and part, the unit normal of the plane through the camera centre and the blob's 2D
+        axis (NaN where the part is lost or round there): one undistortion per view for all its parts."""
+        p = self.params
+        n_parts = len(PART_NAMES)
+        ends = np.full((len(self.cameras), 2 * n_parts, 2), np.nan)
+        for c, ob in enumerate(observations):
+            if ob is None:
+                continue
+            with np.errstate(invalid="ignore"):
+                usable = (ob.status != LOST) & (ob.elongation >= p.min_elongation)
+            ends[c, :n_parts][usable] = (ob.centres_uv - 2.0 * ob.axis_uv)[usable]
+            ends[c, n_parts:][usable] = (ob.centres_uv + 2.0 * ob.axis_uv)[usable]
+        if not np.isfinite(ends).any():
+            return np.full((len(self.cameras), n_parts, 3), np.nan)
+        rays = rays_in_world(ends, self.cameras)
+        normal = np.cross(rays[:, :n_parts], rays[:, n_parts:])
+        n = np.linalg.norm(normal, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(n >= 1e-12, normal / n, np.nan)
+
+    def _part_axis(self, k: int, observations, used: np.ndarray, planes: np.ndarray | None = None
+                   ) -> np.ndarray | None:
         """The part's 3D axis from the blob axes of the views where it looks elongated and that agreed on its position
-        (``used``, per view); sign arbitrary."""
+        (``used``, per view); sign arbitrary. ``planes``: :meth:`_axis_planes` of ``observations``."""
         normals, weights = [], []
         p = self.params
+        if planes is None:
+            planes = self._axis_planes(observations)
         if k in _FEET and p.foot_sagittal_weight > 0:
             # A foot points forward: its axis lies in the person's sagittal plane (normal: the person's left), and the
             # front views, which see it end-on, say nothing more about it.
@@ -398,15 +435,9 @@ class PartSolver:
                 continue
             if not used[c] or (k in _FEET and c in self.front and not p.foot_axis_front_views):
                 continue
-            cam = self.cameras[c]
-            centre = ob.centres_uv[k]
-            ends = np.stack([centre - 2.0 * ob.axis_uv[k], centre + 2.0 * ob.axis_uv[k]])
-            rays = cam.rays(ends)
-            normal = np.cross(rays[0], rays[1])
-            n = np.linalg.norm(normal)
-            if not n >= 1e-12:
+            if not np.isfinite(planes[c, k]).all():
                 continue
-            normals.append(normal / n)
+            normals.append(planes[c, k])
             weights.append(ob.elongation[k] - 1.0)
         if len(normals) < 2:
             return None

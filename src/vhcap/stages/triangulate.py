@@ -170,6 +170,19 @@ _PACKED: dict[tuple[int, ...], tuple[tuple[Camera, ...], np.ndarray]] = {}
 _PACKED_MAX = 64
 
 
+def rays_in_world(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera]) -> npt.NDArray[np.float64]:
+    """pixels_uv (V, N, 2) of V views -> (V, N, 3) unit directions in world from each camera's centre through its
+    (undistorted) pixels, NaN for NaN pixels: :meth:`vhcap.calib.Camera.rays` for many views in one kernel call."""
+    pixels = np.ascontiguousarray(pixels_uv, np.float64)
+    if pixels.ndim != 3 or pixels.shape[-1] != 2 or len(pixels) != len(cameras):
+        raise TriangulationError(f"rays_in_world: pixels_uv {pixels.shape} do not fit {len(cameras)} views")
+    normalised = _undistort_kernel(pixels, _camera_parameters(cameras))
+    directions = np.concatenate([normalised, np.ones_like(normalised[..., :1])], axis=-1)
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    rotations = np.stack([cam.R for cam in cameras])  # (V, 3, 3); world = R^T d
+    return np.einsum("vnj,vjk->vnk", directions, rotations)
+
+
 def _camera_parameters(cameras: Sequence[Camera]) -> np.ndarray:
     """ndarray of shape (V, 22): the cameras' parameters for the kernels, cached per tuple of cameras (Camera is
     frozen with read-only arrays, so a packing stays valid)."""

@@ -409,12 +409,38 @@ def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[R
         cams = [rig.cameras[0], rig.cameras[1]]
         rows.append(Row(f"triangulate_ms_{w}x{h}", best_ms(lambda: triangulate(pixels, cams), repeat=3, min_time=0.1),
                         "ms", "five parts from two views, DLT + Gauss-Newton"))
+        rows.append(Row(f"parts3d_ms_{w}x{h}", best_ms(_parts3d_frame(rig, fps), repeat=3, min_time=0.2), "ms",
+                        "the 3D half (vhcap-server's, and the offline tracker's): four views' parts -> swap check, "
+                        "triangulation, filter, centres, corrections"))
     return rows
+
+
+def _parts3d_frame(rig, fps: float) -> Callable[[], None]:
+    """One frame of :class:`vhcap.server.merge.LiveParts` on four views' projections of a standing person, a little
+    noisy (every part elongated, so that the axes are worked out too), forth and back through a slow sway."""
+    from vhcap.server.merge import LiveParts
+
+    cams = list(rig.cameras)
+    parts = LiveParts(cams, fps=fps)
+    points = np.array([[0.0, 0.0, 1.6], [0.7, 0.0, 1.4], [-0.7, 0.0, 1.4], [0.1, 0.0, 0.1], [-0.1, 0.0, 0.1]])
+    rng = np.random.default_rng(0)
+    frames = [np.stack([c.project(points + 0.01 * np.sin(f / 10)) for c in cams])
+              + rng.normal(0.0, 0.5, (len(cams), 5, 2)) for f in range(40)]
+    confidence = np.ones((len(cams), 5))
+    axes, elongation = np.tile([0.6, 0.8], (len(cams), 5, 1)), np.full((len(cams), 5), 1.6)
+    state = {"i": 0}
+
+    def one_frame() -> None:
+        i = state["i"]
+        state["i"] += 1
+        parts.solve(frames[i % len(frames)], confidence, axes, elongation, frame=i)
+
+    return one_frame
 
 
 #: Client stages (their own timings) and server stages, in pipeline order, for the latency rows.
 CLIENT_STAGES = ("decode", "segment", "carve", "track", "encode")
-SERVER_STAGES = ("merge", "record", "view")
+SERVER_STAGES = ("merge", "parts", "record", "view")
 
 
 #: The captures of ``vhcap bench capture``: (image size, grid, cameras, row suffix). The first two are the live targets;
