@@ -97,6 +97,46 @@ def registered_server(ctx, name: str, *, triangulate=None, **settings):
     return server, dealer
 
 
+def compile_live_kernels(take_root: Path, grid_size: int, *, track: bool = False, fit: bool = False) -> None:
+    """Run here, once, what the warm-ups of a live capture of the take run (``ClientPipeline.warm_up`` for each
+    default client, ``CaptureServer.warm_up``: merge, triangulation and prediction, ``LiveFit.warm_up`` with ``fit``),
+    so that numba compiles those kernels in this process and writes them to its cache (NUMBA_CACHE_DIR, which the
+    server and clients inherit). With a cold cache the server and two clients started at once each compiled them,
+    the two clients the very same ones, on the same two cores; now they load them. This process would compile them
+    anyway, for the stages' own tests."""
+    import numpy as np
+
+    from vhcap import CAMERA_FPS
+    from vhcap.clients.pipeline import ClientPipeline
+    from vhcap.clients.tracking import tracker_factory
+    from vhcap.formats.grid import VoxelGrid, floor_box
+    from vhcap.formats.take import Take
+    from vhcap.server.livefit import LiveFit
+    from vhcap.server.merge import (
+        default_client_views,
+        live_parts,
+        merge_frame,
+        warm_up_parts,
+    )
+    from vhcap.stages.background import background_from_video
+
+    take = Take(take_root)
+    rig = take.rig
+    lower, upper = floor_box(rig)
+    grid = VoxelGrid(lower=np.array(lower), upper=np.array(upper), shape=grid_size)
+    for views in default_client_views(rig):
+        backgrounds = [background_from_video(take.background_path(v), camera=v) for v in views]
+        ClientPipeline([rig[v] for v in views], backgrounds, grid,
+                       tracker_factory=tracker_factory() if track else None).warm_up()
+    parts = live_parts(rig.cameras, fps=CAMERA_FPS)
+    for _ in range(3):
+        record = merge_frame(rig, grid, -1, 0.0, warm_up_parts(rig, grid), {}, triangulate=parts)
+        parts.predicted()
+        parts.corrections_for(range(len(rig.names)))
+    if fit:
+        LiveFit(grid).warm_up(record)
+
+
 def wait_for(predicate, timeout: float, what: str) -> None:
     """Poll ``predicate`` every 50 ms until it holds; fail the test naming ``what`` after ``timeout`` seconds."""
     import time

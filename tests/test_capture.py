@@ -8,8 +8,9 @@ import sys
 import time
 
 import numpy as np
+import pytest
 import zmq
-from conftest import wait_for
+from conftest import compile_live_kernels, wait_for
 
 from vhcap.formats import wire
 from vhcap.formats.grid import VoxelGrid, floor_box
@@ -19,6 +20,13 @@ from vhcap.tools.live import LiveRun, capture_take, free_port
 from vhcap.tools.single_process import process_take
 
 GRID = 32  # small grid: these tests are about processes and messages, the hull tests check carving
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _live_kernels_in_the_cache(tiny_take):
+    """The live processes below load their kernels from numba's cache instead of compiling them three at a time (the
+    tracker's and the live fit's for the demo)."""
+    compile_live_kernels(tiny_take, GRID, track=True, fit=True)
 
 
 def _grid(take: Take) -> VoxelGrid:
