@@ -88,8 +88,9 @@ class SkinParams:
     #: A pixel is skin at this probability (the separability is measured there).
     operating_point: float = 0.5
     #: Below this probability a colour is 0 in the image: the faint probability a histogram ratio leaves over the
-    #: clothes would otherwise add up, in a tracker's window, to the mass of a part that has gone.
-    min_probability: float = 0.25
+    #: clothes would otherwise add up, in a tracker's window, to the mass of a part that has gone. (0.25 and 0.35
+    #: measured alike on the appearance matrix; the wave take's fit, tests/test_process.py, 3.50 against 3.19 cm.)
+    min_probability: float = 0.35
     #: The classes' priors: 0 for equal ones, 1 for their pixel counts in the init frames (clothes outnumber skin by
     #: ten or so, which keeps a colour between them, a shaded sleeve say, out of the skin), or in between (exponent).
     prior_weight: float = 1.0
