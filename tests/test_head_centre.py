@@ -61,8 +61,9 @@ def test_no_centre_off_the_silhouette_or_without_a_radius():
 @pytest.mark.parametrize("hair", ["short_dark", "none"])
 def test_the_head_centre_holds_with_hair(take_factory, hair):
     # Short dark hair over the top and back of the head (the matrix's `overhead` look, 90 frames: 5.07 cm median
-    # from the face's skin, 1.93 cm from the silhouette); a bare head stays where it was (studio: 0.65 and 0.73 cm).
-    look = Appearance(look=Look(shirt="navy", trousers="khaki", hair=hair))
+    # from the face's skin, 1.99 cm from the silhouette); a bare head stays where it was (studio: 0.65 and 0.80 cm).
+    # The studio's clothes: the khaki trousers of `overhead` are too close to skin for the skin model.
+    look = Appearance(look=Look(hair=hair))
     take = Take(take_factory(motion="wave", size=(320, 240), fps=10.0, frames=8, init_seconds=0.5,
                              background_frames=3, appearance=look))
     truth = take.truth

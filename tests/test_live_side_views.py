@@ -22,7 +22,8 @@ from vhcap.tools.single_process import process_take
 
 
 def _side_pixel_errors(take: Take, records) -> np.ndarray:
-    """(F, 2, 5) pixels between the side views' features and the true visible part centroids (NaN where either is
+    """(F, 2, 5) pixels between the side views' features and the true visible part centroids -- the head's: the
+    projection of its centre, which the trackers report (TrackParams.head_from_silhouette) -- (NaN where either is
     missing or the part shows fewer than 4 pixels)."""
     truth = take.truth
     part_masks = truth.part_masks(slice(0, len(records)))
@@ -32,7 +33,9 @@ def _side_pixel_errors(take: Take, records) -> np.ndarray:
             for k in range(len(PART_NAMES)):
                 rows, cols = np.nonzero(part_masks[f, c, k])
                 if len(rows) >= 4:
-                    out[f, i, k] = np.hypot(*(record.features2d[c, k] - (cols.mean(), rows.mean())))
+                    target = take.rig.cameras[c].project(truth["part_centres"][f, 0]) if k == 0 else \
+                        (cols.mean(), rows.mean())
+                    out[f, i, k] = np.hypot(*(record.features2d[c, k] - target))
     return out
 
 
@@ -66,8 +69,11 @@ def test_the_side_client_tracks_from_the_servers_prediction(demo_take):
     # Frame 0 has no prediction yet (nothing triangulated): from frame 1 on, the side views start from the front
     # pair's 3D points and report the parts through the init pose and the motion after it.
     assert np.isnan(features2d[0, 2:]).all()
+    # Of the parts a side view can see: in the init pose's T, seen from the side, one hand hides the other (5 % of
+    # the side views' parts show fewer than 4 pixels; they are reported 0-7 % of the time, the rest 91-95 %).
     seen = np.isfinite(features2d[2:, 2:]).all(axis=-1)
-    assert seen.mean() > 0.9, seen.mean(axis=(0, 1))
+    visible = demo_take.truth.part_masks(slice(2, len(records)))[:, 2:].sum(axis=(-1, -2)) >= 4
+    assert seen[visible].mean() > 0.9, seen.mean(axis=(0, 1))
     errors = _side_pixel_errors(demo_take, records)[2:]
     # The blob centroid of a part's visible skin against the true one; the feet, one behind the other from the side,
     # are the worst (the offline tracker's side views: about 2-3 px median on the feet, 6 px p95).

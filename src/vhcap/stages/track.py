@@ -267,7 +267,8 @@ class ViewTracker:
                                                              self.reference_mass))
         self._mass_seen |= alone
         if p.head_from_silhouette and status[_HEAD] != LOST:
-            head = head_centre(sil8, centres[_HEAD], p.head_radius_fraction * self.person_height_px)
+            radius = p.head_radius_fraction * self.person_height_px
+            head = head_centre(sil8, centres[_HEAD], radius)
             if head is not None:
                 centres = centres.copy()
                 centres[_HEAD] = head
@@ -533,9 +534,11 @@ def head_centre(silhouette: npt.NDArray, skin_uv: npt.ArrayLike, radius_px: floa
     """The head's centre (u, v) in a view from its silhouette: the crown is the top of the silhouette's column band
     (half a head radius either side) that runs up unbroken from the face's centroid ``skin_uv``; the centre lies
     ``radius_px`` below the crown, at the median midpoint of the silhouette runs through the band across the head's
-    rows there (a run is cut at 1.8 radii from the band, so an arm beside the head does not pull it). None where the
-    silhouette runs up further than 2.6 radii above the face (an arm raised over the head) or the face is not on
-    the silhouette."""
+    rows there (a row whose run goes on further than 1.8 radii from the band holds an arm or a hand, and is left
+    out). None where the
+    silhouette runs up further than 1.8 radii above the face (a hand or an arm raised above the head: the crown of a
+    head under hair lies 1.0-1.6 radii above its face), where the centre would lie further than 0.8 radii from the
+    face, or where the face is not on the silhouette."""
     h, w = silhouette.shape
     u0, v0 = float(skin_uv[0]), float(skin_uv[1])  # type: ignore[index]
     r = float(radius_px)
@@ -550,7 +553,7 @@ def head_centre(silhouette: npt.NDArray, skin_uv: npt.ArrayLike, radius_px: floa
     rows = band.any(axis=1)
     if not rows[vi]:
         return None
-    reach = int(np.ceil(2.6 * r))
+    reach = int(np.ceil(1.8 * r))
     top = vi
     while top - 1 >= 0 and rows[top - 1]:
         top -= 1
@@ -572,10 +575,17 @@ def head_centre(silhouette: npt.NDArray, skin_uv: npt.ArrayLike, radius_px: floa
             left -= 1
         while right + 1 <= hi and line[right + 1]:
             right += 1
+        if (left == lo and lo > 0 and line[lo - 1]) or (right == hi and hi < w - 1 and line[hi + 1]):
+            continue  # the run goes on beyond a head's width: an arm or a hand at the head, no head's row
         mids.append(0.5 * (left + right))
     if not mids:
         return None
-    return np.array([float(np.median(mids)), centre_v])
+    centre = np.array([float(np.median(mids)), centre_v])
+    # The face lies on the head: a centre further than a radius from it is no head's (an arm along the head, a
+    # raised hand that ends the run up at its own top).
+    if np.hypot(centre[0] - u0, centre[1] - v0) > 0.8 * r:
+        return None
+    return centre
 
 
 def _moments(prob: np.ndarray, win, *, labels=None, label: int = 0, offset=(0, 0)):
