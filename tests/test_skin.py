@@ -78,17 +78,8 @@ def test_skin_coloured_clothes_are_refused():
         fit_skin_model([frame], [parts], [body], camera="cam_1")
 
 
-def test_very_dark_skin_is_told_from_clothes_by_brightness():
-    # Skin VI at 65 % light on a webcam is about RGB (15, 10, 5): almost no hue, but far darker than the shirt.
-    frame, parts, body, sil = scene(skin_hsv=(10, 170, 15), clothes_hsv=(12, 40, 60), noise=2.0, seed=3)
-    model = fit_skin_model([frame], [parts], [body], camera="cam_0")
-    assert model.part_fraction > 0.9 and model.clothes_fraction < 0.02
-    prob = model.probability(frame, sil)
-    assert prob[parts.any(axis=0)].mean() > 200 and prob[body].mean() < 5
-
-
 def test_no_usable_skin_is_refused():
-    frame, parts, body, _ = scene(skin_hsv=(12, 5, 2), noise=1.0)  # black: no colour to learn
+    frame, parts, body, _ = scene(skin_hsv=(12, 5, 10))  # black, greyish: no hue
     with pytest.raises(SkinError, match="bright and coloured"):
         fit_skin_model([frame], [parts], [body], camera="cam_0")
     frame, parts, body, _ = scene()
@@ -97,10 +88,8 @@ def test_no_usable_skin_is_refused():
 
 
 def test_parameters_are_checked():
-    with pytest.raises(SkinError, match="chroma_bins"):
-        SkinParams(chroma_bins=1)
-    with pytest.raises(SkinError, match="operating_point"):
-        SkinParams(operating_point=1.0)
+    with pytest.raises(SkinError, match="hue_bins"):
+        SkinParams(hue_bins=1)
 
 
 def test_tiny_take_skin_from_the_gvd_regions(tiny_take):
@@ -117,44 +106,3 @@ def test_tiny_take_skin_from_the_gvd_regions(tiny_take):
     true_skin = truth.part_masks(later)[0].any(axis=0)
     prob = model.probability(frame, sil)
     assert prob[true_skin].mean() > 8 * max(prob[sil & ~true_skin].mean(), 1.0)
-
-
-def test_light_skin_against_brown_trousers_same_hue_told_apart_by_brightness():
-    # Issue 16's failure: dark green shirt, brown trousers, light skin. Brown cloth has the skin's hue. Shading
-    # spreads the clothes' brightness by a factor 1.5 and the skin's (hands and feet turned from the lamp) by 2.3,
-    # which made the HSV intervals V 16..255: they held 45 % of the clothes and were refused.
-    rng = np.random.default_rng(4)
-    frame, parts, body, sil = scene(skin_hsv=(12, 90, 220), clothes_hsv=(60, 150, 70), noise=3.0, seed=4)
-    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
-    legs = body & (np.arange(H)[:, None] >= 70)
-    hsv[legs] = (12, 110, 90)
-    shade = rng.uniform(0.7, 1.05, (H, W))
-    skin = parts.any(axis=0)
-    shade[skin] = rng.uniform(0.55, 1.05, int(skin.sum()))
-    hsv[..., 2] = np.clip(hsv[..., 2] * shade, 0, 255).astype(np.uint8)
-    frame = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
-    model = fit_skin_model([frame], [parts], [body], camera="cam_0")
-    # The skin shaded darkest (V 120-140) lies one brightness bin from the trousers' brightest and is called
-    # clothes, which outnumber it ten to one: 77 % of the skin is kept.
-    assert model.part_fraction > 0.7 and model.clothes_fraction < 0.01 and model.overlap_fraction < 0.02
-    prob = model.probability(frame, sil)
-    assert prob[skin].mean() > 170 and prob[legs].mean() < 8
-
-
-def test_probability_image_is_the_table_lookup_of_each_pixel():
-    # The slow reference: each pixel's table cell, (b, g, r) // 4, rounded as OpenCV saturates to 8 bits.
-    frame, parts, body, sil = scene(seed=5)
-    model = fit_skin_model([frame], [parts], [body])
-    rng = np.random.default_rng(5)
-    noise = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)  # every colour, not only the scene's
-    for image in (frame, noise):
-        expected = np.zeros((H, W), np.uint8)
-        for row in range(H):
-            for col in range(W):
-                if sil[row, col]:
-                    b, g, r = (int(x) // 4 for x in image[row, col])
-                    expected[row, col] = min(255, int(np.floor(model.table[b, g, r] + 0.5)))
-        got = model.probability(image, sil.astype(np.uint8))
-        assert np.abs(got.astype(int) - expected).max() <= 1  # rounding of exact halves
-        np.testing.assert_array_equal(model.skin_probability(image[sil]).round().clip(0, 255).astype(np.uint8)
-                                      .astype(int) // 2, expected[sil].astype(int) // 2)

@@ -186,11 +186,8 @@ def test_features_on_a_rendered_take(take_factory):
     error = np.linalg.norm(shipped.points - target, axis=-1)
     front_error = np.linalg.norm(front.points - target, axis=-1)
     assert np.median(error) < 0.03 and np.percentile(error, 95) < 0.08
-    # The side views fix the front pair's depth: the hands' 1.4-1.9 cm become 0.5-0.6 cm. (Over all parts they no
-    # longer halve it: with the skin learned against the clothes the front pair alone is 1.7 cm, not the HSV
-    # histogram's 2.8 cm, and the side views move the feet from 2.1-2.2 to 2.6-3.2 cm.)
-    hands = [1, 2]
-    assert np.median(error[:, hands]) < 0.7 * np.median(front_error[:, hands])
+    # The side views fix the front pair's depth.
+    assert np.median(error) < 0.7 * np.median(front_error)
     joints = np.linalg.norm(shipped.joints - truth.joints[:, joint_indices()], axis=-1)
     centroid_as_joint = np.linalg.norm(shipped.points_visible - truth.joints[:, joint_indices()], axis=-1)
     assert np.median(joints) < 0.04 and np.median(joints[:, 1:]) < 0.7 * np.median(centroid_as_joint[:, 1:])
