@@ -20,6 +20,7 @@ from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER, VoxelGrid
 from vhcap.formats.keys import make_keys
 from vhcap.formats.take import Take
 from vhcap.formats.video import read_video
+from vhcap.server.merge import LiveParts
 from vhcap.stages.background import background_from_video
 from vhcap.stages.carve import (
     HIERARCHICAL_VOXELS_PER_PIXEL,
@@ -418,8 +419,6 @@ def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[R
 def _parts3d_frame(rig, fps: float) -> Callable[[], None]:
     """One frame of :class:`vhcap.server.merge.LiveParts` on four views' projections of a standing person, a little
     noisy (every part elongated, so that the axes are worked out too), forth and back through a slow sway."""
-    from vhcap.server.merge import LiveParts
-
     cams = list(rig.cameras)
     parts = LiveParts(cams, fps=fps)
     points = np.array([[0.0, 0.0, 1.6], [0.7, 0.0, 1.4], [-0.7, 0.0, 1.4], [0.1, 0.0, 0.1], [-0.1, 0.0, 0.1]])
