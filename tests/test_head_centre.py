@@ -79,3 +79,82 @@ def test_the_head_centre_holds_with_hair(take_factory, hair):
     assert np.median(silhouette) < 2.0, np.median(silhouette)
     if hair != "none":
         assert np.median(skin) > 3.0, np.median(skin)  # the face's centroid: the test can tell them apart
+
+
+# --- the kernel against its reference ---------------------------------------------------------------------------------
+
+def head_centre_reference(silhouette: np.ndarray, skin_uv: object, radius_px: float) -> np.ndarray | None:
+    """vhcap.stages.track.head_centre in NumPy and Python loops: the kernel's reference."""
+    h, w = silhouette.shape
+    u0, v0 = float(skin_uv[0]), float(skin_uv[1])  # type: ignore[index]
+    r = float(radius_px)
+    if not (r >= 1.0 and np.isfinite(u0) and np.isfinite(v0)):
+        return None
+    vi, ui = int(round(v0)), int(round(u0))
+    if not (0 <= vi < h and 0 <= ui < w):
+        return None
+    half = max(int(round(0.5 * r)), 1)
+    b0, b1 = max(ui - half, 0), min(ui + half + 1, w)
+    band = silhouette[:, b0:b1] != 0
+    rows = band.any(axis=1)
+    if not rows[vi]:
+        return None
+    reach = int(np.ceil(1.8 * r))
+    top = vi
+    while top - 1 >= 0 and rows[top - 1]:
+        top -= 1
+        if vi - top > reach:
+            return None
+    crown = top - 0.5  # the top pixel's upper edge
+    centre_v = crown + r
+    reach_u = int(np.ceil(1.8 * r))
+    mids = []
+    for v in range(top, min(int(np.floor(crown + 1.5 * r)), h - 1) + 1):
+        line = silhouette[v] != 0
+        inside = np.flatnonzero(line[b0:b1])
+        if not len(inside):
+            continue
+        start = b0 + int(inside[0])
+        left, right = start, start
+        lo, hi = max(b0 - reach_u, 0), min(b1 - 1 + reach_u, w - 1)
+        while left - 1 >= lo and line[left - 1]:
+            left -= 1
+        while right + 1 <= hi and line[right + 1]:
+            right += 1
+        if (left == lo and lo > 0 and line[lo - 1]) or (right == hi and hi < w - 1 and line[hi + 1]):
+            continue  # the run goes on beyond a head's width: an arm or a hand at the head, no head's row
+        mids.append(0.5 * (left + right))
+    if not mids:
+        return None
+    centre = np.array([float(np.median(mids)), centre_v])
+    # The face lies on the head: a centre further than a radius from it is no head's (an arm along the head, a
+    # raised hand that ends the run up at its own top).
+    if np.hypot(centre[0] - u0, centre[1] - v0) > 0.8 * r:
+        return None
+    return centre
+
+
+def test_the_kernel_is_its_reference():
+    # Heads of several sizes on torsos, arms raised beside, across and over the head, hands on it, faces at several
+    # places, and speckle: the same decision (a centre or none) and the same centre. Both take the same integer
+    # steps over the same pixels and differ only in the order of float operations: 1e-9 px.
+    rng = np.random.default_rng(7)
+    decided = 0
+    for trial in range(200):
+        sil = np.zeros((H, W), np.uint8)
+        r = float(rng.uniform(5, 16))
+        cu, cv_ = float(rng.uniform(30, W - 30)), float(rng.uniform(r + 2, H - 40))
+        cv2.ellipse(sil, (int(cu), int(cv_)), (int(0.75 * r), int(r)), float(rng.uniform(-20, 20)), 0, 360, 1, -1)
+        cv2.rectangle(sil, (int(cu - 2 * r), int(cv_ + r)), (int(cu + 2 * r), H - 1), 1, -1)
+        for _ in range(rng.integers(0, 3)):
+            end = (int(cu + rng.uniform(-3, 3) * r), int(cv_ + rng.uniform(-3, 1) * r))
+            cv2.line(sil, (int(cu + 2 * r), int(cv_ + r)), end, 1, int(rng.integers(2, 6)))
+        sil[rng.random(sil.shape) < 0.01] ^= 1
+        face = (cu + rng.uniform(-0.6, 0.6) * r, cv_ + rng.uniform(-0.3, 0.8) * r)
+        radius = r * rng.uniform(0.8, 1.2)
+        want, got = head_centre_reference(sil, face, radius), head_centre(sil, face, radius)
+        assert (want is None) == (got is None), trial
+        if want is not None:
+            np.testing.assert_allclose(got, want, atol=1e-9)
+            decided += 1
+    assert 40 <= decided <= 190  # both outcomes are exercised

@@ -38,6 +38,7 @@ import logging
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -535,57 +536,75 @@ def head_centre(silhouette: npt.NDArray, skin_uv: npt.ArrayLike, radius_px: floa
     (half a head radius either side) that runs up unbroken from the face's centroid ``skin_uv``; the centre lies
     ``radius_px`` below the crown, at the median midpoint of the silhouette runs through the band across the head's
     rows there (a row whose run goes on further than 1.8 radii from the band holds an arm or a hand, and is left
-    out). None where the
-    silhouette runs up further than 1.8 radii above the face (a hand or an arm raised above the head: the crown of a
-    head under hair lies 1.0-1.6 radii above its face), where the centre would lie further than 0.8 radii from the
-    face, or where the face is not on the silhouette."""
-    h, w = silhouette.shape
+    out). None where the silhouette runs up further than 1.8 radii above the face (a hand or an arm raised above the
+    head: the crown of a head under hair lies 1.0-1.6 radii above its face), where the centre would lie further than
+    0.8 radii from the face, or where the face is not on the silhouette. (A numba kernel; tests/test_head_centre.py
+    holds its NumPy reference.)"""
     u0, v0 = float(skin_uv[0]), float(skin_uv[1])  # type: ignore[index]
     r = float(radius_px)
     if not (r >= 1.0 and np.isfinite(u0) and np.isfinite(v0)):
         return None
-    vi, ui = int(round(v0)), int(round(u0))
+    sil = silhouette if silhouette.dtype == np.uint8 else (np.asarray(silhouette) != 0).astype(np.uint8)
+    found, u, v = _head_centre_kernel(np.ascontiguousarray(sil), u0, v0, r)
+    return np.array([u, v]) if found else None
+
+
+@numba.njit(cache=True)
+def _head_centre_kernel(sil, u0, v0, r):
+    """head_centre on a uint8 silhouette: (found, u, v)."""
+    h, w = sil.shape
+    vi, ui = int(np.round(v0)), int(np.round(u0))
     if not (0 <= vi < h and 0 <= ui < w):
-        return None
-    half = max(int(round(0.5 * r)), 1)
+        return False, 0.0, 0.0
+    half = max(int(np.round(0.5 * r)), 1)
     b0, b1 = max(ui - half, 0), min(ui + half + 1, w)
-    band = silhouette[:, b0:b1] != 0
-    rows = band.any(axis=1)
-    if not rows[vi]:
-        return None
+
+    def row_in_band(v):
+        for x in range(b0, b1):
+            if sil[v, x] != 0:
+                return True
+        return False
+
+    if not row_in_band(vi):
+        return False, 0.0, 0.0
     reach = int(np.ceil(1.8 * r))
     top = vi
-    while top - 1 >= 0 and rows[top - 1]:
+    while top - 1 >= 0 and row_in_band(top - 1):
         top -= 1
         if vi - top > reach:
-            return None
+            return False, 0.0, 0.0
     crown = top - 0.5  # the top pixel's upper edge
     centre_v = crown + r
     reach_u = int(np.ceil(1.8 * r))
-    mids = []
-    for v in range(top, min(int(np.floor(crown + 1.5 * r)), h - 1) + 1):
-        line = silhouette[v] != 0
-        inside = np.flatnonzero(line[b0:b1])
-        if not len(inside):
+    lo, hi = max(b0 - reach_u, 0), min(b1 - 1 + reach_u, w - 1)
+    last = min(int(np.floor(crown + 1.5 * r)), h - 1)
+    mids = np.empty(max(last - top + 1, 0))
+    n = 0
+    for v in range(top, last + 1):
+        start = -1
+        for x in range(b0, b1):
+            if sil[v, x] != 0:
+                start = x
+                break
+        if start < 0:
             continue
-        start = b0 + int(inside[0])
         left, right = start, start
-        lo, hi = max(b0 - reach_u, 0), min(b1 - 1 + reach_u, w - 1)
-        while left - 1 >= lo and line[left - 1]:
+        while left - 1 >= lo and sil[v, left - 1] != 0:
             left -= 1
-        while right + 1 <= hi and line[right + 1]:
+        while right + 1 <= hi and sil[v, right + 1] != 0:
             right += 1
-        if (left == lo and lo > 0 and line[lo - 1]) or (right == hi and hi < w - 1 and line[hi + 1]):
+        if (left == lo and lo > 0 and sil[v, lo - 1] != 0) or (right == hi and hi < w - 1 and sil[v, hi + 1] != 0):
             continue  # the run goes on beyond a head's width: an arm or a hand at the head, no head's row
-        mids.append(0.5 * (left + right))
-    if not mids:
-        return None
-    centre = np.array([float(np.median(mids)), centre_v])
-    # The face lies on the head: a centre further than a radius from it is no head's (an arm along the head, a
+        mids[n] = 0.5 * (left + right)
+        n += 1
+    if n == 0:
+        return False, 0.0, 0.0
+    centre_u = np.median(mids[:n])
+    # The face lies on the head: a centre further than 0.8 radii from it is no head's (an arm along the head, a
     # raised hand that ends the run up at its own top).
-    if np.hypot(centre[0] - u0, centre[1] - v0) > 0.8 * r:
-        return None
-    return centre
+    if np.hypot(centre_u - u0, centre_v - v0) > 0.8 * r:
+        return False, 0.0, 0.0
+    return True, centre_u, centre_v
 
 
 def _moments(prob: np.ndarray, win, *, labels=None, label: int = 0, offset=(0, 0)):
