@@ -22,6 +22,7 @@ from vhcap.stages.background import BackgroundModel
 from vhcap.stages.carve import Carver, build_projection_tables
 from vhcap.stages.segment import Segmenter, SegmentParams, ViewsSegmenter
 from vhcap.stages.shadow import FloorViews
+from vhcap.stages.track import head_centre
 
 log = logging.getLogger(__name__)
 N_PARTS = len(PART_NAMES)
@@ -78,6 +79,8 @@ class ClientPipeline:
         self.carver(self.masks, out=self.hull)
         rle.encode(self.hull, self.grid)
         if self._tracker_factory is not None:
+            h, w = self.masks.shape[1:]
+            head_centre(self.masks[0], (w / 2, h / 2), 5.0)  # the trackers' head kernel, which the box never reaches
             try:  # a box is no person: the decomposition refuses it, after its kernels have run
                 self._tracker_factory(self.cameras).update(0, frames, self.masks)
             except Exception as exc:  # noqa: BLE001 - the warm-up's result is thrown away; the real frames count
