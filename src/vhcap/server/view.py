@@ -32,9 +32,18 @@ HULL_COLOUR = np.array([150, 170, 200], np.uint8)
 
 
 def add_rerun_args(parser: argparse.ArgumentParser) -> None:
-    import rerun as rr
-
-    rr.script_add_args(parser)
+    """The viewer flags of rerun's ``script_add_args``, the same names and meaning, defined here: importing rerun
+    loads a 230 MB extension (1 s of CPU, several seconds on a busy machine), which ``--help`` and a headless server
+    need not wait for. :func:`setup_viewer` passes them on to rerun's ``script_setup``."""
+    view = parser.add_argument_group("live view (rerun)")
+    view.add_argument("--headless", action="store_true", help="show no viewer (with none of the flags below)")
+    view.add_argument("--connect", action="store_true", help="log to a viewer already running (see --url)")
+    view.add_argument("--serve", action="store_true",
+                      help="serve a web viewer from this machine (it listens on every interface)")
+    view.add_argument("--url", type=str, default=None,
+                      help="the viewer to --connect to, e.g. rerun+http://VIEWER_PC:9876/proxy")
+    view.add_argument("--save", type=str, default=None, help="save the live view to this .rrd file")
+    view.add_argument("--stdout", action="store_true", help="log the live view to standard output, for a viewer")
 
 
 def has_display() -> bool:
@@ -56,22 +65,22 @@ def setup_viewer(args: argparse.Namespace, application_id: str):
     view), else spawn the native viewer on 127.0.0.1 when there is a display. Returns the rerun module, or None when
     nothing is shown. Without a display and without a flag nothing is spawned (it would fail after seconds, with a
     port open on every interface meanwhile); the log says once how to watch instead."""
-    import rerun as rr
-
     sink = args.stdout or args.serve or args.connect or args.save is not None
     if args.headless and not sink:
         return None
-    if sink:
-        if args.serve:
-            log.warning("--serve: rerun's web viewer and its gRPC server listen on every interface of this machine")
-        rr.script_setup(args, application_id)
-        return rr
-    if not has_display():
+    if not sink and not has_display():
         log.warning("no display here (neither DISPLAY nor WAYLAND_DISPLAY is set), so no viewer is started. To watch: "
                     "--save capture.rrd (open it later with `rerun capture.rrd`), --connect --url "
                     "rerun+http://VIEWER_PC:9876/proxy (a viewer running on another PC), or --serve (a web viewer "
                     "served from this machine)")
         return None
+    import rerun as rr  # only now: the headless and display-less cases above never load it
+
+    if sink:
+        if args.serve:
+            log.warning("--serve: rerun's web viewer and its gRPC server listen on every interface of this machine")
+        rr.script_setup(args, application_id)
+        return rr
     with socketlib.socket(socketlib.AF_INET, socketlib.SOCK_STREAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
