@@ -44,8 +44,8 @@ class TrackedViews:
 
 class ClientFeatureTracker:
     """2D tracking in one capture client's views (METHOD.md step 4), for :class:`vhcap.clients.pipeline.ClientPipeline`:
-    the 2D half of :class:`vhcap.stages.features.FeatureTracker`, whose 3D half (:class:`vhcap.stages.parts3d.PartSolver`)
-    runs on the server (:class:`vhcap.server.merge.LiveParts`).
+    the 2D half of :class:`vhcap.stages.features.FeatureTracker`, whose 3D half
+    (:class:`vhcap.stages.parts3d.PartSolver`) runs on the server (:class:`vhcap.server.merge.LiveParts`).
 
     A view that decomposes into the five parts on one of the first ``init_attempts`` frames (the init pose; the front
     views) gets its skin model and trackers from the decomposition. The server sends with each trigger its 3D

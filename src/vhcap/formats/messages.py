@@ -19,7 +19,8 @@ The protocol, over one DEALER socket per client to the server's ROUTER:
   triangulates; client -> :class:`Result` {client, frame, views, capture_times, eof, timings_ms} with the buffers
   ``hull`` (the run-length partial hull, :mod:`vhcap.formats.rle`), ``features2d`` (V, 5, 2) float32,
   ``confidence2d`` (V, 5) float32, from a tracking client ``axes2d`` (V, 5, 2) float32 and ``elongation2d`` (V, 5)
-  float32 (each part's blob axis and elongation, 0 for a view that is not tracked), and every few frames ``preview_jpeg_<k>`` / ``silhouette_png_<k>`` (uint8 bytes) of view k for the live view. At
+  float32 (each part's blob axis and elongation, 0 for a view that is not tracked), and every few frames
+  ``preview_jpeg_<k>`` / ``silhouette_png_<k>`` (uint8 bytes) of view k for the live view. At
   the end of its files a client answers ``eof`` true, with no buffers.
 - server -> :class:`Bye` {}: the capture is over (a client may say :class:`Bye` {client} to leave).
 

@@ -162,7 +162,8 @@ class CaptureStats:
 
 class CaptureServer:
     def __init__(self, rig: Rig, grid: VoxelGrid, settings: ServerSettings, *, record: str | Path | None = None,
-                 triangulate: Callable[..., LiveParts] | None = None, on_frame: Callable[[FrameRecord], None] | None = None,
+                 triangulate: Callable[..., LiveParts] | None = None,
+                 on_frame: Callable[[FrameRecord], None] | None = None,
                  on_preview: Callable[[int, str, bytes, bytes], None] | None = None,
                  keys: str | Path | None = None, context: zmq.Context | None = None,
                  predict: bool | None = None) -> None:
@@ -172,8 +173,7 @@ class CaptureServer:
         #: whether its prediction and corrections go with every trigger (``predict``; default: when there is one).
         #: Its motion model runs at the trigger rate, or the cameras' when the server triggers as fast as the
         #: clients answer.
-        self._parts_factory = triangulate
-        self._predict = triangulate is not None if predict is None else bool(predict) and triangulate is not None
+        self._predict = triangulate is not None and (predict is None or bool(predict))
         self._predict_fps = settings.fps if settings.fps > 0 else CAMERA_FPS
         self.triangulate = triangulate(rig.cameras, fps=self._predict_fps) if triangulate is not None else None
         self.ctx = context or zmq.Context.instance()

@@ -492,18 +492,6 @@ def joint_indices() -> list[int]:
     return [JOINT_NAMES.index(n) for n in PART_JOINTS]
 
 
-def projections(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """(5, 2) pixels (u, v) of the parts ``points_in_world`` (5, 3), NaN where a point is unknown or behind the
-    camera."""
-    uv = np.full((len(points_in_world), 2), np.nan)
-    have = np.isfinite(points_in_world).all(axis=1)
-    if have.any():
-        got = cam.project(points_in_world[have])
-        got[~(cam.depth(points_in_world[have]) > 0)] = np.nan
-        uv[have] = got
-    return uv
-
-
 def left_is_image_right(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> bool:
     """Whether the person's left appears on the image's right in ``cam``, with the person's left taken from the
     hands (level with the shoulders in the init pose); for views started from 3D it only decides re-acquisition

@@ -1,10 +1,10 @@
 """A constant-velocity Kalman filter per 3D feature track: bridges short losses and rejects outliers.
 
-The one motion filter of vhcap: the feature tracker's (:class:`vhcap.stages.features.FeatureTracker`, switchable with
-``FeatureParams.use_filter``; the paper names a dynamic motion model as future work), the server's prediction for the
-clients' trackers (:class:`vhcap.stages.parts3d.PartSolver` on the server, :class:`vhcap.server.merge.LiveParts`), and the fitter's (:class:`vhcap.fitter.fit.Fitter`).
-They differ only in their :class:`FilterParams`: ``FilterParams()`` for the first two, :meth:`FilterParams.for_fitter`
-for the fitter.
+The one motion filter of vhcap: the feature pipeline's 3D half's (:class:`vhcap.stages.parts3d.PartSolver`, which the
+offline :class:`vhcap.stages.features.FeatureTracker` and the live server's :class:`vhcap.server.merge.LiveParts`
+run, switchable with ``FeatureParams.use_filter``; the paper names a dynamic motion model as future work) and the
+fitter's (:class:`vhcap.fitter.fit.Fitter`). They differ only in their :class:`FilterParams`: ``FilterParams()`` for
+the first, :meth:`FilterParams.for_fitter` for the fitter.
 
 State per part: position and velocity in world metres (6), white-noise acceleration of standard deviation
 ``acceleration_sigma`` (m/s^2) as the process noise. Measurements come with their covariance where the caller has one

@@ -490,17 +490,25 @@ def guidance_uv(cam: Camera, tracker: ViewTracker, target: npt.NDArray[np.float6
     :meth:`ViewTracker.update`, the projections of ``target`` (5, 3) (NaN where unknown or behind the camera). With
     ``own_prediction`` (a view that labelled its own parts) the tracker keeps its own 2D prediction for the parts it
     holds."""
-    have = np.isfinite(target).all(axis=1)
-    if not have.any():
+    if not np.isfinite(target).all(axis=1).any():
         return None, None
-    uv = np.full((len(PART_NAMES), 2), np.nan)
-    got = cam.project(target[have])
-    got[~(cam.depth(target[have]) > 0)] = np.nan
-    uv[have] = got
+    uv = projections(cam, target)
     ident = uv.copy() if identity_from_3d else None
     if own_prediction:
         uv[tracker.frames_since_seen == 0] = np.nan
     return uv, ident
+
+
+def projections(cam: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(N, 2) pixels (u, v) of the parts ``points_in_world`` (N, 3), NaN where a point is unknown or behind the
+    camera."""
+    uv = np.full((len(points_in_world), 2), np.nan)
+    have = np.isfinite(points_in_world).all(axis=1)
+    if have.any():
+        got = cam.project(points_in_world[have])
+        got[~(cam.depth(points_in_world[have]) > 0)] = np.nan
+        uv[have] = got
+    return uv
 
 
 def wire_arrays(observation: ViewObservation | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
