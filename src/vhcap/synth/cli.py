@@ -25,10 +25,10 @@ from vhcap.synth.appearance import (
 )
 from vhcap.synth.bodies import BODIES, BODY_NAMES, BODY_NOTES, body_summary
 from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_take
-from vhcap.synth.motions import BUILTIN_MOTIONS
+from vhcap.synth.motions import BUILTIN_MOTIONS, INIT_LEG_SPREAD_DEG
 from vhcap.synth.render import Light
 from vhcap.synth.sheet import contact_sheet
-from vhcap.synth.studio import TakeSettings, make_take
+from vhcap.synth.studio import LAYOUT_CAMERAS, LAYOUTS, TakeSettings, make_take
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -96,7 +96,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=CAMERA_FPS, help=f"frame rate (default: {CAMERA_FPS:g})")
     p.add_argument("--frames", type=int, default=None,
                    help="motion frames after the init pose (default: the whole clip; 9 s for built-ins)")
-    p.add_argument("--cameras", type=int, default=4, choices=(2, 3, 4), help="number of cameras (default: 4)")
+    p.add_argument("--cameras", type=int, default=None,
+                   help="number of cameras, the layout's first ones (default: studio 4, corners 4, ring6 6; the studio has "
+                        "up to 8)")
+    p.add_argument("--layout", default="studio", choices=tuple(LAYOUTS),
+                   help="camera layout: studio (a front pair facing the person and two side views), corners (four "
+                        "cameras high in the room's corners, every view diagonal) or ring6 (six round the person) "
+                        "(default: studio)")
+    p.add_argument("--init-legs", type=float, default=None, metavar="DEG",
+                   help="each leg's angle from the vertical in the init pose, degrees; 0 stands with the feet together "
+                        "(default: 3)")
     p.add_argument("--seed", type=int, default=0, help="noise seed; the same seed gives the same take (default: 0)")
     p.add_argument("--noise", type=float, default=1.0, help="sensor noise scale, 0 for none (default: 1)")
     p.add_argument("--exposure-drift", type=float, default=0.0,
@@ -173,8 +182,14 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.frames is not None and args.frames < 1:
             return console.fail(f"--frames must be at least 1, got {args.frames}")
+        n_cameras = args.cameras if args.cameras is not None else LAYOUT_CAMERAS[args.layout]
+        if not 2 <= n_cameras <= len(LAYOUTS[args.layout]):
+            return console.fail(f"--cameras: the {args.layout!r} layout has 2 to {len(LAYOUTS[args.layout])} "
+                                f"cameras, asked for {n_cameras}")
         if args.calibration:
-            settings = CalibrationTakeSettings(size=args.size, n_cameras=args.cameras, seed=args.seed,
+            if args.layout != "studio":
+                return console.fail(f"--calibration renders the studio's layout only, not {args.layout!r}")
+            settings = CalibrationTakeSettings(size=args.size, n_cameras=n_cameras, seed=args.seed,
                                                noise=args.noise, intrinsic_frames=args.frames or 36)
             t0 = time.perf_counter()
             out = make_calibration_take(args.out, settings, progress=console.Progress(f"rendering {args.out}"))
@@ -188,8 +203,10 @@ def main(argv: list[str] | None = None) -> int:
             if value is not None:
                 light = replace(light, **{key: value})
         settings = TakeSettings(
-            motion=args.motion, size=args.size, fps=args.fps, frames=args.frames, n_cameras=args.cameras,
-            seed=args.seed, init_seconds=args.init_seconds, background_frames=args.background_frames,
+            motion=args.motion, size=args.size, fps=args.fps, frames=args.frames, n_cameras=n_cameras,
+            layout=args.layout, seed=args.seed,
+            init_leg_spread_deg=args.init_legs if args.init_legs is not None else INIT_LEG_SPREAD_DEG,
+            init_seconds=args.init_seconds, background_frames=args.background_frames,
             noise=args.noise, exposure_drift=args.exposure_drift, light=light, bvh_unit=args.bvh_unit,
             appearance=appearance_from_args(args), body=args.body,
         )

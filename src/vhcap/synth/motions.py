@@ -166,15 +166,22 @@ def _stand_on_floor(poses: npt.NDArray[np.float64], shape: BodyShape) -> npt.NDA
     return poses
 
 
+#: Each leg's angle out from the vertical in the init pose (degrees): a few, so that the feet show as two regions in
+#: front views.
+INIT_LEG_SPREAD_DEG = 3.0
+
+
 def init_pose(shape: BodyShape, *, pelvis_xy: tuple[float, float] = (0.0, 0.0),
-              torso_bones: TorsoBones | None = None) -> npt.NDArray[np.float64]:
+              torso_bones: TorsoBones | None = None, leg_spread_deg: float = INIT_LEG_SPREAD_DEG
+              ) -> npt.NDArray[np.float64]:
     """METHOD.md's init pose: facing the front cameras, legs together, arms spread horizontally sideways.
 
-    The legs stand a few degrees apart so that the feet show as two regions in the front views. ``pelvis_xy`` places
+    The legs stand ``leg_spread_deg`` apart from the vertical each (by default a few degrees, so that the feet show as
+    two regions in the front views; 0: feet together, which diagonal views see as one region). ``pelvis_xy`` places
     the trunk's base (above the pelvis); ``torso_bones``: see :func:`rigid_torso`.
     """
     dirs = _directions(
-        arms={s: (0.0, 0.0, 0.0, UP) for s in "lr"}, legs={s: (0.0, 3.0, 0.0) for s in "lr"}
+        arms={s: (0.0, 0.0, 0.0, UP) for s in "lr"}, legs={s: (0.0, float(leg_spread_deg), 0.0) for s in "lr"}
     )
     if torso_bones is not None:
         dirs = rigid_torso(dirs, torso_bones)
@@ -386,17 +393,19 @@ def _slerp(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], w: float) -> 
 
 def with_init(
     motion: npt.NDArray[np.float64], fps: float, shape: BodyShape, *, init_seconds: float = 1.0,
-    blend_seconds: float = 1.0, torso_bones: TorsoBones | None = None,
+    blend_seconds: float = 1.0, torso_bones: TorsoBones | None = None, leg_spread_deg: float = INIT_LEG_SPREAD_DEG,
 ) -> tuple[npt.NDArray[np.float64], int]:
     """Prepend ``init_seconds`` of the init pose and blend smoothly into ``motion``.
 
     The blend turns each bone's direction (slerp with a smoothstep weight, so at an even angular speed) and moves the
     pelvis while the motion already plays, so nothing jumps. Returns the poses and the number of frames that are exactly the init pose.
-    ``torso_bones``: the body's (:func:`rigid_torso`), the same as the motion was made with.
+    ``torso_bones``: the body's (:func:`rigid_torso`), the same as the motion was made with; ``leg_spread_deg``: the
+    init pose's (:func:`init_pose`).
     """
     n_init = max(1, int(np.ceil(init_seconds * fps)))
     n_blend = max(1, int(round(blend_seconds * fps)))
-    start = init_pose(shape, pelvis_xy=tuple(motion[0, P["trunk_base"], :2]), torso_bones=torso_bones)
+    start = init_pose(shape, pelvis_xy=tuple(motion[0, P["trunk_base"], :2]), torso_bones=torso_bones,
+                      leg_spread_deg=leg_spread_deg)
     init_dirs = directions_of(start)
     blended = motion.copy()
     for f in range(min(n_blend, len(motion))):

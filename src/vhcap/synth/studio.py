@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -71,12 +72,46 @@ _CAMERAS = (
 )
 
 
-def studio_rig(size: tuple[int, int] = (320, 240), n_cameras: int = 4) -> Rig:
-    """The studio's cameras at image ``size`` (width, height): the truth rig of every synthetic take."""
-    if not 2 <= n_cameras <= len(_CAMERAS):
-        raise ValueError(f"the studio has 2 to {len(_CAMERAS)} cameras, asked for {n_cameras}")
+def _ring(n: int, radius: float, first_deg: float, heights: tuple[float, ...]) -> tuple:
+    """``n`` cameras evenly round the person at ``radius`` from the first one's bearing (degrees from +x, counter-
+    clockwise), at heights cycling through ``heights``, each aimed at the body's middle; lenses as the studio's."""
+    out = []
+    for i in range(n):
+        a = math.radians(first_deg + 360.0 * i / n)
+        _, _, _, fov, dist, offset = _CAMERAS[i % len(_CAMERAS)]
+        eye = (round(radius * math.cos(a), 3), round(radius * math.sin(a), 3), heights[i % len(heights)])
+        out.append((f"cam_{i}", eye, (0.0, 0.0, 0.9), fov, dist, offset))
+    return tuple(out)
+
+
+#: Other camera layouts the studio renders (issue 16: the init pose and the tracking must not depend on a front pair
+#: that faces the person). The person faces -y in the init pose; cam_0 and cam_1 are the front pair in every layout.
+#: ``corners``: four cameras high in the room's corners, every view diagonal (the init pose's feet overlap there);
+#: ``ring6``: six cameras evenly round the person, the front pair 30 degrees to either side of the person's front.
+LAYOUTS: dict[str, tuple] = {
+    "studio": _CAMERAS,
+    "corners": (
+        ("cam_0", (-3.20, -3.25, 2.30), (0.0, 0.0, 0.90), 60.0, _CAMERAS[0][4], _CAMERAS[0][5]),
+        ("cam_1", (3.25, -3.20, 2.35), (0.0, 0.0, 0.90), 59.0, _CAMERAS[1][4], _CAMERAS[1][5]),
+        ("cam_2", (-3.20, 3.20, 2.25), (0.0, 0.0, 0.90), 61.0, _CAMERAS[2][4], _CAMERAS[2][5]),
+        ("cam_3", (3.20, 3.25, 2.40), (0.0, 0.0, 0.90), 60.5, _CAMERAS[3][4], _CAMERAS[3][5]),
+    ),
+    "ring6": _ring(6, 4.0, -120.0, (1.7, 1.8, 2.0, 2.2, 2.0, 1.8)),
+}
+#: The layouts' standard camera counts (a take may ask for 2 up to all of the layout's cameras: the studio has 8).
+LAYOUT_CAMERAS = {"studio": 4, "corners": 4, "ring6": 6}
+
+
+def studio_rig(size: tuple[int, int] = (320, 240), n_cameras: int = 4, layout: str = "studio") -> Rig:
+    """The studio's cameras at image ``size`` (width, height): the truth rig of every synthetic take. ``layout``: a
+    :data:`LAYOUTS` name (the first ``n_cameras`` of its cameras)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown camera layout {layout!r}; choose from {', '.join(LAYOUTS)}")
+    cameras = LAYOUTS[layout]
+    if not 2 <= n_cameras <= len(cameras):
+        raise ValueError(f"the studio's {layout!r} layout has 2 to {len(cameras)} cameras, asked for {n_cameras}")
     cams = []
-    for name, eye, target, fov, dist, offset in _CAMERAS[:n_cameras]:
+    for name, eye, target, fov, dist, offset in cameras[:n_cameras]:
         cams.append(Camera.look_at(
             name, size, fov_deg=fov, eye=eye, target=target, distortions=dist,
             principal_offset=(offset[0] * size[0], offset[1] * size[0]),
@@ -188,8 +223,11 @@ class TakeSettings:
     fps: float = CAMERA_FPS
     frames: int | None = None  # motion frames after the init pose (default: the clip's length, 9 s for built-ins)
     n_cameras: int = 4
+    layout: str = "studio"  # the cameras' arrangement (LAYOUTS)
     seed: int = 0
     init_seconds: float = 1.0
+    #: Each leg's angle from the vertical in the init pose (degrees; 0: feet together, one region in diagonal views).
+    init_leg_spread_deg: float = motions.INIT_LEG_SPREAD_DEG
     background_frames: int = 40
     noise: float = 1.0  # sensor noise scale (1 = a decent webcam in good light)
     exposure_drift: float = 0.0  # relative gain change over the take (auto-exposure creep), e.g. 0.05
@@ -202,6 +240,12 @@ class TakeSettings:
     body: str = "studio"
 
     def __post_init__(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"TakeSettings.layout: unknown camera layout {self.layout!r}; choose from "
+                             f"{', '.join(LAYOUTS)}")
+        if not 2 <= self.n_cameras <= len(LAYOUTS[self.layout]):
+            raise ValueError(f"TakeSettings.n_cameras: the {self.layout!r} layout has 2 to "
+                             f"{len(LAYOUTS[self.layout])} cameras, asked for {self.n_cameras}")
         if self.body not in bodies.BODY_NAMES:
             raise ValueError(f"TakeSettings.body: unknown body {self.body!r}; "
                              f"choose from {', '.join(bodies.BODY_NAMES)}")
@@ -242,7 +286,7 @@ def take_poses(
         motion = motions.motion_from_bvh(path, settings.fps, shape, unit=settings.bvh_unit, n_frames=settings.frames,
                                          torso_bones=torso_bones, trunk_drop=shape.hip_drop if own else None)
     return motions.with_init(motion, settings.fps, shape, init_seconds=settings.init_seconds,
-                             torso_bones=torso_bones)
+                             torso_bones=torso_bones, leg_spread_deg=settings.init_leg_spread_deg)
 
 
 def look_clothing(look: Look) -> Clothing:
@@ -378,7 +422,7 @@ def make_take(
         raise ValueError("background_frames must be at least 1")
     t0 = time.perf_counter()
     appearance = settings.appearance
-    rig = studio_rig(settings.size, settings.n_cameras)
+    rig = studio_rig(settings.size, settings.n_cameras, settings.layout)
     body = take_body(settings) if shape is None else bodies.Body("given", shape)
     shape = body.shape
     poses, n_init = take_poses(settings, body=body)
