@@ -57,8 +57,11 @@ import numpy.typing as npt
 
 from vhcap import JOINT_NAMES, PART_NAMES, UNTRACKED
 from vhcap.calib import Camera
+from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.video import iter_frames
+from vhcap.stages.carve import build_projection_tables, carve
 from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
+from vhcap.stages.hull_parts import HullPartsError, HullPartsParams, parts_from_hull
 from vhcap.stages.motion_filter import FilterParams
 from vhcap.stages.parts3d import PartSolver, apply_corrections, guidance_uv
 from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
@@ -158,6 +161,11 @@ class FeatureParams:
     #: within ``gate_px`` of one point are no chance pairing, and a kick outruns the motion model (CMU 131_01, frame
     #: 212: measured 3 cm from the truth, rejected for the prediction 13 cm off, and the foot lost for five frames).
     gate_free_views: int = 3
+    #: When no init frame's front pair decomposes into the five parts (a rig of diagonal views, feet together), find
+    #: the parts in the init frames' visual hull (:mod:`vhcap.stages.hull_parts`), at voxels of this edge (metres),
+    #: and start every view from their projections. 0: refuse instead.
+    init_hull_voxel_m: float = 0.03
+    hull_parts: HullPartsParams = field(default_factory=HullPartsParams)
 
 
 @dataclass(frozen=True)
@@ -178,7 +186,8 @@ class FrameFeatures:
 
 @dataclass(frozen=True)
 class InitResult:
-    decompositions: tuple[Decomposition, Decomposition]  # the two front views, on the first usable init frame
+    #: The two front views, on the first usable init frame; None when the parts were found in the hull instead.
+    decompositions: tuple[Decomposition, Decomposition] | None
     init_frame: int  # index into the frames handed to initialise()
     skins: tuple[SkinModel | None, ...]  # per view (None: not tracked)
     points: npt.NDArray[np.float64]  # (5, 3) the parts' init positions
@@ -237,6 +246,9 @@ class FeatureTracker:
             if chosen is None:
                 chosen = i
         if chosen is None:
+            if p.init_hull_voxel_m > 0 and first_error is not None:
+                log.info("no init frame decomposes in both front views (%s); finding the parts in the hull", first_error)
+                return self._initialise_from_hull(frames, masks, first_error)
             raise first_error if first_error is not None else FeatureError("initialise: no init frames")
         dec_a, dec_b = per_frame[chosen]
         centres = np.stack([dec_a.part_centroids_uv, dec_b.part_centroids_uv])
@@ -265,6 +277,50 @@ class FeatureTracker:
         self.init = InitResult(decompositions=(dec_a, dec_b), init_frame=chosen, skins=tuple(skins),
                                points=tri.points_in_world, reprojection_px=tri.reprojection_px)
         self.solver.start(tri.points_in_world)
+        self._frame = 0
+        return self.init
+
+    def _initialise_from_hull(self, frames, masks, why: GvdError) -> InitResult:
+        """The init pose's parts from the visual hull of the init frames (the first frame whose hull has them), every
+        view started from their projections (:func:`view_from_projections`). Raises :class:`GvdError` naming the
+        decomposition's failure and the hull's, or :class:`FeatureError` naming the front views that could not start."""
+        p = self.params
+        names = [cam.name for cam in self.cameras]
+        grid = _init_grid(p)
+        tables = build_projection_tables(self.cameras, grid)
+        points, chosen, hull_error = None, -1, None
+        for i in range(len(frames)):
+            hull = carve(np.stack([np.asarray(m) != 0 for m in masks[i]]), tables)
+            try:
+                points = parts_from_hull(hull, grid, forward=self.solver.forward, params=p.hull_parts)
+            except HullPartsError as exc:
+                hull_error = hull_error or exc
+                log.info("init frame %d: %s", i, exc)
+                continue
+            chosen = i
+            break
+        if points is None:  # the views' own error, with the hull's
+            raise GvdError(f"{why}; nor are the init pose's parts in the views' hull: {hull_error}") from hull_error
+        skins: list[SkinModel | None] = [None] * len(self.cameras)
+        failed = []
+        for c, cam in enumerate(self.cameras):
+            try:
+                skins[c], self.trackers[c] = view_from_projections(
+                    cam, points, [fs[c] for fs in frames], [ms[c] for ms in masks], params=p,
+                    person_left_is_image_right=left_is_image_right(cam, points))
+            except (SkinError, FeatureError) as exc:
+                log.warning("camera %r is not tracked: %s", names[c], exc)
+                failed.append(f"{names[c]}: {exc}")
+        a, b = self.front
+        if self.trackers[a] is None or self.trackers[b] is None:
+            raise FeatureError("the init pose's parts, found in the hull, could not start the front views: "
+                               + "; ".join(failed))
+        log.info("init frame %d: the parts found in the hull start every view (%d of %d tracked)", chosen,
+                 sum(t is not None for t in self.trackers), len(self.cameras))
+        reprojection = np.zeros(len(PART_NAMES))
+        self.init = InitResult(decompositions=None, init_frame=chosen, skins=tuple(skins), points=points,
+                               reprojection_px=reprojection)
+        self.solver.start(points)
         self._frame = 0
         return self.init
 
@@ -472,6 +528,14 @@ def track_take(take, masks: Iterator[tuple[int, np.ndarray]], *, params: Feature
         status=np.stack([r.status for r in results]), confidence=np.stack([r.confidence for r in results]),
         joints=np.stack([r.joints for r in results]),
     )
+
+
+def _init_grid(params: FeatureParams) -> VoxelGrid:
+    """The grid the init pose's hull is carved in: the capture box above the floor at ``init_hull_voxel_m``."""
+    lo, hi = np.array(params.capture_box[0], np.float64), np.array(params.capture_box[1], np.float64)
+    lo[2] = max(lo[2], 0.0)
+    shape = np.maximum(np.ceil((hi - lo) / params.init_hull_voxel_m), 1).astype(int)
+    return VoxelGrid(lower=lo, upper=hi, shape=tuple(int(n) for n in shape))
 
 
 def _take_fps(take) -> float:
