@@ -7,14 +7,17 @@ import numpy as np
 import pytest
 from conftest import cylinder_occupancy
 
+from vhcap.clients.tracking import tracker_factory
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.take import Take
+from vhcap.server.merge import live_parts
 from vhcap.stages.features import FeatureParams, track_take
 from vhcap.stages.hull_parts import HullPartsError, parts_from_hull
 from vhcap.stages.segment import segment_take
 from vhcap.synth import motions
 from vhcap.synth.bodies import BODIES
 from vhcap.synth.studio import LAYOUTS, studio_rig
+from vhcap.tools.single_process import process_take
 
 
 def _stick_figure(grid: VoxelGrid, *, facing_y: float = -1.0, arms_down: bool = False) -> np.ndarray:
@@ -105,3 +108,24 @@ def test_every_layout_sees_the_tallest_body_whole(layout):
             assert ((uv > 0.05 * np.array([w, h])) & (uv < 0.95 * np.array([w, h]))).all(), (layout, cam.name)
         forward = rig.cameras[0].centre_in_world + rig.cameras[1].centre_in_world
         assert forward[1] < 0 and abs(forward[0]) < 0.1 * abs(forward[1])  # the front pair faces the person (-y)
+
+
+def test_live_capture_on_diagonal_views_starts_from_the_servers_hull(corners_take):
+    """The live path (the clients' pipelines and the server's merge, in one process): no client's view decomposes;
+    the server finds the parts in the merged hull, sends them as its prediction, and every view starts from it."""
+    take = corners_take
+    records = list(process_take(take, VoxelGrid.studio(64), tracker_factory=tracker_factory(),
+                                triangulate=live_parts))
+    features3d = np.stack([r.features3d for r in records])
+    tracked = np.isfinite(np.stack([r.features2d for r in records])).all(axis=-1)  # (F, V, 5)
+    assert not tracked[0].any()  # frame 0: no prediction, no view decomposes
+    # The seed from frame 0's hull starts every view in frame 1 (a view may hold fewer than five parts: the feet
+    # overlap there), and they go on reporting.
+    assert tracked[1:].any(axis=2).all(), tracked.sum(axis=2)
+    assert tracked[1:].mean() > 0.8, tracked.mean(axis=(0, 1))
+    error = np.linalg.norm(features3d - take.truth["part_centres"][: len(records)], axis=-1)[2:]
+    assert np.isfinite(error).mean() >= 0.98
+    assert np.nanmedian(error[:, :3]) < 0.03
+    # Not asserted: the feet. Together in every diagonal view, the live path loses them to each other as the take
+    # goes on (median 12 and 17 cm here, 30 cm by its end; the offline tracker, whose other views follow the front
+    # pair's guide within the frame, 5 and 8 cm): issue 16's feet on this layout are open.

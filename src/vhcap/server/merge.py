@@ -19,6 +19,7 @@ from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.messages import MAX_RANGE_M, ClientFrame
 from vhcap.formats.recording import STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRecord
 from vhcap.stages.features import FeatureParams
+from vhcap.stages.hull_parts import HullPartsError, parts_from_hull
 from vhcap.stages.parts3d import PartSolver, no_corrections, observation_from_wire
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,9 @@ class LiveParts:
         self.corrections_frame = -1
         #: What the last :meth:`solve` took, milliseconds (the server's "parts" stage).
         self.last_solve_ms = 0.0
+        #: The init pose's parts found in the merged hull (:meth:`seed_from_hull`), the prediction while the solver
+        #: has none of its own: the views of a rig none of whose views decomposes start from their projections.
+        self.seed: npt.NDArray[np.float64] | None = None
 
     @property
     def fps(self) -> float:
@@ -62,8 +66,36 @@ class LiveParts:
         return LiveParts(self.cameras, fps=self.fps if fps is None else fps, params=self.params, front=self.front)
 
     def predicted(self) -> npt.NDArray[np.float64]:
-        """ndarray of shape (5, 3): the parts' visible skin expected in the next frame, NaN where unknown."""
-        return self.solver.predicted()
+        """ndarray of shape (5, 3): the parts' visible skin expected in the next frame, NaN where unknown (before the
+        views track: the :attr:`seed`, where there is one)."""
+        predicted = self.solver.predicted()
+        if self.seed is not None and not np.isfinite(predicted).any():
+            return self.seed.copy()
+        return predicted
+
+    def wants_seed(self, elongation2d: npt.NDArray) -> bool:
+        """Whether the merged hull should be looked at for the init pose's parts: tracking clients sent the frame
+        (their untracked views' elongations are rows of zeros, where a client that does not track sends NaN), none
+        of their views tracks yet, and the solver predicts nothing."""
+        with np.errstate(invalid="ignore"):
+            waiting = (elongation2d == 0).all(axis=1)
+            tracking = (elongation2d > 0).all(axis=1)
+        return bool(waiting.any() and not tracking.any() and not np.isfinite(self.solver.predicted()).any())
+
+    def seed_from_hull(self, occupancy: npt.NDArray[np.bool_], grid: VoxelGrid) -> bool:
+        """Look for the init pose's parts in a merged hull (:func:`vhcap.stages.hull_parts.parts_from_hull`); the
+        solver starts there and :meth:`predicted` sends them until the views' own measurements take over. Returns
+        whether they were found (the log says why not)."""
+        try:
+            points = parts_from_hull(occupancy, grid, forward=self.solver.forward, params=self.params.hull_parts)
+        except HullPartsError as exc:
+            log.debug("no init pose in the hull yet: %s", exc)
+            return False
+        if self.seed is None:
+            log.info("the init pose's parts found in the hull: the views start from their projections")
+        self.seed = points
+        self.solver.start(points)
+        return True
 
     def solve(self, features2d: npt.ArrayLike, confidence2d: npt.ArrayLike, axes2d: npt.ArrayLike | None = None,
               elongation2d: npt.ArrayLike | None = None, *, frame: int = -1
@@ -135,6 +167,8 @@ def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, part
             times[i] = capture_times.get(view, np.nan)
             present.add(view)
     hull_rle = rle.merge_encoded([p.hull_rle for p in parts], grid) if parts else b""
+    if triangulate is not None and parts and triangulate.wants_seed(elongation2d):
+        triangulate.seed_from_hull(rle.decode(hull_rle, grid), grid)
     if triangulate is not None and parts:
         features3d, confidence3d = triangulate.solve(features2d, confidence2d, axes2d, elongation2d, frame=frame)
     else:
