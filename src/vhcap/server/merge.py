@@ -122,6 +122,8 @@ class LiveParts:
                                                       axes[c] if sent_shape else None,
                                                       elong[c] if sent_shape else None))
         solved = self.solver.solve(observations)
+        if self.seed is not None and np.isfinite(self.solver.predicted()).any():
+            self.seed = None  # the views' measurements have taken over: a stale init pose is no prediction
         self.corrections, self.corrections_frame = solved.corrections, frame
         self.last_solve_ms = (time.perf_counter() - t0) * 1e3
         points = solved.points.copy()

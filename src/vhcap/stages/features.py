@@ -191,7 +191,7 @@ class InitResult:
     init_frame: int  # index into the frames handed to initialise()
     skins: tuple[SkinModel | None, ...]  # per view (None: not tracked)
     points: npt.NDArray[np.float64]  # (5, 3) the parts' init positions
-    reprojection_px: npt.NDArray[np.float64]  # (5,)
+    reprojection_px: npt.NDArray[np.float64]  # (5,) the front pair's (NaN when found in the hull)
 
 
 class FeatureTracker:
@@ -303,11 +303,9 @@ class FeatureTracker:
             raise GvdError(f"{why}; nor are the init pose's parts in the views' hull: {hull_error}") from hull_error
         skins: list[SkinModel | None] = [None] * len(self.cameras)
         failed = []
-        for c, cam in enumerate(self.cameras):
+        for c in range(len(self.cameras)):
             try:
-                skins[c], self.trackers[c] = view_from_projections(
-                    cam, points, [fs[c] for fs in frames], [ms[c] for ms in masks], params=p,
-                    person_left_is_image_right=left_is_image_right(cam, points))
+                skins[c], self.trackers[c] = self._side_view(c, points, frames, masks, None)
             except (SkinError, FeatureError) as exc:
                 log.warning("camera %r is not tracked: %s", names[c], exc)
                 failed.append(f"{names[c]}: {exc}")
@@ -317,9 +315,8 @@ class FeatureTracker:
                                + "; ".join(failed))
         log.info("init frame %d: the parts found in the hull start every view (%d of %d tracked)", chosen,
                  sum(t is not None for t in self.trackers), len(self.cameras))
-        reprojection = np.zeros(len(PART_NAMES))
         self.init = InitResult(decompositions=None, init_frame=chosen, skins=tuple(skins), points=points,
-                               reprojection_px=reprojection)
+                               reprojection_px=np.full(len(PART_NAMES), np.nan))  # not triangulated
         self.solver.start(points)
         self._frame = 0
         return self.init
@@ -350,7 +347,7 @@ class FeatureTracker:
         raise GvdError(f"{name_a} and {name_b} disagree on the init pose: {text} do not triangulate within "
                        f"{p.init_agreement_px} px{hint or '; are both views of the same moment and is the rig right?'}")
 
-    def _side_view(self, c: int, points: np.ndarray, frames, masks, prior: SkinModel):
+    def _side_view(self, c: int, points: np.ndarray, frames, masks, prior: SkinModel | None):
         cam = self.cameras[c]
         return view_from_projections(cam, points, [fs[c] for fs in frames], [ms[c] for ms in masks],
                                      params=self.params, prior=prior,

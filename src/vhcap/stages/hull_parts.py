@@ -59,28 +59,26 @@ def parts_from_hull(occupancy: npt.ArrayLike, grid: VoxelGrid, *, forward: npt.A
         occ = labels == 1 + int(np.argmax(sizes))
     points = occupied_centres(grid, occ)
     up = np.array([0.0, 0.0, 1.0])
-    fwd = np.asarray(forward, np.float64).copy()
-    fwd[2] = 0.0
-    if not np.linalg.norm(fwd) > 0:
+    fwd = np.asarray(forward, np.float64) * (1.0, 1.0, 0.0)
+    length = np.linalg.norm(fwd)
+    if not length > 0:
         raise HullPartsError(f"forward {np.asarray(forward).tolist()} is not horizontal")
-    fwd /= np.linalg.norm(fwd)
-    left = np.cross(up, fwd)
+    fwd /= length
     z = points[:, 2]
+    side = points @ np.cross(up, fwd)  # along the person's left
     height = float(z.max() - z.min())
-    top = points[z >= z.max() - p.head_depth_m]
-    column = top[:, :2].mean(axis=0)
-    near_column = np.hypot(*(points[:, :2] - column).T) <= p.head_radius_m
-    head = points[near_column & (z >= z.max() - p.head_depth_m)]
-    side = points @ left
+    top = z >= z.max() - p.head_depth_m
+    column = points[top, :2].mean(axis=0)
+    head = points[top & (np.hypot(*(points[:, :2] - column).T) <= p.head_radius_m)]
     span = float(side.max() - side.min())
     if span < p.min_span_fraction * height:
         raise HullPartsError(f"the init-pose hull is {span:.2f} m wide along the person's left and {height:.2f} m "
                              f"tall: are the arms spread sideways (and does the person face {fwd.round(2).tolist()})?")
     l_hand = points[side >= side.max() - p.hand_depth_m]
     r_hand = points[side <= side.min() + p.hand_depth_m]
-    low = points[z <= z.min() + p.foot_height_m]
-    mid = 0.5 * (float((low @ left).max()) + float((low @ left).min()))
-    l_foot, r_foot = low[low @ left >= mid], low[low @ left < mid]
+    low = z <= z.min() + p.foot_height_m
+    mid = 0.5 * (side[low].max() + side[low].min())
+    l_foot, r_foot = points[low & (side >= mid)], points[low & (side < mid)]
     regions = (head, l_hand, r_hand, l_foot, r_foot)
     few = [f"{name} ({len(r)} voxels)" for name, r in zip(PART_NAMES, regions) if len(r) < p.min_voxels]
     if few:

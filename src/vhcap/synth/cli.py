@@ -28,7 +28,7 @@ from vhcap.synth.calibration import CalibrationTakeSettings, make_calibration_ta
 from vhcap.synth.motions import BUILTIN_MOTIONS, INIT_LEG_SPREAD_DEG
 from vhcap.synth.render import Light
 from vhcap.synth.sheet import contact_sheet
-from vhcap.synth.studio import LAYOUT_CAMERAS, LAYOUTS, TakeSettings, make_take
+from vhcap.synth.studio import LAYOUT_CAMERAS, LAYOUTS, TakeSettings, check_layout, make_take
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -103,9 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera layout: studio (a front pair facing the person and two side views), corners (four "
                         "cameras high in the room's corners, every view diagonal) or ring6 (six round the person) "
                         "(default: studio)")
-    p.add_argument("--init-legs", type=float, default=None, metavar="DEG",
+    p.add_argument("--init-legs", type=float, default=INIT_LEG_SPREAD_DEG, metavar="DEG",
                    help="each leg's angle from the vertical in the init pose, degrees; 0 stands with the feet together "
-                        "(default: 3)")
+                        f"(default: {INIT_LEG_SPREAD_DEG:g})")
     p.add_argument("--seed", type=int, default=0, help="noise seed; the same seed gives the same take (default: 0)")
     p.add_argument("--noise", type=float, default=1.0, help="sensor noise scale, 0 for none (default: 1)")
     p.add_argument("--exposure-drift", type=float, default=0.0,
@@ -183,9 +183,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.frames is not None and args.frames < 1:
             return console.fail(f"--frames must be at least 1, got {args.frames}")
         n_cameras = args.cameras if args.cameras is not None else LAYOUT_CAMERAS[args.layout]
-        if not 2 <= n_cameras <= len(LAYOUTS[args.layout]):
-            return console.fail(f"--cameras: the {args.layout!r} layout has 2 to {len(LAYOUTS[args.layout])} "
-                                f"cameras, asked for {n_cameras}")
+        try:
+            check_layout(args.layout, n_cameras)
+        except ValueError as exc:
+            return console.fail(f"--cameras: {exc}")
         if args.calibration:
             if args.layout != "studio":
                 return console.fail(f"--calibration renders the studio's layout only, not {args.layout!r}")
@@ -205,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         settings = TakeSettings(
             motion=args.motion, size=args.size, fps=args.fps, frames=args.frames, n_cameras=n_cameras,
             layout=args.layout, seed=args.seed,
-            init_leg_spread_deg=args.init_legs if args.init_legs is not None else INIT_LEG_SPREAD_DEG,
+            init_leg_spread_deg=args.init_legs,
             init_seconds=args.init_seconds, background_frames=args.background_frames,
             noise=args.noise, exposure_drift=args.exposure_drift, light=light, bvh_unit=args.bvh_unit,
             appearance=appearance_from_args(args), body=args.body,

@@ -102,16 +102,21 @@ LAYOUTS: dict[str, tuple] = {
 LAYOUT_CAMERAS = {"studio": 4, "corners": 4, "ring6": 6}
 
 
+def check_layout(layout: str, n_cameras: int) -> None:
+    """A ValueError unless ``layout`` is a :data:`LAYOUTS` name with at least ``n_cameras`` (>= 2) cameras."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown camera layout {layout!r}; choose from {', '.join(LAYOUTS)}")
+    if not 2 <= n_cameras <= len(LAYOUTS[layout]):
+        raise ValueError(f"the studio's {layout!r} layout has 2 to {len(LAYOUTS[layout])} cameras, asked for "
+                         f"{n_cameras}")
+
+
 def studio_rig(size: tuple[int, int] = (320, 240), n_cameras: int = 4, layout: str = "studio") -> Rig:
     """The studio's cameras at image ``size`` (width, height): the truth rig of every synthetic take. ``layout``: a
     :data:`LAYOUTS` name (the first ``n_cameras`` of its cameras)."""
-    if layout not in LAYOUTS:
-        raise ValueError(f"unknown camera layout {layout!r}; choose from {', '.join(LAYOUTS)}")
-    cameras = LAYOUTS[layout]
-    if not 2 <= n_cameras <= len(cameras):
-        raise ValueError(f"the studio's {layout!r} layout has 2 to {len(cameras)} cameras, asked for {n_cameras}")
+    check_layout(layout, n_cameras)
     cams = []
-    for name, eye, target, fov, dist, offset in cameras[:n_cameras]:
+    for name, eye, target, fov, dist, offset in LAYOUTS[layout][:n_cameras]:
         cams.append(Camera.look_at(
             name, size, fov_deg=fov, eye=eye, target=target, distortions=dist,
             principal_offset=(offset[0] * size[0], offset[1] * size[0]),
@@ -240,12 +245,10 @@ class TakeSettings:
     body: str = "studio"
 
     def __post_init__(self) -> None:
-        if self.layout not in LAYOUTS:
-            raise ValueError(f"TakeSettings.layout: unknown camera layout {self.layout!r}; choose from "
-                             f"{', '.join(LAYOUTS)}")
-        if not 2 <= self.n_cameras <= len(LAYOUTS[self.layout]):
-            raise ValueError(f"TakeSettings.n_cameras: the {self.layout!r} layout has 2 to "
-                             f"{len(LAYOUTS[self.layout])} cameras, asked for {self.n_cameras}")
+        try:
+            check_layout(self.layout, self.n_cameras)
+        except ValueError as exc:
+            raise ValueError(f"TakeSettings: {exc}") from None
         if self.body not in bodies.BODY_NAMES:
             raise ValueError(f"TakeSettings.body: unknown body {self.body!r}; "
                              f"choose from {', '.join(bodies.BODY_NAMES)}")
