@@ -15,6 +15,12 @@ from vhcap.formats.take import Take
 from vhcap.tools.bench import STAGES
 from vhcap.tools.demo import run_demo
 from vhcap.tools.evaluate import evaluate
+from vhcap.tools.feature_matrix import (
+    MASKS,
+    feature_matrix_rows,
+    format_feature_table,
+    run_feature_matrix,
+)
 from vhcap.tools.matrix import format_table, matrix_rows, run_matrix
 from vhcap.tools.process import ProcessInputError, open_take, process_take
 from vhcap.tools.soak import main_soak
@@ -82,9 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
                                     "appearance matrix (vhcap-synth --list-looks: clothes, skin tones, hair, lamps, "
                                     "floors, a webcam-like camera) and score silhouettes and hulls on each, with the "
                                     "paper's shadow test and with the test by the other views: one table row per "
-                                    "variant, figures under the targets marked *.",
+                                    "variant, figures under the targets marked *. With --matrix --features, track "
+                                    "head, hands and feet on each look instead (the offline path of vhcap process) "
+                                    "and score them against the truth's part centres.",
                         epilog="examples:\n  vhcap eval take\n  vhcap eval --matrix\n"
-                               "  vhcap eval --matrix --size 160x120 --frames 20 --variants studio,charcoal_navy",
+                               "  vhcap eval --matrix --size 160x120 --frames 20 --variants studio,charcoal_navy\n"
+                               "  vhcap eval --matrix --features --masks segmentation,truth",
                         formatter_class=argparse.RawDescriptionHelpFormatter)
     ev.add_argument("take", type=Path, nargs="?", help="take folder (from vhcap-synth); not with --matrix")
     ev.add_argument("--matrix", action="store_true", help="score the appearance matrix instead of one take")
@@ -97,6 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--cache", type=Path, default=None,
                     help="--matrix: where rendered variants are kept (default: $VHCAP_CACHE/takes or "
                          "~/.cache/vhcap/takes)")
+    ev.add_argument("--features", action="store_true",
+                    help="--matrix: score head, hands and feet (how the init pose was labelled, lost, 3D error) "
+                         "instead of silhouettes and hulls")
+    ev.add_argument("--masks", default="segmentation", metavar="A,B",
+                    help=f"--matrix --features: whose silhouettes the tracker runs on, any of {', '.join(MASKS)} "
+                         "(truth is a diagnostic: it tells the tracker's failures from the segmentation's; "
+                         "default: segmentation)")
     ev.add_argument("--json", action="store_true", help="print a JSON list of {name, value, unit} rows")
     ke = sub.add_parser("keys", help="make CURVE keys for an authenticated capture network",
                         description="Make a server key pair and client key pairs for vhcap-server/vhcap-client "
@@ -157,6 +173,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{done + 1}/{total}] {name}: rendering (if not cached) and scoring", file=sys.stderr,
                       flush=True)
 
+        if args.features:
+            sources = [m.strip() for m in args.masks.split(",") if m.strip()]
+            try:
+                fscores = run_feature_matrix(variants, size=args.size, frames=args.frames, cache=args.cache,
+                                             masks=sources, progress=progress)
+            except ValueError as exc:
+                return console.fail(str(exc))
+            if args.json:
+                console.print_rows(feature_matrix_rows(fscores), as_json=True)
+            else:
+                print(f"vhcap eval --matrix --features: {len(fscores)} rows at {args.size[0]}x{args.size[1]}, "
+                      f"{args.frames} motion frames")
+                print(format_feature_table(fscores))
+            return 0
         try:
             scores = run_matrix(variants, size=args.size, frames=args.frames, cache=args.cache, progress=progress)
         except ValueError as exc:
@@ -169,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
             print(format_table(scores))
         return 0
     if args.command == "eval":
+        if args.features:
+            return console.fail("--features scores the appearance matrix: give it with --matrix")
         if args.take is None:
             return console.fail("give a take folder (from vhcap-synth), or --matrix")
         try:

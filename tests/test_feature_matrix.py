@@ -1,0 +1,50 @@
+"""`vhcap eval --matrix --features`: head, hands and feet tracked on the appearance matrix's looks and scored against
+the truth's part centres, on a short take (the 1 s init pose and 10 motion frames at 320x240)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from conftest import CACHE
+
+from vhcap.tools.cli import main
+from vhcap.tools.feature_matrix import (
+    feature_matrix_rows,
+    format_feature_table,
+    run_feature_matrix,
+)
+
+SIZE, FRAMES = (320, 240), 10
+
+
+@pytest.fixture(scope="module")
+def studio_scores():
+    return run_feature_matrix(["studio"], size=SIZE, frames=FRAMES, cache=CACHE, masks=("segmentation", "truth"))
+
+
+def test_studio_look_is_labelled_and_tracked(studio_scores):
+    # measured 1.17 / 1.15 cm median, 5.4 / 3.9 cm p95, head 0.26 / 0.36 cm (own / true masks), nothing lost
+    for score in studio_scores:
+        assert score.started == "decomposition" and score.views_tracked == 4, score
+        f = score.figures
+        assert f["lost_fraction"] <= 0.02 and f["err_cm_median"] <= 2.0 and f["err_cm_p95"] <= 7.0, f
+        assert f["head_err_cm_median"] <= 1.5, f
+        assert math.isfinite(f["l_foot_err_cm_median"]) and f["feet_err_cm_median"] >= f["head_err_cm_median"]
+
+
+def test_table_and_rows(studio_scores):
+    table = format_feature_table(studio_scores)
+    assert "studio" in table and "segmentation: 1 of 1 variants labelled" in table
+    names = {r.name: r.value for r in feature_matrix_rows(studio_scores)}
+    assert names["studio.features_segmentation.started"] == 1  # the front pair's decomposition
+    assert names["matrix.features_truth.labelled"] == 1
+    assert "studio.features_truth.feet_err_cm_p95" in names
+
+
+def test_refusals_are_refused_with_their_reason():
+    with pytest.raises(ValueError, match="unknown appearance variant"):
+        run_feature_matrix(["no_such_look"], size=SIZE, frames=FRAMES, cache=CACHE)
+    with pytest.raises(ValueError, match="unknown mask source 'mine'"):
+        run_feature_matrix(["studio"], size=SIZE, frames=FRAMES, cache=CACHE, masks=("mine",))
+    assert main(["eval", "--features", "some_take"]) != 0  # --features is the matrix's
