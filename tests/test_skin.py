@@ -73,15 +73,18 @@ def test_hue_intervals_wrap_through_red():
 
 
 def test_skin_coloured_clothes_are_refused():
-    frame, parts, body, sil = scene(clothes_hsv=(13, 105, 160))
+    frame, parts, body, _ = scene(clothes_hsv=(13, 105, 160))
     with pytest.raises(SkinError, match=r"cam_1.*clothes pixels.*skin colour"):
         fit_skin_model([frame], [parts], [body], camera="cam_1")
 
 
 def test_no_usable_skin_is_refused():
-    frame, parts, body, _ = scene(skin_hsv=(12, 5, 10))  # black, greyish: no hue
-    with pytest.raises(SkinError, match="bright and coloured"):
+    frame, parts, body, _ = scene(skin_hsv=(12, 5, 2), noise=1.0)  # black: no colour to learn, either way
+    with pytest.raises(SkinError, match="bright and coloured.*HSV intervals were refused first.*bright and coloured"):
         fit_skin_model([frame], [parts], [body], camera="cam_0")
+    frame, parts, body, _ = scene(skin_hsv=(12, 5, 10))  # greyish and dark: no hue for the intervals
+    with pytest.raises(SkinError, match="bright and coloured"):
+        fit_skin_model([frame], [parts], [body], camera="cam_0", params=SkinParams(learned="never"))
     frame, parts, body, _ = scene()
     with pytest.raises(SkinError, match="same number"):
         fit_skin_model([frame], [parts, parts], [body])
@@ -90,6 +93,78 @@ def test_no_usable_skin_is_refused():
 def test_parameters_are_checked():
     with pytest.raises(SkinError, match="hue_bins"):
         SkinParams(hue_bins=1)
+    with pytest.raises(SkinError, match="chroma_bins"):
+        SkinParams(chroma_bins=1)
+    with pytest.raises(SkinError, match="operating_point"):
+        SkinParams(operating_point=1.0)
+    with pytest.raises(SkinError, match="learned 'sometimes'"):
+        SkinParams(learned="sometimes")
+
+
+def test_distinct_skin_keeps_the_intervals():
+    # The studio's case: the intervals separate, so the view keeps them (the learned table is the fallback).
+    frame, parts, body, _ = scene()
+    assert fit_skin_model([frame], [parts], [body]).kind == "intervals"
+    learned = fit_skin_model([frame], [parts], [body], params=SkinParams(learned="always"))
+    assert learned.kind == "learned" and learned.part_fraction > 0.9 and learned.clothes_fraction < 0.01
+
+
+def test_very_dark_skin_is_told_from_clothes_by_brightness():
+    # Skin VI at 65 % light on a webcam is about RGB (15, 10, 5): almost no hue (the intervals are refused), but far
+    # darker than the shirt.
+    frame, parts, body, sil = scene(skin_hsv=(10, 170, 15), clothes_hsv=(12, 40, 60), noise=2.0, seed=3)
+    with pytest.raises(SkinError):
+        fit_skin_model([frame], [parts], [body], camera="cam_0", params=SkinParams(learned="never"))
+    model = fit_skin_model([frame], [parts], [body], camera="cam_0")
+    assert model.kind == "learned" and model.part_fraction > 0.9 and model.clothes_fraction < 0.02
+    prob = model.probability(frame, sil)
+    assert prob[parts.any(axis=0)].mean() > 200 and prob[body].mean() < 5
+
+
+def test_light_skin_against_brown_trousers_same_hue_told_apart_by_brightness():
+    # Issue 16's failure: dark green shirt, brown trousers, light skin. Brown cloth has the skin's hue. Shading
+    # spreads the clothes' brightness by a factor 1.5 and the skin's (hands and feet turned from the lamp) by 2.3,
+    # which made the HSV intervals V 16..255: they held 45 % of the clothes and were refused.
+    rng = np.random.default_rng(4)
+    frame, parts, body, sil = scene(skin_hsv=(12, 90, 220), clothes_hsv=(60, 150, 70), noise=3.0, seed=4)
+    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+    legs = body & (np.arange(H)[:, None] >= 70)
+    hsv[legs] = (12, 110, 90)
+    shade = rng.uniform(0.7, 1.05, (H, W))
+    skin = parts.any(axis=0)
+    shade[skin] = rng.uniform(0.55, 1.05, int(skin.sum()))
+    hsv[..., 2] = np.clip(hsv[..., 2] * shade, 0, 255).astype(np.uint8)
+    frame = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+    with pytest.raises(SkinError, match="clothes pixels"):
+        fit_skin_model([frame], [parts], [body], camera="cam_0", params=SkinParams(learned="never"))
+    model = fit_skin_model([frame], [parts], [body], camera="cam_0")
+    # The skin shaded darkest (V 120-140) lies one brightness bin from the trousers' brightest and is called
+    # clothes, which outnumber it ten to one: 77 % of the skin is kept.
+    assert model.kind == "learned"
+    assert model.part_fraction > 0.7 and model.clothes_fraction < 0.01 and model.overlap_fraction < 0.02
+    prob = model.probability(frame, sil)
+    assert prob[skin].mean() > 170 and prob[legs].mean() < 8
+
+
+def test_learned_probability_image_is_the_table_lookup_of_each_pixel():
+    # The slow reference: each pixel's table cell, (b, g, r) // 4, rounded as OpenCV saturates to 8 bits.
+    frame, parts, body, sil = scene(seed=5)
+    model = fit_skin_model([frame], [parts], [body], params=SkinParams(learned="always"))
+    rng = np.random.default_rng(5)
+    noise = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)  # every colour, not only the scene's
+    for image in (frame, noise):
+        expected = np.zeros((H, W), np.uint8)
+        for row in range(H):
+            for col in range(W):
+                if sil[row, col]:
+                    b, g, r = (int(x) // 4 for x in image[row, col])
+                    expected[row, col] = min(255, int(np.floor(model.table[b, g, r] + 0.5)))
+        got = model.probability(image, sil.astype(np.uint8))
+        assert np.abs(got.astype(int) - expected).max() <= 1  # rounding of exact halves
+        roi = (40, 10, 60, 70)
+        boxed = model.probability(image, sil, roi=roi)
+        x, y, w, h = roi
+        np.testing.assert_array_equal(boxed[y:y + h, x:x + w], got[y:y + h, x:x + w])
 
 
 def test_tiny_take_skin_from_the_gvd_regions(tiny_take):

@@ -79,8 +79,10 @@ def score_take_features(take: Take, *, masks: str = "segmentation", params: Feat
 
 def run_feature_matrix(variants: Sequence[str] | None = None, *, size: tuple[int, int] = (320, 240),
                        frames: int = 60, cache: str | Path | None = None, masks: Sequence[str] = ("segmentation",),
+                       params: FeatureParams | None = None,
                        progress: Callable[[str, int, int], None] | None = None) -> list[FeatureScore]:
-    """Render (cached) and score each variant with each mask source; ``progress(variant, done, total)`` before each."""
+    """Render (cached) and score each variant with each mask source (``params``: the tracker's, default its
+    defaults); ``progress(variant, done, total)`` before each."""
     names = list(MATRIX) if variants is None else list(variants)
     unknown = [n for n in names if n not in MATRIX]
     if unknown:
@@ -94,7 +96,7 @@ def run_feature_matrix(variants: Sequence[str] | None = None, *, size: tuple[int
             progress(name, i, len(names))
         take = Take(cached_take(matrix_settings(name, size=size, frames=frames), cache))
         for source in masks:
-            started, views, figures, reason = score_take_features(take, masks=source)
+            started, views, figures, reason = score_take_features(take, masks=source, params=params)
             scores.append(FeatureScore(variant=name, size=size, frames=take.truth.n_frames, masks=source,
                                        started=started, views_tracked=views, figures=figures, reason=reason))
     if progress is not None:
