@@ -19,7 +19,7 @@ from vhcap.stages.features import (
     track_take,
 )
 from vhcap.stages.gvd import GvdError
-from vhcap.stages.skin import SkinError, fit_skin_model
+from vhcap.stages.skin import SkinError, SkinParams, fit_skin_model
 from vhcap.stages.track import TrackParams, ViewTracker
 from vhcap.tools.score_features import score_features
 
@@ -238,8 +238,13 @@ def test_bad_init_input_says_what_was_found(tiny_take):
             frame[(m != 0) & ~parts[c]] = frame[parts[c]].mean(axis=0).astype(np.uint8)  # skin-coloured clothes
             out.append(frame)
         painted.append(out)
+    # Colour cannot decide: the front views take the parts as their silhouettes' extremities (issue 16) ...
+    init = FeatureTracker(cameras, fps=10).initialise(painted, masks)
+    assert init.skins[0].kind == init.skins[1].kind == "geometry"
+    # ... or, without geometry, refuse, saying so.
+    no_geometry = FeatureParams(skin=SkinParams(geometry=False))
     with pytest.raises(SkinError, match="cam_0.*clothes"):
-        FeatureTracker(cameras, fps=10).initialise(painted, masks)
+        FeatureTracker(cameras, fps=10, params=no_geometry).initialise(painted, masks)
 
 
 def test_front_views_must_agree(tiny_take):

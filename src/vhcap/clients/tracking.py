@@ -100,7 +100,8 @@ class ClientFeatureTracker:
                 try:
                     dec = decompose(masks[c], camera=cam.name, params=p.gvd)
                     skin = fit_skin_model([frames[c]], [np.stack([dec.labels == k for k in range(n_parts)])],
-                                          [dec.labels == LABEL_BODY], camera=cam.name, params=p.skin)
+                                          [dec.labels == LABEL_BODY], camera=cam.name, params=p.skin,
+                                          silhouettes=[masks[c]])
                 except (GvdError, SkinError) as exc:
                     log.info("frame %d: camera %r is not tracked yet: %s", frame_index, cam.name, exc)
                     continue

@@ -119,6 +119,11 @@ class FeatureParams:
     #: (0, 0.013) without it, for a bare head).
     visible_offset: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.025, 0.0), (0.025, 0.0), (0.05, -0.017),
                                                        (0.05, -0.017))
+    #: Whether a view started from the parts' projections (a side view, or every view of a hull start) may take the
+    #: parts as its silhouette's extremities where colour cannot decide (SkinParams.geometry): off, since seen
+    #: from the side the feet and the arms overlap the body (beige trousers, khaki shirt: feet 1.7 / 2.3 cm median
+    #: with the front pair's geometry alone, 3.1 / 3.9 with the side views' too).
+    geometry_side_views: bool = False
     #: A foot's slope (drop per unit forward) from ankle to toes, for feet whose axis the images do not give.
     foot_slope: float = 0.35
     #: The weight of a foot's sagittal plane (normal: the person's left, facing the front cameras) among the views'
@@ -253,7 +258,13 @@ class FeatureTracker:
         dec_a, dec_b = per_frame[chosen]
         centres = np.stack([dec_a.part_centroids_uv, dec_b.part_centroids_uv])
         tri = triangulate(centres, [self.cameras[a], self.cameras[b]])
-        self._check_agreement(centres, tri.reprojection_px, names[a], names[b])
+        try:
+            self._check_agreement(centres, tri.reprojection_px, names[a], names[b])
+        except GvdError as exc:
+            if p.init_hull_voxel_m <= 0:
+                raise
+            log.info("%s; finding the parts in the hull", exc)
+            return self._initialise_from_hull(frames, masks, exc)
 
         skins: list[SkinModel | None] = [None] * len(self.cameras)
         for c, dec_index in ((a, 0), (b, 1)):
@@ -261,7 +272,7 @@ class FeatureTracker:
             part_masks = [np.stack([per_frame[i][dec_index].labels == k for k in range(len(PART_NAMES))]) for i in use]
             clothes = [per_frame[i][dec_index].labels == LABEL_BODY for i in use]
             skins[c] = fit_skin_model([frames[i][c] for i in use], part_masks, clothes, camera=names[c],
-                                      params=p.skin)
+                                      params=p.skin, silhouettes=[masks[i][c] for i in use])
         for c, dec in ((a, dec_a), (b, dec_b)):
             self.trackers[c] = ViewTracker(names[c], skins[c], dec.part_boxes, person_height_px=dec.height_px,
                                            image_size=self.cameras[c].size, params=p.track)
@@ -311,8 +322,8 @@ class FeatureTracker:
                 failed.append(f"{names[c]}: {exc}")
         a, b = self.front
         if self.trackers[a] is None or self.trackers[b] is None:
-            raise FeatureError("the init pose's parts, found in the hull, could not start the front views: "
-                               + "; ".join(failed))
+            raise FeatureError(f"{why}; and the init pose's parts, found in the hull instead, could not start the "
+                               "front views: " + "; ".join(failed))
         log.info("init frame %d: the parts found in the hull start every view (%d of %d tracked)", chosen,
                  sum(t is not None for t in self.trackers), len(self.cameras))
         self.init = InitResult(decompositions=None, init_frame=chosen, skins=tuple(skins), points=points,
@@ -426,7 +437,8 @@ def view_from_projections(cam: Camera, points_in_world: npt.NDArray[np.float64],
         grown = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= (2 * radius_px[k]) ** 2)
                           for k in range(len(PART_NAMES))]).any(axis=0)
         clothes.append(sil & ~grown)
-    skin = fit_skin_model(list(frames), part_masks, clothes, camera=cam.name, params=p.skin, prior=prior)
+    skin = fit_skin_model(list(frames), part_masks, clothes, camera=cam.name, params=p.skin, prior=prior,
+                          silhouettes=list(masks) if p.geometry_side_views else None)
     size = np.maximum(np.round(2 * radius_px), p.track.min_window_px).astype(np.int64)
     windows = np.column_stack([np.round(uv[:, 0] - size / 2), np.round(uv[:, 1] - size / 2), size, size])
     windows[:, 0] = np.clip(windows[:, 0], 0, w - 1)

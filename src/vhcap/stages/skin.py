@@ -34,7 +34,7 @@ import functools
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -42,6 +42,12 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from vhcap import PART_NAMES
+from vhcap.stages.extremities import (
+    ExtremityError,
+    ExtremityModel,
+    ExtremityParams,
+    fit_extremity_model,
+)
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +116,10 @@ class SkinParams:
     #: The learned model is refused when it keeps fewer of the skin samples than this (or calls more than
     #: max_clothes_fraction of the clothes skin).
     learned_min_part_fraction: float = 0.4
+    #: Where the learned model is refused too (clothes of the skin's colour), and the silhouettes are given, the parts
+    #: are the silhouette's extremities (:mod:`vhcap.stages.extremities`); False: refuse.
+    geometry: bool = True
+    extremities: ExtremityParams = field(default_factory=ExtremityParams)
 
     def __post_init__(self) -> None:
         if not (2 <= self.hue_bins <= HUE_RANGE and 2 <= self.saturation_bins <= 256):
@@ -259,10 +269,13 @@ def fit_skin_model(
     *,
     camera: str = "",
     params: SkinParams | None = None,
-    prior: SkinModel | None = None,
-) -> SkinModel:
+    prior: SkinModel | ExtremityModel | None = None,
+    silhouettes: Sequence[npt.NDArray] | None = None,
+) -> SkinModel | ExtremityModel:
     """Learn a view's skin colour from init-pose frames: the HSV intervals, or where they are refused (and
-    ``params.learned`` is ``"fallback"``) the skin learned against the clothes (:func:`fit_learned_skin_model`).
+    ``params.learned`` is ``"fallback"``) the skin learned against the clothes (:func:`fit_learned_skin_model`), or
+    where colour cannot tell skin from clothes at all (and ``silhouettes``, each frame's (H, W), are given) the parts
+    as the silhouette's extremities (:func:`vhcap.stages.extremities.fit_extremity_model`: ``params.geometry``).
 
     frames_bgr: BGR frames (H, W, 3); part_masks: per frame, ndarray of shape (5, H, W) bool, the pixels of each part
     (PART_NAMES order); clothes_masks: per frame, (H, W) bool, the rest of the silhouette. With ``prior`` (another
@@ -275,6 +288,25 @@ def fit_skin_model(
     """
     p = params if params is not None else SkinParams()
     _check_inputs(frames_bgr, part_masks, clothes_masks, camera)
+    if isinstance(prior, ExtremityModel):  # another view that colour could not decide: no colour to start from
+        prior = None
+    try:
+        return _fit_colour(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
+    except SkinError as exc:
+        if not p.geometry or silhouettes is None:
+            raise
+        why = exc
+    log.info("%s; taking the parts as the silhouette's extremities instead", why)
+    try:
+        return fit_extremity_model(silhouettes, part_masks, clothes_masks, camera=camera, params=p.extremities)
+    except ExtremityError as exc:
+        raise SkinError(f"{why}. (Nor does geometry decide: {str(exc).split(': ', 1)[-1]})") from exc
+
+
+def _fit_colour(frames_bgr, part_masks, clothes_masks, *, camera: str, params: SkinParams,
+                prior: SkinModel | None) -> SkinModel:
+    """The HSV intervals, or the skin learned against the clothes, as ``params.learned`` says."""
+    p = params
     if p.learned == "always":
         return fit_learned_skin_model(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
     try:
