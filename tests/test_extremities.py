@@ -92,6 +92,13 @@ def test_the_ends_are_head_hands_and_feet():
         assert (ends & parts[k]).sum() >= 0.3 * parts[k].sum(), k
     # Nothing on the torso, the shoulders or the thighs; the feet's ends are shallower than the hands'.
     assert not ends[60:126, 80:121].any() and not ends[135:190].any()
+    # Measured at every second row and column (a person taller than max_height_px), the same parts, cut to the
+    # silhouette.
+    coarse = extremity_image(sil, params=ExtremityParams(max_height_px=100)) != 0
+    assert not (coarse & (sil == 0)).any()
+    for k in range(5):
+        assert (coarse & parts[k]).sum() >= 0.3 * parts[k].sum(), k
+    assert (coarse != ends).mean() < 0.01
     feet_rows = np.flatnonzero(ends[:, 80:120].any(axis=1) & (np.arange(H) > 150))
     hand_cols = np.flatnonzero(ends[50:75, 120:].any(axis=0))
     assert feet_rows.max() - feet_rows.min() < len(hand_cols)

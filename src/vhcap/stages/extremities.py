@@ -55,6 +55,9 @@ class ExtremityParams:
     #: less of the limb than a hand or a head: they reach in this fraction of the person's height.
     foot_end_fraction: float = 0.05
     floor_fraction: float = 0.03
+    #: A person taller than this (pixels) is measured at a coarser step (``extremity_image``): the geodesic steps
+    #: grow with the height, and at 640x480 half the rows tell the ends as well.
+    max_height_px: int = 160
     #: The model is refused when the ends cover less than this of the labelled parts in the init frames, or any part
     #: not at all ...
     min_part_fraction: float = 0.3
@@ -133,7 +136,8 @@ def extremity_image(silhouette: npt.NDArray, *, params: ExtremityParams | None =
                     roi: tuple[int, int, int, int] | None = None,
                     out: npt.NDArray[np.uint8] | None = None) -> npt.NDArray[np.uint8]:
     """The ends of a silhouette (H, W): 255 on them, 0 elsewhere (the module's notes). ``roi`` (x, y, w, h), the
-    silhouette's bounding box say, restricts the work; outside it ``out`` is left as it was."""
+    silhouette's bounding box say, restricts the work; outside it ``out`` is left as it was. A person taller than
+    ``max_height_px`` is measured on every k-th row and column (the image cut back to the full silhouette)."""
     p = params if params is not None else ExtremityParams()
     h, w = silhouette.shape[:2]
     if out is None:
@@ -147,6 +151,19 @@ def extremity_image(silhouette: npt.NDArray, *, params: ExtremityParams | None =
     if len(rows) == 0:
         target[:] = 0
         return out
+    step = max(1, -(-int(rows[-1] - rows[0] + 1) // p.max_height_px))
+    if step == 1:
+        ends = _ends(sil, p)
+    else:
+        small = _ends(np.ascontiguousarray(sil[::step, ::step]), p).astype(np.uint8)
+        ends = (np.repeat(np.repeat(small, step, axis=0), step, axis=1)[:bh, :bw] != 0) & sil
+    np.multiply(ends, 255, out=target, casting="unsafe")
+    return out
+
+
+def _ends(sil: npt.NDArray[np.bool_], p: ExtremityParams) -> npt.NDArray[np.bool_]:
+    """The ends of a (cropped, non-empty) silhouette, bool."""
+    rows = np.flatnonzero(sil.any(axis=1))
     height = float(rows[-1] - rows[0] + 1)
     g, _ = geodesic_from_torso(sil)
     gf = g.astype(np.float32)
@@ -159,8 +176,7 @@ def extremity_image(silhouette: npt.NDArray, *, params: ExtremityParams | None =
         if len(on_floor):
             feet = np.isin(labels, on_floor)
             ends &= ~feet | (gf >= furthest - p.foot_end_fraction * height)
-    np.multiply(ends, 255, out=target, casting="unsafe")
-    return out
+    return ends
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from vhcap import CAMERA_FPS
+from vhcap import CAMERA_FPS, PART_NAMES
 from vhcap.console import Row
 from vhcap.formats import rle
 from vhcap.formats.grid import STUDIO_BOX_LOWER, STUDIO_BOX_UPPER, VoxelGrid
@@ -29,10 +29,12 @@ from vhcap.stages.carve import (
     choose_method,
     projection_table,
 )
+from vhcap.stages.extremities import fit_extremity_model
 from vhcap.stages.features import FeatureParams, FeatureTracker
-from vhcap.stages.gvd import decompose
+from vhcap.stages.gvd import LABEL_BODY, decompose
 from vhcap.stages.segment import Segmenter, SegmentParams, ViewsSegmenter
 from vhcap.stages.shadow import FloorViews
+from vhcap.stages.track import ViewTracker
 from vhcap.stages.triangulate import triangulate
 from vhcap.synth.appearance import WEBCAM, Appearance, CameraModel
 from vhcap.synth.body import BodyShape, dress
@@ -405,6 +407,17 @@ def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[R
 
         rows.append(Row(f"track_ms_{w}x{h}", best_ms(one_frame, repeat=5, min_time=0.2), "ms",
                         "five parts in both front views: probability image + CamShift + loss checks"))
+        # The same views where colour cannot decide: the parts as the silhouette's extremities.
+        geometric = []
+        for c, dec in enumerate(tracker.init.decompositions):
+            parts = np.stack([dec.labels == k for k in range(len(PART_NAMES))])
+            model = fit_extremity_model([masks[0, c]], [parts], [dec.labels == LABEL_BODY], camera=rig.names[c])
+            geometric.append(ViewTracker(rig.names[c], model, dec.part_boxes, person_height_px=dec.height_px,
+                                         image_size=(w, h)))
+        view_trackers = geometric
+        state["i"] = 0
+        rows.append(Row(f"track_ms_{w}x{h}_geometry", best_ms(one_frame, repeat=5, min_time=0.2), "ms",
+                        "the same on the silhouettes' extremities (clothes of the skin's colour)"))
         pixels = np.stack([tracker.init.decompositions[0].part_centroids_uv,
                            tracker.init.decompositions[1].part_centroids_uv])
         cams = [rig.cameras[0], rig.cameras[1]]
