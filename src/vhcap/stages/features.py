@@ -133,6 +133,12 @@ class FeatureParams:
     #: tests/test_features_axes.py).
     foot_sagittal_weight: float = 0.5
     foot_axis_front_views: bool = True
+    #: How far a foot's axis follows each frame's measurement (1: at once; less: a running mean). A foot's blob axes
+    #: are noisy frame to frame, and its centre lies ``visible_offset`` along the axis, so the noise moved the centre
+    #: up and down by 3-6 cm. 0.25 (a time constant of 4 frames at 30 fps), own masks, 3D p95 of all parts against
+    #: 1: studio mix 5.97 -> 3.79 cm, white shirt on skin I 8.08 -> 5.18, charcoal on navy 9.32 -> 8.17, CMU 131_01
+    #: walking 8.92 -> 8.73, jumping jacks 6.74 -> 5.03 (its left foot's p95 8.1 -> 10.4: the feet turn as they jump).
+    foot_axis_follow: float = 0.25
     #: A blob is elongated enough to give an axis when the ratio of its standard deviations exceeds this.
     min_elongation: float = 1.35
     #: Hand the views the projections of the 3D predictions as the parts' identities (which tracker keeps a shared

@@ -390,6 +390,10 @@ class PartSolver:
                     axis /= np.linalg.norm(axis)
                 elif axis @ self.forward < 0:
                     axis = -axis
+                last = self._axes[k]
+                if p.foot_axis_follow < 1 and np.isfinite(last).all():
+                    axis = (1.0 - p.foot_axis_follow) * last + p.foot_axis_follow * axis
+                    axis /= max(np.linalg.norm(axis), 1e-9)
                 self._axes[k] = axis
                 back, rise = p.foot_centre_to_ankle
                 centres[k] = visible[k] - along * axis - lift * up
