@@ -47,6 +47,7 @@ FITTER = ["tests/test_fit_kernels.py"]
 RLE = ["tests/test_rle.py"]
 GRID = ["tests/test_grid.py::test_centres_kernel_matches_its_numpy_reference"]
 RENDER = ["tests/test_synth.py::test_render_labels_match_a_sphere_tracing_reference"]
+EXTREMITIES = ["tests/test_extremities.py::test_the_kernel_is_its_reference"]
 
 
 def run_pytest(tmp_path: Path, tests: list[str], *, jit: bool, extra: tuple[str, ...] = (), small: bool = False
@@ -84,10 +85,10 @@ def test_triangulation_kernel_tests_pass_for_a_generic_cpu_at_full_size(tmp_path
 
 
 CHEAP_AS_PYTHON = ("random_rigs or edges or undistortion or layer2 or torso or slow_references or simple_point"
-                   " or merge_encoded")
+                   " or merge_encoded or kernel_is_its_reference")
 # What each run is given (the plain-Python ones then pick by CHEAP_AS_PYTHON, or by its negation).
-PYTHON_CHEAP = TRIANGULATION + FITTER + GVD + RLE
-GENERIC_OTHERS = CARVE + SEGMENT + SHADOW + GVD + FITTER + RLE + RENDER + GRID
+PYTHON_CHEAP = TRIANGULATION + FITTER + GVD + RLE + EXTREMITIES
+GENERIC_OTHERS = CARVE + SEGMENT + SHADOW + GVD + FITTER + RLE + RENDER + GRID + EXTREMITIES
 PYTHON_OTHERS = TRIANGULATION + FITTER + CARVE + SEGMENT + SHADOW + GRID + RLE
 
 
