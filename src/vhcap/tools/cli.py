@@ -22,7 +22,7 @@ from vhcap.tools.feature_matrix import (
     run_feature_matrix,
 )
 from vhcap.tools.matrix import format_table, matrix_rows, run_matrix
-from vhcap.tools.process import ProcessInputError, open_take, process_take
+from vhcap.tools.process import HULL_LOOK, ProcessInputError, open_take, process_take
 from vhcap.tools.soak import main_soak
 from vhcap.tools.timing import machine
 
@@ -80,6 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--frames", type=int, default=None, metavar="N", help="only the first N frames")
     pr.add_argument("--init-frames", type=int, default=None, metavar="N",
                     help="frames of the init pose at the start (default: detected)")
+    pr.add_argument("--hull-look", action="store_true",
+                    help="tell shadows by the hull of all views too (a pixel taken for shadow whose ray meets the "
+                         "hull is body): for grey or white trousers in bright light, whose legs are otherwise taken "
+                         "for shadow; about twice the segmentation's time (default: the other views alone, as the "
+                         "live clients)")
     pr.add_argument("--no-rrd", action="store_true", help="do not write fit.rrd")
     pr.add_argument("-v", "--verbose", action="store_true")
     ev = sub.add_parser("eval", help="score a take against its truth, or the whole appearance matrix",
@@ -243,7 +248,8 @@ def _process(args: argparse.Namespace) -> int:
     try:
         take = open_take(args.take)
         done = process_take(take, args.out, resolution=args.resolution, fps=args.fps, n_frames=args.frames,
-                            init_frames=args.init_frames, rerun=not args.no_rrd, progress=progress)
+                            init_frames=args.init_frames, rerun=not args.no_rrd, progress=progress,
+                            shadow_params=HULL_LOOK if args.hull_look else None)
     except ProcessInputError as exc:
         return console.fail(str(exc))
     except ValueError as exc:

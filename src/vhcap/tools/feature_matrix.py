@@ -22,6 +22,7 @@ from vhcap.console import Row
 from vhcap.formats.take import Take
 from vhcap.stages.features import FeatureParams, track_take
 from vhcap.stages.segment import segment_take
+from vhcap.stages.shadow import ShadowParams
 from vhcap.synth.appearance import MATRIX, MATRIX_NOTES, matrix_settings
 from vhcap.synth.studio import cached_take
 
@@ -45,10 +46,12 @@ class FeatureScore:
 
 
 def score_take_features(take: Take, *, masks: str = "segmentation", params: FeatureParams | None = None,
-                        init_frames: int = 5) -> tuple[str, int, dict[str, float], str]:
-    """(how the init pose was labelled, views tracked, figures, refusal) of one take on the offline path."""
+                        init_frames: int = 5, shadow_params: ShadowParams | None = None
+                        ) -> tuple[str, int, dict[str, float], str]:
+    """(how the init pose was labelled, views tracked, figures, refusal) of one take on the offline path
+    (``shadow_params``: the segmentation's, as ``vhcap process`` is given them)."""
     if masks == "segmentation":
-        mask_sets = segment_take(take)
+        mask_sets = segment_take(take, shadow_params=shadow_params)  # as vhcap process segments
     elif masks == "truth":
         silhouettes = take.truth.silhouettes()
         mask_sets = ((f, silhouettes[f].astype(np.uint8)) for f in range(len(silhouettes)))

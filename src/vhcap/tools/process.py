@@ -3,8 +3,9 @@
 FreeMoCap and Pose2Sim users record videos first and process them afterwards; this is that path for vhcap. Its input
 is a take folder (:mod:`vhcap.formats.take`: ``rig.toml``, ``videos/<camera>.<ext>``, ``background/<camera>.<ext>``;
 no ``truth.npz`` is needed). Frame by frame it segments every camera (:func:`vhcap.stages.segment.segment_take`, the
-views' shadow test), carves the hull of all cameras on the grid the capture server would use for the rig
-(:func:`vhcap.tools.synthetic.take_grid`: :func:`vhcap.formats.grid.floor_box`, 64^3 by default) and tracks head,
+views' shadow test; :data:`HULL_LOOK` adds the hull's second look), carves the hull of all cameras on the grid the
+capture server would use for the rig (:func:`vhcap.tools.synthetic.take_grid`: :func:`vhcap.formats.grid.floor_box`,
+64^3 by default) and tracks head,
 hands and feet with :class:`vhcap.stages.features.FeatureTracker` (through :func:`vhcap.stages.features.track_take`:
 identities from the 3D tracks, swap checks, foot axes, the visible-offset correction). Only the hulls' run-length
 bytes are kept between frames, never a frame's masks. Then it writes ``recording.npz``
@@ -45,10 +46,19 @@ from vhcap.formats.video import FrameSource, VideoError
 from vhcap.stages.carve import Carver, build_projection_tables
 from vhcap.stages.features import FeatureParams, track_take
 from vhcap.stages.segment import SegmentParams, segment_take
+from vhcap.stages.shadow import ShadowParams
 from vhcap.tools.synthetic import take_grid
 
 log = logging.getLogger(__name__)
 
+#: The views' shadow test with the hull's second look (:class:`vhcap.stages.shadow.HullRefiner`), which offline every
+#: view is at hand for (a live client's pair is not): a pixel left as shadow whose ray passes through the other views'
+#: hull is body. ``vhcap process --hull-look``; off by default. On the appearance matrix (``vhcap eval --matrix
+#: --features``, 320x240, our masks) the tracker then starts on 16 looks of 16 instead of 14 (grey trousers in bright
+#: light, grey cloth in dim light: their legs had been taken for shadow), 7 within issue 16's targets instead of 6; but
+#: the fit of the studio's own body, mix take, went from 2.19 to 3.32 cm MPJPE (its pelvis 7.3 cm low), long_torso
+#: 2.71 -> 2.76. It costs about twice the segmentation's time.
+HULL_LOOK = ShadowParams(hull_refine=True)
 #: The tracker starts from this many leading frames (the init pose), as its own scorer does.
 TRACKER_INIT_FRAMES = 5
 #: 2D confidence of a part found again by a search (1 tracked on, 0 lost), as a live client reports it.
@@ -173,13 +183,14 @@ def process_take(take: Take | str | Path, out_dir: str | Path, *, resolution: in
                  n_frames: int | None = None, init_frames: int | None = None,
                  segment_params: SegmentParams | None = None, feature_params: FeatureParams | None = None,
                  fit_params: FitParams | None = None, rerun: bool = True, progress: Progress | None = None,
-                 track: Callable = track_take) -> Processed:
+                 track: Callable = track_take, shadow_params: ShadowParams | None = None) -> Processed:
     """Segment, carve, track and fit a take folder's videos; write ``recording.npz``, ``body.toml``, ``joints.npz``,
     ``pose.bvh`` (and ``fit.rrd`` with ``rerun``) into ``out_dir``. See the module docstring.
 
     ``resolution``: voxels per axis of the capture box; ``fps``: the cameras' rate (default: the videos'); ``n_frames``:
     only the first frames; ``init_frames``: the init pose's length at the start, when known (default: detected by the
-    fitter). ``track`` is :func:`vhcap.stages.features.track_take` or a stand-in with its signature. Raises
+    fitter). ``track`` is :func:`vhcap.stages.features.track_take` or a stand-in with its signature;
+    ``shadow_params`` the views' shadow test's (:data:`HULL_LOOK` for the hull's second look). Raises
     :class:`ProcessInputError` for bad input, and the stages' ``ValueError`` s when one refuses the take (a tracker
     that cannot find the init pose says what it found)."""
     t_start = time.perf_counter()
@@ -204,7 +215,7 @@ def process_take(take: Take | str | Path, out_dir: str | Path, *, resolution: in
     def carved() -> Iterator[tuple[int, np.ndarray]]:
         tell("empty studio", 0, 1)
         t0 = time.perf_counter()
-        masks_by_frame = segment_take(take, params=segment_params)
+        masks_by_frame = segment_take(take, params=segment_params, shadow_params=shadow_params)
         try:
             for index, masks in masks_by_frame:
                 if count is not None and index >= count:
