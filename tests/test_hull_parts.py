@@ -54,6 +54,11 @@ def test_a_hull_not_in_the_init_pose_is_refused_saying_why():
         parts_from_hull(np.zeros(grid.shape, bool), grid)
     with pytest.raises(HullPartsError, match="arms spread"):
         parts_from_hull(_stick_figure(grid, arms_down=True), grid)
+    # Legs lost by the silhouettes (white trousers taken for background): the bottom is the torso's, not feet.
+    legless = _stick_figure(grid)
+    legless[:, :, grid.axis_centres(2) < 0.8] = False
+    with pytest.raises(HullPartsError, match=r"lowest voxel is 0\.8\d m above the floor.*lost the legs"):
+        parts_from_hull(legless, grid)
     # A stray blob beside the person is not the person's.
     occ = _stick_figure(grid)
     occ[:3, :3, :3] = True
@@ -79,10 +84,11 @@ def test_a_rig_of_diagonal_views_starts_from_the_hull(corners_take):
     assert lost.mean() <= 0.02
     assert np.nanmedian(error) < 0.03
     # Head and hands about as well as from a decomposition of a 3-degree stance on this layout (measured, p95 per
-    # part: 5.4, 2.2, 1.7 cm here; 4.3, 2.4, 1.7 there); the feet, together in every diagonal view, worse (median 5.2
-    # and 6.9 cm against 2.7 and 4.5; p95 10.4 and 14.8 against 9.3 and 9.6; before the feet's axes were smoothed
-    # 5.1 and 7.6, 11.8 and 14.3): issue 16's 7 cm p95 is not reached on this layout either way. (Splitting the feet's
-    # shared blob in the views that face the person was tried: 13 and 21 cm here, though better on a mix take.)
+    # part: 5.4, 2.2, 1.8 cm here; 4.3, 2.4, 1.7 there); the feet, together in every diagonal view, worse (median 7.3
+    # and 5.6 cm against 2.7 and 4.5; p95 16.7 and 14.2 against 9.3 and 9.6; without the head's skin as the discs'
+    # prior 5.2 and 6.9, 10.4 and 14.8, and before the feet's axes were smoothed 5.1 and 7.6, 11.8 and 14.3): issue
+    # 16's 7 cm p95 is not reached on this layout either way. (Splitting the feet's shared blob in the views that face
+    # the person was tried: 13 and 21 cm here, though better on a mix take.)
     assert np.nanpercentile(error[:, :3], 95) < 0.05
     assert (np.nanmedian(error[:, 3:], axis=0) < 0.10).all()
 

@@ -119,6 +119,12 @@ class FeatureParams:
     #: (0, 0.013) without it, for a bare head).
     visible_offset: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.025, 0.0), (0.025, 0.0), (0.05, -0.017),
                                                        (0.05, -0.017))
+    #: In a start from the hull, where no view has a skin model to sample the others by, each view first learns the
+    #: skin from its head's disc alone and samples the hands' and feet's discs by it. Own masks, mix, 320x240:
+    #: dim_40 5.87 / 52.3 -> 3.47 / 27.5 cm (median / p95), corners with the feet together 1.78 / 25.5 -> 1.81 /
+    #: 19.2; corners on test_hull_parts' wave take, feet p95 10.4 / 14.8 -> 16.7 / 14.2. (For the side views the
+    #: live clients start from the 3D prediction it was worse: studio 1.41 / 3.93 -> 1.52 / 3.75; not there.)
+    head_prior: bool = True
     #: Whether a view started from the parts' projections (a side view, or every view of a hull start) may take the
     #: parts as its silhouette's extremities where colour cannot decide (SkinParams.geometry): off, since seen
     #: from the side the feet and the arms overlap the body (beige trousers, khaki shirt: feet 1.7 / 2.3 cm median
@@ -322,7 +328,8 @@ class FeatureTracker:
         failed = []
         for c in range(len(self.cameras)):
             try:
-                skins[c], self.trackers[c] = self._side_view(c, points, frames, masks, None)
+                skins[c], self.trackers[c] = self._side_view(c, points, frames, masks, None,
+                                                             head_prior=p.head_prior)
             except (SkinError, FeatureError) as exc:
                 log.warning("camera %r is not tracked: %s", names[c], exc)
                 failed.append(f"{names[c]}: {exc}")
@@ -364,11 +371,13 @@ class FeatureTracker:
         raise GvdError(f"{name_a} and {name_b} disagree on the init pose: {text} do not triangulate within "
                        f"{p.init_agreement_px} px{hint or '; are both views of the same moment and is the rig right?'}")
 
-    def _side_view(self, c: int, points: np.ndarray, frames, masks, prior: SkinModel | None):
+    def _side_view(self, c: int, points: np.ndarray, frames, masks, prior: SkinModel | None, *,
+                   head_prior: bool = False):
         cam = self.cameras[c]
         return view_from_projections(cam, points, [fs[c] for fs in frames], [ms[c] for ms in masks],
                                      params=self.params, prior=prior,
-                                     person_left_is_image_right=self._personleft_is_image_right(cam))
+                                     person_left_is_image_right=self._personleft_is_image_right(cam),
+                                     head_prior=head_prior)
 
     def _personleft_is_image_right(self, cam: Camera) -> bool:
         """Whether the person's left (forward x up) appears on the image's right in ``cam``, for views the person
@@ -416,13 +425,15 @@ class FeatureTracker:
 def view_from_projections(cam: Camera, points_in_world: npt.NDArray[np.float64],
                           frames: Sequence[npt.NDArray[np.uint8]], masks: Sequence[npt.NDArray], *,
                           params: FeatureParams, prior: SkinModel | None = None,
-                          person_left_is_image_right: bool = True) -> tuple[SkinModel, ViewTracker]:
+                          person_left_is_image_right: bool = True,
+                          head_prior: bool = False) -> tuple[SkinModel, ViewTracker]:
     """A skin model and trackers for a view the GVD decomposition does not label, from the parts' 3D positions.
 
     points_in_world: ndarray of shape (5, 3), the parts (PART_NAMES order) at the moment of ``frames`` / ``masks``
     (this camera's BGR frames and silhouettes; the person holds still across them). The skin samples are the
     silhouette pixels within ``part_radius_m`` of each part's projection, the clothes the silhouette beyond twice
-    that; ``prior`` (another view's model) keeps only skin-like samples. The trackers follow the 3D prediction:
+    that; ``prior`` (another view's model) keeps only skin-like samples, and without one ``head_prior`` learns a
+    first model from the head's disc alone to sample the others by. The trackers follow the 3D prediction:
     no blob splitting, no left/right order of the feet, ``side_max_jump_fraction``. Raises :class:`FeatureError`
     when a part does not project into the image, :class:`~vhcap.stages.skin.SkinError` when the samples hold no skin colour.
     """
@@ -443,6 +454,15 @@ def view_from_projections(cam: Camera, points_in_world: npt.NDArray[np.float64],
         grown = np.stack([((cols - uv[k, 0]) ** 2 + (rows - uv[k, 1]) ** 2 <= (2 * radius_px[k]) ** 2)
                           for k in range(len(PART_NAMES))]).any(axis=0)
         clothes.append(sil & ~grown)
+    if prior is None and head_prior:
+        # No other view's colour to sample by (a start from the hull): the head's disc, mostly the head, gives a
+        # first skin colour, which then keeps the hands' and feet's discs to their skin rather than their sleeves.
+        head_only = [np.stack([d[0]] + [np.zeros_like(d[0])] * (len(PART_NAMES) - 1)) for d in part_masks]
+        try:
+            prior = fit_skin_model(list(frames), head_only, clothes, camera=cam.name, params=p.skin)
+        except SkinError as exc:
+            log.info("camera %r: no skin colour from the head alone (%s); the discs are sampled as they are",
+                     cam.name, exc)
     skin = fit_skin_model(list(frames), part_masks, clothes, camera=cam.name, params=p.skin, prior=prior,
                           silhouettes=list(masks) if p.geometry_side_views else None)
     size = np.maximum(np.round(2 * radius_px), p.track.min_window_px).astype(np.int64)

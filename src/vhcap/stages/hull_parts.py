@@ -42,6 +42,10 @@ class HullPartsParams:
     foot_height_m: float = 0.10  # the feet: the hull this far above its bottom
     min_span_fraction: float = 0.5  # the hands' span over the hull's height (the arms spread sideways)
     min_voxels: int = 4  # a part's region holds at least this many voxels
+    #: The person stands on the floor (the rig's z = 0, where the capture box starts): a hull whose lowest voxel is
+    #: higher than this above it has lost its legs (trousers taken for background or shadow), and the bottom it would
+    #: split into feet is the torso's.
+    max_floor_gap_m: float = 0.25
 
 
 def parts_from_hull(occupancy: npt.ArrayLike, grid: VoxelGrid, *, forward: npt.ArrayLike = (0.0, -1.0, 0.0),
@@ -67,6 +71,10 @@ def parts_from_hull(occupancy: npt.ArrayLike, grid: VoxelGrid, *, forward: npt.A
     z = points[:, 2]
     side = points @ np.cross(up, fwd)  # along the person's left
     height = float(z.max() - z.min())
+    floor = float(grid.lower[2])
+    if z.min() - floor > p.max_floor_gap_m:
+        raise HullPartsError(f"the init-pose hull's lowest voxel is {z.min() - floor:.2f} m above the floor (at most "
+                             f"{p.max_floor_gap_m:.2f}): the views' silhouettes have lost the legs")
     top = z >= z.max() - p.head_depth_m
     column = points[top, :2].mean(axis=0)
     head = points[top & (np.hypot(*(points[:, :2] - column).T) <= p.head_radius_m)]
