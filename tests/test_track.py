@@ -241,6 +241,14 @@ def test_bad_init_input_says_what_was_found(tiny_take):
     # Colour cannot decide: the front views take the parts as their silhouettes' extremities (issue 16) ...
     init = FeatureTracker(cameras, fps=10).initialise(painted, masks)
     assert init.skins[0].kind == init.skins[1].kind == "geometry"
+    # Where only one front view's clothes look like skin, both front views take the ends (their centroids must be of
+    # the same regions, or their disparity is a depth error).
+    one_painted = [[fs[0], painted_fs[1], *fs[2:]] for fs, painted_fs in zip(frames, painted)]
+    init = FeatureTracker(cameras, fps=10).initialise(one_painted, masks)
+    assert init.skins[0].kind == init.skins[1].kind == "geometry"
+    apart = FeatureParams(front_geometry_together=False)
+    init = FeatureTracker(cameras, fps=10, params=apart).initialise(one_painted, masks)
+    assert (init.skins[0].kind, init.skins[1].kind) == ("intervals", "geometry")
     # ... or, without geometry, refuse, saying so.
     no_geometry = FeatureParams(skin=SkinParams(geometry=False))
     with pytest.raises(SkinError, match="cam_0.*clothes"):

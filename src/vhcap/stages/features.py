@@ -64,6 +64,7 @@ from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, dec
 from vhcap.stages.hull_parts import HullPartsError, HullPartsParams, parts_from_hull
 from vhcap.stages.motion_filter import FilterParams
 from vhcap.stages.parts3d import PartSolver, apply_corrections, guidance_uv
+from vhcap.stages.extremities import fit_extremity_model
 from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
 from vhcap.stages.track import TrackParams, ViewObservation, ViewTracker
 from vhcap.stages.triangulate import triangulate
@@ -119,6 +120,9 @@ class FeatureParams:
     #: (0, 0.013) without it, for a bare head).
     visible_offset: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.025, 0.0), (0.025, 0.0), (0.05, -0.017),
                                                        (0.05, -0.017))
+    #: Where one front view takes the parts as its silhouette's extremities, so does the other (their centroids are
+    #: then of the same regions).
+    front_geometry_together: bool = True
     #: In a start from the hull, where no view has a skin model to sample the others by, each view first learns the
     #: skin from its head's disc alone and samples the hands' and feet's discs by it. Own masks, mix, 320x240:
     #: dim_40 5.87 / 52.3 -> 3.47 / 27.5 cm (median / p95), corners with the feet together 1.78 / 25.5 -> 1.81 /
@@ -279,12 +283,21 @@ class FeatureTracker:
             return self._initialise_from_hull(frames, masks, exc)
 
         skins: list[SkinModel | None] = [None] * len(self.cameras)
+        samples = {}
         for c, dec_index in ((a, 0), (b, 1)):
             use = [i for i, pair in enumerate(per_frame) if pair is not None]
             part_masks = [np.stack([per_frame[i][dec_index].labels == k for k in range(len(PART_NAMES))]) for i in use]
             clothes = [per_frame[i][dec_index].labels == LABEL_BODY for i in use]
+            samples[c] = ([masks[i][c] for i in use], part_masks, clothes)
             skins[c] = fit_skin_model([frames[i][c] for i in use], part_masks, clothes, camera=names[c],
-                                      params=p.skin, silhouettes=[masks[i][c] for i in use])
+                                      params=p.skin, silhouettes=samples[c][0])
+        kinds = {getattr(skins[c], "kind", "") for c in (a, b)}
+        if "geometry" in kinds and len(kinds) > 1 and p.front_geometry_together:
+            # One front view sees the parts' ends and the other their skin: the two centroids are of different
+            # regions (a hand's end takes in the cuff), and their disparity is depth. Both take the ends.
+            for c in (a, b):
+                if getattr(skins[c], "kind", "") != "geometry":
+                    skins[c] = fit_extremity_model(*samples[c], camera=names[c], params=p.skin.extremities)
         for c, dec in ((a, dec_a), (b, dec_b)):
             self.trackers[c] = ViewTracker(names[c], skins[c], dec.part_boxes, person_height_px=dec.height_px,
                                            image_size=self.cameras[c].size, params=p.track)
