@@ -60,11 +60,11 @@ from vhcap.calib import Camera
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.video import iter_frames
 from vhcap.stages.carve import build_projection_tables, carve
+from vhcap.stages.extremities import fit_extremity_model
 from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
 from vhcap.stages.hull_parts import HullPartsError, HullPartsParams, parts_from_hull
 from vhcap.stages.motion_filter import FilterParams
 from vhcap.stages.parts3d import PartSolver, apply_corrections, guidance_uv
-from vhcap.stages.extremities import fit_extremity_model
 from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
 from vhcap.stages.track import TrackParams, ViewObservation, ViewTracker
 from vhcap.stages.triangulate import triangulate
