@@ -116,6 +116,25 @@ def test_without_a_prediction_the_side_views_report_nothing(tiny_take):
     assert np.isfinite(features2d[started]).all(axis=-1).mean() >= 0.6
 
 
+def test_a_view_that_cannot_start_tries_less_and_less_often(tiny_take):
+    # A side view's start from the prediction fails (here: the prediction lies outside its image; for clothes of the
+    # skin's colour, the skin fit): it waits 5, 10, 20, 40 frames, then every 40, since each try costs the client's
+    # frame.
+    from vhcap.formats.video import read_video
+
+    take = Take(tiny_take)
+    client = tracker_factory()(list(take.rig.cameras))
+    frame = read_video(take.video_path(take.rig.names[2]), frames=[0])[0]
+    mask = take.truth.silhouettes(0)[2].astype(np.uint8)
+    away = np.full((len(PART_NAMES), 3), 50.0)
+    waits, f = [], 0
+    for _ in range(6):
+        client._start_from_3d(2, f, frame, mask, away)
+        waits.append(client._next_start[2] - f)
+        f = client._next_start[2]
+    assert waits == [5, 10, 20, 40, 40, 40] and client.trackers[2] is None
+
+
 def test_the_prediction_extrapolates_a_constant_velocity_and_ignores_bad_pixels():
     cameras = list(studio_rig((320, 240), 4).cameras)
     parts = LiveParts(cameras, fps=30.0)

@@ -65,8 +65,12 @@ class ClientFeatureTracker:
         self.cameras = tuple(cameras)
         self.params = params if params is not None else FeatureParams()
         self.init_attempts = int(init_attempts)
-        #: A view whose start from the 3D prediction failed (no skin colour found) tries again after this many frames.
+        #: A view whose start from the 3D prediction failed (no skin colour found) tries again after this many frames,
+        #: doubled at each failure up to ``max_retry_frames`` (clothes of the skin's colour do not change: each try
+        #: costs 10-30 ms of the client's frame).
         self.start_retry_frames = int(start_retry_frames)
+        self.max_retry_frames = 8 * max(self.start_retry_frames, 1)
+        self._failed_starts = [0] * len(self.cameras)
         self.trackers: list[ViewTracker | None] = [None] * len(self.cameras)
         #: Per view: started from the 3D prediction (it follows the prediction) rather than from the decomposition.
         self.from_3d = [False] * len(self.cameras)
@@ -133,7 +137,9 @@ class ClientFeatureTracker:
                                                person_left_is_image_right=left_is_image_right(cam, predicted))
         except (SkinError, FeatureError) as exc:
             log.info("frame %d: camera %r does not start from the 3D prediction yet: %s", frame_index, cam.name, exc)
-            self._next_start[c] = frame_index + max(self.start_retry_frames, 1)
+            wait = min(max(self.start_retry_frames, 1) << self._failed_starts[c], self.max_retry_frames)
+            self._failed_starts[c] = min(self._failed_starts[c] + 1, 16)
+            self._next_start[c] = frame_index + wait
             return
         log.info("frame %d: camera %r tracks from the 3D prediction", frame_index, cam.name)
         self.trackers[c], self.from_3d[c] = tracker, True
