@@ -48,3 +48,17 @@ def test_refusals_are_refused_with_their_reason():
     with pytest.raises(ValueError, match="unknown mask source 'mine'"):
         run_feature_matrix(["studio"], size=SIZE, frames=FRAMES, cache=CACHE, masks=("mine",))
     assert main(["eval", "--features", "some_take"]) != 0  # --features is the matrix's
+
+
+def test_looks_the_hsv_intervals_refused_are_labelled_and_tracked():
+    """Skin-coloured clothes (beige shirt, khaki trousers: the front views by the silhouette's extremities) and a cap
+    on very dark skin under two lamps through the webcam model (the skin learned against the clothes): both were
+    refused at the start of session 10. Our silhouettes, 10 motion frames."""
+    scores = {s.variant: s for s in run_feature_matrix(["beige_khaki", "cap_stripes_webcam"], size=SIZE,
+                                                        frames=FRAMES, cache=CACHE)}
+    beige, cap = scores["beige_khaki"], scores["cap_stripes_webcam"]
+    assert beige.started == cap.started == "decomposition", (beige.reason, cap.reason)
+    # measured: beige 3.56 cm median (hands 7.6: two views only), head 1.38; cap 2.23 / 5.46, head 2.07 (the cap)
+    assert beige.views_tracked >= 2 and beige.figures["lost_fraction"] <= 0.02
+    assert beige.figures["err_cm_median"] <= 5.0 and beige.figures["head_err_cm_median"] <= 2.0
+    assert cap.views_tracked == 4 and cap.figures["err_cm_median"] <= 3.0 and cap.figures["err_cm_p95"] <= 7.0
