@@ -178,30 +178,23 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{done + 1}/{total}] {name}: rendering (if not cached) and scoring", file=sys.stderr,
                       flush=True)
 
+        common = {"size": args.size, "frames": args.frames, "cache": args.cache, "progress": progress}
         if args.features:
             sources = [m.strip() for m in args.masks.split(",") if m.strip()]
-            try:
-                fscores = run_feature_matrix(variants, size=args.size, frames=args.frames, cache=args.cache,
-                                             masks=sources, progress=progress)
-            except ValueError as exc:
-                return console.fail(str(exc))
-            if args.json:
-                console.print_rows(feature_matrix_rows(fscores), as_json=True)
-            else:
-                print(f"vhcap eval --matrix --features: {len(fscores)} rows at {args.size[0]}x{args.size[1]}, "
-                      f"{args.frames} motion frames")
-                print(format_feature_table(fscores))
-            return 0
+            run, rows_of, table_of, title = (lambda: run_feature_matrix(variants, masks=sources, **common),
+                                             feature_matrix_rows, format_feature_table, "vhcap eval --matrix --features")
+        else:
+            run, rows_of, table_of, title = (lambda: run_matrix(variants, **common), matrix_rows, format_table,
+                                             "vhcap eval --matrix")
         try:
-            scores = run_matrix(variants, size=args.size, frames=args.frames, cache=args.cache, progress=progress)
+            scores = run()
         except ValueError as exc:
             return console.fail(str(exc))
         if args.json:
-            console.print_rows(matrix_rows(scores), as_json=True)
+            console.print_rows(rows_of(scores), as_json=True)
         else:
-            print(f"vhcap eval --matrix: {len(scores)} variants at {args.size[0]}x{args.size[1]}, "
-                  f"{args.frames} motion frames")
-            print(format_table(scores))
+            print(f"{title}: {len(scores)} rows at {args.size[0]}x{args.size[1]}, {args.frames} motion frames")
+            print(table_of(scores))
         return 0
     if args.command == "eval":
         if args.features:

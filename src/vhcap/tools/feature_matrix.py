@@ -23,8 +23,8 @@ from vhcap.formats.take import Take
 from vhcap.stages.features import FeatureParams, track_take
 from vhcap.stages.segment import segment_take
 from vhcap.stages.shadow import ShadowParams
-from vhcap.synth.appearance import MATRIX, MATRIX_NOTES, matrix_settings
-from vhcap.synth.studio import cached_take
+from vhcap.synth.appearance import MATRIX_NOTES
+from vhcap.tools.matrix import matrix_takes
 
 #: Issue 16's targets per variant: (figure, bound, True when the figure must stay at or below the bound).
 TARGETS = {"lost_fraction": 0.02, "err_cm_median": 2.5, "err_cm_p95": 7.0, "head_err_cm_median": 2.0}
@@ -86,24 +86,15 @@ def run_feature_matrix(variants: Sequence[str] | None = None, *, size: tuple[int
                        progress: Callable[[str, int, int], None] | None = None) -> list[FeatureScore]:
     """Render (cached) and score each variant with each mask source (``params``: the tracker's, default its
     defaults); ``progress(variant, done, total)`` before each."""
-    names = list(MATRIX) if variants is None else list(variants)
-    unknown = [n for n in names if n not in MATRIX]
-    if unknown:
-        raise ValueError(f"unknown appearance variant {unknown[0]!r}; known: {', '.join(MATRIX)}")
     bad = [m for m in masks if m not in MASKS]
     if bad:
         raise ValueError(f"unknown mask source {bad[0]!r}; known: {', '.join(MASKS)}")
     scores = []
-    for i, name in enumerate(names):
-        if progress is not None:
-            progress(name, i, len(names))
-        take = Take(cached_take(matrix_settings(name, size=size, frames=frames), cache))
+    for name, take in matrix_takes(variants, size=size, frames=frames, cache=cache, progress=progress):
         for source in masks:
             started, views, figures, reason = score_take_features(take, masks=source, params=params)
             scores.append(FeatureScore(variant=name, size=size, frames=take.truth.n_frames, masks=source,
                                        started=started, views_tracked=views, figures=figures, reason=reason))
-    if progress is not None:
-        progress("", len(names), len(names))
     return scores
 
 

@@ -11,7 +11,7 @@ fraction of true-body voxels the 64^3 hull keeps with the true masks and with ou
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -84,24 +84,33 @@ def score_take_methods(take: Take, methods: Sequence[str] = METHODS,
     return true_hull.kept_fraction, by_method
 
 
-def run_matrix(variants: Sequence[str] | None = None, *, size: tuple[int, int] = (320, 240), frames: int = 60,
-               cache: str | Path | None = None, methods: Sequence[str] = METHODS,
-               progress: Callable[[str, int, int], None] | None = None) -> list[VariantScore]:
-    """Render (cached) and score each variant; ``progress(variant, done, total)`` before each."""
+def matrix_takes(variants: Sequence[str] | None = None, *, size: tuple[int, int] = (320, 240), frames: int = 60,
+                 cache: str | Path | None = None, progress: Callable[[str, int, int], None] | None = None
+                 ) -> Iterator[tuple[str, Take]]:
+    """(variant, take) for each variant (default: all of :data:`MATRIX`), rendered once into the take cache;
+    ``progress(variant, done, total)`` before each and ``progress("", total, total)`` at the end. Raises ValueError
+    naming an unknown variant before rendering any."""
     names = list(MATRIX) if variants is None else list(variants)
     unknown = [n for n in names if n not in MATRIX]
     if unknown:
         raise ValueError(f"unknown appearance variant {unknown[0]!r}; known: {', '.join(MATRIX)}")
-    scores = []
     for i, name in enumerate(names):
         if progress is not None:
             progress(name, i, len(names))
-        take = Take(cached_take(matrix_settings(name, size=size, frames=frames), cache))
+        yield name, Take(cached_take(matrix_settings(name, size=size, frames=frames), cache))
+    if progress is not None:
+        progress("", len(names), len(names))
+
+
+def run_matrix(variants: Sequence[str] | None = None, *, size: tuple[int, int] = (320, 240), frames: int = 60,
+               cache: str | Path | None = None, methods: Sequence[str] = METHODS,
+               progress: Callable[[str, int, int], None] | None = None) -> list[VariantScore]:
+    """Render (cached) and score each variant; ``progress(variant, done, total)`` before each."""
+    scores = []
+    for name, take in matrix_takes(variants, size=size, frames=frames, cache=cache, progress=progress):
         true_kept, by_method = score_take_methods(take, methods)
         scores.append(VariantScore(variant=name, size=size, frames=take.truth.n_frames,
                                    hull_kept_true_masks=true_kept, by_method=by_method))
-    if progress is not None:
-        progress("", len(names), len(names))
     return scores
 
 
