@@ -60,7 +60,7 @@ from vhcap.calib import Camera
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.video import iter_frames
 from vhcap.stages.carve import build_projection_tables, carve
-from vhcap.stages.extremities import fit_extremity_model
+from vhcap.stages.extremities import ExtremityError, fit_extremity_model
 from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
 from vhcap.stages.hull_parts import HullPartsError, HullPartsParams, parts_from_hull
 from vhcap.stages.motion_filter import FilterParams
@@ -297,7 +297,10 @@ class FeatureTracker:
             # regions (a hand's end takes in the cuff), and their disparity is depth. Both take the ends.
             for c in (a, b):
                 if getattr(skins[c], "kind", "") != "geometry":
-                    skins[c] = fit_extremity_model(*samples[c], camera=names[c], params=p.skin.extremities)
+                    try:
+                        skins[c] = fit_extremity_model(*samples[c], camera=names[c], params=p.skin.extremities)
+                    except ExtremityError as exc:  # its parts are no extremities: it keeps its colour
+                        log.info("%s; it keeps its skin colour beside the other front view's extremities", exc)
         for c, dec in ((a, dec_a), (b, dec_b)):
             self.trackers[c] = ViewTracker(names[c], skins[c], dec.part_boxes, person_height_px=dec.height_px,
                                            image_size=self.cameras[c].size, params=p.track)
