@@ -26,7 +26,7 @@ def studio_scores():
 def test_studio_look_is_labelled_and_tracked(studio_scores):
     # measured 1.17 / 1.15 cm median, 5.4 / 3.9 cm p95, head 0.26 / 0.36 cm (own / true masks), nothing lost
     for score in studio_scores:
-        assert score.started == "decomposition" and score.views_tracked == 4, score
+        assert score.started == "decomposition" and score.views_tracked == 4 and score.models == "iiii", score
         f = score.figures
         assert f["lost_fraction"] <= 0.02 and f["err_cm_median"] <= 2.0 and f["err_cm_p95"] <= 7.0, f
         assert f["head_err_cm_median"] <= 1.5, f
@@ -40,6 +40,7 @@ def test_table_and_rows(studio_scores):
     assert names["studio.features_segmentation.started"] == 1  # the front pair's decomposition
     assert names["matrix.features_truth.labelled"] == 1
     assert "studio.features_truth.feet_err_cm_p95" in names
+    assert "iiii" in {r.name: r.note for r in feature_matrix_rows(studio_scores)}["studio.features_truth.views_tracked"]
 
 
 def test_refusals_are_refused_with_their_reason():
@@ -59,6 +60,7 @@ def test_looks_the_hsv_intervals_refused_are_labelled_and_tracked():
     beige, cap = scores["beige_khaki"], scores["cap_stripes_webcam"]
     assert beige.started == cap.started == "decomposition", (beige.reason, cap.reason)
     # measured: beige 3.56 cm median (hands 7.6: two views only), head 1.38; cap 2.23 / 5.46, head 2.07 (the cap)
-    assert beige.views_tracked >= 2 and beige.figures["lost_fraction"] <= 0.02
+    assert beige.views_tracked >= 2 and beige.models[:2] == "gg" and beige.figures["lost_fraction"] <= 0.02
+    assert "l" in cap.models
     assert beige.figures["err_cm_median"] <= 5.0 and beige.figures["head_err_cm_median"] <= 2.0
     assert cap.views_tracked == 4 and cap.figures["err_cm_median"] <= 3.0 and cap.figures["err_cm_p95"] <= 7.0

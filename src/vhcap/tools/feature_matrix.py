@@ -43,13 +43,16 @@ class FeatureScore:
     views_tracked: int
     figures: dict[str, float] = field(default_factory=dict)  # lost_fraction, err_cm_median, err_cm_p95, <part>_...
     reason: str = ""  # the refusal's message
+    #: Per view (rig order), how its parts were told apart: i the HSV intervals, l the skin learned against the
+    #: clothes, g the silhouette's extremities, - not tracked.
+    models: str = ""
 
 
 def score_take_features(take: Take, *, masks: str = "segmentation", params: FeatureParams | None = None,
                         init_frames: int = 5, shadow_params: ShadowParams | None = None
-                        ) -> tuple[str, int, dict[str, float], str]:
-    """(how the init pose was labelled, views tracked, figures, refusal) of one take on the offline path
-    (``shadow_params``: the segmentation's, as ``vhcap process`` is given them)."""
+                        ) -> tuple[str, int, dict[str, float], str, str]:
+    """(how the init pose was labelled, views tracked, figures, refusal, models per view: :attr:`FeatureScore.models`)
+    of one take on the offline path (``shadow_params``: the segmentation's, as ``vhcap process`` is given them)."""
     if masks == "segmentation":
         mask_sets = segment_take(take, shadow_params=shadow_params)  # as vhcap process segments
     elif masks == "truth":
@@ -60,7 +63,7 @@ def score_take_features(take: Take, *, masks: str = "segmentation", params: Feat
     try:
         result = track_take(take, mask_sets, params=params, init_frames=init_frames)
     except ValueError as exc:  # GvdError, SkinError, FeatureError, HullPartsError: the pipeline refuses and says why
-        return "refused", 0, {}, str(exc)
+        return "refused", 0, {}, str(exc), ""
     truth_centres = np.asarray(take.truth["part_centres"][: len(result.points)], np.float64)
     error_cm = np.linalg.norm(result.points - truth_centres, axis=-1) * 100.0  # (F, 5), nan where lost
     figures = {"lost_fraction": float((result.status == LOST).mean())}
@@ -77,7 +80,9 @@ def score_take_features(take: Take, *, masks: str = "segmentation", params: Feat
         figures[f"{group}_err_cm_p95"] = float(np.percentile(e, 95)) if len(e) else float("nan")
     started = "hull" if result.init.decompositions is None else "decomposition"
     views = sum(s is not None for s in result.init.skins)
-    return started, views, figures, ""
+    models = "".join("-" if s is None else {"intervals": "i", "learned": "l", "geometry": "g"}.get(s.kind, "?")
+                     for s in result.init.skins)
+    return started, views, figures, "", models
 
 
 def run_feature_matrix(variants: Sequence[str] | None = None, *, size: tuple[int, int] = (320, 240),
@@ -92,9 +97,10 @@ def run_feature_matrix(variants: Sequence[str] | None = None, *, size: tuple[int
     scores = []
     for name, take in matrix_takes(variants, size=size, frames=frames, cache=cache, progress=progress):
         for source in masks:
-            started, views, figures, reason = score_take_features(take, masks=source, params=params)
+            started, views, figures, reason, models = score_take_features(take, masks=source, params=params)
             scores.append(FeatureScore(variant=name, size=size, frames=take.truth.n_frames, masks=source,
-                                       started=started, views_tracked=views, figures=figures, reason=reason))
+                                       started=started, views_tracked=views, figures=figures, reason=reason,
+                                       models=models))
     return scores
 
 
@@ -111,7 +117,9 @@ def feature_matrix_rows(scores: Sequence[FeatureScore]) -> list[Row]:
         prefix = f"{s.variant}.features_{s.masks}"
         note = f"{MATRIX_NOTES.get(s.variant, '')}; {s.size[0]}x{s.size[1]}, {s.frames} frames"
         rows.append(Row(f"{prefix}.started", code[s.started], "", f"{s.started}: {s.reason}" if s.reason else note))
-        rows.append(Row(f"{prefix}.views_tracked", s.views_tracked, "views"))
+        rows.append(Row(f"{prefix}.views_tracked", s.views_tracked, "views",
+                        f"per camera: {s.models} (i intervals, l learned skin, g extremities, - none)"
+                        if s.models else ""))
         for key, value in s.figures.items():
             rows.append(Row(f"{prefix}.{key}", value, "fraction" if key == "lost_fraction" else "cm"))
     for source in dict.fromkeys(s.masks for s in scores):
@@ -137,11 +145,11 @@ def format_feature_table(scores: Sequence[FeatureScore]) -> str:
     columns = [("lost", "lost_fraction"), ("median", "err_cm_median"), ("p95", "err_cm_p95"),
                ("head", "head_err_cm_median"), ("hands", "hands_err_cm_median"), ("feet", "feet_err_cm_median"),
                ("feet p95", "feet_err_cm_p95")]
-    lines = [f"{'variant':<{width}}  {'masks':<12}  {'start':<13}  {'views':>5}  "
+    lines = [f"{'variant':<{width}}  {'masks':<12}  {'start':<13}  {'views':>6}  "
              + "  ".join(f"{t:>8}" for t, _ in columns)]
     refusals = []
     for s in scores:
-        line = f"{s.variant:<{width}}  {s.masks:<12}  {s.started:<13}  {s.views_tracked:>5}  "
+        line = f"{s.variant:<{width}}  {s.masks:<12}  {s.started:<13}  {s.models or '-':>6}  "
         if s.started == "refused":
             refusals.append(f"  {s.variant} ({s.masks}): {s.reason}")
             lines.append(line + "  ".join(f"{'-':>8}" for _ in columns))
@@ -158,7 +166,8 @@ def format_feature_table(scores: Sequence[FeatureScore]) -> str:
         on = sum(not _misses(s.figures) for s in labelled)
         lines.append(f"{source}: {len(labelled)} of {len(mine)} variants labelled, {on} within every target")
     lines.append("* outside issue 16's targets (lost 2 %, median 2.5 cm, p95 7 cm, head 2 cm); errors in cm against "
-                 "the truth's part centres")
+                 "the truth's part centres; views: per camera, the parts by the HSV intervals (i), the skin learned "
+                 "against the clothes (l), the silhouette's extremities (g), not tracked (-)")
     if refusals:
         lines.append("refused:")
         lines.extend(refusals)
