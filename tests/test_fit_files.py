@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from vhcap.fitter.body import (
     BodyDims,
     BodyError,
     apply_fixed,
+    detect_init_frames,
     fixed_fields,
     format_body,
     read_body,
@@ -163,3 +165,14 @@ def test_a_third_party_reader_loads_pose_bvh_with_our_joint_positions(tmp_path):
         root.loadPose(f)
         file_positions = np.array([list(by_name[BONE_NAMES[b]].PositionWorld) for b in JOINT_BONES])
         np.testing.assert_allclose(0.01 * file_positions @ FILE_FROM_WORLD, joints[f], atol=1e-5)
+
+
+def test_the_init_pose_is_refused_quietly_when_a_part_is_never_tracked_at_the_start():
+    # The first frames hold no right hand at all: a clear refusal, and no numpy warning on stderr before it.
+    feats = np.tile(np.array([[0.0, 0, 1.6], [0.7, 0, 1.4], [-0.7, 0, 1.4], [0.1, 0, 0.1], [-0.1, 0, 0.1]]), (6, 1, 1))
+    assert detect_init_frames(feats) == 6
+    feats[:3, 2] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(BodyError, match="not tracked in the first frames"):
+            detect_init_frames(feats)

@@ -259,7 +259,8 @@ def detect_init_frames(features3d: npt.NDArray[np.float64], *, tolerance_m: floa
     feats = np.asarray(features3d, np.float64)
     if len(feats) == 0:
         raise BodyError("init pose: the recording has no frames")
-    ref = np.nanmedian(feats[: min(3, len(feats))], axis=0)
+    first = feats[: min(3, len(feats))]
+    ref = np.nanmedian(first, axis=0) if np.isfinite(first).any(axis=0).all() else np.full(first.shape[1:], np.nan)
     if not np.isfinite(ref).all():
         raise BodyError("init pose: head, hands or feet are not tracked in the first frames, so the init pose "
                         "cannot be measured (give --body body.toml)")
