@@ -305,10 +305,10 @@ def fit_skin_model(
 
 def _fit_colour(frames_bgr, part_masks, clothes_masks, *, camera: str, params: SkinParams,
                 prior: SkinModel | None) -> SkinModel:
-    """The HSV intervals, or the skin learned against the clothes, as ``params.learned`` says."""
+    """The HSV intervals, or the skin learned against the clothes, as ``params.learned`` says (inputs checked)."""
     p = params
     if p.learned == "always":
-        return fit_learned_skin_model(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
+        return _fit_learned(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
     try:
         return _fit_intervals(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
     except SkinError as exc:
@@ -317,7 +317,7 @@ def _fit_colour(frames_bgr, part_masks, clothes_masks, *, camera: str, params: S
         why = str(exc)
     log.info("%s; learning the skin against the clothes instead", why)
     try:
-        return fit_learned_skin_model(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
+        return _fit_learned(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
     except SkinError as exc:
         raise SkinError(f"{exc}. (The HSV intervals were refused first: {why.split(': ', 1)[-1]})") from exc
 
@@ -360,10 +360,7 @@ def _fit_intervals(frames_bgr, part_masks, clothes_masks, *, camera: str, params
 
     centre, spread = _robust_hsv(usable)
     half = np.maximum(p.interval_sigmas * spread, np.asarray(p.min_half_width))
-    lower = np.array([int(np.floor(centre[0] - half[0])) % HUE_RANGE,
-                      int(max(np.floor(centre[1] - half[1]), 0)), int(max(np.floor(centre[2] - half[2]), 0))])
-    upper = np.array([int(np.ceil(centre[0] + half[0])) % HUE_RANGE,
-                      int(min(np.ceil(centre[1] + half[1]), 255)), int(min(np.ceil(centre[2] + half[2]), 255))])
+    lower, upper = _hsv_bounds(centre, half)
     if half[0] > p.max_hue_half_width:
         raise SkinError(f"{where}: the head, hand and foot pixels share no hue (their hue spreads +-{half[0]:.0f} "
                         f"about H {centre[0]:.0f}; at most +-{p.max_hue_half_width:.0f} is skin): are the parts too "
@@ -422,6 +419,13 @@ def fit_learned_skin_model(
     """
     p = params if params is not None else SkinParams()
     _check_inputs(frames_bgr, part_masks, clothes_masks, camera)
+    return _fit_learned(frames_bgr, part_masks, clothes_masks, camera=camera, params=p, prior=prior)
+
+
+def _fit_learned(frames_bgr, part_masks, clothes_masks, *, camera: str, params: SkinParams,
+                 prior: SkinModel | None) -> SkinModel:
+    """:func:`fit_learned_skin_model` on inputs already checked."""
+    p = params
     where = f"camera {camera!r}" if camera else "skin model"
     per_part: list[list[np.ndarray]] = [[] for _ in PART_NAMES]
     clothes: list[np.ndarray] = []
@@ -460,12 +464,7 @@ def fit_learned_skin_model(
     coloured = (skin_hsv[:, 2] >= p.min_value) & (skin_hsv[:, 1] >= p.min_saturation)
     hue_centre, hsv_spread = _robust_hsv(skin_hsv[coloured] if coloured.sum() >= 10 else skin_hsv)
     hsv_half = np.maximum(p.interval_sigmas * hsv_spread, np.asarray(p.min_half_width))
-    lower = np.array([int(np.floor(hue_centre[0] - hsv_half[0])) % HUE_RANGE,
-                      int(max(np.floor(hue_centre[1] - hsv_half[1]), 0)),
-                      int(max(np.floor(hue_centre[2] - hsv_half[2]), 0))])
-    upper = np.array([int(np.ceil(hue_centre[0] + hsv_half[0])) % HUE_RANGE,
-                      int(min(np.ceil(hue_centre[1] + hsv_half[1]), 255)),
-                      int(min(np.ceil(hue_centre[2] + hsv_half[2]), 255))])
+    lower, upper = _hsv_bounds(hue_centre, hsv_half)
     if hsv_half[0] >= HUE_RANGE / 2:  # no common hue at all: the interval test passes every hue
         lower[0], upper[0] = 0, HUE_RANGE - 1
 
@@ -621,8 +620,15 @@ def _widened(model: SkinModel, factor: float) -> tuple[np.ndarray, np.ndarray]:
     centre_h = (lo[0] + width_h / 2) % HUE_RANGE
     half_h = min(factor * width_h / 2, HUE_RANGE / 2 - 1)
     centre_sv, half_sv = (lo[1:] + hi[1:]) / 2, factor * (hi[1:] - lo[1:]) / 2
-    lower = np.array([int(np.floor(centre_h - half_h)) % HUE_RANGE,
-                      *np.clip(np.floor(centre_sv - half_sv), 0, 255).astype(int)])
-    upper = np.array([int(np.ceil(centre_h + half_h)) % HUE_RANGE,
-                      *np.clip(np.ceil(centre_sv + half_sv), 0, 255).astype(int)])
+    return _hsv_bounds(np.array([centre_h, *centre_sv]), np.array([half_h, *half_sv]))
+
+
+def _hsv_bounds(centre: npt.ArrayLike, half: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Inclusive HSV bounds (lower, upper), int64 (3,), of the intervals ``centre`` +- ``half``: the hue wrapping
+    through 0, saturation and value cut to 0..255."""
+    c, h = np.asarray(centre, np.float64), np.asarray(half, np.float64)
+    lower = np.array([int(np.floor(c[0] - h[0])) % HUE_RANGE,
+                      int(max(np.floor(c[1] - h[1]), 0)), int(max(np.floor(c[2] - h[2]), 0))])
+    upper = np.array([int(np.ceil(c[0] + h[0])) % HUE_RANGE,
+                      int(min(np.ceil(c[1] + h[1]), 255)), int(min(np.ceil(c[2] + h[2]), 255))])
     return lower, upper
