@@ -397,15 +397,20 @@ def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[R
         view_trackers = [t for t in tracker.trackers if t is not None]
         # Forth and back through the frames, so that the motion stays continuous between rounds.
         order = list(range(1, len(picked))) + list(range(len(picked) - 2, 0, -1))
-        state = {"i": 0}
 
-        def one_frame() -> None:
-            f = order[state["i"] % len(order)]
-            state["i"] += 1
-            for c, vt in enumerate(view_trackers):
-                vt.update(frames[f, c], masks[f, c])
+        def stepper(trackers, frames=frames, masks=masks, order=order) -> Callable[[], None]:
+            """One frame of ``trackers`` (one per front view) a call."""
+            state = {"i": 0}
 
-        rows.append(Row(f"track_ms_{w}x{h}", best_ms(one_frame, repeat=5, min_time=0.2), "ms",
+            def one_frame() -> None:
+                f = order[state["i"] % len(order)]
+                state["i"] += 1
+                for c, vt in enumerate(trackers):
+                    vt.update(frames[f, c], masks[f, c])
+
+            return one_frame
+
+        rows.append(Row(f"track_ms_{w}x{h}", best_ms(stepper(view_trackers), repeat=5, min_time=0.2), "ms",
                         "five parts in both front views: probability image + CamShift + loss checks"))
         # The same views where colour cannot decide: the parts as the silhouette's extremities.
         geometric = []
@@ -414,9 +419,7 @@ def bench_track(*, sizes=((320, 240), (640, 480)), n_frames: int = 12) -> list[R
             model = fit_extremity_model([masks[0, c]], [parts], [dec.labels == LABEL_BODY], camera=rig.names[c])
             geometric.append(ViewTracker(rig.names[c], model, dec.part_boxes, person_height_px=dec.height_px,
                                          image_size=(w, h)))
-        view_trackers = geometric
-        state["i"] = 0
-        rows.append(Row(f"track_ms_{w}x{h}_geometry", best_ms(one_frame, repeat=5, min_time=0.2), "ms",
+        rows.append(Row(f"track_ms_{w}x{h}_geometry", best_ms(stepper(geometric), repeat=5, min_time=0.2), "ms",
                         "the same on the silhouettes' extremities (clothes of the skin's colour)"))
         pixels = np.stack([tracker.init.decompositions[0].part_centroids_uv,
                            tracker.init.decompositions[1].part_centroids_uv])
