@@ -11,7 +11,7 @@ import pytest
 from vhcap import JOINT_NAMES
 from vhcap.fitter.body import BodyDims, estimate_body_report
 from vhcap.fitter.fit import FitParams, Fitter
-from vhcap.fitter.refine import RefineParams, _apply, refine_body
+from vhcap.fitter.refine import RefineParams, _apply, _plateau_start, refine_body
 from vhcap.formats.grid import VoxelGrid, floor_box
 from vhcap.synth.bodies import BODIES
 from vhcap.synth.body import dress
@@ -98,8 +98,10 @@ def _estimated_and_refined(name):
 
 
 #: The hip height and the leg after the refinement, on the stepping bodies (measured, cm: short -1.2 / +0.2 (the
-#: init pose's own, no clear gain), tall +0.3 / +1.9, child -0.7 / +0.3, long_torso -0.2 / +1.2; the init pose's
-#: ratios had missed tall by -5.4 / -3.7, child by +4.3 / +5.3, long_torso by +4.3 / +5.7).
+#: init pose's own, no clear gain), tall -1.4 / +0.2, child +0.6 / +1.6, long_torso +0.9 / +2.3; the init pose's
+#: ratios had missed tall by -5.4 / -3.7, child by +4.3 / +5.3, long_torso by +4.3 / +5.7). The exact occupancy's
+#: fill peaks where the truth is, so the value where its rise levels off lies up to 1.4 cm short of it (the fill's
+#: peak: tall +0.3 / +1.9, child -0.7 / +0.3, long_torso -0.2 / +1.2); on real hulls the peak lies beyond the truth.
 REFINED_TOLERANCE_M = {"pelvis_height": 0.02, "leg": 0.025, "torso": 0.025}
 
 
@@ -159,3 +161,21 @@ def test_a_candidate_moves_only_its_own_fields():
     same = {f.name for f in dataclasses.fields(BodyDims)} - {"torso", "thigh", "shin", "shoulder_half_width",
                                                               "upper_arm", "forearm"}
     assert all(getattr(moved, f) == getattr(base, f) for f in same)
+
+
+def test_the_value_is_where_the_fill_levels_off_not_its_peak():
+    grid = np.linspace(-0.08, 0.08, 9)
+    # A hull that holds the body: the fill rises while the legs move into its volume, then creeps on through the
+    # phantom volume around them (the shape measured on the tall body, through vhcap process: truth -0.059).
+    tall = np.array([0.9782, 0.9755, 0.9652, 0.9433, 0.9107, 0.8661, 0.8181, 0.7707, 0.7319])
+    value = _plateau_start(grid, tall, 0.0, 0.1)
+    assert value == pytest.approx(-0.052, abs=0.001)  # 90 % of the rise: between -0.04 and -0.06
+    assert _plateau_start(grid, tall[::-1], 0.0, 0.1) == pytest.approx(0.052, abs=0.001)  # mirrored, mirrored
+    # A clear interior peak: the value lies on the rise just before it, never beyond it.
+    peaked = 1.0 - (grid - 0.03) ** 2
+    assert 0.015 < _plateau_start(grid, peaked, 0.0, 0.1) <= 0.03
+    # A fill still rising at the search's edge tells nothing about where it would level off.
+    assert _plateau_start(grid, grid.copy(), 0.0, 0.1) is None
+    # From a start between candidates (a share), the walk begins there.
+    shares = np.linspace(0.44, 0.56, 7)
+    assert 0.51 < _plateau_start(shares, 1.0 - (shares - 0.53) ** 2, 0.505, 0.1) <= 0.53

@@ -19,11 +19,16 @@ candidate bodies and keeps, one dimension after another, the candidate whose ben
 
 The score of a candidate is the mean, over the sampled frames and the limbs of its group (legs or arms), of the
 fraction of the limb's volume samples inside the hull (:attr:`vhcap.fitter.fit.FitResult.filled`), counted only in the
-frames where the first fit found that limb bent: a straight limb scores alike for every split. Each dimension's best
-value comes from a parabola through the best candidate and its neighbours. Its uncertainty is the standard deviation
-of that best value over bootstrap resamples of the frames, with a quarter voxel added in quadrature for the hull's own
-error. A dimension the motion does not show (a flat score, a best at the search's edge, or an uncertainty over the
-search's step) keeps the init pose's value, and the log says why.
+frames where the first fit found that limb bent: a straight limb scores alike for every split. A visual hull holds the
+body and more (the phantom volume the cameras cannot carve away), so the fill is one-sided: it rises while a candidate
+moves the limb into the body's volume, then levels off and creeps on through the phantom volume around it, and its
+peak lies beyond the truth (on the tall body through ``vhcap process``: the truth at -5.9 cm, the fill still rising
+at the search's edge, -8 cm). Each dimension's value is therefore where the rise levels off: walking from the init
+pose's value towards the best candidate, the first point within :attr:`RefineParams.plateau` of the way from the init
+value's fill to the best (``plateau`` 0: the parabola's peak through the best candidate and its neighbours, as before).
+Its uncertainty is the standard deviation of that value over bootstrap resamples of the frames, with a quarter voxel
+added in quadrature for the hull's own error. A dimension the motion does not show (a flat score, a fill still rising
+at the search's edge, or an uncertainty over the search's step) keeps the init pose's value, and the log says why.
 """
 
 from __future__ import annotations
@@ -79,6 +84,12 @@ class RefineParams:
     #: of 4-6 cm gained 0.010 (a short-legged body), 0.042 (the tall one) and 0.09 (exact occupancy). A threshold
     #: between them, chosen on those five takes: read it as such.
     min_gain: float = 0.008
+    #: The value is where the fill's rise levels off: the first point, walking from the init pose's value towards
+    #: the best candidate, within this fraction of the way from the init value's fill to the best. A visual hull
+    #: holds the body, so a limb's samples fill it more as the limb moves into the body's volume, and then hardly
+    #: change while it moves on through the hull's phantom volume around it: the fill's peak lies beyond the
+    #: truth (see the module docstring). 0: the parabola's peak through the best candidate.
+    plateau: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -153,6 +164,39 @@ def _peak(grid_values: npt.NDArray[np.float64], scores: npt.NDArray[np.float64])
     return float(grid_values[k] + np.clip(offset, -0.5, 0.5) * step)
 
 
+def _plateau_start(grid_values: npt.NDArray[np.float64], scores: npt.NDArray[np.float64], current: float,
+                   fraction: float) -> float | None:
+    """Where the score, walked from ``current`` towards its best candidate, first comes within ``fraction`` of the
+    way from the current value's score to the best (linear between candidates); None when only the best candidate
+    itself gets there at the search's edge (no plateau seen inside the search)."""
+    k = int(np.argmax(scores))
+    s_cur = float(np.interp(current, grid_values, scores))
+    threshold = scores[k] - fraction * (scores[k] - s_cur)
+    step = 1 if grid_values[k] > current else -1
+    i = int(np.searchsorted(grid_values, current, side="right" if step > 0 else "left")) - (0 if step > 0 else 1)
+    prev_v, prev_s = current, s_cur
+    while 0 <= i < len(grid_values):
+        if scores[i] >= threshold:
+            if i in (0, len(grid_values) - 1) and fraction > 0:
+                return None  # reached only at the search's edge: the rise may go on beyond it
+            t = (threshold - prev_s) / (scores[i] - prev_s) if scores[i] > prev_s else 1.0
+            return float(prev_v + np.clip(t, 0.0, 1.0) * (grid_values[i] - prev_v))
+        prev_v, prev_s = float(grid_values[i]), float(scores[i])
+        i += step
+    return None
+
+
+def _estimate(grid_values: npt.NDArray[np.float64], scores: npt.NDArray[np.float64], start: float,
+              params: RefineParams) -> float | None:
+    """A quantity's value from its candidates' scores: where the fill's rise from ``start`` levels off
+    (:func:`_plateau_start`, with ``params.plateau``), or with ``plateau`` 0 the parabola's peak (None at the
+    search's edge)."""
+    if params.plateau > 0:
+        return _plateau_start(grid_values, scores, start, params.plateau)
+    k = int(np.argmax(scores))
+    return None if k in (0, len(scores) - 1) else _peak(grid_values, scores)
+
+
 def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.NDArray[np.bool_] | None],
                 features3d: npt.ArrayLike, confidence3d: npt.ArrayLike, *, init_frames: int, fps: float,
                 fit_params: FitParams | None = None, params: RefineParams | None = None,
@@ -192,7 +236,7 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
     fixed = set(fixed)
     values: dict[str, float] = {}
     plan = [q for r in range(params.rounds) for q in _SEARCH if r == 0 or q[0] in _SECOND_ROUND]
-    per_frame: dict[str, tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = {}
+    per_frame: dict[str, tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]] = {}
     gains: dict[str, float] = {}
     total = sum(len(g) for _, _, g in plan)
     done = 0
@@ -227,6 +271,8 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
         counts = mask.sum(axis=1).astype(np.float64)
         scores = frame_scores.sum(axis=1) / counts.sum()
         k = int(np.argmax(scores))
+        log.debug("body refined from the motion: %s candidates %s fill %s", name,
+                  " ".join(f"{v:+.3f}" for v in values_grid), " ".join(f"{s:.4f}" for s in scores))
         if name not in gains:  # leaving the init pose's value must pay: the gate, in the first round only
             current = _current(body, name)
             on_grid = np.flatnonzero(np.isclose(values_grid, current, rtol=0.0, atol=1e-9))
@@ -242,28 +288,31 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
                 quantities[name] = (current, float("nan"), f"no clear gain ({gains[name]:+.3f} of the samples at "
                                     f"{values_grid[k]:+.3f}); kept the init pose's value")
                 continue
-        if k in (0, len(values_grid) - 1):
-            # The best candidate at the search's edge: the hull does not tell this dimension (a visual hull
-            # fattened between the arms and the torso, say), so the init pose's value stays.
+        start = _current(body, name)  # the rise is walked from the init pose's value in every round
+        best = _estimate(values_grid, scores, start, params)
+        if best is None:
+            # The hull does not tell this dimension within the search (a visual hull fattened between the arms and
+            # the torso, say, or a fill that still rises at the search's edge), so the init pose's value stays.
             values.pop(name, None)
             per_frame.pop(name, None)
             quantities[name] = (float(values_grid[k]), float("nan"),
-                                f"the best fill lies at the search's edge ({values_grid[k]:+.3f}); kept the init "
+                                f"the fill still rises at the search's edge ({values_grid[k]:+.3f}); kept the init "
                                 "pose's value")
             continue
-        best = _peak(values_grid, scores)
         values[name] = best
-        per_frame[name] = (frame_scores, counts)
+        per_frame[name] = (frame_scores, counts, start)
         quantities[name] = (best, float("nan"), "")
     if progress is not None:
         progress(total, total)
     rng = np.random.default_rng(params.seed)
-    for name, (frame_scores, counts) in list(per_frame.items()):
+    for name, (frame_scores, counts, start) in list(per_frame.items()):
         values_grid = next(g for n, _, g in _SEARCH if n == name)
         picks = []
         for _ in range(params.bootstrap):
             idx = rng.integers(0, len(counts), len(counts))
-            picks.append(_peak(values_grid, frame_scores[:, idx].sum(axis=1) / max(counts[idx].sum(), 1.0)))
+            resampled = frame_scores[:, idx].sum(axis=1) / max(counts[idx].sum(), 1.0)
+            pick = _estimate(values_grid, resampled, start, params)
+            picks.append(float(values_grid[int(np.argmax(resampled))]) if pick is None else pick)
         sd = float(np.std(picks))
         step = float(values_grid[1] - values_grid[0])
         if sd > step:
