@@ -136,7 +136,7 @@ def test_refinement_keeps_what_the_user_fixed_and_what_the_motion_does_not_show(
     shape, grid, occupancies, features, poses, n_init = _stepping("short")
     body = estimate_body_report(features[:n_init], occupancies[:n_init], grid).body
     conf = np.ones(features.shape[:2])
-    params = RefineParams(frames=12, rounds=1, min_gain=0.0)
+    params = RefineParams(frames=12, rounds=1, min_gain=0.0, min_gain_shoulders=0.0)
     fixed = refine_body(body, grid, lambda f: occupancies[f], features, conf, init_frames=n_init, fps=10.0,
                         params=params, fixed=["torso", "thigh", "shin", "upper_arm"])
     assert (fixed.body.torso, fixed.body.thigh, fixed.body.upper_arm) == (body.torso, body.thigh, body.upper_arm)

@@ -84,6 +84,13 @@ class RefineParams:
     #: of 4-6 cm gained 0.010 (a short-legged body), 0.042 (the tall one) and 0.09 (exact occupancy). A threshold
     #: between them, chosen on those five takes: read it as such.
     min_gain: float = 0.008
+    #: The same gate for the shoulders' width. An arm raised and bent (a wave) swings about the shoulder joint, and
+    #: thin arms seen against the background by every camera leave little phantom volume about them, so the fill is
+    #: near 1 for every candidate and a real error gains less: measured through vhcap process, shoulders 4.0 cm too
+    #: narrow (the broad body) gained 0.0036 and 2.7 cm too wide (the child) 0.0056, where the bodies whose
+    #: shoulders the ratio put within 1.5 cm gained 0.000-0.0011, and a take that only steps 0.000. (The arms' split
+    #: keeps ``min_gain``: arms hanging at the sides of a stepping body gained 0.006 for a split 3 cm off.)
+    min_gain_shoulders: float = 0.003
     #: The value is where the fill's rise levels off: the first point, walking from the init pose's value towards
     #: the best candidate, within this fraction of the way from the init value's fill to the best. A visual hull
     #: holds the body, so a limb's samples fill it more as the limb moves into the body's volume, and then hardly
@@ -284,7 +291,8 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
                                      states=[states[i] for i in rows])
                 current_score = float(np.where(mask, filled[:, list(limbs)], 0.0).sum() / counts.sum())
             gains[name] = float(scores[k]) - current_score
-            if gains[name] < params.min_gain:
+            gate = params.min_gain_shoulders if name == "shoulder_half_width" else params.min_gain
+            if gains[name] < gate:
                 quantities[name] = (current, float("nan"), f"no clear gain ({gains[name]:+.3f} of the samples at "
                                     f"{values_grid[k]:+.3f}); kept the init pose's value")
                 continue
