@@ -59,6 +59,8 @@ _SEARCH = (
 #: The quantities searched again in the second round (the legs' two interact: a lower pelvis and a longer thigh both
 #: move the knee down).
 _SECOND_ROUND = ("pelvis_shift", "leg_share")
+#: The quantities scored only on frames where the limb clearly bends (:attr:`RefineParams.clear_bend`).
+_CLEAR_BEND = ("arm_share",)
 #: Which body fields each refined quantity moves (a user-fixed field keeps its quantity out of the search).
 MOVES = {
     "pelvis_shift": ("torso", "thigh", "shin"),
@@ -88,9 +90,16 @@ class RefineParams:
     #: thin arms seen against the background by every camera leave little phantom volume about them, so the fill is
     #: near 1 for every candidate and a real error gains less: measured through vhcap process, shoulders 4.0 cm too
     #: narrow (the broad body) gained 0.0036 and 2.7 cm too wide (the child) 0.0056, where the bodies whose
-    #: shoulders the ratio put within 1.5 cm gained 0.000-0.0011, and a take that only steps 0.000. (The arms' split
-    #: keeps ``min_gain``: arms hanging at the sides of a stepping body gained 0.006 for a split 3 cm off.)
+    #: shoulders the ratio put within 1.5 cm gained 0.000-0.0011, and a take that only steps 0.000.
     min_gain_shoulders: float = 0.003
+    #: The arms' split is scored only on frames where the arm clearly bends: its wrist nearer the shoulder than this
+    #: fraction of the arm's length (an elbow bent by 50 degrees or more). A slightly bent arm hanging at the
+    #: body's side puts its elbow barely off the shoulder-wrist line and in the hull's phantom volume by the torso,
+    #: whichever split is tried: on a stepping take such arms moved the split 3 cm the wrong way.
+    clear_bend: float = 0.9
+    #: On those frames the arms' split moves on the shoulders' smaller gain: measured through vhcap process, splits
+    #: 2.0 cm (the studio body) and 2.8 cm (the heavy one) off gained 0.004 and 0.003 on the wave's bent arms.
+    min_gain_split: float = 0.003
     #: The value is where the fill's rise levels off: the first point, walking from the init pose's value towards
     #: the best candidate, within this fraction of the way from the init value's fill to the best. A visual hull
     #: holds the body, so a limb's samples fill it more as the limb moves into the body's volume, and then hardly
@@ -123,19 +132,24 @@ def _apply(base: BodyDims, values: dict[str, float]) -> BodyDims:
         upper_arm=v["arm_share"] * arm, forearm=(1.0 - v["arm_share"]) * arm)
 
 
+#: Each limb's root and end joints (vhcap.JOINT_NAMES indices), in LIMB_NAMES order: shoulders to wrists, hips to
+#: ankles.
+_LIMB_ROOTS, _LIMB_ENDS = (3, 6, 9, 12), (5, 8, 11, 14)
 _STATE = ("torso_angles", "theta", "was_bent", "limb_dir", "limb_bend", "previous")
 
 
 def _fill(body: BodyDims, grid: VoxelGrid, params: FitParams, hulls, features, confidence, *,
           states: list[dict] | None = None, keep_states: bool = False
-          ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], list[dict]]:
+          ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], list[dict], npt.NDArray[np.float64]]:
     """Per frame and limb: the fraction of volume samples in the hull, and whether the limb is bent. Frames are
     fitted in sequence; with ``states`` each starts from the fitter's state that the sequence had before it (so a
     candidate body meets every frame as the whole fit would, with its torso turned and its limbs' last twist),
-    and ``keep_states`` returns those states."""
+    and ``keep_states`` returns those states; last, each limb's reach (root to end over its full length)."""
     fitter = Fitter(body, grid, params)
     filled = np.zeros((len(hulls), 4))
     bent = np.zeros((len(hulls), 4), bool)
+    reach = np.ones((len(hulls), 4))
+    full = np.array([body.arm, body.arm, body.leg, body.leg])
     kept: list[dict] = []
     for i, (occ, feats, conf) in enumerate(zip(hulls, features, confidence)):
         if states is not None:
@@ -146,7 +160,8 @@ def _fill(body: BodyDims, grid: VoxelGrid, params: FitParams, hulls, features, c
                          for name in _STATE})
         r = fitter.fit_frame(occ, feats, conf)
         filled[i], bent[i] = r.filled, r.bent
-    return filled, bent, kept
+        reach[i] = np.linalg.norm(r.joints[list(_LIMB_ENDS)] - r.joints[list(_LIMB_ROOTS)], axis=1) / full
+    return filled, bent, kept, reach
 
 
 def _current(body: BodyDims, name: str) -> float:
@@ -236,7 +251,7 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
                                      straighten_ratio=1.0)
     sub_feats, sub_conf = feats[chosen], conf[chosen]
 
-    _, bent0, states = _fill(body, grid, fit_params, hulls, sub_feats, sub_conf, keep_states=True)
+    _, bent0, states, reach0 = _fill(body, grid, fit_params, hulls, sub_feats, sub_conf, keep_states=True)
     # Candidates are fitted on the frames where their limbs bend, each from the first pass's state before it, and
     # without the motion filter, which would smooth across the gaps.
     candidate_params = dataclasses.replace(fit_params, filter=dataclasses.replace(fit_params.filter, enabled=False))
@@ -252,6 +267,8 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
             done += len(values_grid)
             continue
         mask = bent0[:, list(limbs)]
+        if name in _CLEAR_BEND:  # told only where the chain clearly bends (see RefineParams.clear_bend)
+            mask = mask & (reach0[:, list(limbs)] < params.clear_bend)
         rows = np.flatnonzero(mask.any(axis=1))
         if len(rows) > params.eval_frames:  # spread over the motion
             rows = rows[np.unique(np.linspace(0, len(rows) - 1, params.eval_frames).round().astype(int))]
@@ -268,9 +285,9 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
         mask = mask[rows]
         frame_scores = np.zeros((len(values_grid), len(rows)))  # per candidate: sum of fills over bent limbs
         for c, v in enumerate(values_grid):
-            filled, _, _ = _fill(_apply(body, {**values, name: float(v)}), grid, candidate_params,
-                                 [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
-                                 states=[states[i] for i in rows])
+            filled, *_ = _fill(_apply(body, {**values, name: float(v)}), grid, candidate_params,
+                               [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
+                               states=[states[i] for i in rows])
             frame_scores[c] = np.where(mask, filled[:, list(limbs)], 0.0).sum(axis=1)
             done += 1
             if progress is not None:
@@ -286,12 +303,13 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
             if on_grid.size:  # already fitted as a candidate
                 current_score = float(scores[on_grid[0]])
             else:
-                filled, _, _ = _fill(_apply(body, {**values, name: current}), grid, candidate_params,
-                                     [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
-                                     states=[states[i] for i in rows])
+                filled, *_ = _fill(_apply(body, {**values, name: current}), grid, candidate_params,
+                                   [hulls[i] for i in rows], sub_feats[rows], sub_conf[rows],
+                                   states=[states[i] for i in rows])
                 current_score = float(np.where(mask, filled[:, list(limbs)], 0.0).sum() / counts.sum())
             gains[name] = float(scores[k]) - current_score
-            gate = params.min_gain_shoulders if name == "shoulder_half_width" else params.min_gain
+            gate = {"shoulder_half_width": params.min_gain_shoulders,
+                    "arm_share": params.min_gain_split}.get(name, params.min_gain)
             if gains[name] < gate:
                 quantities[name] = (current, float("nan"), f"no clear gain ({gains[name]:+.3f} of the samples at "
                                     f"{values_grid[k]:+.3f}); kept the init pose's value")
