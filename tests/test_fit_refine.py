@@ -98,7 +98,7 @@ def _estimated_and_refined(name):
 
 
 #: The hip height and the leg after the refinement, on the stepping bodies (measured, cm: short -1.2 / +0.2 (the
-#: init pose's own, no clear gain), tall -1.4 / +0.2, child +0.6 / +1.6, long_torso +0.9 / +2.3; the init pose's
+#: init pose's own, no clear gain), tall -1.6 / +0.0, child +0.6 / +1.7, long_torso +0.9 / +2.3; the init pose's
 #: ratios had missed tall by -5.4 / -3.7, child by +4.3 / +5.3, long_torso by +4.3 / +5.7). The exact occupancy's
 #: fill peaks where the truth is, so the value where its rise levels off lies up to 1.4 cm short of it (the fill's
 #: peak: tall +0.3 / +1.9, child -0.7 / +0.3, long_torso -0.2 / +1.2); on real hulls the peak lies beyond the truth.

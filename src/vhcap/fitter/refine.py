@@ -59,8 +59,9 @@ _SEARCH = (
 #: The quantities searched again in the second round (the legs' two interact: a lower pelvis and a longer thigh both
 #: move the knee down).
 _SECOND_ROUND = ("pelvis_shift", "leg_share")
-#: The quantities scored only on frames where the limb clearly bends (:attr:`RefineParams.clear_bend`).
-_CLEAR_BEND = ("arm_share",)
+#: The quantities scored only on frames where the limb clearly bends (:attr:`RefineParams.clear_bend`); the widths
+#: are told by any bend.
+_CLEAR_BEND = ("arm_share", "pelvis_shift", "leg_share")
 #: Which body fields each refined quantity moves (a user-fixed field keeps its quantity out of the search).
 MOVES = {
     "pelvis_shift": ("torso", "thigh", "shin"),
@@ -92,10 +93,11 @@ class RefineParams:
     #: narrow (the broad body) gained 0.0036 and 2.7 cm too wide (the child) 0.0056, where the bodies whose
     #: shoulders the ratio put within 1.5 cm gained 0.000-0.0011, and a take that only steps 0.000.
     min_gain_shoulders: float = 0.003
-    #: The arms' split is scored only on frames where the arm clearly bends: its wrist nearer the shoulder than this
-    #: fraction of the arm's length (an elbow bent by 50 degrees or more). A slightly bent arm hanging at the
-    #: body's side puts its elbow barely off the shoulder-wrist line and in the hull's phantom volume by the torso,
-    #: whichever split is tried: on a stepping take such arms moved the split 3 cm the wrong way.
+    #: The pelvis and the splits are scored only on frames where the limb clearly bends: its end nearer its root than
+    #: this fraction of its length (a knee or elbow bent by 50 degrees or more). A slightly bent limb puts its
+    #: middle joint barely off the root-end line and inside the hull's phantom volume (the knee's filled concavity,
+    #: the gap between a hanging arm and the torso), whichever body is tried: on a stepping take such arms moved the
+    #: split 3 cm the wrong way, and such legs the studio body's pelvis 4.4 cm (MPJPE 2.95 cm; 2.12 without them).
     clear_bend: float = 0.9
     #: On those frames the arms' split moves on the shoulders' smaller gain: measured through vhcap process, splits
     #: 2.0 cm (the studio body) and 2.8 cm (the heavy one) off gained 0.004 and 0.003 on the wave's bent arms.
