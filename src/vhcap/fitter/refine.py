@@ -17,15 +17,17 @@ candidate bodies and keeps, one dimension after another, the candidate whose ben
   arms fix the shoulder-to-wrist span);
 - ``arm_share``: the upper arm's share of the arm.
 
-The score of a candidate is the mean, over the sampled frames and the limbs of its group (legs or arms), of the
-fraction of the limb's volume samples inside the hull (:attr:`vhcap.fitter.fit.FitResult.filled`), counted only in the
-frames where the first fit found that limb bent: a straight limb scores alike for every split. A visual hull holds the
-body and more (the phantom volume the cameras cannot carve away), so the fill is one-sided: it rises while a candidate
-moves the limb into the body's volume, then levels off and creeps on through the phantom volume around it, and its
-peak lies beyond the truth (on the tall body through ``vhcap process``: the truth at -5.9 cm, the fill still rising
-at the search's edge, -8 cm). Each dimension's value is therefore where the rise levels off: walking from the init
-pose's value towards the best candidate, the first point within :attr:`RefineParams.plateau` of the way from the init
-value's fill to the best (``plateau`` 0: the parabola's peak through the best candidate and its neighbours, as before).
+The score of a candidate is the mean, over the sampled frames and the limbs of its group (legs or arms), of the fraction
+of the limb's volume samples inside the hull (:attr:`vhcap.fitter.fit.FitResult.filled`), counted only in the frames
+where the first fit found that limb bent: a straight limb scores alike for every split (and for the pelvis and the
+splits, clearly bent: :attr:`RefineParams.clear_bend`, since a slight bend hides in the hull's phantom volume). A visual
+hull holds the body and more (the phantom volume the cameras cannot carve away), so the fill is one-sided: it rises
+while a candidate moves the limb into the body's volume, then levels off and creeps on through the phantom volume around
+it, and its peak lies beyond the truth (on the tall body through ``vhcap process``: the truth at -5.9 cm, the fill still
+rising at the search's edge, -8 cm). Each dimension's value is therefore where the rise levels off: walking from the
+init pose's value towards the best candidate, the first point within :attr:`RefineParams.plateau` of the way from the
+init value's fill to the best (``plateau`` 0: the parabola's peak through the best candidate and its neighbours, as
+before).
 Its uncertainty is the standard deviation of that value over bootstrap resamples of the frames, with a quarter voxel
 added in quadrature for the hull's own error. A dimension the motion does not show (a flat score, a fill still rising
 at the search's edge, or an uncertainty over the search's step) keeps the init pose's value, and the log says why.
