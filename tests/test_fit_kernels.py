@@ -14,6 +14,8 @@ from vhcap.fitter.layer2 import (
     SEARCH_LOCAL,
     SEARCH_NONE,
     Layer2Params,
+    chain_count,
+    chain_counts,
     fit_limbs,
     sample_cylinders,
     twist_of,
@@ -285,3 +287,59 @@ def test_torso_counts_match_the_slow_reference():
         on_a_face = voxel_margin(GRID, points) <= MARGIN
         assert on_a_face.mean() < 0.02
         assert abs(out[k] - occupancy_at(GRID, occ, points).sum()) <= on_a_face.sum()
+
+
+def test_chain_counts_are_chain_count_per_end():
+    rng = np.random.default_rng(3)
+    occ = rng.uniform(size=GRID.shape) < 0.5
+    samples = sample_cylinders(64, (0.05, 0.04))
+    root, direction = np.array([0.1, 0.0, 1.2]), _unit(np.array([0.1, -0.2, -1.0]))
+    bend = _unit(np.cross(direction, [1.0, 0.0, 0.0]))
+    ends = root + np.outer([0.80, 0.78, 0.75], direction)
+    capsule = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.4]), 0.12)
+    got = chain_counts(occ, GRID, root, ends, (0.43, 0.42), bend, samples, capsule)
+    want = [chain_count(occ, GRID, root, end, (0.43, 0.42), bend, samples, capsule) for end in ends]
+    assert list(got) == want and max(want) > 0
+
+
+def _bent_leg(bend_deg: float, grid: VoxelGrid, body: BodyDims):
+    """Hip, knee and ankle of a left leg bent forward (-y) by ``bend_deg`` in its sagittal plane, the shin vertical
+    below the knee's line, and the hull of its two cylinders."""
+    a, b = body.thigh, body.shin
+    hip = np.array([body.hip_half_width, 0.0, 0.93])
+    half = math.radians(bend_deg) / 2
+    knee = hip + a * np.array([0.0, -math.sin(half), -math.cos(half)])
+    ankle = knee + b * np.array([0.0, math.sin(half), -math.cos(half)])
+    occ = cylinder_occupancy(grid, [(hip, knee)], body.thigh_radius) | cylinder_occupancy(
+        grid, [(knee, ankle)], body.shin_radius)
+    return hip, knee, ankle, occ
+
+
+@pytest.mark.parametrize("bend_deg", [20.0, 25.0])
+def test_a_leg_whose_target_lies_beyond_reach_bends_where_the_hull_bends(bend_deg):
+    """A knee bent by 20-25 degrees puts the ankle only 1.5-2.5 % nearer the hip; with the foot feature 3 cm too far
+    the target lies beyond the leg's reach and the cosine law makes the chain straight, its knee 8-10 cm behind the
+    true one. Tried bent with the ankle pulled in, the knee goes back where the hull bends; a straight leg stays."""
+    from vhcap.fitter.fit import Fitter
+
+    grid = VoxelGrid(lower=np.array([-0.4, -0.6, -0.1]), upper=np.array([0.6, 0.4, 1.1]), shape=(32, 32, 38))
+    body = BodyDims()
+    fitter = Fitter(body, grid)
+    for bend, moves in ((bend_deg, True), (0.0, False)):
+        hip, knee, ankle, occ = _bent_leg(bend, grid, body)
+        target = hip + (np.linalg.norm(ankle - hip) + 0.03) * _unit(ankle - hip)
+        roots = np.stack([hip] * 4)
+        limbs = fit_limbs(occ, grid, roots=roots, parts=np.stack([target] * 4), side_ref=np.tile([1.0, 0, 0], (4, 1)),
+                          part_offsets=np.zeros((4, 2)), lengths=fitter.lengths, rest_dir=REST_DIR,
+                          rest_bend=REST_BEND, theta_prev=np.zeros(4), search=np.full(4, SEARCH_LOCAL, np.int8),
+                          was_bent=np.zeros(4, bool), samples=fitter.samples, params=Layer2Params(),
+                          torso=(np.zeros(3), np.zeros(3), 0.0))
+        straight_error = np.linalg.norm(limbs.middle[2] - knee)
+        got = fitter._bend_reached_legs(limbs, occ, roots, (np.zeros(3), np.zeros(3), 0.0), np.eye(3))
+        error = np.linalg.norm(got.middle[2] - knee)
+        if moves:
+            assert straight_error > 0.06, f"the case must start straight and wrong ({straight_error * 100:.1f} cm)"
+            assert error < 0.03, f"knee {error * 100:.1f} cm off (straight: {straight_error * 100:.1f} cm)"
+            assert np.linalg.norm(got.middle[2] - got.end[2]) == pytest.approx(body.shin)
+        else:
+            np.testing.assert_allclose(got.middle[2], limbs.middle[2])

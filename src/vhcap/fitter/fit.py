@@ -41,6 +41,7 @@ from vhcap.fitter.layer2 import (
     Layer2Params,
     LimbResult,
     chain_count,
+    chain_counts,
     fit_limbs,
     sample_cylinders,
     twist_of,
@@ -99,6 +100,15 @@ class FitParams:
     #: straight when that fills more of its samples: a hip a few centimetres low otherwise bends a straight standing
     #: leg's knee by 10 cm (d = 0.97 (a + b) puts the knee 10 cm off the line). 1: never.
     straighten_ratio: float = 0.9
+    #: A leg whose target lies at or beyond its reach (the layer-1 length at least ``reach_from`` of the full length)
+    #: is straight by the cosine law, whatever the hull shows. It is also tried with the ankle pulled in along the
+    #: segment to these fractions of the full length, the knee bent forward, and bent when that fills more than
+    #: ``reach_margin`` more of its samples: a knee bent by 20-25 degrees puts the ankle only 1.5-2.5 % nearer the
+    #: hip, within the foot feature's error, so the chain came out straight with the knee 10-17 cm behind the true
+    #: one (the tall body's right knee, a third of its frames). () turns it off.
+    reach_bend: tuple[float, ...] = (0.985, 0.97, 0.955)
+    reach_from: float = 0.995
+    reach_margin: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -250,6 +260,7 @@ class Fitter:
         limbs = self._unflip_knees(limbs, occupancy if have_hull else None, roots, limb_parts, side_ref,
                                    torso_capsule)
         limbs = self._straighten_legs(limbs, occupancy if have_hull else None, roots, torso_capsule)
+        limbs = self._bend_reached_legs(limbs, occupancy if have_hull else None, roots, torso_capsule, r_torso)
         segments = limbs.end - roots
         self.limb_dir = (segments / np.linalg.norm(segments, axis=1, keepdims=True)) @ r_torso
         self.limb_bend = limbs.bend @ r_torso
@@ -322,6 +333,45 @@ class Fitter:
             out["middle"][k] = roots[k] + a * direction
             out["end"][k] = roots[k] + full[k] * direction
             out["filled"][k] = straight / self.samples.shape[1]
+        return limbs if out is None else LimbResult(**out)
+
+    def _bend_reached_legs(self, limbs: LimbResult, occupancy, roots, torso_capsule, r_torso) -> LimbResult:
+        """Bend a leg that its target put at or beyond its reach, when a knee bent forward with the ankle pulled in
+        along the segment (``reach_bend``) fills clearly more of its samples than the straight chain."""
+        p = self.params
+        if not p.reach_bend or occupancy is None:
+            return limbs
+        full = self.lengths.sum(axis=1)
+        n = self.samples.shape[1]
+        out = None
+        for k in STRAIGHTEN_LIMBS:
+            d = float(limbs.length[k])
+            if d < p.reach_from * full[k]:
+                continue
+            direction = (limbs.target[k] - roots[k]) / d
+            forward = r_torso @ REST_BEND[k]  # the knee's natural bend, the person's front
+            bend = forward - (forward @ direction) * direction
+            if np.linalg.norm(bend) < 1e-6:
+                continue
+            bend = bend / np.linalg.norm(bend)
+            a, b = self.lengths[k]
+            fractions = np.asarray(p.reach_bend, np.float64)
+            counts = chain_counts(occupancy, self.grid, roots[k], roots[k] + np.outer(fractions * full[k], direction),
+                                  (a, b), bend, self.samples[k], torso_capsule)
+            i = int(np.argmax(counts))
+            if counts[i] <= limbs.filled[k] * n + p.reach_margin * n:
+                continue
+            best, best_f = float(counts[i]), float(fractions[i])
+            if out is None:
+                out = {f.name: getattr(limbs, f.name).copy() for f in dataclasses.fields(LimbResult)}
+            reach = best_f * full[k]
+            cos_alpha = float(np.clip((a * a + reach * reach - b * b) / (2.0 * a * reach), -1.0, 1.0))
+            out["middle"][k] = roots[k] + a * (cos_alpha * direction + math.sqrt(1.0 - cos_alpha ** 2) * bend)
+            out["end"][k] = roots[k] + reach * direction
+            out["bend"][k] = bend
+            out["hinge"][k] = np.cross(direction, bend)
+            out["filled"][k] = best / n
+            out["theta"][k] = float(twist_of(bend[None], direction[None], REST_DIR[k], REST_BEND[k])[0])
         return limbs if out is None else LimbResult(**out)
 
     def _knee_yaw_error(self, limbs: LimbResult, yaw: float) -> float:

@@ -149,6 +149,24 @@ def chain_count(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, root, end, le
                       float(torso[2])))
 
 
+def chain_counts(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, root, ends, lengths: tuple[float, float], bend,
+                 samples: npt.NDArray[np.float64],
+                 torso: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]) -> npt.NDArray[np.int64]:
+    """:func:`chain_count` for several ends ``ends`` (K, 3) of one limb, all bent towards ``bend`` (perpendicular to
+    every segment, which must share a direction) at twist 0, in one call."""
+    occ = np.ascontiguousarray(grid.check_occupancy(occupancy, "layer 2: occupancy")).view(np.uint8)
+    ends = np.ascontiguousarray(ends, np.float64).reshape(-1, 3)
+    root, bend = (np.ascontiguousarray(v, np.float64) for v in (root, bend))
+    seg = ends[0] - root
+    e1 = np.cross(seg / max(float(np.linalg.norm(seg)), 1e-12), bend)
+    samples = np.ascontiguousarray(samples, np.float64)
+    ta, tb = (np.ascontiguousarray(v, np.float64) for v in torso[:2])
+    out = np.empty(len(ends), np.int64)
+    _counts_kernel(occ, grid.lower, 1.0 / grid.voxel_size, root, ends, float(lengths[0]), float(lengths[1]), bend, e1,
+                   samples, ta, tb, float(torso[2]), out)
+    return out
+
+
 def twist_of(bend: npt.NDArray[np.float64], segment: npt.NDArray[np.float64], rest_dir: npt.NDArray[np.float64],
              rest_bend: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """The twist theta (L,) radians of bend directions ``bend`` (L, 3) about layer-1 segments ``segment`` (L, 3, any
@@ -248,6 +266,13 @@ def _count(occ, lo, inv, root, end, a, b, e0, e1, theta, samples, ta, tb, tr):
         if _occupied(occ, lo, inv, x, y, z):
             n += 1
     return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _counts_kernel(occ, lo, inv, root, ends, a, b, e0, e1, samples, ta, tb, tr, out):
+    """_count at twist 0 for each end of ``ends`` (K, 3)."""
+    for i in range(ends.shape[0]):
+        out[i] = _count(occ, lo, inv, root, ends[i], a, b, e0, e1, 0.0, samples, ta, tb, tr)
 
 
 @numba.njit(cache=True, nogil=True)
