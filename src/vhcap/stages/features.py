@@ -149,8 +149,12 @@ class FeatureParams:
     #: 1: studio mix 5.97 -> 3.79 cm, white shirt on skin I 8.08 -> 5.18, charcoal on navy 9.32 -> 8.17, CMU 131_01
     #: walking 8.92 -> 8.73, jumping jacks 6.74 -> 5.03 (its left foot's p95 8.1 -> 10.4: the feet turn as they jump).
     foot_axis_follow: float = 0.25
-    #: A blob is elongated enough to give an axis when the ratio of its standard deviations exceeds this.
-    min_elongation: float = 1.35
+    #: A blob is elongated enough to give an axis when the ratio of its standard deviations exceeds this. Each
+    #: view's axis plane is weighted by its elongation less 1, so a rounder blob already counts for less; at 1.35 a
+    #: hand whose blob hovered about the gate in one view had its 3D axis, and its centre 2.5 cm along it, switch
+    #: between three states frame by frame in a still init pose (the studio's left hand: 0, 3.4 and 3.9 cm off).
+    #: 1 (no gate), own masks: studio median 1.48 -> 1.33 cm (hands 0.87 -> 0.74), 12 of 14 labelled looks better.
+    min_elongation: float = 1.0
     #: Hand the views the projections of the 3D predictions as the parts' identities (which tracker keeps a shared
     #: blob, swapped feet or hands, which free blob a lost part takes), in place of the left/right side rules.
     identity_from_3d: bool = True
