@@ -86,9 +86,12 @@ class RefineParams:
     #: A quantity moves only when its best candidate fills the bent limbs' samples better than the init pose's value
     #: by this fraction. A visual hull's phantom volume and the features' bias shift a flat score's peak by a few
     #: centimetres: measured on the studio body through vhcap process, +3.2 cm for a gain of 0.006, where real errors
-    #: of 4-6 cm gained 0.010 (a short-legged body), 0.042 (the tall one) and 0.09 (exact occupancy). A threshold
-    #: between them, chosen on those five takes: read it as such.
-    min_gain: float = 0.008
+    #: of 4-6 cm gained 0.010 (a short-legged body, 2026-12-18), 0.042 (the tall one) and 0.09 (exact occupancy).
+    #: Since the clear-bend scoring (session 11, 320x240): wrong moves of the studio body's pelvis gained 0.002-0.008
+    #: (mix and step takes), the real corrections 0.029-0.082 (tall, child, long_torso, mix and step); 0.008 let the
+    #: step take's 0.008 through (2.7 cm the wrong way). A threshold between them, chosen on those takes: read it as
+    #: such.
+    min_gain: float = 0.012
     #: The same gate for the shoulders' width. An arm raised and bent (a wave) swings about the shoulder joint, and
     #: thin arms seen against the background by every camera leave little phantom volume about them, so the fill is
     #: near 1 for every candidate and a real error gains less: measured through vhcap process, shoulders 4.0 cm too
