@@ -179,3 +179,36 @@ def test_the_value_is_where_the_fill_levels_off_not_its_peak():
     # From a start between candidates (a share), the walk begins there.
     shares = np.linspace(0.44, 0.56, 7)
     assert 0.51 < _plateau_start(shares, 1.0 - (shares - 0.53) ** 2, 0.505, 0.1) <= 0.53
+
+
+def test_the_hulls_skew_of_the_torsos_yaw_is_measured_against_the_hands_line_and_turned_back():
+    """In the init pose the line between the hands is the shoulders' (arms horizontal). The exact occupancy has no
+    skew, so the fitted yaw matches that line; turn only the hands' line by 10 degrees and the skew reads -10. A fit
+    with an offset turns the body by it, and its search keeps running in the hull's yaw."""
+    from vhcap.fitter.fit import measure_yaw_offset
+    from vhcap.fitter.torso import TorsoParams
+
+    _, grid, occupancies, features, _, n_init = _stepping("short")
+    body = estimate_body_report(features[:n_init], occupancies[:n_init], grid).body
+    params = FitParams(fps=10.0)
+    hulls, feats, conf = list(occupancies[:n_init]), features[:n_init], np.ones((n_init, 5))
+    assert abs(measure_yaw_offset(body, grid, params, hulls, feats, conf)) < 1.5
+    turned = feats.copy()
+    c, s = np.cos(np.radians(10.0)), np.sin(np.radians(10.0))
+    for k in (1, 2):  # the hands, about the head's vertical
+        d = turned[:, k, :2] - turned[:, 0, :2]
+        turned[:, k, :2] = turned[:, 0, :2] + d @ np.array([[c, s], [-s, c]])
+    assert measure_yaw_offset(body, grid, params, hulls, turned, conf) == pytest.approx(-10.0, abs=1.5)
+    # no hands spread (a recording that starts mid-motion): nothing to measure
+    assert measure_yaw_offset(body, grid, params, hulls, feats[:, [0, 0, 0, 3, 4]], conf) is None
+
+    def shoulder_yaw(offset):
+        fitter = Fitter(body, grid, FitParams(fps=10.0, torso=TorsoParams(yaw_offset_deg=offset)))
+        for occ, f in zip(occupancies[:n_init], features[:n_init]):
+            r = fitter.fit_frame(occ, f, np.ones(5))
+        line = r.joints[3] - r.joints[6]
+        return np.degrees(np.arctan2(line[1], line[0])), fitter.torso_angles[0]
+
+    (yaw0, state0), (yaw5, state5) = shoulder_yaw(0.0), shoulder_yaw(5.0)
+    assert yaw0 - yaw5 == pytest.approx(5.0, abs=0.5)
+    assert np.degrees(state5 - state0) == pytest.approx(0.0, abs=0.5)

@@ -216,6 +216,11 @@ class Fitter:
                                   self.body)
         else:
             angles = self.torso_angles.copy() if p.torso.fit else np.zeros(3)
+        # The search runs in the hull's own yaw, which the camera layout skews (TorsoParams.yaw_offset_deg); the
+        # body is turned back by the skew, and the state carries the search's value on.
+        offset = math.radians(p.torso.yaw_offset_deg) if p.torso.fit else 0.0
+        angles = angles.copy()
+        angles[0] -= offset
         r_torso, layer1 = self.layer1(head, angles)
         roots = np.stack([layer1[limb[1]] for limb in _LIMBS])
         limb_parts = np.stack([parts[_PART[limb[0]]] for limb in _LIMBS])
@@ -269,7 +274,8 @@ class Fitter:
             angles = angles.copy()
             angles[0] += p.torso.knee_yaw_gain * self._knee_yaw_error(limbs, angles[0])
         self.was_bent = limbs.bent & (search != SEARCH_NONE) | (self.was_bent & (search == SEARCH_NONE))
-        self.torso_angles = angles
+        self.torso_angles = angles.copy()
+        self.torso_angles[0] += offset
         rotations = self._global_rotations(r_torso, roots, limbs, left)
         world_from_bone = forward_kinematics(self.rest, local_from_global(rotations)[None], layer1["pelvis"][None])[0]
         joints = world_from_bone[JOINT_BONES, :3, 3]
@@ -434,3 +440,37 @@ def _translation(t) -> np.ndarray:
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v)
     return v / n if n > 1e-12 else v
+
+
+def measure_yaw_offset(body: BodyDims, grid: VoxelGrid, params: FitParams, hulls, features3d, confidence3d, *,
+                       min_span_fraction: float = 0.8, settle_frames: int = 24, min_frames: int = 2) -> float | None:
+    """The hull's skew of the torso's yaw (:attr:`vhcap.fitter.torso.TorsoParams.yaw_offset_deg`, degrees),
+    measured on the init pose: its frames fitted with no offset, over and over until ``settle_frames`` have been
+    fitted (the search starts facing the front and turns a degree or so a frame), then once more, the fitted yaw
+    against the yaw of the line between the hands (the arms are horizontal, so that line is the shoulders' to the
+    hands' accuracy: 1 cm over a 1.7 m span is 0.3 degrees); the median over the frames. None when fewer than
+    ``min_frames`` frames hold both hands measured and at least ``min_span_fraction`` of the arm span apart, or
+    without a hull."""
+    if not params.torso.fit:
+        return None
+    fitter = Fitter(body, grid, dataclasses.replace(params, torso=dataclasses.replace(params.torso,
+                                                                                       yaw_offset_deg=0.0)))
+    span = 2.0 * (body.shoulder_half_width + body.arm + body.hand_offset)
+    differences = []
+    n = sum(occ is not None for occ in hulls)
+    passes = 1 + (-(-settle_frames // n) if n else 0)
+    for last in [False] * (passes - 1) + [True]:
+        for occ, feats, conf in zip(hulls, features3d, confidence3d):
+            if occ is None:
+                continue
+            result = fitter.fit_frame(occ, feats, conf)
+            hands = np.asarray(feats)[[_PART["l_hand"], _PART["r_hand"]]]
+            line = hands[0] - hands[1]
+            if (not last or not np.isfinite(line).all() or min(conf[_PART["l_hand"]], conf[_PART["r_hand"]]) <= 0
+                    or np.hypot(line[0], line[1]) < min_span_fraction * span or not result.valid.any()):
+                continue
+            difference = result.torso_angles[0] - math.atan2(line[1], line[0])
+            differences.append(math.atan2(math.sin(difference), math.cos(difference)))
+    if len(differences) < min_frames:
+        return None
+    return float(math.degrees(np.median(differences)))

@@ -23,7 +23,7 @@ import numpy.typing as npt
 
 from vhcap import JOINT_NAMES, PART_NAMES
 from vhcap.fitter.body import BodyDims, BodyEstimate, detect_init_frames, estimate_body_report, write_body
-from vhcap.fitter.fit import FitParams, FitResult, Fitter
+from vhcap.fitter.fit import FitParams, FitResult, Fitter, measure_yaw_offset
 from vhcap.fitter.layer2 import LIMB_NAMES
 from vhcap.fitter.refine import RefineParams, refine_body
 from vhcap.fitter.skeleton import rest_skeleton, to_bvh
@@ -134,6 +134,7 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
         estimate, init_frames = init_body_of(recording, grid, init_frames, fixed=fixed)
         body, uncertainty, sources = estimate.body, dict(estimate.uncertainty), dict(estimate.sources)
         source = f"estimated from init frames 0..{init_frames - 1} of {recording.path}"
+        params = with_yaw_offset(params, recording, body, init_frames)
         if refine is not False:
             scratch = np.empty(grid.shape, bool)
             refined = refine_body(
@@ -149,6 +150,8 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
     else:
         source = "given"
         init_frames = init_frames or 0
+        if init_frames:
+            params = with_yaw_offset(params, recording, body, init_frames)
     fitter = Fitter(body, grid, params)
     indices = range(recording.n_frames)[frames] if frames is not None else range(recording.n_frames)
     results: list[FitResult] = []
@@ -168,6 +171,25 @@ def fit_recording(recording: Recording, *, body: BodyDims | None = None, params:
         bent=np.stack([r.bent for r in results]), torso_angles=np.stack([r.torso_angles for r in results]),
         features=np.stack([r.features for r in results]), body_uncertainty=uncertainty, body_sources=sources,
     )
+
+
+def with_yaw_offset(params: FitParams, recording: Recording, body: BodyDims, init_frames: int) -> FitParams:
+    """``params`` with the hull's skew of the torso's yaw measured on the recording's init pose
+    (:func:`vhcap.fitter.fit.measure_yaw_offset`), or unchanged where the init pose does not show it."""
+    if not params.torso.fit or params.torso.yaw_offset_deg:
+        return params  # no torso search, or an offset given
+    frames = range(min(init_frames, recording.n_frames))
+    scratch = np.empty(recording.grid.shape, bool)
+    hulls = [None if (h := recording.hull(f, out=scratch)) is None else h.copy() for f in frames]
+    offset = measure_yaw_offset(body, recording.grid, params, hulls, recording["features3d"][:len(frames)],
+                                recording["confidence3d"][:len(frames)])
+    if offset is None:
+        log.info("%s: the init pose does not show the hull's skew of the torso's yaw (hands not spread); none "
+                 "applied", recording.path)
+        return params
+    log.info("%s: the hull's skew of the torso's yaw, measured on the init pose against the hands' line: %+.1f "
+             "degrees", recording.path, offset)
+    return replace(params, torso=replace(params.torso, yaw_offset_deg=offset))
 
 
 def write_joints(path: str | Path, fit: FitOutput) -> None:
