@@ -55,7 +55,7 @@ _SEARCH = (
     ("pelvis_shift", (2, 3), np.linspace(-0.08, 0.08, 9)),
     ("leg_share", (2, 3), np.linspace(0.44, 0.56, 7)),
     ("hip_half_width", (2, 3), np.linspace(-0.04, 0.04, 5)),
-    ("shoulder_half_width", (0, 1), np.linspace(-0.04, 0.04, 5)),
+    ("shoulder_half_width", (0, 1), np.linspace(-0.06, 0.06, 7)),
     ("arm_share", (0, 1), np.linspace(0.47, 0.59, 7)),
 )
 #: The quantities searched again in the second round (the legs' two interact: a lower pelvis and a longer thigh both
