@@ -53,6 +53,7 @@ class TorsoParams:
     #: tells the yaw of an upright person, but the shoulders stick out sideways and a wrong yaw puts them in the
     #: empty space in front of and behind the chest. 0 turns them off.
     shoulder_samples: int = 32
+    shoulder_radius: float = 1.0
     #: The yaw at which the hull fills the torso's samples best lies this far (degrees) from the body's: the visual
     #: hull's sections are parallelograms of the views' tangents, skewed by the camera layout, and the shoulders'
     #: balls follow the skew (the studio's side cameras look 6-10 degrees off the x axis, both the same way: the
@@ -60,7 +61,6 @@ class TorsoParams:
     #: measures it in the init pose against the line between the hands; the search keeps running in the hull's yaw
     #: and the body is turned back by it.
     yaw_offset_deg: float = 0.0
-    shoulder_radius: float = 1.0
 
 
 def torso_samples(body: BodyDims, params: TorsoParams) -> npt.NDArray[np.float64]:

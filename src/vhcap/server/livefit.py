@@ -16,8 +16,8 @@ import numpy as np
 
 from vhcap import CAMERA_FPS, PART_NAMES
 from vhcap.fitter import FitParams, Fitter
-from vhcap.fitter.fit import measure_yaw_offset
 from vhcap.fitter.body import BodyDims, BodyError, estimate_body
+from vhcap.fitter.fit import measure_yaw_offset
 from vhcap.formats import rle
 from vhcap.formats.grid import VoxelGrid
 from vhcap.formats.recording import FrameRecord
@@ -103,12 +103,13 @@ class LiveFit:
             return
         log.info("live fit: body estimated from %d init-pose frames; fitting from frame %d on", self.init_frames,
                  record.frame + 1)
-        offset = measure_yaw_offset(body, self.grid, self._params, self._init_hulls, self._init_features,
-                                    np.ones((len(self._init_features), len(PART_NAMES))))
-        if offset is not None and not self._params.torso.yaw_offset_deg:
-            log.info("live fit: the hull's skew of the torso's yaw, against the init pose's hands: %+.1f degrees",
-                     offset)
-            self._params = replace(self._params, torso=replace(self._params.torso, yaw_offset_deg=offset))
+        if not self._params.torso.yaw_offset_deg:  # the hull's skew of the torso's yaw (vhcap-fit measures it too)
+            offset = measure_yaw_offset(body, self.grid, self._params, self._init_hulls, self._init_features,
+                                        np.ones((len(self._init_features), len(PART_NAMES))))
+            if offset is not None:
+                log.info("live fit: the hull's skew of the torso's yaw, against the init pose's hands: %+.1f degrees",
+                         offset)
+                self._params = replace(self._params, torso=replace(self._params.torso, yaw_offset_deg=offset))
         self.fitter = self._make(body)
         self._init_features, self._init_hulls = [], []
 
