@@ -8,14 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vhcap import LOST
 from vhcap.formats.take import Take
 from vhcap.formats.video import read_video
 from vhcap.stages.features import FeatureParams, track_take
 from vhcap.stages.gvd import LABEL_BODY, decompose
 from vhcap.stages.skin import SkinError, fit_skin_model
 from vhcap.synth.appearance import Appearance, Lighting, Look
-from vhcap.tools.score_features import part_labelled_correctly
+from vhcap.tools.score_features import part_labelled_correctly, visible_part_errors_px
 
 #: One look per class of the issue, on top of the studio; light levels as in the appearance matrix.
 LOOKS = {
@@ -95,19 +94,7 @@ def test_features_hold_on_every_look(look_take, request):
     sil = truth.silhouettes().astype(np.uint8)
     result = track_take(take, ((f, sil[f]) for f in range(truth.n_frames)), params=FeatureParams(),
                         init_frames=INIT_FRAMES)
-    true_masks = truth.part_masks()
-    errors_px, lost, shown = [], 0, 0
-    for c in FRONT:
-        area = true_masks[:, c].sum(axis=(2, 3))  # (F, 5)
-        reference = np.median(area[:INIT_FRAMES], axis=0)
-        for f, k in zip(*np.nonzero(area >= np.maximum(4.0, 0.3 * reference))):
-            shown += 1
-            if result.status_2d[f, c, k] == LOST:
-                lost += 1
-                continue
-            rows, cols = np.nonzero(true_masks[f, c, k])
-            errors_px.append(np.hypot(cols.mean() - result.centres_uv[f, c, k, 0],
-                                      rows.mean() - result.centres_uv[f, c, k, 1]))
+    errors_px, lost, shown = visible_part_errors_px(truth.part_masks(), result, FRONT, INIT_FRAMES)
     # Measured (160x120): median 0.22 px on the studio look, 0.27-0.47 px on these; p95 0.5-2.1 px; lost 0-25 %
     # (the most with long hair and on very dark skin in dim light, whose hands are a few mixed pixels here).
     assert lost <= 0.3 * shown, (name, lost, shown)

@@ -48,6 +48,27 @@ def part_labelled_correctly(dec: Decomposition, true_masks: npt.NDArray[np.bool_
     return ok
 
 
+def visible_part_errors_px(part_masks: npt.NDArray[np.bool_], tracked: TakeFeatures, views, n_init: int
+                           ) -> tuple[npt.NDArray[np.float64], int, int]:
+    """The 2D tracker against the true parts in ``views``: the distance (px) from each tracked centre to its true
+    part's centroid, over the frames where that part shows at least 30 % of its init-pose area and 4 px (a
+    sliver's centroid is not the part's), and of those shown, how many the tracker had lost and how many there were.
+    ``part_masks`` (F, V, 5, H, W) are the truth's, ``n_init`` its init frames."""
+    errors, lost, shown = [], 0, 0
+    for c in views:
+        area = part_masks[:, c].sum(axis=(2, 3))  # (F, 5)
+        reference = np.median(area[:n_init], axis=0)
+        for f, k in zip(*np.nonzero(area >= np.maximum(4.0, 0.3 * reference))):
+            shown += 1
+            if tracked.status_2d[f, c, k] == LOST:
+                lost += 1
+                continue
+            rows, cols = np.nonzero(part_masks[f, c, k])
+            errors.append(np.hypot(cols.mean() - tracked.centres_uv[f, c, k, 0],
+                                   rows.mean() - tracked.centres_uv[f, c, k, 1]))
+    return np.asarray(errors), lost, shown
+
+
 def score_features(take, *, masks: str = "segmentation", params: FeatureParams | None = None) -> list:
     """The feature rows of ``vhcap eval`` for a synthetic take (see :mod:`vhcap.tools.evaluate`).
 
@@ -115,25 +136,9 @@ def score_features(take, *, masks: str = "segmentation", params: FeatureParams |
     centres_true = truth["part_centres"][:n]
     joints_true = truth.joints[:n][:, joint_indices()]
 
-    # 2D: front views, where the true part shows at least 30% of its init-pose area (and 4 px); a sliver's centroid
-    # is not the part's centroid, so hidden parts are left out of the error and counted apart.
-    part_masks = truth.part_masks(slice(0, n))
-    errors_2d, lost_visible, visible_total = [], 0, 0
-    for c in (a, b):
-        area = part_masks[:, c].sum(axis=(2, 3))  # (n, 5)
-        reference = np.median(area[:n_init], axis=0)
-        for f in range(n):
-            for k in range(len(PART_NAMES)):
-                if area[f, k] < max(4.0, 0.3 * reference[k]):
-                    continue
-                visible_total += 1
-                if shipped.status_2d[f, c, k] == LOST:
-                    lost_visible += 1
-                    continue
-                rr, cc = np.nonzero(part_masks[f, c, k])
-                errors_2d.append(np.hypot(cc.mean() - shipped.centres_uv[f, c, k, 0],
-                                          rr.mean() - shipped.centres_uv[f, c, k, 1]))
-    errors_2d = np.asarray(errors_2d)
+    # 2D: the front views, where the true part shows (hidden parts are counted apart).
+    errors_2d, lost_visible, visible_total = visible_part_errors_px(truth.part_masks(slice(0, n)), shipped, (a, b),
+                                                                    n_init)
     w, h = truth.image_size
     rows += [
         Row("track2d_err_px_median", float(np.median(errors_2d)) if len(errors_2d) else float("nan"), "px",
