@@ -133,20 +133,26 @@ def fit_limbs(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, *, roots: npt.N
     return LimbResult(theta=out_theta, length=out_d, bent=out_bent, filled=out_filled, **out)
 
 
+def _chain_inputs(occupancy, grid: VoxelGrid, root, end, bend, samples, torso) -> tuple:
+    """The kernels' arguments for one limb's chain from ``root`` towards ``end`` bent towards ``bend``: the hull as
+    uint8, the grid's corner and inverse voxel size, the contiguous vectors, e1 = segment x bend, the samples and the
+    torso capsule."""
+    occ = np.ascontiguousarray(grid.check_occupancy(occupancy, "layer 2: occupancy")).view(np.uint8)
+    root, end, bend = (np.ascontiguousarray(v, np.float64) for v in (root, end, bend))
+    seg = end - root
+    e1 = np.cross(seg / max(float(np.linalg.norm(seg)), 1e-12), bend)
+    return (occ, grid.lower, 1.0 / grid.voxel_size, root, bend, e1, np.ascontiguousarray(samples, np.float64),
+            np.ascontiguousarray(torso[0], np.float64), np.ascontiguousarray(torso[1], np.float64), float(torso[2]))
+
+
 def chain_count(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, root, end, lengths: tuple[float, float], bend,
                 samples: npt.NDArray[np.float64], torso: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float],
                 theta: float = 0.0) -> int:
     """How many of one limb's ``samples`` lie in the hull (outside the torso capsule) for the chain root -> end of
     bone ``lengths`` bent towards ``bend`` (a unit vector perpendicular to the segment) turned by ``theta``."""
-    occ = np.ascontiguousarray(grid.check_occupancy(occupancy, "layer 2: occupancy")).view(np.uint8)
-    root, end, bend = (np.ascontiguousarray(v, np.float64) for v in (root, end, bend))
-    seg = end - root
-    seg = seg / max(float(np.linalg.norm(seg)), 1e-12)
-    e1 = np.cross(seg, bend)
-    return int(_count(occ, grid.lower, 1.0 / grid.voxel_size, root, end, float(lengths[0]), float(lengths[1]), bend,
-                      e1, float(theta), np.ascontiguousarray(samples, np.float64),
-                      np.ascontiguousarray(torso[0], np.float64), np.ascontiguousarray(torso[1], np.float64),
-                      float(torso[2])))
+    occ, lo, inv, root, bend, e1, samples, ta, tb, tr = _chain_inputs(occupancy, grid, root, end, bend, samples, torso)
+    return int(_count(occ, lo, inv, root, np.ascontiguousarray(end, np.float64), float(lengths[0]), float(lengths[1]),
+                      bend, e1, float(theta), samples, ta, tb, tr))
 
 
 def chain_counts(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, root, ends, lengths: tuple[float, float], bend,
@@ -154,16 +160,11 @@ def chain_counts(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid, root, ends, 
                  torso: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]) -> npt.NDArray[np.int64]:
     """:func:`chain_count` for several ends ``ends`` (K, 3) of one limb, all bent towards ``bend`` (perpendicular to
     every segment, which must share a direction) at twist 0, in one call."""
-    occ = np.ascontiguousarray(grid.check_occupancy(occupancy, "layer 2: occupancy")).view(np.uint8)
     ends = np.ascontiguousarray(ends, np.float64).reshape(-1, 3)
-    root, bend = (np.ascontiguousarray(v, np.float64) for v in (root, bend))
-    seg = ends[0] - root
-    e1 = np.cross(seg / max(float(np.linalg.norm(seg)), 1e-12), bend)
-    samples = np.ascontiguousarray(samples, np.float64)
-    ta, tb = (np.ascontiguousarray(v, np.float64) for v in torso[:2])
+    occ, lo, inv, root, bend, e1, samples, ta, tb, tr = _chain_inputs(occupancy, grid, root, ends[0], bend, samples,
+                                                                      torso)
     out = np.empty(len(ends), np.int64)
-    _counts_kernel(occ, grid.lower, 1.0 / grid.voxel_size, root, ends, float(lengths[0]), float(lengths[1]), bend, e1,
-                   samples, ta, tb, float(torso[2]), out)
+    _counts_kernel(occ, lo, inv, root, ends, float(lengths[0]), float(lengths[1]), bend, e1, samples, ta, tb, tr, out)
     return out
 
 
