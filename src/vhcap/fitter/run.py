@@ -104,13 +104,15 @@ def init_body_of(recording: Recording, grid: VoxelGrid, init_frames: int | None 
         given = recording.settings.get("init_frames")
         init_frames = int(given) if isinstance(given, int) and given > 0 else detect_init_frames(feats)
     init_frames = max(1, min(init_frames, recording.n_frames))
-    scratch = np.empty(grid.shape, bool)
-    hulls = []
-    for f in range(init_frames):
-        h = recording.hull(f, out=scratch)
-        if h is not None:
-            hulls.append(h.copy())
+    hulls = [h for h in _leading_hulls(recording, init_frames) if h is not None]
     return estimate_body_report(feats[:init_frames], hulls, grid, fixed=fixed), init_frames
+
+
+def _leading_hulls(recording: Recording, n: int) -> list[npt.NDArray[np.bool_] | None]:
+    """The hulls of the recording's first ``n`` frames, each its own array (None where a frame has none)."""
+    scratch = np.empty(recording.grid.shape, bool)
+    return [None if (h := recording.hull(f, out=scratch)) is None else h.copy()
+            for f in range(min(n, recording.n_frames))]
 
 
 def fit_recording(recording: Recording, *, body: BodyDims | None = None, params: FitParams | None = None,
@@ -178,11 +180,9 @@ def with_yaw_offset(params: FitParams, recording: Recording, body: BodyDims, ini
     (:func:`vhcap.fitter.fit.measure_yaw_offset`), or unchanged where the init pose does not show it."""
     if not params.torso.fit or params.torso.yaw_offset_deg:
         return params  # no torso search, or an offset given
-    frames = range(min(init_frames, recording.n_frames))
-    scratch = np.empty(recording.grid.shape, bool)
-    hulls = [None if (h := recording.hull(f, out=scratch)) is None else h.copy() for f in frames]
-    offset = measure_yaw_offset(body, recording.grid, params, hulls, recording["features3d"][:len(frames)],
-                                recording["confidence3d"][:len(frames)])
+    hulls = _leading_hulls(recording, init_frames)
+    offset = measure_yaw_offset(body, recording.grid, params, hulls, recording["features3d"][:len(hulls)],
+                                recording["confidence3d"][:len(hulls)])
     if offset is None:
         log.info("%s: the init pose does not show the hull's skew of the torso's yaw (hands not spread); none "
                  "applied", recording.path)
