@@ -23,11 +23,15 @@ from vhcap.stages.parts3d import (
     RESEAT,
     RESTART,
     SWAP,
+    PartSolver,
     apply_corrections,
     observation_from_wire,
     wire_arrays,
 )
 from vhcap.stages.track import ViewObservation, ViewTracker
+from vhcap.synth.studio import studio_rig
+
+_R_HAND = PART_NAMES.index("r_hand")
 
 
 def test_the_wire_and_the_stage_agree_on_a_correction_row():
@@ -165,3 +169,46 @@ def test_an_observation_survives_the_wire():
     back = observation_from_wire("cam_0", features, confidence, axis, elongation)
     assert back.status[0] == LOST and np.isnan(back.centres_uv[0]).all()
     assert back.elongation[1] == 1.0
+
+
+def _observations(cameras, points_in_world):
+    """Every view's observation of the five parts exactly where ``points_in_world`` (5, 3) project."""
+    n = len(PART_NAMES)
+    out = []
+    for cam in cameras:
+        uv = cam.project(np.asarray(points_in_world, np.float64))
+        windows = np.column_stack([uv - 5, np.full((n, 2), 10)]).astype(np.int64)
+        out.append(ViewObservation(camera=cam.name, centres_uv=uv, status=np.full(n, MEASURED, np.int8),
+                                   windows=windows, mass_px=np.full(n, 50.0), axis_uv=np.tile([1.0, 0.0], (n, 1)),
+                                   elongation=np.ones(n), length_px=np.full(n, 8.0)))
+    return out
+
+
+@pytest.mark.parametrize("factor", [1.25, 0.0])
+def test_a_hand_out_of_the_init_poses_reach_is_no_measurement(factor):
+    # CMU 131_01: the right hand, hidden in front of the face in both front views, was re-acquired on a foot's blob
+    # there; the front rays met 20 cm from the foot, 1.3 m below the head, and the hand's track then took the feet's.
+    cameras = list(studio_rig((320, 240)).cameras)
+    params = replace(FeatureParams(), hand_reach_factor=factor, use_filter=False)
+    solver = PartSolver(cameras, fps=30.0, params=params)
+    init = np.array([[0.0, 0.0, 1.62], [0.8, 0.0, 1.45], [-0.8, 0.0, 1.45], [0.12, 0.0, 0.05], [-0.12, 0.0, 0.05]])
+    solver.start(init)
+    assert solver.reach_m == pytest.approx(np.hypot(0.8, 0.17))
+    # An arm hanging straight down reaches about 10 % further than the init pose's sideways one: still a hand.
+    hanging = init.copy()
+    hanging[_R_HAND] = (-0.2, 0.0, 0.72)
+    assert np.linalg.norm(hanging[_R_HAND] - hanging[0]) > solver.reach_m
+    out = solver.solve(_observations(cameras, hanging))
+    assert out.status[_R_HAND] == MEASURED
+    np.testing.assert_allclose(out.points_measured[_R_HAND], hanging[_R_HAND], atol=0.01)
+    # The right hand's trackers on the right foot's toes: 20 cm from the foot's centre, so no duplicate.
+    on_foot = init.copy()
+    on_foot[_R_HAND] = (-0.12, -0.2, 0.06)
+    out = solver.solve(_observations(cameras, on_foot))
+    restarted = {int(row[0]) for row in out.corrections if row[1] == RESTART and row[2] == _R_HAND}
+    if factor > 0:
+        assert out.status[_R_HAND] == LOST and np.isnan(out.points_measured[_R_HAND]).all()
+        assert restarted == set(range(len(cameras)))  # every view's tracker searches afresh
+    else:
+        assert out.status[_R_HAND] == MEASURED and not restarted
+    assert (out.status[[0, 1, 3, 4]] == MEASURED).all()

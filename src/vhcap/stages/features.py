@@ -30,7 +30,8 @@ triangulating, the part-swap check (``swap_check``) triangulates each pair (hand
 keeps the labels nearer the two tracks' predictions, then puts each view's labels the way the chosen points say. A
 part the predictions put behind another in a front view (``occlusion_check``: a foot behind the other as the person
 walks across) is no observation there; a part neither front view sees is triangulated from the other views alone
-(``unanchored_when_front_blind``), and two parts measured at one place are one part (``min_separation_m``).
+(``unanchored_when_front_blind``), two parts measured at one place are one part (``min_separation_m``), and a hand
+measured beyond the init pose's reach from the head is on another part's blob (``hand_reach_factor``).
 
 **Centres and joints from parts.** The trackers see a part's visible skin; the limb it joins hides its base (the
 cuff the wrist, the shin the heel, the collar the chin), so that centroid lies towards the part's tip: ``visible_offset``
@@ -170,6 +171,12 @@ class FeatureParams:
     #: No two parts' centres come closer than this (feet side by side: about 0.12 m): two parts measured closer are
     #: one part seen twice.
     min_separation_m: float = 0.07
+    #: A hand measured further from the head than this times the init pose's reach (its longest head-to-hand
+    #: distance: the init pose holds the arms out straight) is no measurement, and its trackers search afresh (0:
+    #: off). The hanging arm reaches about 10 % further than the sideways one, since the shoulders lie below the head.
+    #: A hand tracker that took a foot's blob in the front views (CMU 131_01, a hand hidden in front of the face)
+    #: meets the other front ray there, 1.3 m below the head, and its tracks then took the feet's.
+    hand_reach_factor: float = 1.25
     #: Occlusion by the 3D predictions (see ``_hidden``): a part is hidden in a view behind a part at least
     #: ``occlusion_depth_m`` nearer the camera whose projection lies within ``occlusion_fraction`` of its image radius.
     occlusion_check: bool = True

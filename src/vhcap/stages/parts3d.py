@@ -15,7 +15,8 @@ Per frame (:meth:`PartSolver.solve`; the module notes of :mod:`vhcap.stages.feat
    points say (corrections: swaps);
 2. parts hidden behind another part by the predictions are no observation in the front views;
 3. triangulation from the largest set of agreeing views, anchored in a front view, kept within the front pair's own
-   uncertainty; nothing outside the capture box; two parts measured at one place are one;
+   uncertainty; nothing outside the capture box; two parts measured at one place are one; no hand out of the init
+   pose's reach from the head;
 4. the constant-velocity filter per part (:mod:`vhcap.stages.motion_filter`);
 5. corrections: a view that disagreed with a measured point re-seats that part at its projection; a duplicate's
    trackers and a hidden part's restart;
@@ -102,11 +103,15 @@ class PartSolver:
         self._axes = np.full((len(PART_NAMES), 3), np.nan)  # last 3D axis per part (towards wrist / toes)
         self._last_points = np.full((len(PART_NAMES), 3), np.nan)
         self.forward = forward_direction(self.cameras, self.front)
+        #: The init pose's longest head-to-hand distance (metres; NaN before :meth:`start`).
+        self.reach_m = float("nan")
 
     def start(self, points_in_world: npt.ArrayLike) -> None:
         """Begin at the init pose's parts (5, 3) (the prediction without the filter)."""
         self._last_points = np.array(points_in_world, np.float64).reshape(len(PART_NAMES), 3)
         self.frame = 0
+        reach = np.linalg.norm(self._last_points[list(_HANDS)] - self._last_points[_HEAD], axis=1)
+        self.reach_m = float(np.max(reach)) if np.isfinite(reach).any() else float("nan")
 
     def predicted(self) -> npt.NDArray[np.float64]:
         """(5, 3): where the parts' visible skin will be in the next frame, NaN where unknown."""
@@ -171,7 +176,7 @@ class PartSolver:
         lo, hi = np.asarray(p.capture_box[0]), np.asarray(p.capture_box[1])
         outside = np.isfinite(measured).all(axis=1) & ((measured < lo) | (measured > hi)).any(axis=1)
         measured[outside] = np.nan  # rays paired wrongly meet far away: that is no measurement
-        duplicates = self._duplicates(measured, predicted)
+        duplicates = self._duplicates(measured, predicted) | self._beyond_reach(measured, predicted)
         measured[duplicates] = np.nan
         if p.use_filter:
             trusted = (tri.used.sum(axis=0) >= p.gate_free_views) if p.gate_free_views > 0 else None
@@ -316,9 +321,26 @@ class PartSolver:
                 out[j if dj >= di else i] = True
         return out
 
+    def _beyond_reach(self, measured, predicted) -> np.ndarray:
+        """Hands measured further from the head (measured, else predicted) than ``hand_reach_factor`` times the init
+        pose's reach: a hand tracker on a foot's blob, not the hand. (5,) bool."""
+        out = np.zeros(len(PART_NAMES), bool)
+        limit = self.params.hand_reach_factor * self.reach_m
+        if not limit > 0:
+            return out
+        head = measured[_HEAD] if np.isfinite(measured[_HEAD]).all() else predicted[_HEAD]
+        if not np.isfinite(head).all():
+            return out
+        for k in _HANDS:
+            if np.isfinite(measured[k]).all() and np.linalg.norm(measured[k] - head) > limit:
+                out[k] = True
+                log.debug("frame %d: %s measured %.2f m from the head, beyond the reach %.2f m", self.frame,
+                          PART_NAMES[k], np.linalg.norm(measured[k] - head), limit)
+        return out
+
     def _restart_duplicates(self, observations, duplicates, predicted, corrections) -> None:
-        """The trackers of a part dropped as a duplicate search afresh (about its prediction, if it has one) in every
-        view where they sit on the other part."""
+        """The trackers of a part dropped as a duplicate (or out of reach) search afresh (about its prediction, if it
+        has one) in every view where they sit on the other part."""
         for k in np.flatnonzero(duplicates):
             for c, ob in enumerate(observations):
                 if ob is None or ob.status[k] == LOST:
