@@ -25,7 +25,9 @@ from vhcap.stages.parts3d import (
     SWAP,
     PartSolver,
     apply_corrections,
+    hull_test,
     observation_from_wire,
+    silhouette_test,
     wire_arrays,
 )
 from vhcap.stages.track import ViewObservation, ViewTracker
@@ -212,3 +214,63 @@ def test_a_hand_out_of_the_init_poses_reach_is_no_measurement(factor):
     else:
         assert out.status[_R_HAND] == MEASURED and not restarted
     assert (out.status[[0, 1, 3, 4]] == MEASURED).all()
+
+
+def _near(points_in_world, tolerance_m):
+    """A body test: the points within the tolerance of any of ``points_in_world`` (NaN points count as on it)."""
+    body = np.asarray(points_in_world, np.float64)
+
+    def test(points, tol):
+        points = np.asarray(points, np.float64)
+        d = np.linalg.norm(points[:, None] - body[None], axis=-1).min(axis=1)
+        return ~(d > tol)
+
+    return test
+
+
+def test_a_front_pair_point_off_the_body_gives_way_to_the_point_all_views_agree_on():
+    # The CMU subject's own body in 131_01: feet close together merged into one blob in a front view, whose foot
+    # centre moved 4 px; the front pair, 0.7 m apart, met 40 cm in front of the foot, and the front pair's veto kept it.
+    cameras = list(studio_rig((320, 240)).cameras)
+    init = np.array([[0.0, 0.0, 1.62], [0.8, 0.0, 1.45], [-0.8, 0.0, 1.45], [0.12, 0.0, 0.05], [-0.12, 0.0, 0.05]])
+    foot = PART_NAMES.index("r_foot")
+    errors = {}
+    for tolerance in (0.1, 0.0):
+        solver = PartSolver(cameras, fps=30.0, params=replace(FeatureParams(), body_tolerance_m=tolerance,
+                                                              use_filter=False))
+        solver.start(init)
+        observations = _observations(cameras, init)
+        observations[0].centres_uv[foot, 0] += 4.0  # one front view's foot centre 4 px off
+        out = solver.solve(observations, on_body=_near(init, 0.05))
+        errors[tolerance] = np.linalg.norm(out.points_measured[foot] - init[foot])
+        if tolerance > 0:  # the point of every view (the 4 px within the gate's RMS): 2.6 cm off
+            assert out.status[foot] == MEASURED and out.views_used[2:, foot].all()
+    assert errors[0.0] > 0.15  # the front pair's point, kept by the front pair's veto: 35 cm off
+    assert errors[0.1] < 0.04
+
+
+def test_the_silhouettes_and_the_hull_say_where_the_body_is():
+    cameras = list(studio_rig((320, 240)).cameras)
+    centre = np.array([0.0, 0.0, 1.0])
+    masks = []
+    for cam in cameras:  # a ball of 0.2 m radius about the centre, as each view sees it
+        mask = np.zeros((240, 320), np.uint8)
+        u, v = cam.project(centre[None])[0]
+        r = 0.2 * cam.matrix[0, 0] / cam.depth(centre[None])[0]
+        yy, xx = np.mgrid[:240, :320]
+        mask[(xx - u) ** 2 + (yy - v) ** 2 <= r * r] = 1
+        masks.append(mask)
+    grid = VoxelGrid.studio(64)
+    axes = np.meshgrid(*(grid.axis_centres(i) for i in range(3)), indexing="ij")
+    occupancy = sum((a - c) ** 2 for a, c in zip(axes, centre)) <= 0.2 ** 2
+    points = np.array([centre, centre + (0.0, 0.25, 0.0), centre + (0.0, 0.45, 0.0), [np.nan] * 3,
+                       (0.0, 0.0, 9.0)])
+    for test in (silhouette_test(cameras, masks), hull_test(occupancy, grid)):
+        on = test(points, 0.1)
+        # inside; 5 cm beyond the ball's surface; 25 cm beyond it; unknown; outside every view and the grid
+        np.testing.assert_array_equal(on, [True, True, False, True, True])
+    beyond = points[1:2] + (0.0, 0.05, 0.0)  # 10 cm beyond the surface: a view that looks across y sees it
+    on_silhouettes = silhouette_test(cameras, masks)
+    assert on_silhouettes(beyond, 0.15)[0] and not on_silhouettes(beyond, 0.05)[0]
+    coarse = VoxelGrid.studio(16)
+    assert hull_test(np.zeros(coarse.shape, bool), coarse)(points, 0.1).all()  # voxels too coarse to tell

@@ -20,7 +20,12 @@ from vhcap.formats.messages import MAX_RANGE_M, ClientFrame
 from vhcap.formats.recording import STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRecord
 from vhcap.stages.features import FeatureParams
 from vhcap.stages.hull_parts import HullPartsError, parts_from_hull
-from vhcap.stages.parts3d import PartSolver, no_corrections, observation_from_wire
+from vhcap.stages.parts3d import (
+    PartSolver,
+    hull_test,
+    no_corrections,
+    observation_from_wire,
+)
 
 log = logging.getLogger(__name__)
 N_PARTS = len(PART_NAMES)
@@ -98,12 +103,15 @@ class LiveParts:
         return True
 
     def solve(self, features2d: npt.ArrayLike, confidence2d: npt.ArrayLike, axes2d: npt.ArrayLike | None = None,
-              elongation2d: npt.ArrayLike | None = None, *, frame: int = -1
+              elongation2d: npt.ArrayLike | None = None, *, frame: int = -1,
+              occupancy: npt.NDArray[np.bool_] | None = None, grid: VoxelGrid | None = None
               ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """features2d (V, 5, 2) and confidence2d (V, 5) of the rig's views, and where a tracking client sent them
         axes2d (V, 5, 2) and elongation2d (V, 5) (a row of zeros: the view is not tracked; NaN: not sent) ->
         features3d (5, 3) part centres (NaN where lost) and confidence3d (5,) 0..1. The corrections it finds are
-        kept for ``frame``'s trigger-after."""
+        kept for ``frame``'s trigger-after. ``occupancy`` (the frame's merged hull on ``grid``): the body the
+        measured points must lie on (``FeatureParams.body_tolerance_m``; the offline tracker tests the
+        silhouettes)."""
         t0 = time.perf_counter()
         n_views = len(self.cameras)
         features = np.asarray(features2d, np.float64).reshape(n_views, N_PARTS, 2)
@@ -121,7 +129,8 @@ class LiveParts:
             observations.append(observation_from_wire(cam.name, features[c], conf[c],
                                                       axes[c] if sent_shape else None,
                                                       elong[c] if sent_shape else None))
-        solved = self.solver.solve(observations)
+        on_body = hull_test(occupancy, grid) if occupancy is not None and grid is not None else None
+        solved = self.solver.solve(observations, on_body=on_body)
         if self.seed is not None and np.isfinite(self.solver.predicted()).any():
             self.seed = None  # the views' measurements have taken over: a stale init pose is no prediction
         self.corrections, self.corrections_frame = solved.corrections, frame
@@ -172,7 +181,9 @@ def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, part
     if triangulate is not None and parts and triangulate.wants_seed(elongation2d):
         triangulate.seed_from_hull(rle.decode(hull_rle, grid), grid)
     if triangulate is not None and parts:
-        features3d, confidence3d = triangulate.solve(features2d, confidence2d, axes2d, elongation2d, frame=frame)
+        occupancy = rle.decode(hull_rle, grid) if triangulate.params.body_tolerance_m > 0 else None
+        features3d, confidence3d = triangulate.solve(features2d, confidence2d, axes2d, elongation2d, frame=frame,
+                                                     occupancy=occupancy, grid=grid)
     else:
         features3d, confidence3d = np.full((N_PARTS, 3), np.nan), np.zeros(N_PARTS)
     status = STATUS_COMPLETE if present == set(names) else STATUS_INCOMPLETE

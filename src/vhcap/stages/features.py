@@ -65,7 +65,7 @@ from vhcap.stages.extremities import ExtremityError, fit_extremity_model
 from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
 from vhcap.stages.hull_parts import HullPartsError, HullPartsParams, parts_from_hull
 from vhcap.stages.motion_filter import FilterParams
-from vhcap.stages.parts3d import PartSolver, apply_corrections, guidance_uv
+from vhcap.stages.parts3d import PartSolver, apply_corrections, guidance_uv, silhouette_test
 from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
 from vhcap.stages.track import TrackParams, ViewObservation, ViewTracker
 from vhcap.stages.triangulate import triangulate
@@ -177,6 +177,12 @@ class FeatureParams:
     #: A hand tracker that took a foot's blob in the front views (CMU 131_01, a hand hidden in front of the face)
     #: meets the other front ray there, 1.3 m below the head, and its tracks then took the feet's.
     hand_reach_factor: float = 1.25
+    #: A point measured further than this (metres, at its depth) from some view's silhouette is not on the body: the
+    #: two front cameras 0.7 m apart turn a 4 px error into 30 cm of depth, and a foot whose blob merged with the
+    #: other's there met the other front ray 40 cm in front of the feet (the CMU subject's own body in 131_01). The
+    #: point of all agreeing views is taken instead where that one is on the body, else none (0: off). The true part
+    #: centres lie within 3.8 cm of our silhouettes in every view (8.4 cm for a hand through the webcam model).
+    body_tolerance_m: float = 0.1
     #: Occlusion by the 3D predictions (see ``_hidden``): a part is hidden in a view behind a part at least
     #: ``occlusion_depth_m`` nearer the camera whose projection lies within ``occlusion_fraction`` of its image radius.
     occlusion_check: bool = True
@@ -439,7 +445,8 @@ class FeatureTracker:
                                             own_prediction=c in self.front, identity_from_3d=p.identity_from_3d)
             observations[c] = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv,
                                              identity_uv=ident_uv)
-        solved = solver.solve(observations, predicted=predicted)
+        on_body = silhouette_test(self.cameras, masks) if p.body_tolerance_m > 0 else None
+        solved = solver.solve(observations, predicted=predicted, on_body=on_body)
         apply_corrections(self.trackers, solved.corrections)
         frame = self._frame
         self._frame += 1

@@ -26,7 +26,8 @@ Per frame (:meth:`PartSolver.solve`; the module notes of :mod:`vhcap.stages.feat
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -35,6 +36,7 @@ import numpy.typing as npt
 
 from vhcap import LOST, MEASURED, PART_NAMES, PREDICTED, REACQUIRED
 from vhcap.calib import Camera
+from vhcap.formats.grid import VoxelGrid
 from vhcap.stages.motion_filter import TrackFilters
 from vhcap.stages.track import ViewObservation, ViewTracker
 from vhcap.stages.triangulate import (
@@ -138,9 +140,11 @@ class PartSolver:
         return self.filters.preview(front.points_in_world, front.covariance)
 
     def solve(self, observations: Sequence[ViewObservation | None], *,
-              predicted: npt.NDArray[np.float64] | None = None) -> SolvedParts:
+              predicted: npt.NDArray[np.float64] | None = None, on_body: BodyTest | None = None) -> SolvedParts:
         """One frame: every view's observation (None for a view that is not tracked) -> its 3D parts and the views'
-        corrections. ``predicted``: :meth:`predicted` as it stood before the views tracked (default: now)."""
+        corrections. ``predicted``: :meth:`predicted` as it stood before the views tracked (default: now).
+        ``on_body``: the frame's silhouettes or hull (:func:`silhouette_test`, :func:`hull_test`), which a measured
+        point must lie on (``FeatureParams.body_tolerance_m``); None: no such test."""
         p = self.params
         n_views, n_parts = len(self.cameras), len(PART_NAMES)
         if len(observations) != n_views:
@@ -167,15 +171,23 @@ class PartSolver:
             anchored = np.isfinite(pixels[[a, b]]).all(axis=-1).any(axis=0)
             if not p.unanchored_when_front_blind:
                 anchored[:] = True
-            tri = triangulate_consistent(pixels, self.cameras, gate_px=p.gate_px, anchors=self.front,
-                                         anchored=anchored, max_sigma_m=None)
-            tri = self._agree_with_front(tri, front_tri)
+            every = triangulate_consistent(pixels, self.cameras, gate_px=p.gate_px, anchors=self.front,
+                                           anchored=anchored, max_sigma_m=None)
+            tri = self._agree_with_front(every, front_tri)
         else:
-            tri = front_tri
+            every = tri = front_tri
         measured = tri.points_in_world.copy()
         lo, hi = np.asarray(p.capture_box[0]), np.asarray(p.capture_box[1])
         outside = np.isfinite(measured).all(axis=1) & ((measured < lo) | (measured > hi)).any(axis=1)
         measured[outside] = np.nan  # rays paired wrongly meet far away: that is no measurement
+        if on_body is not None and p.body_tolerance_m > 0:
+            tri = self._keep_on_body(tri, every, measured, on_body)
+        if not self.reach_m > 0:
+            # Not started from an init pose (the live server's solver, whose views started on their own): the views
+            # start in the init pose, so its reach is that of the first frame that measures the head and both hands.
+            reach = np.linalg.norm(measured[list(_HANDS)] - measured[_HEAD], axis=1)
+            if np.isfinite(reach).all():
+                self.reach_m = float(reach.max())
         duplicates = self._duplicates(measured, predicted) | self._beyond_reach(measured, predicted)
         measured[duplicates] = np.nan
         if p.use_filter:
@@ -222,6 +234,36 @@ class PartSolver:
                 reprojection[k], covariance[k] = front_tri.reprojection_px[k], front_tri.covariance[k]
         return Triangulation(points_in_world=points, reprojection_px=reprojection, residuals_px=residuals, used=used,
                              covariance=covariance)
+
+    def _keep_on_body(self, tri, every, measured, on_body):
+        """Points (``measured``, in place) off the body by ``on_body`` are none, unless the point of all agreeing
+        views (``every``, before the front pair's veto) is on it: then that one, with its views. Returns the
+        triangulation the kept points came from."""
+        tolerance = self.params.body_tolerance_m
+        off = np.isfinite(measured).all(axis=1) & ~on_body(measured, tolerance)
+        if not off.any():
+            return tri
+        other = every.points_in_world
+        swap = off & np.isfinite(other).all(axis=1) & (np.abs(other - measured) > 1e-9).any(axis=1)
+        if swap.any():
+            swap &= on_body(np.where(swap[:, None], other, np.nan), tolerance)
+        for k in np.flatnonzero(off):
+            log.debug("frame %d: %s measured off the body at %s%s", self.frame, PART_NAMES[k],
+                      np.round(measured[k], 3).tolist(), "; all agreeing views' point taken" if swap[k] else "")
+        measured[off & ~swap] = np.nan
+        if not swap.any():
+            return tri
+        measured[swap] = other[swap]
+        columns = {}
+        for name in ("points_in_world", "reprojection_px", "covariance"):
+            a, b = getattr(tri, name).copy(), getattr(every, name)
+            a[swap] = b[swap]
+            columns[name] = a
+        for name in ("residuals_px", "used"):
+            a, b = getattr(tri, name).copy(), getattr(every, name)
+            a[:, swap] = b[:, swap]
+            columns[name] = a
+        return Triangulation(**columns)
 
     def _resolve_swaps(self, observations, predicted, corrections):
         """The part-swap check: for each pair (hands, feet) whose 3D tracks both predict, triangulate the pair as
@@ -476,6 +518,67 @@ class PartSolver:
 
 
 # --- the 2D half's side: corrections, and observations in the wire format ---------------------------------------------
+
+#: Which of a frame's points (N, 3) lie within a tolerance (metres) of the body (NaN points count as on it): (N,) bool.
+BodyTest = Callable[[npt.NDArray[np.float64], float], npt.NDArray[np.bool_]]
+
+
+def silhouette_test(cameras: Sequence[Camera], masks: Sequence[npt.NDArray]) -> BodyTest:
+    """The body as the frame's silhouettes give it (the offline tracker's, which has them): a point is on it when, in
+    every view it projects into, some silhouette pixel lies within the tolerance (a square of that half-width at
+    the point's depth). A view it projects outside, or lies behind, gives no evidence."""
+    views = [(cam, np.asarray(m)) for cam, m in zip(cameras, masks) if m is not None]
+
+    def test(points_in_world: npt.NDArray[np.float64], tolerance_m: float) -> npt.NDArray[np.bool_]:
+        points = np.asarray(points_in_world, np.float64).reshape(-1, 3)
+        on = np.ones(len(points), bool)
+        have = np.isfinite(points).all(axis=1)
+        if not have.any():
+            return on
+        for cam, mask in views:
+            h, w = mask.shape[:2]
+            uv = cam.project(points[have])
+            depth = cam.depth(points[have])
+            for i, k in enumerate(np.flatnonzero(have)):
+                if not on[k] or not depth[i] > 0 or not np.isfinite(uv[i]).all():
+                    continue
+                u, v = (int(x) for x in np.rint(uv[i]))
+                if not (0 <= u < w and 0 <= v < h):
+                    continue
+                r = max(1, math.ceil(tolerance_m * cam.matrix[0, 0] / depth[i]))
+                if not mask[max(v - r, 0): v + r + 1, max(u - r, 0): u + r + 1].any():
+                    on[k] = False
+        return on
+
+    return test
+
+
+def hull_test(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid) -> BodyTest:
+    """The body as the frame's visual hull gives it (the live server's, which has the hull and not the
+    silhouettes): a point is on it when an occupied voxel lies within the tolerance (a cube of voxels of that
+    half-width). A point outside the grid gives no evidence, nor does a hull whose voxels are larger than half the
+    tolerance: a part thinner than a voxel holds no voxel centre and may be missing from it (a 16^3 hull of the
+    studio loses a standing foot)."""
+    occupancy = np.asarray(occupancy, bool)
+    lower, size = np.asarray(grid.lower, np.float64), np.asarray(grid.voxel_size, np.float64)
+    shape = np.asarray(occupancy.shape)
+
+    def test(points_in_world: npt.NDArray[np.float64], tolerance_m: float) -> npt.NDArray[np.bool_]:
+        points = np.asarray(points_in_world, np.float64).reshape(-1, 3)
+        on = np.ones(len(points), bool)
+        if size.max() > 0.5 * tolerance_m:
+            return on
+        reach = np.ceil(tolerance_m / size - 0.5).astype(int)
+        for k in np.flatnonzero(np.isfinite(points).all(axis=1)):
+            ijk = np.floor((points[k] - lower) / size).astype(int)
+            if ((ijk < 0) | (ijk >= shape)).any():
+                continue
+            lo, hi = np.maximum(ijk - reach, 0), np.minimum(ijk + reach + 1, shape)
+            on[k] = bool(occupancy[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].any())
+        return on
+
+    return test
+
 
 def apply_corrections(trackers: Sequence[ViewTracker | None], corrections: npt.ArrayLike,
                       views: Sequence[int] | None = None) -> int:
