@@ -23,11 +23,11 @@ from vhcap.stages.parts3d import (
     RESEAT,
     RESTART,
     SWAP,
+    HullBody,
     PartSolver,
+    SilhouetteBody,
     apply_corrections,
-    hull_test,
     observation_from_wire,
-    silhouette_test,
     wire_arrays,
 )
 from vhcap.stages.track import ViewObservation, ViewTracker
@@ -216,16 +216,18 @@ def test_a_hand_out_of_the_init_poses_reach_is_no_measurement(factor):
     assert (out.status[[0, 1, 3, 4]] == MEASURED).all()
 
 
-def _near(points_in_world, tolerance_m):
-    """A body test: the points within the tolerance of any of ``points_in_world`` (NaN points count as on it)."""
-    body = np.asarray(points_in_world, np.float64)
+class _Near:
+    """A body: the points within a distance of any of ``points_in_world`` (NaN points count as on it)."""
 
-    def test(points, tol):
-        points = np.asarray(points, np.float64)
-        d = np.linalg.norm(points[:, None] - body[None], axis=-1).min(axis=1)
-        return ~(d > tol)
+    def __init__(self, points_in_world, radius_m):
+        self.points, self.radius = np.asarray(points_in_world, np.float64), radius_m
 
-    return test
+    def near(self, points, tolerance_m):
+        d = np.linalg.norm(np.asarray(points, np.float64)[:, None] - self.points[None], axis=-1).min(axis=1)
+        return ~(d > self.radius + tolerance_m)
+
+    def inside(self, points):
+        return self.near(points, 0.0)
 
 
 def test_a_front_pair_point_off_the_body_gives_way_to_the_point_all_views_agree_on():
@@ -241,7 +243,7 @@ def test_a_front_pair_point_off_the_body_gives_way_to_the_point_all_views_agree_
         solver.start(init)
         observations = _observations(cameras, init)
         observations[0].centres_uv[foot, 0] += 4.0  # one front view's foot centre 4 px off
-        out = solver.solve(observations, on_body=_near(init, 0.05))
+        out = solver.solve(observations, body=_Near(init, 0.0))
         errors[tolerance] = np.linalg.norm(out.points_measured[foot] - init[foot])
         if tolerance > 0:  # the point of every view (the 4 px within the gate's RMS): 2.6 cm off
             assert out.status[foot] == MEASURED and out.views_used[2:, foot].all()
@@ -265,12 +267,71 @@ def test_the_silhouettes_and_the_hull_say_where_the_body_is():
     occupancy = sum((a - c) ** 2 for a, c in zip(axes, centre)) <= 0.2 ** 2
     points = np.array([centre, centre + (0.0, 0.25, 0.0), centre + (0.0, 0.45, 0.0), [np.nan] * 3,
                        (0.0, 0.0, 9.0)])
-    for test in (silhouette_test(cameras, masks), hull_test(occupancy, grid)):
-        on = test(points, 0.1)
+    for body in (SilhouetteBody(cameras, masks), HullBody(occupancy, grid)):
         # inside; 5 cm beyond the ball's surface; 25 cm beyond it; unknown; outside every view and the grid
-        np.testing.assert_array_equal(on, [True, True, False, True, True])
+        np.testing.assert_array_equal(body.near(points, 0.1), [True, True, False, True, True])
+        np.testing.assert_array_equal(body.inside(points), [True, False, False, True, True])
     beyond = points[1:2] + (0.0, 0.05, 0.0)  # 10 cm beyond the surface: a view that looks across y sees it
-    on_silhouettes = silhouette_test(cameras, masks)
-    assert on_silhouettes(beyond, 0.15)[0] and not on_silhouettes(beyond, 0.05)[0]
+    silhouettes = SilhouetteBody(cameras, masks)
+    assert silhouettes.near(beyond, 0.15)[0] and not silhouettes.near(beyond, 0.05)[0]
     coarse = VoxelGrid.studio(16)
-    assert hull_test(np.zeros(coarse.shape, bool), coarse)(points, 0.1).all()  # voxels too coarse to tell
+    assert HullBody(np.zeros(coarse.shape, bool), coarse).near(points, 0.1).all()  # voxels too coarse to tell
+
+
+class _Torso:
+    """A body that is a torso box (shoulders at 1.40 m) and nothing else to look inside; near everything."""
+
+    def near(self, points, tolerance_m):
+        return np.ones(len(points), bool)
+
+    def inside(self, points):
+        p = np.asarray(points, np.float64)
+        return (np.abs(p[:, 0]) < 0.18) & (np.abs(p[:, 1]) < 0.12) & (p[:, 2] > 0.9) & (p[:, 2] < 1.40)
+
+
+@pytest.mark.parametrize("head_seen", [True, False])
+@pytest.mark.parametrize("support", [0.3, 0.0])
+def test_a_hand_that_took_the_heads_blob_gives_it_back(support, head_seen):
+    # CMU 131_01 on the heavy body: a hand passed in front of the face and the head's and the hand's tracks left
+    # with each other's labels (or the hand's with the head's blob, the head lost); the torso below tells them apart.
+    cameras = list(studio_rig((320, 240)).cameras)
+    params = replace(FeatureParams(), head_support=support, use_filter=False)
+    solver = PartSolver(cameras, fps=30.0, params=params)
+    init = np.array([[0.0, 0.0, 1.62], [0.8, 0.0, 1.45], [-0.8, 0.0, 1.45], [0.12, 0.0, 0.05], [-0.12, 0.0, 0.05]])
+    solver.start(init)
+    now = init.copy()
+    now[_R_HAND] = (-0.45, 0.0, 1.75)  # raised beside the head
+    labelled = now.copy()
+    labelled[[0, _R_HAND]] = now[[_R_HAND, 0]]
+    observations = _observations(cameras, labelled)
+    if not head_seen:
+        for ob in observations:
+            ob.status[0], ob.centres_uv[0] = LOST, np.nan
+        solver._last_points[0] = now[0] + (0.0, 0.0, 0.05)  # where the head was, near the hand's track now
+    out = solver.solve(observations, body=_Torso())
+    swapped = {int(r[0]) for r in out.corrections if r[1] == SWAP and {int(r[2]), int(r[3])} == {0, _R_HAND}}
+    if support > 0:
+        np.testing.assert_allclose(out.points_measured[0], now[0], atol=0.01)
+        if head_seen:
+            np.testing.assert_allclose(out.points_measured[_R_HAND], now[_R_HAND], atol=0.01)
+        else:
+            assert np.isnan(out.points_measured[_R_HAND]).all()
+        assert swapped == set(range(len(cameras)))
+        assert (out.observations[0].centres_uv[0] == observations[0].centres_uv[_R_HAND]).all()
+    else:
+        assert not swapped
+        if head_seen:
+            np.testing.assert_allclose(out.points_measured[0], now[_R_HAND], atol=0.01)
+
+
+def test_a_hand_beside_the_head_keeps_its_label():
+    cameras = list(studio_rig((320, 240)).cameras)
+    solver = PartSolver(cameras, fps=30.0, params=replace(FeatureParams(), use_filter=False))
+    init = np.array([[0.0, 0.0, 1.62], [0.8, 0.0, 1.45], [-0.8, 0.0, 1.45], [0.12, 0.0, 0.05], [-0.12, 0.0, 0.05]])
+    solver.start(init)
+    for hand in ((-0.45, 0.0, 1.75), (-0.1, -0.15, 1.55), (-0.05, -0.2, 1.1)):  # raised; at the face; at the belly
+        now = init.copy()
+        now[_R_HAND] = hand
+        out = solver.solve(_observations(cameras, now), body=_Torso())
+        assert not (out.corrections[:, 1] == SWAP).any()
+        np.testing.assert_allclose(out.points_measured[[0, _R_HAND]], now[[0, _R_HAND]], atol=0.01)

@@ -21,8 +21,8 @@ from vhcap.formats.recording import STATUS_COMPLETE, STATUS_INCOMPLETE, FrameRec
 from vhcap.stages.features import FeatureParams
 from vhcap.stages.hull_parts import HullPartsError, parts_from_hull
 from vhcap.stages.parts3d import (
+    HullBody,
     PartSolver,
-    hull_test,
     no_corrections,
     observation_from_wire,
 )
@@ -129,8 +129,8 @@ class LiveParts:
             observations.append(observation_from_wire(cam.name, features[c], conf[c],
                                                       axes[c] if sent_shape else None,
                                                       elong[c] if sent_shape else None))
-        on_body = hull_test(occupancy, grid) if occupancy is not None and grid is not None else None
-        solved = self.solver.solve(observations, on_body=on_body)
+        body = HullBody(occupancy, grid) if occupancy is not None and grid is not None else None
+        solved = self.solver.solve(observations, body=body)
         if self.seed is not None and np.isfinite(self.solver.predicted()).any():
             self.seed = None  # the views' measurements have taken over: a stale init pose is no prediction
         self.corrections, self.corrections_frame = solved.corrections, frame

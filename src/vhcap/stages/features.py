@@ -65,7 +65,12 @@ from vhcap.stages.extremities import ExtremityError, fit_extremity_model
 from vhcap.stages.gvd import LABEL_BODY, Decomposition, GvdError, GvdParams, decompose
 from vhcap.stages.hull_parts import HullPartsError, HullPartsParams, parts_from_hull
 from vhcap.stages.motion_filter import FilterParams
-from vhcap.stages.parts3d import PartSolver, apply_corrections, guidance_uv, silhouette_test
+from vhcap.stages.parts3d import (
+    PartSolver,
+    SilhouetteBody,
+    apply_corrections,
+    guidance_uv,
+)
 from vhcap.stages.skin import SkinError, SkinModel, SkinParams, fit_skin_model
 from vhcap.stages.track import TrackParams, ViewObservation, ViewTracker
 from vhcap.stages.triangulate import triangulate
@@ -183,6 +188,13 @@ class FeatureParams:
     #: point of all agreeing views is taken instead where that one is on the body, else none (0: off). The true part
     #: centres lie within 3.8 cm of our silhouettes in every view (8.4 cm for a hand through the webcam model).
     body_tolerance_m: float = 0.1
+    #: The head sits on the torso: of sample points in two discs of 8 cm radius, 18 and 23 % of the init pose's head
+    #: height below the head (the shoulders), the body holds most. When it holds fewer than ``head_support`` of them
+    #: below the head's point and at least twice as many and ``2 * head_support`` below a hand's, no more than 35 cm
+    #: lower, the head's and the hand's tracks exchanged labels (a hand that passed in front of the face took the
+    #: head's blob; CMU 131_01 with the heavy body or charcoal on navy: the head on a raised hand for the rest of the
+    #: take) and are swapped back (0: off).
+    head_support: float = 0.3
     #: Occlusion by the 3D predictions (see ``_hidden``): a part is hidden in a view behind a part at least
     #: ``occlusion_depth_m`` nearer the camera whose projection lies within ``occlusion_fraction`` of its image radius.
     occlusion_check: bool = True
@@ -445,8 +457,8 @@ class FeatureTracker:
                                             own_prediction=c in self.front, identity_from_3d=p.identity_from_3d)
             observations[c] = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv,
                                              identity_uv=ident_uv)
-        on_body = silhouette_test(self.cameras, masks) if p.body_tolerance_m > 0 else None
-        solved = solver.solve(observations, predicted=predicted, on_body=on_body)
+        body = SilhouetteBody(self.cameras, masks)
+        solved = solver.solve(observations, predicted=predicted, body=body)
         apply_corrections(self.trackers, solved.corrections)
         frame = self._frame
         self._frame += 1

@@ -118,6 +118,11 @@ class TrackFilters:
         self.rejections = np.zeros(self.n, np.int64)
         self.last = np.full((self.n, 3), np.nan)  # the last accepted position, for hold_when_lost
 
+    def swap(self, a: int, b: int) -> None:
+        """Exchange tracks ``a`` and ``b`` (their measurements had each other's labels)."""
+        for array in (self.state, self.cov, self.since_measured, self.rejections, self.last):
+            array[[a, b]] = array[[b, a]]
+
     def predicted(self) -> npt.NDArray[np.float64]:
         """Where each track will be next frame, ndarray of shape (n, 3); NaN for tracks lost or never started."""
         out = (self.state @ self.transition.T)[:, :3]

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -105,8 +105,9 @@ class PartSolver:
         self._axes = np.full((len(PART_NAMES), 3), np.nan)  # last 3D axis per part (towards wrist / toes)
         self._last_points = np.full((len(PART_NAMES), 3), np.nan)
         self.forward = forward_direction(self.cameras, self.front)
-        #: The init pose's longest head-to-hand distance (metres; NaN before :meth:`start`).
+        #: The init pose's longest head-to-hand distance and its head's height (metres; NaN before :meth:`start`).
         self.reach_m = float("nan")
+        self.head_height_m = float("nan")
 
     def start(self, points_in_world: npt.ArrayLike) -> None:
         """Begin at the init pose's parts (5, 3) (the prediction without the filter)."""
@@ -114,6 +115,7 @@ class PartSolver:
         self.frame = 0
         reach = np.linalg.norm(self._last_points[list(_HANDS)] - self._last_points[_HEAD], axis=1)
         self.reach_m = float(np.max(reach)) if np.isfinite(reach).any() else float("nan")
+        self.head_height_m = float(self._last_points[_HEAD, 2])
 
     def predicted(self) -> npt.NDArray[np.float64]:
         """(5, 3): where the parts' visible skin will be in the next frame, NaN where unknown."""
@@ -140,10 +142,10 @@ class PartSolver:
         return self.filters.preview(front.points_in_world, front.covariance)
 
     def solve(self, observations: Sequence[ViewObservation | None], *,
-              predicted: npt.NDArray[np.float64] | None = None, on_body: BodyTest | None = None) -> SolvedParts:
+              predicted: npt.NDArray[np.float64] | None = None, body: Body | None = None) -> SolvedParts:
         """One frame: every view's observation (None for a view that is not tracked) -> its 3D parts and the views'
         corrections. ``predicted``: :meth:`predicted` as it stood before the views tracked (default: now).
-        ``on_body``: the frame's silhouettes or hull (:func:`silhouette_test`, :func:`hull_test`), which a measured
+        ``body``: the frame's silhouettes or hull (:class:`SilhouetteBody`, :class:`HullBody`), which a measured
         point must lie on (``FeatureParams.body_tolerance_m``); None: no such test."""
         p = self.params
         n_views, n_parts = len(self.cameras), len(PART_NAMES)
@@ -180,16 +182,27 @@ class PartSolver:
         lo, hi = np.asarray(p.capture_box[0]), np.asarray(p.capture_box[1])
         outside = np.isfinite(measured).all(axis=1) & ((measured < lo) | (measured > hi)).any(axis=1)
         measured[outside] = np.nan  # rays paired wrongly meet far away: that is no measurement
-        if on_body is not None and p.body_tolerance_m > 0:
-            tri = self._keep_on_body(tri, every, measured, on_body)
+        if body is not None and p.body_tolerance_m > 0:
+            tri = self._keep_on_body(tri, every, measured, body)
         if not self.reach_m > 0:
             # Not started from an init pose (the live server's solver, whose views started on their own): the views
             # start in the init pose, so its reach is that of the first frame that measures the head and both hands.
             reach = np.linalg.norm(measured[list(_HANDS)] - measured[_HEAD], axis=1)
             if np.isfinite(reach).all():
                 self.reach_m = float(reach.max())
+                self.head_height_m = float(measured[_HEAD, 2])
         duplicates = self._duplicates(measured, predicted) | self._beyond_reach(measured, predicted)
         measured[duplicates] = np.nan
+        if body is not None and p.head_support > 0:
+            hand = self._hand_under_the_head(measured, body)
+            if hand is not None:
+                measured[[_HEAD, hand]] = measured[[hand, _HEAD]]
+                tri = _swapped_rows(tri, _HEAD, hand)
+                self.filters.swap(_HEAD, hand)
+                for c, ob in enumerate(observations):
+                    if ob is not None:
+                        observations[c] = swap_observation(ob, _HEAD, hand)
+                        corrections.append((c, SWAP, _HEAD, hand, np.nan, np.nan))
         if p.use_filter:
             trusted = (tri.used.sum(axis=0) >= p.gate_free_views) if p.gate_free_views > 0 else None
             points, status, _ = self.filters.step(measured, tri.covariance, trusted=trusted)
@@ -235,18 +248,18 @@ class PartSolver:
         return Triangulation(points_in_world=points, reprojection_px=reprojection, residuals_px=residuals, used=used,
                              covariance=covariance)
 
-    def _keep_on_body(self, tri, every, measured, on_body):
-        """Points (``measured``, in place) off the body by ``on_body`` are none, unless the point of all agreeing
+    def _keep_on_body(self, tri, every, measured, body):
+        """Points (``measured``, in place) off the ``body`` are none, unless the point of all agreeing
         views (``every``, before the front pair's veto) is on it: then that one, with its views. Returns the
         triangulation the kept points came from."""
         tolerance = self.params.body_tolerance_m
-        off = np.isfinite(measured).all(axis=1) & ~on_body(measured, tolerance)
+        off = np.isfinite(measured).all(axis=1) & ~body.near(measured, tolerance)
         if not off.any():
             return tri
         other = every.points_in_world
         swap = off & np.isfinite(other).all(axis=1) & (np.abs(other - measured) > 1e-9).any(axis=1)
         if swap.any():
-            swap &= on_body(np.where(swap[:, None], other, np.nan), tolerance)
+            swap &= body.near(np.where(swap[:, None], other, np.nan), tolerance)
         for k in np.flatnonzero(off):
             log.debug("frame %d: %s measured off the body at %s%s", self.frame, PART_NAMES[k],
                       np.round(measured[k], 3).tolist(), "; all agreeing views' point taken" if swap[k] else "")
@@ -362,6 +375,41 @@ class PartSolver:
                 dj = np.linalg.norm(measured[j] - predicted[j]) if np.isfinite(predicted[j]).all() else np.inf
                 out[j if dj >= di else i] = True
         return out
+
+    def _support(self, points, body) -> np.ndarray:
+        """(N,) the fraction of the shoulder discs below each point (``FeatureParams.head_support``) in the body."""
+        scale = self.head_height_m if self.head_height_m > 0 else 1.5
+        angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+        ring = np.column_stack([0.08 * np.cos(angles), 0.08 * np.sin(angles), np.zeros(8)])
+        disc = np.vstack([np.zeros((1, 3)), ring])
+        offsets = np.vstack([disc - (0.0, 0.0, f * scale) for f in (0.18, 0.23)])  # (18, 3)
+        samples = np.asarray(points, np.float64)[:, None] + offsets[None]
+        return body.inside(samples.reshape(-1, 3)).reshape(len(points), -1).mean(axis=1)
+
+    def _hand_under_the_head(self, measured, body) -> int | None:
+        """The hand whose point, and not the head's, has the torso below it (see ``FeatureParams.head_support``):
+        the two tracks exchanged labels. None when the head's point stands on a torso or no hand's does."""
+        p = self.params
+        ok = np.isfinite(measured).all(axis=1)
+        if ok[_HEAD]:
+            hands = [k for k in _HANDS if ok[k] and measured[k, 2] > measured[_HEAD, 2] - 0.35]
+        else:
+            # The head lost and a hand's track where the head was: the hand's tracker took the head's blob.
+            last = self._last_points[_HEAD]
+            hands = [k for k in _HANDS if ok[k] and np.linalg.norm(measured[k] - last) < 0.2]
+        if not hands:
+            return None
+        support = self._support(measured[[_HEAD, *hands]], body)
+        if ok[_HEAD] and support[0] >= p.head_support:
+            return None
+        if not ok[_HEAD]:
+            support[0] = 0.0
+        best = int(np.argmax(support[1:]))
+        if support[1 + best] < max(2.0 * p.head_support, 2.0 * support[0]):
+            return None
+        log.debug("frame %d: the head's point has %.0f %% of a torso below it, %s's %.0f %%: swapped", self.frame,
+                  100 * support[0], PART_NAMES[hands[best]], 100 * support[1 + best])
+        return hands[best]
 
     def _beyond_reach(self, measured, predicted) -> np.ndarray:
         """Hands measured further from the head (measured, else predicted) than ``hand_reach_factor`` times the init
@@ -519,65 +567,87 @@ class PartSolver:
 
 # --- the 2D half's side: corrections, and observations in the wire format ---------------------------------------------
 
-#: Which of a frame's points (N, 3) lie within a tolerance (metres) of the body (NaN points count as on it): (N,) bool.
-BodyTest = Callable[[npt.NDArray[np.float64], float], npt.NDArray[np.bool_]]
+class SilhouetteBody:
+    """The body as the frame's silhouettes give it (the offline tracker's, which has them). A view a point projects
+    outside of, or lies behind, gives no evidence about it."""
 
+    def __init__(self, cameras: Sequence[Camera], masks: Sequence[npt.NDArray]) -> None:
+        self.views = [(cam, np.asarray(m)) for cam, m in zip(cameras, masks) if m is not None]
 
-def silhouette_test(cameras: Sequence[Camera], masks: Sequence[npt.NDArray]) -> BodyTest:
-    """The body as the frame's silhouettes give it (the offline tracker's, which has them): a point is on it when, in
-    every view it projects into, some silhouette pixel lies within the tolerance (a square of that half-width at
-    the point's depth). A view it projects outside, or lies behind, gives no evidence."""
-    views = [(cam, np.asarray(m)) for cam, m in zip(cameras, masks) if m is not None]
+    def _pixels(self, cam: Camera, mask: np.ndarray, points: np.ndarray):
+        """(index into points, u, v, depth) of the points that project into ``mask`` from in front of ``cam``."""
+        h, w = mask.shape[:2]
+        uv, depth = cam.project(points), cam.depth(points)
+        with np.errstate(invalid="ignore"):
+            ok = (depth > 0) & np.isfinite(uv).all(axis=1)
+        uv = np.rint(np.where(ok[:, None], uv, -1.0)).astype(np.int64)
+        ok &= (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        i = np.flatnonzero(ok)
+        return i, uv[i, 0], uv[i, 1], depth[i]
 
-    def test(points_in_world: npt.NDArray[np.float64], tolerance_m: float) -> npt.NDArray[np.bool_]:
+    def near(self, points_in_world: npt.ArrayLike, tolerance_m: float) -> npt.NDArray[np.bool_]:
+        """(N,) bool: in every view, some silhouette pixel lies within the tolerance of the point (a square of that
+        half-width at its depth); NaN points count as near."""
         points = np.asarray(points_in_world, np.float64).reshape(-1, 3)
         on = np.ones(len(points), bool)
-        have = np.isfinite(points).all(axis=1)
-        if not have.any():
-            return on
-        for cam, mask in views:
-            h, w = mask.shape[:2]
-            uv = cam.project(points[have])
-            depth = cam.depth(points[have])
-            for i, k in enumerate(np.flatnonzero(have)):
-                if not on[k] or not depth[i] > 0 or not np.isfinite(uv[i]).all():
-                    continue
-                u, v = (int(x) for x in np.rint(uv[i]))
-                if not (0 <= u < w and 0 <= v < h):
-                    continue
-                r = max(1, math.ceil(tolerance_m * cam.matrix[0, 0] / depth[i]))
-                if not mask[max(v - r, 0): v + r + 1, max(u - r, 0): u + r + 1].any():
-                    on[k] = False
+        for cam, mask in self.views:
+            for k, u, v, depth in zip(*self._pixels(cam, mask, points)):
+                if on[k]:
+                    r = max(1, math.ceil(tolerance_m * cam.matrix[0, 0] / depth))
+                    on[k] = bool(mask[max(v - r, 0): v + r + 1, max(u - r, 0): u + r + 1].any())
         return on
 
-    return test
+    def inside(self, points_in_world: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """(N,) bool: the point projects into every view's silhouette (it lies in the visual hull); NaN: inside."""
+        points = np.asarray(points_in_world, np.float64).reshape(-1, 3)
+        on = np.ones(len(points), bool)
+        for cam, mask in self.views:
+            i, u, v, _ = self._pixels(cam, mask, points)
+            on[i] &= mask[v, u] > 0
+        return on
 
 
-def hull_test(occupancy: npt.NDArray[np.bool_], grid: VoxelGrid) -> BodyTest:
+class HullBody:
     """The body as the frame's visual hull gives it (the live server's, which has the hull and not the
-    silhouettes): a point is on it when an occupied voxel lies within the tolerance (a cube of voxels of that
-    half-width). A point outside the grid gives no evidence, nor does a hull whose voxels are larger than half the
-    tolerance: a part thinner than a voxel holds no voxel centre and may be missing from it (a 16^3 hull of the
-    studio loses a standing foot)."""
-    occupancy = np.asarray(occupancy, bool)
-    lower, size = np.asarray(grid.lower, np.float64), np.asarray(grid.voxel_size, np.float64)
-    shape = np.asarray(occupancy.shape)
+    silhouettes). A point outside the grid gives no evidence, nor, for :meth:`near`, does a hull whose voxels are
+    larger than half the tolerance: a part thinner than a voxel holds no voxel centre and may be missing from it
+    (a 16^3 hull of the studio loses a standing foot)."""
 
-    def test(points_in_world: npt.NDArray[np.float64], tolerance_m: float) -> npt.NDArray[np.bool_]:
+    def __init__(self, occupancy: npt.NDArray[np.bool_], grid: VoxelGrid) -> None:
+        self.occupancy = np.asarray(occupancy, bool)
+        self.lower, self.size = np.asarray(grid.lower, np.float64), np.asarray(grid.voxel_size, np.float64)
+        self.shape = np.asarray(self.occupancy.shape)
+
+    def _voxels(self, points: np.ndarray):
+        with np.errstate(invalid="ignore"):
+            ijk = np.floor((points - self.lower) / self.size)
+            ok = np.isfinite(ijk).all(axis=1) & ((ijk >= 0) & (ijk < self.shape)).all(axis=1)
+        i = np.flatnonzero(ok)
+        return i, ijk[i].astype(np.int64)
+
+    def near(self, points_in_world: npt.ArrayLike, tolerance_m: float) -> npt.NDArray[np.bool_]:
+        """(N,) bool: an occupied voxel lies within the tolerance (a cube of voxels of that half-width)."""
         points = np.asarray(points_in_world, np.float64).reshape(-1, 3)
         on = np.ones(len(points), bool)
-        if size.max() > 0.5 * tolerance_m:
+        if self.size.max() > 0.5 * tolerance_m:
             return on
-        reach = np.ceil(tolerance_m / size - 0.5).astype(int)
-        for k in np.flatnonzero(np.isfinite(points).all(axis=1)):
-            ijk = np.floor((points[k] - lower) / size).astype(int)
-            if ((ijk < 0) | (ijk >= shape)).any():
-                continue
-            lo, hi = np.maximum(ijk - reach, 0), np.minimum(ijk + reach + 1, shape)
-            on[k] = bool(occupancy[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].any())
+        reach = np.ceil(tolerance_m / self.size - 0.5).astype(int)
+        for k, ijk in zip(*self._voxels(points)):
+            lo, hi = np.maximum(ijk - reach, 0), np.minimum(ijk + reach + 1, self.shape)
+            on[k] = bool(self.occupancy[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].any())
         return on
 
-    return test
+    def inside(self, points_in_world: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """(N,) bool: the point's voxel is occupied; NaN or outside the grid: inside."""
+        points = np.asarray(points_in_world, np.float64).reshape(-1, 3)
+        on = np.ones(len(points), bool)
+        i, ijk = self._voxels(points)
+        on[i] = self.occupancy[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        return on
+
+
+#: Either body: ``near(points, tolerance_m)`` and ``inside(points)``, each (N,) bool.
+Body = SilhouetteBody | HullBody
 
 
 def apply_corrections(trackers: Sequence[ViewTracker | None], corrections: npt.ArrayLike,
@@ -695,6 +765,20 @@ def swap_observation(ob: ViewObservation, a: int, b: int) -> ViewObservation:
         array[[a, b]] = array[[b, a]]
         fields[name] = array
     return replace(ob, **fields)
+
+
+def _swapped_rows(tri: Triangulation, a: int, b: int) -> Triangulation:
+    """The triangulation with points ``a`` and ``b`` exchanged."""
+    columns = {}
+    for name in ("points_in_world", "reprojection_px", "covariance"):
+        array = getattr(tri, name).copy()
+        array[[a, b]] = array[[b, a]]
+        columns[name] = array
+    for name in ("residuals_px", "used"):
+        array = getattr(tri, name).copy()
+        array[:, [a, b]] = array[:, [b, a]]
+        columns[name] = array
+    return Triangulation(**columns)
 
 
 def _expand(tri, views: tuple[int, int], n_views: int):
