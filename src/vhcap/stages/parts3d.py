@@ -399,11 +399,10 @@ class PartSolver:
             hands = [k for k in _HANDS if ok[k] and np.linalg.norm(measured[k] - last) < 0.2]
         if not hands:
             return None
-        support = self._support(measured[[_HEAD, *hands]], body)
-        if ok[_HEAD] and support[0] >= p.head_support:
+        head = self._support(measured[[_HEAD]], body)[0] if ok[_HEAD] else 0.0
+        if head >= p.head_support:  # the common case: one look below the head
             return None
-        if not ok[_HEAD]:
-            support[0] = 0.0
+        support = np.concatenate([[head], self._support(measured[hands], body)])
         best = int(np.argmax(support[1:]))
         if support[1 + best] < max(2.0 * p.head_support, 2.0 * support[0]):
             return None
