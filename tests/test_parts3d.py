@@ -335,3 +335,21 @@ def test_a_hand_beside_the_head_keeps_its_label():
         out = solver.solve(_observations(cameras, now), body=_Torso())
         assert not (out.corrections[:, 1] == SWAP).any()
         np.testing.assert_allclose(out.points_measured[[0, _R_HAND]], now[[0, _R_HAND]], atol=0.01)
+
+
+@pytest.mark.parametrize("offset, kept", [((0.0, -0.08, -0.02), False), ((0.0, -0.15, -0.02), True)])
+def test_a_hand_inside_the_head_is_on_the_faces_blob(offset, kept):
+    # CMU 131_01 with a cap: the face is the head's only skin, and a hand's track sat on it beside the head's.
+    cameras = list(studio_rig((320, 240)).cameras)
+    solver = PartSolver(cameras, fps=30.0, params=replace(FeatureParams(), use_filter=False))
+    init = np.array([[0.0, 0.0, 1.62], [0.8, 0.0, 1.45], [-0.8, 0.0, 1.45], [0.12, 0.0, 0.05], [-0.12, 0.0, 0.05]])
+    solver.start(init)
+    now = init.copy()
+    now[_R_HAND] = now[0] + offset  # 8 cm from the head's centre (inside it), or 15 (a hand touching the face)
+    out = solver.solve(_observations(cameras, now))
+    restarted = {int(r[0]) for r in out.corrections if r[1] == RESTART and r[2] == _R_HAND}
+    assert out.status[0] == MEASURED
+    if kept:
+        assert out.status[_R_HAND] == MEASURED and not restarted
+    else:
+        assert out.status[_R_HAND] == LOST and restarted == set(range(len(cameras)))

@@ -176,6 +176,10 @@ class FeatureParams:
     #: No two parts' centres come closer than this (feet side by side: about 0.12 m): two parts measured closer are
     #: one part seen twice.
     min_separation_m: float = 0.07
+    #: ... and no hand's centre comes this close to the head's (within the head: about 0.1 m radius, a hand's centre
+    #: touching the face lies 0.13-0.15 m from it). Two tracks so close are on the face, and the hand's is dropped
+    #: (CMU 131_01 with a cap: the only skin of the head is the face, and a hand's track sat on it beside the head's).
+    head_hand_separation_m: float = 0.12
     #: A hand measured further from the head than this times the init pose's reach (its longest head-to-hand
     #: distance: the init pose holds the arms out straight) is no measurement, and its trackers search afresh (0:
     #: off). The hanging arm reaches about 10 % further than the sideways one, since the shoulders lie below the head.

@@ -361,13 +361,18 @@ class PartSolver:
 
     def _duplicates(self, measured, predicted) -> np.ndarray:
         """Parts measured at one place (closer than ``min_separation_m``: two trackers on one blob in every view) are
-        one part: the other one, further from its own prediction (or with none), is no measurement. (5,) bool."""
+        one part: the other one, further from its own prediction (or with none), is no measurement; a hand closer to
+        the head than ``head_hand_separation_m`` is none. (5,) bool."""
         p = self.params
         out = np.zeros(len(PART_NAMES), bool)
         ok = np.isfinite(measured).all(axis=1)
         for i in range(len(PART_NAMES)):
             for j in range(i + 1, len(PART_NAMES)):
                 if not (ok[i] and ok[j]) or out[i] or out[j]:
+                    continue
+                if i == _HEAD and j in _HANDS:  # a hand inside the head is on the face's blob
+                    if np.linalg.norm(measured[i] - measured[j]) < p.head_hand_separation_m:
+                        out[j] = True
                     continue
                 if np.linalg.norm(measured[i] - measured[j]) >= p.min_separation_m:
                     continue
