@@ -31,7 +31,10 @@ keeps the labels nearer the two tracks' predictions, then puts each view's label
 part the predictions put behind another in a front view (``occlusion_check``: a foot behind the other as the person
 walks across) is no observation there; a part neither front view sees is triangulated from the other views alone
 (``unanchored_when_front_blind``), two parts measured at one place are one part (``min_separation_m``), and a hand
-measured beyond the init pose's reach from the head is on another part's blob (``hand_reach_factor``).
+measured inside the head (``head_hand_separation_m``) or beyond the init pose's reach from it (``hand_reach_factor``)
+is on another part's blob. A point the front pair puts off the body (``body_tolerance_m``: some view's silhouette is
+further) gives way to the point of all agreeing views; and where the torso lies below a hand's point and not below the
+head's (``head_support``), the two tracks had exchanged labels and are swapped back.
 
 **Centres and joints from parts.** The trackers see a part's visible skin; the limb it joins hides its base (the
 cuff the wrist, the shin the heel, the collar the chin), so that centroid lies towards the part's tip: ``visible_offset``

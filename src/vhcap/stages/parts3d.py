@@ -15,8 +15,10 @@ Per frame (:meth:`PartSolver.solve`; the module notes of :mod:`vhcap.stages.feat
    points say (corrections: swaps);
 2. parts hidden behind another part by the predictions are no observation in the front views;
 3. triangulation from the largest set of agreeing views, anchored in a front view, kept within the front pair's own
-   uncertainty; nothing outside the capture box; two parts measured at one place are one; no hand out of the init
-   pose's reach from the head;
+   uncertainty unless that point lies off the body (the frame's silhouettes offline, the merged hull live:
+   :class:`SilhouetteBody`, :class:`HullBody`); nothing outside the capture box; two parts measured at one place
+   are one, and no hand lies inside the head or out of the init pose's reach from it; a head's and a hand's tracks
+   that exchanged labels are swapped back (the torso lies below the head);
 4. the constant-velocity filter per part (:mod:`vhcap.stages.motion_filter`);
 5. corrections: a view that disagreed with a measured point re-seats that part at its projection; a duplicate's
    trackers and a hidden part's restart;
@@ -197,7 +199,9 @@ class PartSolver:
             hand = self._hand_under_the_head(measured, body)
             if hand is not None:
                 measured[[_HEAD, hand]] = measured[[hand, _HEAD]]
-                tri = _swapped_rows(tri, _HEAD, hand)
+                rows = np.full(len(PART_NAMES), -1)
+                rows[[_HEAD, hand]] = hand, _HEAD
+                tri = _with_rows(tri, tri, rows)
                 self.filters.swap(_HEAD, hand)
                 for c, ob in enumerate(observations):
                     if ob is not None:
@@ -267,16 +271,7 @@ class PartSolver:
         if not swap.any():
             return tri
         measured[swap] = other[swap]
-        columns = {}
-        for name in ("points_in_world", "reprojection_px", "covariance"):
-            a, b = getattr(tri, name).copy(), getattr(every, name)
-            a[swap] = b[swap]
-            columns[name] = a
-        for name in ("residuals_px", "used"):
-            a, b = getattr(tri, name).copy(), getattr(every, name)
-            a[:, swap] = b[:, swap]
-            columns[name] = a
-        return Triangulation(**columns)
+        return _with_rows(tri, every, np.where(swap, np.arange(len(swap)), -1))
 
     def _resolve_swaps(self, observations, predicted, corrections):
         """The part-swap check: for each pair (hands, feet) whose 3D tracks both predict, triangulate the pair as
@@ -771,16 +766,18 @@ def swap_observation(ob: ViewObservation, a: int, b: int) -> ViewObservation:
     return replace(ob, **fields)
 
 
-def _swapped_rows(tri: Triangulation, a: int, b: int) -> Triangulation:
-    """The triangulation with points ``a`` and ``b`` exchanged."""
+def _with_rows(tri: Triangulation, source: Triangulation, rows: npt.NDArray[np.int64]) -> Triangulation:
+    """``tri`` with point k taken from ``source``'s point ``rows[k]`` wherever ``rows[k] >= 0`` (another
+    triangulation's point, or two points exchanged)."""
+    k = np.flatnonzero(rows >= 0)
     columns = {}
     for name in ("points_in_world", "reprojection_px", "covariance"):
         array = getattr(tri, name).copy()
-        array[[a, b]] = array[[b, a]]
+        array[k] = getattr(source, name)[rows[k]]
         columns[name] = array
     for name in ("residuals_px", "used"):
         array = getattr(tri, name).copy()
-        array[:, [a, b]] = array[:, [b, a]]
+        array[:, k] = getattr(source, name)[:, rows[k]]
         columns[name] = array
     return Triangulation(**columns)
 
