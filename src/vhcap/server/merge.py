@@ -178,12 +178,16 @@ def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, part
             times[i] = capture_times.get(view, np.nan)
             present.add(view)
     hull_rle = rle.merge_encoded([p.hull_rle for p in parts], grid) if parts else b""
-    if triangulate is not None and parts and triangulate.wants_seed(elongation2d):
-        triangulate.seed_from_hull(rle.decode(hull_rle, grid), grid)
     if triangulate is not None and parts:
-        occupancy = rle.decode(hull_rle, grid) if triangulate.params.body_tolerance_m > 0 else None
+        # The hull decoded once, for the init pose's parts and for the solver's body tests (on the body, the head's
+        # support), where any of them wants it.
+        seed = triangulate.wants_seed(elongation2d)
+        tests = triangulate.params.body_tolerance_m > 0 or triangulate.params.head_support > 0
+        occupancy = rle.decode(hull_rle, grid) if seed or tests else None
+        if seed:
+            triangulate.seed_from_hull(occupancy, grid)
         features3d, confidence3d = triangulate.solve(features2d, confidence2d, axes2d, elongation2d, frame=frame,
-                                                     occupancy=occupancy, grid=grid)
+                                                     occupancy=occupancy if tests else None, grid=grid)
     else:
         features3d, confidence3d = np.full((N_PARTS, 3), np.nan), np.zeros(N_PARTS)
     status = STATUS_COMPLETE if present == set(names) else STATUS_INCOMPLETE

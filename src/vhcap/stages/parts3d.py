@@ -67,6 +67,10 @@ SWAP, RESTART, RESEAT = 0, 1, 2
 CONFIDENCE_MEASURED, CONFIDENCE_REACQUIRED = 1.0, 0.7
 #: Pixel coordinates beyond this (either axis) are no observation (they come from the network).
 MAX_PIXEL = 1e5
+#: The head's support (:meth:`PartSolver._support`): a horizontal disc of 8 cm radius as its centre and eight points
+#: on its rim, (9, 3) metres.
+_RIM = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+_DISC = np.vstack([np.zeros((1, 3)), np.column_stack([0.08 * np.cos(_RIM), 0.08 * np.sin(_RIM), np.zeros(8)])])
 
 
 def no_corrections() -> npt.NDArray[np.float64]:
@@ -115,9 +119,16 @@ class PartSolver:
         """Begin at the init pose's parts (5, 3) (the prediction without the filter)."""
         self._last_points = np.array(points_in_world, np.float64).reshape(len(PART_NAMES), 3)
         self.frame = 0
-        reach = np.linalg.norm(self._last_points[list(_HANDS)] - self._last_points[_HEAD], axis=1)
+        self._measure_init_pose(self._last_points, need_both_hands=False)
+
+    def _measure_init_pose(self, points: npt.NDArray[np.float64], *, need_both_hands: bool) -> None:
+        """:attr:`reach_m` and :attr:`head_height_m` from the init pose's parts (5, 3); with ``need_both_hands``, only
+        when the head and both hands are there."""
+        reach = np.linalg.norm(points[list(_HANDS)] - points[_HEAD], axis=1)
+        if need_both_hands and not np.isfinite(reach).all():
+            return
         self.reach_m = float(np.max(reach)) if np.isfinite(reach).any() else float("nan")
-        self.head_height_m = float(self._last_points[_HEAD, 2])
+        self.head_height_m = float(points[_HEAD, 2])
 
     def predicted(self) -> npt.NDArray[np.float64]:
         """(5, 3): where the parts' visible skin will be in the next frame, NaN where unknown."""
@@ -189,10 +200,7 @@ class PartSolver:
         if not self.reach_m > 0:
             # Not started from an init pose (the live server's solver, whose views started on their own): the views
             # start in the init pose, so its reach is that of the first frame that measures the head and both hands.
-            reach = np.linalg.norm(measured[list(_HANDS)] - measured[_HEAD], axis=1)
-            if np.isfinite(reach).all():
-                self.reach_m = float(reach.max())
-                self.head_height_m = float(measured[_HEAD, 2])
+            self._measure_init_pose(measured, need_both_hands=True)
         duplicates = self._duplicates(measured, predicted) | self._beyond_reach(measured, predicted)
         measured[duplicates] = np.nan
         if body is not None and p.head_support > 0:
@@ -235,22 +243,18 @@ class PartSolver:
         pair's own uncertainty (``front_agreement_chi2`` on the front-pair covariance): a side view's tracker between
         two feet agrees with the front rays (it only shifts the depth) and would otherwise carry the point off."""
         p = self.params
-        points = tri.points_in_world.copy()
-        used, residuals = tri.used.copy(), tri.residuals_px.copy()
-        reprojection, covariance = tri.reprojection_px.copy(), tri.covariance.copy()
+        rows = np.full(len(PART_NAMES), -1)
         for k in range(len(PART_NAMES)):
             front_point = front_tri.points_in_world[k]
             if not np.isfinite(front_point).all() or not np.isfinite(front_tri.covariance[k]).all():
                 continue
-            if not np.isfinite(points[k]).all():
+            if not np.isfinite(tri.points_in_world[k]).all():
                 continue
             cov = (p.filter.pixel_sigma ** 2) * front_tri.covariance[k] + (p.filter.min_sigma_m ** 2) * np.eye(3)
-            delta = points[k] - front_point
+            delta = tri.points_in_world[k] - front_point
             if delta @ np.linalg.solve(cov, delta) > p.front_agreement_chi2:
-                points[k], used[:, k], residuals[:, k] = front_point, front_tri.used[:, k], front_tri.residuals_px[:, k]
-                reprojection[k], covariance[k] = front_tri.reprojection_px[k], front_tri.covariance[k]
-        return Triangulation(points_in_world=points, reprojection_px=reprojection, residuals_px=residuals, used=used,
-                             covariance=covariance)
+                rows[k] = k
+        return _with_rows(tri, front_tri, rows)
 
     def _keep_on_body(self, tri, every, measured, body):
         """Points (``measured``, in place) off the ``body`` are none, unless the point of all agreeing
@@ -379,10 +383,7 @@ class PartSolver:
     def _support(self, points, body) -> np.ndarray:
         """(N,) the fraction of the shoulder discs below each point (``FeatureParams.head_support``) in the body."""
         scale = self.head_height_m if self.head_height_m > 0 else 1.5
-        angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
-        ring = np.column_stack([0.08 * np.cos(angles), 0.08 * np.sin(angles), np.zeros(8)])
-        disc = np.vstack([np.zeros((1, 3)), ring])
-        offsets = np.vstack([disc - (0.0, 0.0, f * scale) for f in (0.18, 0.23)])  # (18, 3)
+        offsets = np.vstack([_DISC - (0.0, 0.0, f * scale) for f in (0.18, 0.23)])  # (18, 3)
         samples = np.asarray(points, np.float64)[:, None] + offsets[None]
         return body.inside(samples.reshape(-1, 3)).reshape(len(points), -1).mean(axis=1)
 
