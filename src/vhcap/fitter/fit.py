@@ -10,6 +10,9 @@ Each frame:
    values (:mod:`vhcap.fitter.torso`; ``TorsoParams(fit=False)`` keeps it upright, the paper's assumption), which
    places neck, pelvis, shoulders and hips as a rigid body hanging from the head; each shoulder-to-wrist and
    hip-to-ankle segment takes the measured length and the shortest rotation onto its target;
+   a pair whose exchanged labels fill the hull clearly better, at this yaw and at yaws about it, in two frames
+   running, is exchanged from then on (``FitParams.side_swap_gain``: a tracker swaps left and right while the person
+   turns, and crossed limbs run through empty space);
 3. layer 2 (:mod:`vhcap.fitter.layer2`): elbows and knees by the law of cosines, the twist searched in the hull for
    bent limbs, each search starting from the limb's last bend carried onto its new segment (theta's own reference
    swings round near the opposite of the rest direction); wrists and ankles come from the hand and foot centres and
@@ -25,6 +28,7 @@ part is lost beyond the filter's prediction (:data:`vhcap.LOST`) holds its last 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from dataclasses import dataclass, field, replace
@@ -54,6 +58,7 @@ from vhcap.fitter.skeleton import (
     forward_kinematics,
     local_from_global,
     rest_skeleton,
+    rotation_about,
 )
 from vhcap.fitter.torso import TorsoParams, fit_torso, torso_rotations, torso_samples
 from vhcap.formats.grid import VoxelGrid
@@ -77,6 +82,8 @@ _REST_HINGE = np.cross(REST_DIR, REST_BEND)
 #: The limbs tried straight (LIMB_NAMES indices): the legs. The arms too measured no better (2.30 -> 2.29 cm on the
 #: studio body through vhcap process, elbows unchanged).
 STRAIGHTEN_LIMBS = (2, 3)
+#: The pairs whose labels the fit may exchange (``FitParams.side_swap_gain``): (part, part), (limb, limb).
+_SIDE_PAIRS = (((_PART["l_hand"], _PART["r_hand"]), (0, 1)), ((_PART["l_foot"], _PART["r_foot"]), (2, 3)))
 _TORSO_JOINTS = [J[n] for n in ("head", "neck", "pelvis", "l_shoulder", "r_shoulder", "l_hip", "r_hip")]
 
 
@@ -109,6 +116,19 @@ class FitParams:
     reach_bend: tuple[float, ...] = (0.985, 0.97, 0.955)
     reach_from: float = 0.995
     reach_margin: float = 0.02
+    #: A pair's labels (the hands; the feet) are exchanged when the exchanged targets fill this much more of the two
+    #: limbs' volume samples (the sum of both limbs' fractions) than the labelled ones, in ``side_swap_frames``
+    #: frames in a row: a tracker that swapped left and right while the person turned crosses the fitted limbs
+    #: through empty space, where the hull shows them uncrossed. The exchange holds (the motion filter's tracks
+    #: exchanged with it) until the same evidence turns it back. 0: off.
+    side_swap_gain: float = 0.3
+    side_swap_frames: int = 2
+    #: ... and than the labelled ones with the torso turned by each of these angles (degrees) about its axis: the
+    #: fitted yaw lags a fast turn (by up to 105 degrees in CMU 131_01), and a hull that fits crossed limbs at the
+    #: wrong yaw fits the labelled ones at the right yaw.
+    side_swap_yaws_deg: tuple[float, ...] = (-45.0, -20.0, 20.0, 45.0)
+    #: Nor in a fit's first seconds: the init pose gave the tracker its labels, and the torso's yaw is settling.
+    side_swap_settle_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -166,6 +186,10 @@ class Fitter:
         self.limb_bend = np.full((4, 3), np.nan)
         self.previous: FitResult | None = None
         self.frames = 0
+        #: The fit's order of the tracker's parts (PART_NAMES indices; see ``FitParams.side_swap_gain``), and per pair
+        #: how many frames in a row the exchanged labels filled the hull better.
+        self.part_order = np.arange(len(PART_NAMES))
+        self.side_evidence = np.zeros(len(_SIDE_PAIRS), np.int64)
 
     # -- the steps ------------------------------------------------------------------------------------------------
 
@@ -199,6 +223,9 @@ class Fitter:
         if have_hull:
             occupancy = self.grid.check_occupancy(occupancy, "fit_frame: occupancy")
             have_hull = bool(occupancy.any())
+        features = features[self.part_order]
+        if confidence3d is not None:
+            confidence3d = np.asarray(confidence3d, np.float64)[self.part_order]
         parts, status, _ = self.filter.step(features, confidence=confidence3d)
         self.frames += 1
         prev = self.previous
@@ -253,10 +280,14 @@ class Fitter:
         rest_dir[carry] = self.limb_dir[carry] @ r_torso.T
         rest_bend[carry] = self.limb_bend[carry] @ r_torso.T
         theta_prev[carry] = 0.0
-        limbs = fit_limbs(occupancy if have_hull else np.zeros(self.grid.shape, bool), self.grid, roots=roots,
-                          parts=limb_parts, side_ref=side_ref, part_offsets=self.part_offsets, lengths=self.lengths,
-                          rest_dir=rest_dir, rest_bend=rest_bend, theta_prev=theta_prev, search=search,
-                          was_bent=self.was_bent, samples=self.samples, params=p.layer2, torso=torso_capsule)
+        fit = functools.partial(fit_limbs, occupancy if have_hull else np.zeros(self.grid.shape, bool), self.grid,
+                                roots=roots, side_ref=side_ref, part_offsets=self.part_offsets, lengths=self.lengths,
+                                rest_dir=rest_dir, rest_bend=rest_bend, theta_prev=theta_prev, search=search,
+                                was_bent=self.was_bent, samples=self.samples, params=p.layer2, torso=torso_capsule)
+        limbs = fit(parts=limb_parts)
+        if p.side_swap_gain > 0 and have_hull and self._exchange_sides(fit, limbs, limb_parts, parts, status, search,
+                                                                       roots, r_torso, layer1):
+            limbs = fit(parts=limb_parts)
         segments = limbs.end - roots
         if carry.any():  # report theta in the usual frame (from the rest bend)
             theta = limbs.theta.copy()
@@ -293,6 +324,49 @@ class Fitter:
                            filled=limbs.filled.copy(), features=features_used, feature_status=status)
         self.previous = result
         return result
+
+    def _exchange_sides(self, fit, limbs: LimbResult, limb_parts, parts, status, search, roots, r_torso,
+                        layer1) -> bool:
+        """Count the frames in which a pair's exchanged targets fill the hull clearly better (``side_swap_gain``)
+        and exchange the pair's labels, in place in ``limb_parts``, ``parts`` and ``status``, in the filter and in
+        :attr:`part_order`, once they make ``side_swap_frames`` in a row; True if any pair was exchanged."""
+        p = self.params
+        pairs = [k for k, ((i, j), (a, b)) in enumerate(_SIDE_PAIRS)
+                 if status[i] == MEASURED and status[j] == MEASURED and search[a] != SEARCH_NONE
+                 and search[b] != SEARCH_NONE]
+        if self.frames <= p.side_swap_settle_s * p.fps:
+            pairs = []
+        self.side_evidence[[k for k in range(len(_SIDE_PAIRS)) if k not in pairs]] = 0
+        if not pairs:
+            return False
+        order = np.arange(len(_LIMBS))
+        for k in pairs:
+            a, b = _SIDE_PAIRS[k][1]
+            order[[a, b]] = [b, a]
+        exchanged = fit(parts=limb_parts[order])
+        gains = {k: _pair_fill(exchanged, k) - _pair_fill(limbs, k) for k in pairs}
+        if p.side_swap_yaws_deg and max(gains.values()) > p.side_swap_gain:
+            # the labelled targets may fit better at another yaw: the exchanged ones must beat them there too
+            centres = np.stack([layer1["neck"]] * 2 + [layer1["pelvis"]] * 2)
+            for delta in np.radians(p.side_swap_yaws_deg):
+                turn = rotation_about(r_torso[:, 2], float(delta))
+                turned = fit(parts=limb_parts, roots=centres + (roots - centres) @ turn.T)
+                gains = {k: min(g, _pair_fill(exchanged, k) - _pair_fill(turned, k)) for k, g in gains.items()}
+        changed = False
+        for k, gain in gains.items():
+            (i, j), (a, b) = _SIDE_PAIRS[k]
+            self.side_evidence[k] = self.side_evidence[k] + 1 if gain > p.side_swap_gain else 0
+            if self.side_evidence[k] < p.side_swap_frames:
+                continue
+            self.side_evidence[k] = 0
+            limb_parts[[a, b]] = limb_parts[[b, a]]
+            for array in (parts, status, self.part_order):
+                array[[i, j]] = array[[j, i]]
+            self.filter.swap(i, j)
+            log.debug("frame %d: the %s exchanged (they fill the hull %.2f better)", self.frames,
+                      "hands" if k == 0 else "feet", gain)
+            changed = True
+        return changed
 
     def _unflip_knees(self, limbs: LimbResult, occupancy, roots, parts, side_ref, torso_capsule) -> LimbResult:
         """Search a knee bent backwards (``knee_limit_deg`` from its rest bend) again, locally about the natural
@@ -429,6 +503,12 @@ class Fitter:
                          pelvis=np.full(3, np.nan), theta=self.theta.copy(), bent=np.zeros(4, bool),
                          torso_angles=self.torso_angles.copy(), filled=np.zeros(4), features=parts,
                          feature_status=status)
+
+
+def _pair_fill(limbs: LimbResult, pair: int) -> float:
+    """The sum of the filled fractions of the two limbs of :data:`_SIDE_PAIRS` ``[pair]``."""
+    a, b = _SIDE_PAIRS[pair][1]
+    return float(limbs.filled[a] + limbs.filled[b])
 
 
 def _translation(t) -> np.ndarray:

@@ -253,9 +253,11 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
     # The candidates are scored without the knees' limit and without straightening the legs: a knee flipped into the
     # standing leg's volume fills its samples whichever body is tried, and the limit then moves the score's plateau,
     # not its peak (measured on the tall body: the peak went from -4.7 cm to the search's edge); the score and its
-    # gate were measured without either.
+    # gate were measured without either. Nor do they exchange the sides (FitParams.side_swap_gain): on frames a
+    # stride apart, with each candidate's state restarted, the exchange's evidence is too thin (measured: it crossed
+    # the heavy body's feet in the walking clip's first seconds and moved its legs' refinement).
     fit_params = dataclasses.replace(fit_params or FitParams(), fps=fps / stride, knee_limit_deg=0.0,
-                                     straighten_ratio=1.0)
+                                     straighten_ratio=1.0, side_swap_gain=0.0)
     sub_feats, sub_conf = feats[chosen], conf[chosen]
 
     _, bent0, states, reach0 = _fill(body, grid, fit_params, hulls, sub_feats, sub_conf, keep_states=True)

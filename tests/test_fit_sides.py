@@ -1,0 +1,118 @@
+"""The fit exchanges a pair's left/right labels when the hull shows them crossed (FitParams.side_swap_gain).
+
+The true body's exact occupancy (no cameras) in a stance with the legs spread and the arms out, the features its
+part centres; the tracker's labels are then swapped for the rest of the take, as a tracker does while the person
+turns. Without the exchange the fitted limbs cross through empty space; with it they are fitted uncrossed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vhcap import JOINT_NAMES, PART_NAMES
+from vhcap.fitter.body import estimate_body
+from vhcap.fitter.fit import FitParams, Fitter
+from vhcap.formats.grid import VoxelGrid
+
+FPS = 15.0
+N_INIT = 4
+#: Frames after the init pose: the legs spread over ``SPREAD_FRAMES`` and are held so; the labels are swapped from
+#: ``SWAP_FROM`` on, after the exchange's settling second.
+SPREAD_FRAMES, N_FRAMES, SWAP_FROM = 8, 40, 22
+J = {name: i for i, name in enumerate(JOINT_NAMES)}
+PART = {name: i for i, name in enumerate(PART_NAMES)}
+
+
+@pytest.fixture(scope="module")
+def spread_stance():
+    """(grid, occupancies, features, joints): the studio body at 64^3, the init pose, then its legs turned 20
+    degrees out about the hips (the feet 0.75 m apart) with the arms held out."""
+    from vhcap.fitter.skeleton import rotation_about
+    from vhcap.formats.grid import floor_box
+    from vhcap.synth.body import BodyShape, P
+    from vhcap.synth.motions import init_pose
+    from vhcap.synth.studio import studio_rig
+    from vhcap.tools.synthetic import body_frames
+
+    lo, hi = floor_box(studio_rig())
+    grid = VoxelGrid(np.array(lo), np.array(hi), 64)
+    shape = BodyShape()
+    rest = init_pose(shape)
+    poses = []
+    for f in range(N_FRAMES):
+        pose = rest.copy()
+        angle = math.radians(20.0) * min(max(f - N_INIT, 0) / SPREAD_FRAMES, 1.0)
+        for side, sign in (("l", -1.0), ("r", 1.0)):
+            hip = rest[P[f"{side}_hip"]]
+            turn = rotation_about(np.array([0.0, 1.0, 0.0]), sign * angle)
+            for name in (f"{side}_knee", f"{side}_ankle", f"{side}_toe"):
+                pose[P[name]] = hip + turn @ (rest[P[name]] - hip)
+        poses.append(pose)
+    poses = np.array(poses)
+    assert poses[-1, P["l_ankle"], 0] - poses[-1, P["r_ankle"], 0] > 0.6  # the feet are well apart
+    occupancies, features = body_frames(poses, shape, grid)
+    joints = poses[:, : len(JOINT_NAMES)].copy()
+    joints[:, J["pelvis"]] = 0.5 * (joints[:, J["l_hip"]] + joints[:, J["r_hip"]])
+    return grid, occupancies, features, joints
+
+
+def _fit(spread_stance, swapped: tuple[str, str] | None, params: FitParams):
+    grid, occupancies, features, _ = spread_stance
+    body = estimate_body(features[:N_INIT], occupancies[:N_INIT], grid)
+    fitter = Fitter(body, grid, params)
+    results = []
+    for f, (occupancy, feats) in enumerate(zip(occupancies, features)):
+        feats = feats.copy()
+        if swapped is not None and f >= SWAP_FROM:
+            i, j = PART[swapped[0]], PART[swapped[1]]
+            feats[[i, j]] = feats[[j, i]]
+        results.append(fitter.fit_frame(occupancy, feats, np.ones(len(PART_NAMES))))
+    return fitter, results
+
+
+@pytest.mark.parametrize("pair, ends", [(("l_foot", "r_foot"), ("l_ankle", "r_ankle")),
+                                        (("l_hand", "r_hand"), ("l_wrist", "r_wrist"))])
+def test_swapped_labels_are_exchanged_back_by_the_hull(spread_stance, pair, ends):
+    _, _, features, joints = spread_stance
+    params = FitParams(fps=FPS)
+    fitter, results = _fit(spread_stance, pair, params)
+    _, plain = _fit(spread_stance, pair, FitParams(fps=FPS, side_swap_gain=0.0))
+    # The fitter's motion filter refuses the labels' jump once, then follows it and overshoots for a frame; the
+    # exchange then needs its side_swap_frames of evidence (measured: back in frame 26 for the feet, 28 the hands).
+    settled = range(SWAP_FROM + 4 + params.side_swap_frames + 2, N_FRAMES)
+    i, j = PART[pair[0]], PART[pair[1]]
+    assert fitter.part_order[i] == j and fitter.part_order[j] == i
+    for f in settled:  # the fit's features are the true parts again, each on its own side
+        np.testing.assert_allclose(results[f].features[[i, j]], features[f, [i, j]], atol=0.03)
+    err = [max(np.linalg.norm(results[f].joints[J[e]] - joints[f, J[e]]) for e in ends) for f in settled]
+    err_plain = [max(np.linalg.norm(plain[f].joints[J[e]] - joints[f, J[e]]) for e in ends) for f in settled]
+    assert max(err) < 0.05, f"{ends} up to {max(err) * 100:.1f} cm off with the exchange"
+    assert min(err_plain) > 0.4, "the test needs labels that cross the fitted limbs without the exchange"
+
+
+def test_labels_that_are_right_are_kept(spread_stance):
+    joints = spread_stance[3]
+    fitter, results = _fit(spread_stance, None, FitParams(fps=FPS))
+    np.testing.assert_array_equal(fitter.part_order, np.arange(len(PART_NAMES)))
+    err = np.linalg.norm(results[-1].joints - joints[-1], axis=-1)
+    assert err.mean() < 0.04, f"mean joint error {err.mean() * 100:.1f} cm"
+
+
+def test_no_exchange_while_the_fit_settles(spread_stance):
+    """Labels swapped from a fit's first frame on stay as given for its settling second (the init pose gave the
+    tracker its labels); without the settling, the same frames exchange them."""
+    grid, occupancies, features, _ = spread_stance
+    body = estimate_body(features[:N_INIT], occupancies[:N_INIT], grid)
+    spread = N_INIT + SPREAD_FRAMES
+    orders = {}
+    for settle in (FitParams().side_swap_settle_s, 0.0):
+        fitter = Fitter(body, grid, FitParams(fps=FPS, side_swap_settle_s=settle))
+        for f in range(int(FitParams().side_swap_settle_s * FPS)):
+            k = spread + f % (N_FRAMES - spread)
+            fitter.fit_frame(occupancies[k], features[k][[0, 2, 1, 4, 3]], np.ones(len(PART_NAMES)))
+        orders[settle] = fitter.part_order.copy()
+    np.testing.assert_array_equal(orders[FitParams().side_swap_settle_s], np.arange(len(PART_NAMES)))
+    np.testing.assert_array_equal(orders[0.0], [0, 2, 1, 4, 3])
