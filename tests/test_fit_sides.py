@@ -59,17 +59,22 @@ def spread_stance():
     return grid, occupancies, features, joints
 
 
-def _fit(spread_stance, swapped: tuple[str, str] | None, params: FitParams):
+def _fit(spread_stance, swapped: tuple[str, str] | None, params: FitParams, *, lose_second: bool = False):
+    """Fit the stance with the pair ``swapped``'s labels exchanged from SWAP_FROM on (with ``lose_second``: the
+    second part lost, its label on the first part's point, and the first part's label nowhere)."""
     grid, occupancies, features, _ = spread_stance
     body = estimate_body(features[:N_INIT], occupancies[:N_INIT], grid)
     fitter = Fitter(body, grid, params)
     results = []
     for f, (occupancy, feats) in enumerate(zip(occupancies, features)):
         feats = feats.copy()
+        confidence = np.ones(len(PART_NAMES))
         if swapped is not None and f >= SWAP_FROM:
             i, j = PART[swapped[0]], PART[swapped[1]]
             feats[[i, j]] = feats[[j, i]]
-        results.append(fitter.fit_frame(occupancy, feats, np.ones(len(PART_NAMES))))
+            if lose_second:
+                feats[i], confidence[i] = np.nan, 0.0
+        results.append(fitter.fit_frame(occupancy, feats, confidence))
     return fitter, results
 
 
@@ -116,3 +121,20 @@ def test_no_exchange_while_the_fit_settles(spread_stance):
         orders[settle] = fitter.part_order.copy()
     np.testing.assert_array_equal(orders[FitParams().side_swap_settle_s], np.arange(len(PART_NAMES)))
     np.testing.assert_array_equal(orders[0.0], [0, 2, 1, 4, 3])
+
+
+def test_a_lost_hands_label_on_the_other_hand_goes_back_to_its_limb(spread_stance):
+    """The left hand lost and the right hand's label on it (a tracker that lost one hand takes the other's blob):
+    the measured point is scored on both arms, and the left arm, which the hull shows there, gets it."""
+    _, _, features, joints = spread_stance
+    fitter, results = _fit(spread_stance, ("l_hand", "r_hand"), FitParams(fps=FPS), lose_second=True)
+    _, plain = _fit(spread_stance, ("l_hand", "r_hand"), FitParams(fps=FPS, side_swap_gain=0.0), lose_second=True)
+    assert fitter.part_order[PART["l_hand"]] == PART["r_hand"]
+    settled = range(SWAP_FROM + 8, N_FRAMES)
+    for f in settled:
+        np.testing.assert_allclose(results[f].features[PART["l_hand"]], features[f, PART["l_hand"]], atol=0.03)
+        assert results[f].valid[J["l_wrist"]] and not results[f].valid[J["r_wrist"]]
+    err = max(np.linalg.norm(results[f].joints[J["l_wrist"]] - joints[f, J["l_wrist"]]) for f in settled)
+    err_plain = min(np.linalg.norm(plain[f].joints[J["r_wrist"]] - joints[f, J["r_wrist"]]) for f in settled)
+    assert err < 0.05, f"the left wrist up to {err * 100:.1f} cm off"
+    assert err_plain > 0.4, "without the exchange the right arm must reach across to the left hand"

@@ -2,7 +2,8 @@
 pose) rendered on other bodies and on the clip's own skeleton, through `vhcap process` and the fit as `vhcap eval`
 leads with them. Each case failed before the 3D half's identity checks (the session-12 table of BENCHMARKS.md, "Real
 motion clips on the user's path"): a hand re-acquired on a foot's blob (13.0 cm), a front pair's point 40 cm off the
-feet (14.1 cm), the head's and a hand's tracks exchanged (29.7 cm). Slow: about a minute a take to render and fit."""
+feet (14.1 cm), the head's and a hand's tracks exchanged (29.7 cm); and in two other looks, where the tracker swaps left
+and right and the fit exchanges them back. Slow: about a minute a take to render and fit."""
 
 from __future__ import annotations
 
@@ -31,3 +32,14 @@ def test_the_walking_clip_is_fitted_on_other_bodies(body, bound_cm):
         joints.pop("neck")
     worst = max(joints, key=joints.get)
     assert joints[worst] <= 8.0, (worst, joints[worst])
+
+
+# Measured at the fit's exchange of swapped sides (machine C): 6.77 and 7.77 cm; 14.04 and 11.77 before it, when the
+# feet (charcoal, bending) and the hands (a cap: the face turns away) were fitted on the tracker's swapped labels.
+@pytest.mark.parametrize("look, bound_cm", [("charcoal_navy", 9.0), ("cap_stripes_webcam", 9.0)])
+def test_the_walking_clip_is_fitted_in_other_looks(look, bound_cm):
+    from vhcap.synth.appearance import MATRIX
+
+    take = Take(render_cached(motion=str(shared_clip("131_01.bvh")), size=(320, 240), appearance=MATRIX[look]))
+    rows = {row.name: row for row in score_user(take)}
+    assert rows["user_mpjpe_cm"].value <= bound_cm, rows["user_mpjpe_cm"].note

@@ -250,44 +250,22 @@ class Fitter:
         angles[0] -= offset
         r_torso, layer1 = self.layer1(head, angles)
         roots = np.stack([layer1[limb[1]] for limb in _LIMBS])
-        limb_parts = np.stack([parts[_PART[limb[0]]] for limb in _LIMBS])
-        search = self.search.copy() if have_hull else np.zeros(4, np.int8)
-        lost = np.array([status[_PART[limb[0]]] == LOST or not np.isfinite(limb_parts[k]).all()
-                         for k, limb in enumerate(_LIMBS)])
-        if prev is not None and lost.any():
-            r_prev = torso_rotations(*prev.torso_angles)
-            for k in np.flatnonzero(lost):
-                prev_root = prev.joints[J[_LIMBS[k][1]]]
-                prev_part = prev.features[_PART[_LIMBS[k][0]]]
-                if np.isfinite(prev_part).all():
-                    limb_parts[k] = roots[k] + r_torso @ r_prev.T @ (prev_part - prev_root)
-                search[k] = SEARCH_NONE
-        for k in np.flatnonzero(~np.isfinite(limb_parts).all(axis=1)):  # never seen: hang the limb straight
-            limb_parts[k] = roots[k] + r_torso @ REST_DIR[k] * (self.lengths[k].sum() + self.part_offsets[k, 0])
-            search[k] = SEARCH_NONE
         left = r_torso[:, 0]
         side_ref = np.stack([left] * 4)
         radius = p.torso_exclusion * min(self.body.chest_half_width, self.body.chest_half_depth * 1.5)
         torso_capsule = (layer1["pelvis"] + r_torso @ np.array([0.0, 0.0, 0.1 * self.body.torso]),
                          layer1["neck"] - r_torso @ np.array([0.0, 0.0, 0.05 * self.body.torso]), radius)
-        # A searched limb starts from its last bend carried onto this frame's segment (the shortest rotation from the
-        # last segment, both moved with the torso), not from its last theta: theta is measured from the rest bend
-        # carried from the rest direction, which swings round fast where a segment nears the opposite of the rest
-        # direction (a right arm pointing to the world's +x when the person has turned), so the same theta there
-        # means a different elbow from one frame to the next and the local search would start on the wrong side.
-        rest_dir, rest_bend, theta_prev = REST_DIR.copy(), REST_BEND.copy(), self.theta.copy()
-        carry = (search != SEARCH_NONE) & np.isfinite(self.limb_bend).all(axis=1)
-        rest_dir[carry] = self.limb_dir[carry] @ r_torso.T
-        rest_bend[carry] = self.limb_bend[carry] @ r_torso.T
-        theta_prev[carry] = 0.0
+        targets = self._targets(parts, status, roots, r_torso, have_hull)
         fit = functools.partial(fit_limbs, occupancy if have_hull else np.zeros(self.grid.shape, bool), self.grid,
                                 roots=roots, side_ref=side_ref, part_offsets=self.part_offsets, lengths=self.lengths,
-                                rest_dir=rest_dir, rest_bend=rest_bend, theta_prev=theta_prev, search=search,
                                 was_bent=self.was_bent, samples=self.samples, params=p.layer2, torso=torso_capsule)
-        limbs = fit(parts=limb_parts)
-        if p.side_swap_gain > 0 and have_hull and self._exchange_sides(fit, limbs, limb_parts, parts, status, search,
-                                                                       roots, r_torso, layer1):
-            limbs = fit(parts=limb_parts)
+        limbs = fit(**targets)
+        if p.side_swap_gain > 0 and have_hull and self._exchange_sides(fit, limbs, targets, parts, status, roots,
+                                                                       r_torso, layer1):
+            targets = self._targets(parts, status, roots, r_torso, have_hull)
+            limbs = fit(**targets)
+        limb_parts, search = targets["parts"], targets["search"]
+        carry = (search != SEARCH_NONE) & np.isfinite(self.limb_bend).all(axis=1)
         segments = limbs.end - roots
         if carry.any():  # report theta in the usual frame (from the rest bend)
             theta = limbs.theta.copy()
@@ -325,41 +303,95 @@ class Fitter:
         self.previous = result
         return result
 
-    def _exchange_sides(self, fit, limbs: LimbResult, limb_parts, parts, status, search, roots, r_torso,
+    def _targets(self, parts, status, roots, r_torso, have_hull) -> dict[str, np.ndarray]:
+        """Layer 2's per-limb inputs from the filtered parts: ``parts`` (each limb's target: a lost part's last
+        target carried with the torso, a part never seen the limb hung straight), ``search`` (none for those) and
+        the carried ``rest_dir``, ``rest_bend`` and ``theta_prev``."""
+        prev = self.previous
+        limb_parts = np.stack([parts[_PART[limb[0]]] for limb in _LIMBS])
+        search = self.search.copy() if have_hull else np.zeros(4, np.int8)
+        lost = np.array([status[_PART[limb[0]]] == LOST or not np.isfinite(limb_parts[k]).all()
+                         for k, limb in enumerate(_LIMBS)])
+        if prev is not None and lost.any():
+            r_prev = torso_rotations(*prev.torso_angles)
+            for k in np.flatnonzero(lost):
+                prev_root = prev.joints[J[_LIMBS[k][1]]]
+                prev_part = prev.features[_PART[_LIMBS[k][0]]]
+                if np.isfinite(prev_part).all():
+                    limb_parts[k] = roots[k] + r_torso @ r_prev.T @ (prev_part - prev_root)
+                search[k] = SEARCH_NONE
+        for k in np.flatnonzero(~np.isfinite(limb_parts).all(axis=1)):  # never seen: hang the limb straight
+            limb_parts[k] = roots[k] + r_torso @ REST_DIR[k] * (self.lengths[k].sum() + self.part_offsets[k, 0])
+            search[k] = SEARCH_NONE
+        # A searched limb starts from its last bend carried onto this frame's segment (the shortest rotation from the
+        # last segment, both moved with the torso), not from its last theta: theta is measured from the rest bend
+        # carried from the rest direction, which swings round fast where a segment nears the opposite of the rest
+        # direction (a right arm pointing to the world's +x when the person has turned), so the same theta there
+        # means a different elbow from one frame to the next and the local search would start on the wrong side.
+        rest_dir, rest_bend, theta_prev = REST_DIR.copy(), REST_BEND.copy(), self.theta.copy()
+        carry = (search != SEARCH_NONE) & np.isfinite(self.limb_bend).all(axis=1)
+        rest_dir[carry] = self.limb_dir[carry] @ r_torso.T
+        rest_bend[carry] = self.limb_bend[carry] @ r_torso.T
+        theta_prev[carry] = 0.0
+        return {"parts": limb_parts, "search": search, "rest_dir": rest_dir, "rest_bend": rest_bend,
+                "theta_prev": theta_prev}
+
+    def _exchange_sides(self, fit, limbs: LimbResult, targets: dict[str, np.ndarray], parts, status, roots, r_torso,
                         layer1) -> bool:
-        """Count the frames in which a pair's exchanged targets fill the hull clearly better (``side_swap_gain``)
-        and exchange the pair's labels, in place in ``limb_parts``, ``parts`` and ``status``, in the filter and in
-        :attr:`part_order`, once they make ``side_swap_frames`` in a row; True if any pair was exchanged."""
+        """Count the frames in which a pair's exchanged labels fill the hull clearly better (``side_swap_gain``), and
+        exchange them in ``parts``, ``status``, the filter and :attr:`part_order` once they make ``side_swap_frames``
+        in a row; True if any pair was exchanged (the caller then rebuilds the limbs' targets).
+
+        With both parts measured, the pair's two limbs are scored together, each on the other's target. With one
+        measured and the other not (lost, or predicted), the measured point is scored on its own limb and on the
+        other: a tracker that lost one hand often reports the other hand's blob under its label."""
         p = self.params
-        pairs = [k for k, ((i, j), (a, b)) in enumerate(_SIDE_PAIRS)
-                 if status[i] == MEASURED and status[j] == MEASURED and search[a] != SEARCH_NONE
-                 and search[b] != SEARCH_NONE]
-        if self.frames <= p.side_swap_settle_s * p.fps:
-            pairs = []
-        self.side_evidence[[k for k in range(len(_SIDE_PAIRS)) if k not in pairs]] = 0
-        if not pairs:
+        limb_parts, search = targets["parts"], targets["search"]
+        measured = status == MEASURED
+        scored: dict[int, tuple[int, int, bool]] = {}  # pair -> (its limb measured, the other, both measured)
+        if self.frames > p.side_swap_settle_s * p.fps:
+            for k, ((i, j), (a, b)) in enumerate(_SIDE_PAIRS):
+                if measured[i] and measured[j] and search[a] != SEARCH_NONE and search[b] != SEARCH_NONE:
+                    scored[k] = (a, b, True)
+                elif measured[i] != measured[j]:
+                    own, other = (a, b) if measured[i] else (b, a)
+                    if search[own] != SEARCH_NONE:
+                        scored[k] = (own, other, False)
+        self.side_evidence[[k for k in range(len(_SIDE_PAIRS)) if k not in scored]] = 0
+        if not scored:
             return False
-        order = np.arange(len(_LIMBS))
-        for k in pairs:
-            a, b = _SIDE_PAIRS[k][1]
-            order[[a, b]] = [b, a]
-        exchanged = fit(parts=limb_parts[order])
-        gains = {k: _pair_fill(exchanged, k) - _pair_fill(limbs, k) for k in pairs}
+        swapped_parts, swapped_search = limb_parts.copy(), search.copy()
+        for own, other, both in scored.values():
+            swapped_parts[other] = limb_parts[own]
+            if both:
+                swapped_parts[own] = limb_parts[other]
+            else:  # the measured point on the other limb, searched there like any measured one
+                swapped_search[other] = self.search[other]
+        exchanged = fit(**{**targets, "parts": swapped_parts, "search": swapped_search})
+
+        def labelled(result: LimbResult, k: int) -> float:
+            own, other, both = scored[k]
+            return float(result.filled[own] + (result.filled[other] if both else 0.0))
+
+        def swapped(k: int) -> float:
+            own, other, both = scored[k]
+            return float(exchanged.filled[other] + (exchanged.filled[own] if both else 0.0))
+
+        gains = {k: swapped(k) - labelled(limbs, k) for k in scored}
         if p.side_swap_yaws_deg and max(gains.values()) > p.side_swap_gain:
             # the labelled targets may fit better at another yaw: the exchanged ones must beat them there too
             centres = np.stack([layer1["neck"]] * 2 + [layer1["pelvis"]] * 2)
             for delta in np.radians(p.side_swap_yaws_deg):
                 turn = rotation_about(r_torso[:, 2], float(delta))
-                turned = fit(parts=limb_parts, roots=centres + (roots - centres) @ turn.T)
-                gains = {k: min(g, _pair_fill(exchanged, k) - _pair_fill(turned, k)) for k, g in gains.items()}
+                turned = fit(**{**targets, "roots": centres + (roots - centres) @ turn.T})
+                gains = {k: min(g, swapped(k) - labelled(turned, k)) for k, g in gains.items()}
         changed = False
         for k, gain in gains.items():
-            (i, j), (a, b) = _SIDE_PAIRS[k]
             self.side_evidence[k] = self.side_evidence[k] + 1 if gain > p.side_swap_gain else 0
             if self.side_evidence[k] < p.side_swap_frames:
                 continue
             self.side_evidence[k] = 0
-            limb_parts[[a, b]] = limb_parts[[b, a]]
+            i, j = _SIDE_PAIRS[k][0]
             for array in (parts, status, self.part_order):
                 array[[i, j]] = array[[j, i]]
             self.filter.swap(i, j)
@@ -503,12 +535,6 @@ class Fitter:
                          pelvis=np.full(3, np.nan), theta=self.theta.copy(), bent=np.zeros(4, bool),
                          torso_angles=self.torso_angles.copy(), filled=np.zeros(4), features=parts,
                          feature_status=status)
-
-
-def _pair_fill(limbs: LimbResult, pair: int) -> float:
-    """The sum of the filled fractions of the two limbs of :data:`_SIDE_PAIRS` ``[pair]``."""
-    a, b = _SIDE_PAIRS[pair][1]
-    return float(limbs.filled[a] + limbs.filled[b])
 
 
 def _translation(t) -> np.ndarray:
