@@ -343,3 +343,15 @@ def test_a_leg_whose_target_lies_beyond_reach_bends_where_the_hull_bends(bend_de
             assert np.linalg.norm(got.middle[2] - got.end[2]) == pytest.approx(body.shin)
         else:
             np.testing.assert_allclose(got.middle[2], limbs.middle[2])
+
+
+def test_cross3_is_numpys_cross():
+    """The written-out cross product of the fit's per-frame Python (vhcap.fitter.skeleton.cross3) against np.cross,
+    for single vectors and stacks: the same three products and a difference each, so equal to rounding."""
+    from vhcap.fitter.skeleton import cross3
+
+    rng = np.random.default_rng(3)
+    for shape in ((3,), (4, 3), (2, 5, 3)):
+        a, b = rng.normal(size=shape), rng.normal(size=shape)
+        np.testing.assert_allclose(cross3(a, b), np.cross(a, b), rtol=0, atol=1e-15)
+        assert cross3(a, b).shape == shape

@@ -55,6 +55,7 @@ from vhcap.fitter.skeleton import (
     BONE_NAMES,
     JOINT_BONES,
     bone_frame,
+    cross3,
     forward_kinematics,
     local_from_global,
     rest_skeleton,
@@ -79,6 +80,9 @@ _LIMBS = (
 REST_DIR = np.array([limb[7] for limb in _LIMBS], np.float64)
 REST_BEND = np.array([limb[8] for limb in _LIMBS], np.float64)
 _REST_HINGE = np.cross(REST_DIR, REST_BEND)
+_REST_FRAMES = bone_frame(REST_DIR, _REST_HINGE)
+#: The foot bone's rest frame: forward, down, their cross product (columns).
+_FOOT_REST = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]).T
 #: The limbs tried straight (LIMB_NAMES indices): the legs. The arms too measured no better (2.30 -> 2.29 cm on the
 #: studio body through vhcap process, elbows unchanged).
 STRAIGHTEN_LIMBS = (2, 3)
@@ -481,7 +485,7 @@ class Fitter:
             out["middle"][k] = roots[k] + a * (cos_alpha * direction + math.sqrt(1.0 - cos_alpha ** 2) * bend)
             out["end"][k] = roots[k] + reach * direction
             out["bend"][k] = bend
-            out["hinge"][k] = np.cross(direction, bend)
+            out["hinge"][k] = cross3(direction, bend)
             out["filled"][k] = best / n
             out["theta"][k] = float(twist_of(bend[None], direction[None], REST_DIR[k], REST_BEND[k])[0])
         return limbs if out is None else LimbResult(**out)
@@ -511,7 +515,7 @@ class Fitter:
         rotations = np.broadcast_to(np.eye(3), (len(BONE_NAMES), 3, 3)).copy()
         for name in ("Hips", "Spine", "Neck", "Head"):
             rotations[BONE[name]] = r_torso
-        rest_frames = bone_frame(REST_DIR, _REST_HINGE)
+        rest_frames = _REST_FRAMES
         for k, limb in enumerate(_LIMBS):
             upper = _unit(limbs.middle[k] - roots[k])
             lower = _unit(limbs.end[k] - limbs.middle[k])
@@ -522,10 +526,9 @@ class Fitter:
             if k < 2:
                 rotations[BONE[limb[6]]] = lower_rot  # the hand continues the forearm
             else:
-                forward = _unit(np.cross(lower, left))
-                world = np.stack([forward, lower, np.cross(forward, lower)], axis=-1)
-                rest = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]).T  # forward, down, cross
-                rotations[BONE[limb[6]]] = world @ rest.T
+                forward = _unit(cross3(lower, left))
+                world = np.stack([forward, lower, cross3(forward, lower)], axis=-1)
+                rotations[BONE[limb[6]]] = world @ _FOOT_REST.T
         return rotations
 
     def _empty(self, parts, status) -> FitResult:

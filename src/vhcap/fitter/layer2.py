@@ -30,6 +30,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
+from vhcap.fitter.skeleton import cross3
 from vhcap.formats.grid import VoxelGrid
 
 #: Limb order in every array of this module.
@@ -140,7 +141,7 @@ def _chain_inputs(occupancy, grid: VoxelGrid, root, end, bend, samples, torso) -
     occ = np.ascontiguousarray(grid.check_occupancy(occupancy, "layer 2: occupancy")).view(np.uint8)
     root, end, bend = (np.ascontiguousarray(v, np.float64) for v in (root, end, bend))
     seg = end - root
-    e1 = np.cross(seg / max(float(np.linalg.norm(seg)), 1e-12), bend)
+    e1 = cross3(seg / max(float(np.linalg.norm(seg)), 1e-12), bend)
     return (occ, grid.lower, 1.0 / grid.voxel_size, root, bend, e1, np.ascontiguousarray(samples, np.float64),
             np.ascontiguousarray(torso[0], np.float64), np.ascontiguousarray(torso[1], np.float64), float(torso[2]))
 

@@ -189,7 +189,16 @@ def torso_rotation(yaw: float, pitch: float, roll: float) -> npt.NDArray[np.floa
     return r_yaw @ r_pitch @ r_roll
 
 
+def cross3(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """``np.cross`` of 3-vectors ``(..., 3)``, the same arithmetic written out: numpy's own moves axes about and costs
+    ~20 us a call, a fifth of the per-frame fit's Python time when it ran nine times a frame."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def bone_frame(direction: npt.NDArray[np.float64], hinge: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """The orthonormal frame ``[direction, hinge x direction, hinge]`` (columns) of a bone and its hinge axis, which
     must be perpendicular unit vectors; shape (..., 3, 3)."""
-    return np.stack([direction, np.cross(hinge, direction), hinge], axis=-1)
+    return np.stack([direction, cross3(hinge, direction), hinge], axis=-1)
