@@ -12,7 +12,8 @@ Each frame:
    hip-to-ankle segment takes the measured length and the shortest rotation onto its target;
    a pair whose exchanged labels fill the hull clearly better, at this yaw and at yaws about it, in two frames
    running, is exchanged from then on (``FitParams.side_swap_gain``: a tracker swaps left and right while the person
-   turns, and crossed limbs run through empty space);
+   turns, and crossed limbs run through empty space; with one part of the pair lost, its label often sits on the
+   other part, and that point is scored on both limbs);
 3. layer 2 (:mod:`vhcap.fitter.layer2`): elbows and knees by the law of cosines, the twist searched in the hull for
    bent limbs, each search starting from the limb's last bend carried onto its new segment (theta's own reference
    swings round near the opposite of the rest direction); wrists and ankles come from the hand and foot centres and
@@ -121,7 +122,8 @@ class FitParams:
     reach_from: float = 0.995
     reach_margin: float = 0.02
     #: A pair's labels (the hands; the feet) are exchanged when the exchanged targets fill this much more of the two
-    #: limbs' volume samples (the sum of both limbs' fractions) than the labelled ones, in ``side_swap_frames``
+    #: limbs' volume samples (the sum of both limbs' fractions; with one part measured, of the one limb's on the
+    #: measured point) than the labelled ones, in ``side_swap_frames``
     #: frames in a row: a tracker that swapped left and right while the person turned crosses the fitted limbs
     #: through empty space, where the hull shows them uncrossed. The exchange holds (the motion filter's tracks
     #: exchanged with it) until the same evidence turns it back. 0: off.
@@ -515,13 +517,12 @@ class Fitter:
         rotations = np.broadcast_to(np.eye(3), (len(BONE_NAMES), 3, 3)).copy()
         for name in ("Hips", "Spine", "Neck", "Head"):
             rotations[BONE[name]] = r_torso
-        rest_frames = _REST_FRAMES
         for k, limb in enumerate(_LIMBS):
             upper = _unit(limbs.middle[k] - roots[k])
             lower = _unit(limbs.end[k] - limbs.middle[k])
             hinge = limbs.hinge[k]
-            rotations[BONE[limb[4]]] = bone_frame(upper, hinge) @ rest_frames[k].T
-            lower_rot = bone_frame(lower, hinge) @ rest_frames[k].T
+            rotations[BONE[limb[4]]] = bone_frame(upper, hinge) @ _REST_FRAMES[k].T
+            lower_rot = bone_frame(lower, hinge) @ _REST_FRAMES[k].T
             rotations[BONE[limb[5]]] = lower_rot
             if k < 2:
                 rotations[BONE[limb[6]]] = lower_rot  # the hand continues the forearm
@@ -562,8 +563,9 @@ def measure_yaw_offset(body: BodyDims, grid: VoxelGrid, params: FitParams, hulls
     without a hull."""
     if not params.torso.fit:
         return None
-    fitter = Fitter(body, grid, dataclasses.replace(params, torso=dataclasses.replace(params.torso,
-                                                                                       yaw_offset_deg=0.0)))
+    # the init pose gave the tracker its labels: nothing to exchange (FitParams.side_swap_gain) in its frames
+    fitter = Fitter(body, grid, dataclasses.replace(params, side_swap_gain=0.0, torso=dataclasses.replace(
+        params.torso, yaw_offset_deg=0.0)))
     span = 2.0 * (body.shoulder_half_width + body.arm + body.hand_offset)
     differences = []
     n = sum(occ is not None for occ in hulls)
