@@ -29,7 +29,10 @@ class TorsoParams:
     fit: bool = True  # search the torso's orientation in the hull (False: upright, facing the front cameras)
     samples: int = 256
     steps: int = 7  # candidates per angle and sweep
-    interval_deg: tuple[float, float, float] = (24.0, 16.0, 10.0)  # yaw, pitch, roll: +- this in the first sweep
+    #: yaw, pitch, roll: +- this in the first sweep. The yaw's is wide so that it follows a fast turn: at +-24 the
+    #: fitted yaw lagged CMU 131_01's turn of 115 degrees in 18 frames by up to 105 degrees (the weighted mean moves
+    #: a fraction of the interval a frame), and the fit crossed the legs there.
+    interval_deg: tuple[float, float, float] = (40.0, 16.0, 10.0)
     exponent: float = 6.0
     sweeps: int = 2
     width_fraction: float = 0.6  # samples fill this fraction of the torso's half-width and half-depth
