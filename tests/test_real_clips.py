@@ -16,8 +16,9 @@ from vhcap.tools.score_fit import score_user
 pytestmark = pytest.mark.slow
 
 
-# Measured at b869a36 (machine C): 4.61, 4.51, 5.09 cm. The bounds leave room for the tracker's chaos near its gates
-# (a take moves by 0.2-0.9 cm from small changes elsewhere) and still fail every one of the failures above.
+# Measured at b869a36 (machine C): 4.61, 4.51, 5.09 cm; at cdecde3 (the torso's wider yaw search) 4.69, 4.48, 4.88.
+# The bounds leave room for the tracker's chaos near its gates (a take moves by 0.2-0.9 cm from small changes
+# elsewhere) and still fail every one of the failures above.
 @pytest.mark.parametrize("body, bound_cm", [("studio", 6.5), ("clip", 6.5), ("heavy", 7.0)])
 def test_the_walking_clip_is_fitted_on_other_bodies(body, bound_cm):
     take = Take(render_cached(motion=str(shared_clip("131_01.bvh")), size=(320, 240), body=body))
@@ -34,8 +35,9 @@ def test_the_walking_clip_is_fitted_on_other_bodies(body, bound_cm):
     assert joints[worst] <= 8.0, (worst, joints[worst])
 
 
-# Measured at the fit's exchange of swapped sides (machine C): 6.77 and 7.77 cm; 14.04 and 11.77 before it, when the
-# feet (charcoal, bending) and the hands (a cap: the face turns away) were fitted on the tracker's swapped labels.
+# Measured at the fit's exchange of swapped sides (machine C): 6.77 and 7.77 cm (7.31 and 7.19 at cdecde3, the wider
+# yaw search); 14.04 and 11.77 before it, when the feet (charcoal, bending) and the hands (a cap: the face turns away)
+# were fitted on the tracker's swapped labels.
 @pytest.mark.parametrize("look, bound_cm", [("charcoal_navy", 9.0), ("cap_stripes_webcam", 9.0)])
 def test_the_walking_clip_is_fitted_in_other_looks(look, bound_cm):
     from vhcap.synth.appearance import MATRIX
