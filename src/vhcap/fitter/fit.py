@@ -130,8 +130,8 @@ class FitParams:
     side_swap_gain: float = 0.3
     side_swap_frames: int = 2
     #: ... and than the labelled ones with the torso turned by each of these angles (degrees) about its axis: the
-    #: fitted yaw lags a fast turn (by up to 105 degrees in CMU 131_01), and a hull that fits crossed limbs at the
-    #: wrong yaw fits the labelled ones at the right yaw.
+    #: fitted yaw lags a fast turn (by up to 105 degrees in CMU 131_01 when the yaw was searched over +-24 degrees a
+    #: frame), and a hull that fits crossed limbs at the wrong yaw fits the labelled ones at the right yaw.
     side_swap_yaws_deg: tuple[float, ...] = (-45.0, -20.0, 20.0, 45.0)
     #: Nor in a fit's first seconds: the init pose gave the tracker its labels, and the torso's yaw is settling.
     side_swap_settle_s: float = 1.0
