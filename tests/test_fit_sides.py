@@ -28,8 +28,9 @@ PART = {name: i for i, name in enumerate(PART_NAMES)}
 
 @pytest.fixture(scope="module")
 def spread_stance():
-    """(grid, occupancies, features, joints): the studio body at 64^3, the init pose, then its legs turned 20
-    degrees out about the hips (the feet 0.75 m apart) with the arms held out."""
+    """(grid, occupancies, features, joints, body): the studio body at 64^3, the init pose, then its legs turned 20
+    degrees out about the hips (the feet 0.75 m apart) with the arms held out; the body estimated from the init
+    pose."""
     from vhcap.fitter.skeleton import rotation_about
     from vhcap.formats.grid import floor_box
     from vhcap.synth.body import BodyShape, P
@@ -56,14 +57,13 @@ def spread_stance():
     occupancies, features = body_frames(poses, shape, grid)
     joints = poses[:, : len(JOINT_NAMES)].copy()
     joints[:, J["pelvis"]] = 0.5 * (joints[:, J["l_hip"]] + joints[:, J["r_hip"]])
-    return grid, occupancies, features, joints
+    return grid, occupancies, features, joints, estimate_body(features[:N_INIT], occupancies[:N_INIT], grid)
 
 
 def _fit(spread_stance, swapped: tuple[str, str] | None, params: FitParams, *, lose_second: bool = False):
     """Fit the stance with the pair ``swapped``'s labels exchanged from SWAP_FROM on (with ``lose_second``: the
     second part lost, its label on the first part's point, and the first part's label nowhere)."""
-    grid, occupancies, features, _ = spread_stance
-    body = estimate_body(features[:N_INIT], occupancies[:N_INIT], grid)
+    grid, occupancies, features, _, body = spread_stance
     fitter = Fitter(body, grid, params)
     results = []
     for f, (occupancy, feats) in enumerate(zip(occupancies, features)):
@@ -81,7 +81,7 @@ def _fit(spread_stance, swapped: tuple[str, str] | None, params: FitParams, *, l
 @pytest.mark.parametrize("pair, ends", [(("l_foot", "r_foot"), ("l_ankle", "r_ankle")),
                                         (("l_hand", "r_hand"), ("l_wrist", "r_wrist"))])
 def test_swapped_labels_are_exchanged_back_by_the_hull(spread_stance, pair, ends):
-    _, _, features, joints = spread_stance
+    _, _, features, joints, _ = spread_stance
     params = FitParams(fps=FPS)
     fitter, results = _fit(spread_stance, pair, params)
     _, plain = _fit(spread_stance, pair, FitParams(fps=FPS, side_swap_gain=0.0))
@@ -109,8 +109,7 @@ def test_labels_that_are_right_are_kept(spread_stance):
 def test_no_exchange_while_the_fit_settles(spread_stance):
     """Labels swapped from a fit's first frame on stay as given for its settling second (the init pose gave the
     tracker its labels); without the settling, the same frames exchange them."""
-    grid, occupancies, features, _ = spread_stance
-    body = estimate_body(features[:N_INIT], occupancies[:N_INIT], grid)
+    grid, occupancies, features, _, body = spread_stance
     spread = N_INIT + SPREAD_FRAMES
     orders = {}
     for settle in (FitParams().side_swap_settle_s, 0.0):
@@ -126,7 +125,7 @@ def test_no_exchange_while_the_fit_settles(spread_stance):
 def test_a_lost_hands_label_on_the_other_hand_goes_back_to_its_limb(spread_stance):
     """The left hand lost and the right hand's label on it (a tracker that lost one hand takes the other's blob):
     the measured point is scored on both arms, and the left arm, which the hull shows there, gets it."""
-    _, _, features, joints = spread_stance
+    _, _, features, joints, _ = spread_stance
     fitter, results = _fit(spread_stance, ("l_hand", "r_hand"), FitParams(fps=FPS), lose_second=True)
     _, plain = _fit(spread_stance, ("l_hand", "r_hand"), FitParams(fps=FPS, side_swap_gain=0.0), lose_second=True)
     assert fitter.part_order[PART["l_hand"]] == PART["r_hand"]

@@ -182,7 +182,7 @@ def merge_frame(rig: Rig, grid: VoxelGrid, frame: int, trigger_time: float, part
         # The hull decoded once, for the init pose's parts and for the solver's body tests (on the body, the head's
         # support), where any of them wants it.
         seed = triangulate.wants_seed(elongation2d)
-        tests = triangulate.params.body_tolerance_m > 0 or triangulate.params.head_support > 0
+        tests = triangulate.params.tests_the_body
         occupancy = rle.decode(hull_rle, grid) if seed or tests else None
         if seed:
             triangulate.seed_from_hull(occupancy, grid)

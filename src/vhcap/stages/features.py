@@ -224,6 +224,12 @@ class FeatureParams:
     init_hull_voxel_m: float = 0.03
     hull_parts: HullPartsParams = field(default_factory=HullPartsParams)
 
+    @property
+    def tests_the_body(self) -> bool:
+        """Whether the 3D half tests its points against the body (``body_tolerance_m`` or ``head_support`` on): the
+        caller need only make the body (the silhouettes offline, the merged hull live) when it does."""
+        return self.body_tolerance_m > 0 or self.head_support > 0
+
 
 @dataclass(frozen=True)
 class FrameFeatures:
@@ -464,7 +470,7 @@ class FeatureTracker:
                                             own_prediction=c in self.front, identity_from_3d=p.identity_from_3d)
             observations[c] = tracker.update(frames[c], np.asarray(masks[c]), predicted_uv=pred_uv,
                                              identity_uv=ident_uv)
-        body = SilhouetteBody(self.cameras, masks)
+        body = SilhouetteBody(self.cameras, masks) if p.tests_the_body else None
         solved = solver.solve(observations, predicted=predicted, body=body)
         apply_corrections(self.trackers, solved.corrections)
         frame = self._frame
