@@ -174,8 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     for line in missing:
         log.warning("%s", line)
     enough = stats.frames > 0 and stats.complete_fraction >= args.min_complete
+    extra = {} if fit is None else {"live_fit_frames": fit.fitted, "live_fit_skipped": fit.skipped}
     text = summary_json(stats, session=server.session, missing_clients=missing, min_complete=args.min_complete,
-                        enough_complete=enough)
+                        enough_complete=enough, **extra)
     if args.summary is not None:
         args.summary.write_text(text)
     console.say(f"captured {stats.frames} frames ({stats.complete} complete, {stats.incomplete} incomplete) "

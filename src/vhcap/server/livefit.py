@@ -3,11 +3,18 @@
 The body comes from ``--body`` or is estimated from the init-pose frames at the start of the capture (the first
 frames in which head, hands and feet hold still), exactly as ``vhcap-fit`` does offline; until then nothing is
 fitted. The per-frame fit (about 1-2 ms) is :meth:`vhcap.fitter.Fitter.fit_frame`.
+
+The fit runs on its own thread, off the capture loop: the loop hands each frame over and goes on to trigger the next
+one, so the live skeleton does not slow the capture (its kernels release the GIL, and the loop mostly waits on the
+clients). The hand-over is a bounded queue that drops rather than stalls: a fit that falls behind (a loaded machine)
+skips frames of the live view, never of the recording, which ``vhcap-fit`` fits whole afterwards.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
 from collections import deque
 from dataclasses import replace
@@ -28,11 +35,21 @@ log = logging.getLogger(__name__)
 
 
 class LiveFit:
-    """An ``on_frame`` hook: fits every frame and logs the skeleton (``rr`` is the rerun module, or None)."""
+    """An ``on_frame`` hook: fits every frame and logs the skeleton (``rr`` is the rerun module, or None).
 
-    def __init__(self, grid: VoxelGrid, *, body=None, rr=None, init_frames: int = 30, fps: float = CAMERA_FPS) -> None:
+    With ``threaded`` (the default) the frames are fitted on a worker thread, which the first frame starts and
+    :meth:`close` ends once it has fitted what it was handed; at most ``queue_frames`` frames wait for it, and a
+    frame handed over while they do is skipped (counted in :attr:`skipped`). Without, each call fits its frame."""
+
+    def __init__(self, grid: VoxelGrid, *, body=None, rr=None, init_frames: int = 30, fps: float = CAMERA_FPS,
+                 threaded: bool = True, queue_frames: int = 8) -> None:
 
         self.grid, self.rr = grid, rr
+        self.threaded = threaded
+        self.skipped = 0
+        self._queue: queue.Queue[FrameRecord | None] = queue.Queue(maxsize=max(1, queue_frames))
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()  # the fitter and its parameters: the worker's, and camera_rate's
         self._params = FitParams(fps=fps)
         self._make = lambda b: Fitter(b, grid, self._params)
         self.fitter = self._make(body) if body is not None else None
@@ -60,6 +77,10 @@ class LiveFit:
     def camera_rate(self, fps: float) -> None:
         """Fit at the rate the clients' cameras deliver (the server tells it when they say it, and no trigger rate
         was fixed): the motion filter's time step. A fit already under way keeps its rate."""
+        with self._lock:
+            self._camera_rate(fps)
+
+    def _camera_rate(self, fps: float) -> None:
         if fps == self._params.fps:
             return
         if self.fitted:
@@ -75,6 +96,43 @@ class LiveFit:
         return rle.decode(record.hull_rle, self.grid) if record.hull_rle else None
 
     def __call__(self, record: FrameRecord) -> None:
+        if not self.threaded:
+            self._fit(record)
+            return
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="vhcap-live-fit", daemon=True)
+            self._thread.start()
+        try:
+            self._queue.put_nowait(record)
+        except queue.Full:
+            self.skipped += 1
+            if self.skipped == 1:
+                log.warning("live fit: frame %d skipped, the fit is %d frames behind the capture (the recording "
+                            "keeps every frame; vhcap-fit fits them all)", record.frame, self._queue.maxsize)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Let the worker fit the frames it was handed, then end it (waiting at most ``timeout`` seconds); a
+        summary line says how many frames the live view skipped."""
+        if self._thread is not None:
+            try:
+                self._queue.put(None, timeout=timeout)
+            except queue.Full:
+                log.warning("live fit: the worker did not take the end of the capture within %g s", timeout)
+            self._thread.join(timeout)
+            self._thread = None
+        if self.skipped:
+            log.warning("live fit: %d frames skipped in the live view (fitted %d); the recording holds them all",
+                        self.skipped, self.fitted)
+
+    def _work(self) -> None:
+        while (record := self._queue.get()) is not None:
+            try:
+                with self._lock:
+                    self._fit(record)
+            except Exception:  # the live skeleton is a preview: a frame it cannot fit must not end it
+                log.exception("live fit: frame %d could not be fitted", record.frame)
+
+    def _fit(self, record: FrameRecord) -> None:
         occupancy = self._occupancy(record)
         if self.fitter is None:
             self._collect(record, occupancy)
@@ -84,6 +142,9 @@ class LiveFit:
         self.fit_ms.append((time.perf_counter() - t0) * 1e3)
         self.fitted += 1
         if self.rr is not None:
+            if self.threaded:  # rerun's time is per thread: the worker says which frame it logs
+                self.rr.set_time("frame", sequence=record.frame)
+                self.rr.set_time("capture_time", timestamp=record.trigger_time)
             log_skeleton(self.rr, result.joints, result.valid)
 
     def _collect(self, record: FrameRecord, occupancy: np.ndarray | None) -> None:
@@ -131,6 +192,11 @@ class _Chain:
         for h in self.hooks:
             if hasattr(h, "camera_rate"):
                 h.camera_rate(fps)
+
+    def close(self) -> None:
+        for h in self.hooks:
+            if hasattr(h, "close"):
+                h.close()
 
 
 def chain(*hooks):

@@ -582,7 +582,8 @@ class CaptureServer:
                 camera_rate(fps)
 
     def run(self) -> CaptureStats:
-        """Capture until ``frames``, the end of every client's files, or SIGINT/SIGTERM; then close the recording."""
+        """Capture until ``frames``, the end of every client's files, or SIGINT/SIGTERM; then close the recording,
+        and the ``on_frame`` hook where it has a ``close()`` (the live fit's worker fits what it was handed)."""
         previous = {sig: signal.signal(sig, self.request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             self._warm_up_while_waiting()
@@ -615,6 +616,9 @@ class CaptureServer:
             self.socket.close(linger=500)
             if self.auth is not None:
                 self.auth.stop()
+            close_hook = getattr(self.on_frame, "close", None)  # the live fit's worker: its last frames, then ends
+            if close_hook is not None:
+                close_hook()
         return self.stats
 
     def check_disk(self, frame_bytes: float | None = None) -> float | None:

@@ -503,6 +503,16 @@ def bench_capture(*, frames: int = 150, captures=CAPTURES) -> list[Row]:
                                                   "--keys", keys])
             rows.append(Row(f"capture_fps_{w}x{h}_{n}_curve", curve["fps"], "fps",
                             f"the same with --keys (CURVE); {curve['complete']} of {curve['frames']} complete"))
+            # The same with the live skeleton (vhcap-server --fit, on its own thread): what the live fit costs.
+            with tempfile.TemporaryDirectory() as tmp:
+                fitted = capture_take(take, Path(tmp) / "rec.npz", client_args=["--track"],
+                                      server_args=["--grid", str(n), f"--bounds={bounds}", "--save",
+                                                   f"{tmp}/view.rrd", "--fit"])
+            rows.append(Row(f"capture_fps_{w}x{h}_{n}_fit", fitted["fps"], "fps",
+                            f"the same with --fit; {fitted['complete']} of {fitted['frames']} complete"))
+            if "fit" in fitted["latency_ms"]:
+                rows.append(Row("latency_ms_fit", fitted["latency_ms"]["fit"], "ms",
+                                "median per fitted frame, on the live fit's thread"))
     return rows
 
 
