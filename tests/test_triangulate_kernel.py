@@ -505,14 +505,14 @@ def consistent_choices(pixels, cameras, *, gate_px=3.0, min_views=2, required=()
     return outcomes
 
 
-def recorded_final_subsets(monkeypatch, solve, pixels, cameras, **options):
-    """triangulate_consistent through ``solve`` (the kernel's _solve or the reference), and the subsets (V, N) it
-    gave the last solve, the refined one."""
+def recorded_final_subsets(monkeypatch, pixels, cameras, **options):
+    """triangulate_consistent (the subset kernel, then the refined solve), and the subsets (V, N) it gave the last
+    solve, the refined one."""
     calls = []
 
     def recording(pixels_, cameras_, used_, **kwargs):
         calls.append(np.array(used_, bool))
-        return solve(pixels_, cameras_, used_, **kwargs)
+        return _solve(pixels_, cameras_, used_, **kwargs)
 
     monkeypatch.setattr(tri_module, "_solve", recording)
     result = triangulate_consistent(pixels, cameras, **options)
@@ -520,12 +520,59 @@ def recorded_final_subsets(monkeypatch, solve, pixels, cameras, **options):
     return result, calls[-1]
 
 
+def reference_consistent_subsets(pixels, cameras, *, gate_px=3.0, min_views=2, required=(), max_sigma_m=None,
+                                 anchors=(), anchored=None, refine=True) -> np.ndarray:
+    """The subsets (V, N) triangulate_consistent chose before its search became a kernel: the NumPy loop over
+    itertools.combinations, each subset's points solved linearly by the reference solve."""
+    pixels = np.asarray(pixels, np.float64)
+    n_views, n_points = pixels.shape[:2]
+    seen = np.isfinite(pixels).all(axis=-1)
+    required_mask = np.zeros(n_views, bool)
+    required_mask[list(required)] = True
+    anchor_set = set(int(a) for a in anchors)
+    need_anchor = np.ones(n_points, bool) if anchored is None else np.asarray(anchored, bool).reshape(n_points)
+    best_used = np.zeros((n_views, n_points), bool)
+    best_size = np.zeros(n_points, np.int64)
+    best_error = np.full(n_points, np.inf)
+    for size in range(n_views, min_views - 1, -1):
+        open_points = best_size == 0
+        if not open_points.any():
+            break
+        for subset in itertools.combinations(range(n_views), size):
+            unanchored = bool(anchor_set) and not anchor_set & set(subset)
+            if unanchored and need_anchor.all():
+                continue
+            mask = np.zeros(n_views, bool)
+            mask[list(subset)] = True
+            usable = seen & mask[:, None]
+            ok = open_points & usable[list(subset)].all(axis=0) & ~(seen & required_mask[:, None] & ~mask[:, None]).any(0)
+            if unanchored:
+                ok &= ~need_anchor
+            if not ok.any():
+                continue
+            trial = reference_solve(pixels[:, ok], cameras, usable[:, ok], min_views=min_views, refine=False,
+                                    iterations=0)
+            residual = np.where(trial.used, trial.residuals_px, 0.0)
+            passed = (residual <= gate_px).all(axis=0) & np.isfinite(trial.points_in_world).all(axis=1)
+            if max_sigma_m is not None:
+                passed &= _largest_sigma(trial.covariance) <= max_sigma_m
+            better = passed & (trial.reprojection_px < best_error[ok])
+            idx = np.flatnonzero(ok)[better]
+            best_used[:, idx] = trial.used[:, better]
+            best_error[idx] = trial.reprojection_px[better]
+            best_size[idx] = size
+    fallback = best_size == 0
+    if fallback.any() and required_mask.any():
+        best_used[:, fallback] = seen[:, fallback] & required_mask[:, None]
+    return best_used
+
+
 def assert_consistent_subsets_kept_promise(monkeypatch, pixels, cameras, options) -> dict:
     """The kernel's triangulate_consistent against the reference's: the subset of each point decided where the
     reference's choice is (and the same as the reference's), one it may choose where not; the final solve on the
     kernel's subsets as :func:`assert_kept_promise` says."""
-    kernel, kernel_subsets = recorded_final_subsets(monkeypatch, _solve, pixels, cameras, **options)
-    _, reference_subsets = recorded_final_subsets(monkeypatch, reference_solve, pixels, cameras, **options)
+    kernel, kernel_subsets = recorded_final_subsets(monkeypatch, pixels, cameras, **options)
+    reference_subsets = reference_consistent_subsets(pixels, cameras, **options)
     outcomes = consistent_choices(pixels, cameras, **options)
     decided = np.array([len(o) == 1 for o in outcomes])
     for n, possible in enumerate(outcomes):

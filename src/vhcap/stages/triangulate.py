@@ -17,7 +17,6 @@ point away; among sets of the same size the one with the lowest error wins.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -88,41 +87,18 @@ def triangulate_consistent(pixels_uv: npt.ArrayLike, cameras: Sequence[Camera], 
     required_mask[list(required)] = True
     anchor_set = set(int(a) for a in anchors)
     need_anchor = np.ones(n_points, bool) if anchored is None else np.asarray(anchored, bool).reshape(n_points)
-    best_used = np.zeros((n_views, n_points), bool)
-    best_size = np.zeros(n_points, np.int64)
-    best_error = np.full(n_points, np.inf)
-    normalised = _undistort_kernel(pixels, _camera_parameters(cameras))  # once per view, not once per subset
+    anchor_mask = np.zeros(n_views, bool)
+    anchor_mask[list(anchor_set)] = True
+    parameters = _camera_parameters(cameras)
+    normalised = _undistort_kernel(pixels, parameters)  # once per view, not once per subset
     # Larger subsets first: the first passing size is the answer; smaller ones only for points still without one.
-    for size in range(n_views, min_views - 1, -1):
-        open_points = best_size == 0
-        if not open_points.any():
-            break
-        for subset in itertools.combinations(range(n_views), size):
-            unanchored = bool(anchor_set) and not anchor_set & set(subset)
-            if unanchored and need_anchor.all():
-                continue
-            mask = np.zeros(n_views, bool)
-            mask[list(subset)] = True
-            usable = seen & mask[:, None]
-            # The subset must contain every required view that sees the point, and all its views must see it.
-            ok = open_points & usable[list(subset)].all(axis=0) & ~(seen & required_mask[:, None] & ~mask[:, None]).any(0)
-            if unanchored:
-                ok &= ~need_anchor
-            if not ok.any():
-                continue
-            # The linear solution is within a small fraction of a pixel of the optimum for agreeing views; refine
-            # only the winner.
-            trial = _solve(pixels[:, ok], cameras, usable[:, ok], min_views=min_views, refine=False, iterations=0,
-                           normalised=normalised[:, ok])
-            residual = np.where(trial.used, trial.residuals_px, 0.0)
-            passed = (residual <= gate_px).all(axis=0) & np.isfinite(trial.points_in_world).all(axis=1)
-            if max_sigma_m is not None:
-                passed &= _largest_sigma(trial.covariance) <= max_sigma_m
-            better = passed & (trial.reprojection_px < best_error[ok])
-            idx = np.flatnonzero(ok)[better]
-            best_used[:, idx] = trial.used[:, better]
-            best_error[idx] = trial.reprojection_px[better]
-            best_size[idx] = size
+    # The linear solution is within a small fraction of a pixel of the optimum for agreeing views; only the winner
+    # is refined, below. (One kernel call tries every subset; tests/test_triangulate_kernel.py holds the NumPy loop
+    # it replaced.)
+    best_used, best_size = _consistent_kernel(
+        np.ascontiguousarray(pixels, np.float64), normalised, np.ascontiguousarray(seen), required_mask, anchor_mask,
+        np.ascontiguousarray(need_anchor), float(gate_px), int(min_views), max_sigma_m is not None,
+        float(max_sigma_m) if max_sigma_m is not None else 0.0, parameters)
     fallback = best_size == 0
     if fallback.any() and required_mask.any():
         best_used[:, fallback] = seen[:, fallback] & required_mask[:, None]
@@ -434,6 +410,97 @@ def _solve_kernel(pixels_uv, normalised, used_in, parameters, min_views, refine,
         if np.isfinite(jtj).all() and np.linalg.cond(jtj) < 1e12:
             covariance[n] = np.linalg.inv(jtj)
     return points, residuals, used, rms, covariance
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _consistent_kernel(pixels_uv, normalised, seen, required_mask, anchor_mask, need_anchor, gate_px, min_views,
+                       use_sigma, max_sigma, parameters):
+    """triangulate_consistent's subset search: for sizes from all views down to ``min_views``, every subset of that
+    size in itertools.combinations' order, the linear solution of each point still without a passing subset of a
+    larger size (see triangulate_consistent for which subsets a point may take and when one passes); the lowest RMS
+    of a size wins. Returns the chosen views (V, N) bool and each point's subset size (N,), 0 where none passed."""
+    n_views, n_points = seen.shape[0], seen.shape[1]
+    best_used = np.zeros((n_views, n_points), np.bool_)
+    best_size = np.zeros(n_points, np.int64)
+    best_error = np.full(n_points, np.inf)
+    has_anchors = False
+    for c in range(n_views):
+        has_anchors = has_anchors or anchor_mask[c]
+    every_needs_anchor = True
+    for n in range(n_points):
+        every_needs_anchor = every_needs_anchor and need_anchor[n]
+    subset = np.zeros(n_views, np.int64)
+    mask = np.zeros(n_views, np.bool_)
+    trial_used = np.zeros((n_views, n_points), np.bool_)
+    ok = np.zeros(n_points, np.bool_)
+    open_points = np.zeros(n_points, np.bool_)
+    for size in range(n_views, min_views - 1, -1):
+        any_open = False
+        for n in range(n_points):
+            open_points[n] = best_size[n] == 0
+            any_open = any_open or open_points[n]
+        if not any_open:
+            break
+        for i in range(size):
+            subset[i] = i
+        while True:
+            mask[:] = False
+            anchored = False
+            for i in range(size):
+                mask[subset[i]] = True
+                anchored = anchored or anchor_mask[subset[i]]
+            unanchored = has_anchors and not anchored
+            if not (unanchored and every_needs_anchor):
+                any_ok = False
+                for n in range(n_points):
+                    # The subset must see the point with every view, hold every required view that sees it, and an
+                    # anchor view where the point needs one.
+                    good = open_points[n] and not (unanchored and need_anchor[n])
+                    for i in range(size):
+                        good = good and seen[subset[i], n]
+                    for c in range(n_views):
+                        good = good and not (seen[c, n] and required_mask[c] and not mask[c])
+                    ok[n] = good
+                    for c in range(n_views):
+                        trial_used[c, n] = good and mask[c]
+                    any_ok = any_ok or good
+                if any_ok:
+                    points, residuals, used, rms, covariance = _solve_kernel(pixels_uv, normalised, trial_used,
+                                                                             parameters, min_views, False, 0)
+                    for n in range(n_points):
+                        if not ok[n]:
+                            continue
+                        passed = np.isfinite(points[n, 0]) and np.isfinite(points[n, 1]) and np.isfinite(points[n, 2])
+                        for c in range(n_views):
+                            if used[c, n] and not residuals[c, n] <= gate_px:
+                                passed = False
+                        if passed and use_sigma:
+                            passed = _largest_sigma_one(covariance[n]) <= max_sigma
+                        if passed and rms[n] < best_error[n]:
+                            for c in range(n_views):
+                                best_used[c, n] = used[c, n]
+                            best_error[n] = rms[n]
+                            best_size[n] = size
+            # the next subset of this size, in lexicographic order
+            i = size - 1
+            while i >= 0 and subset[i] == n_views - size + i:
+                i -= 1
+            if i < 0:
+                break
+            subset[i] += 1
+            for j in range(i + 1, size):
+                subset[j] = subset[j - 1] + 1
+    return best_used, best_size
+
+
+@numba.njit(cache=True, nogil=True)
+def _largest_sigma_one(covariance):
+    """:func:`_largest_sigma` of one (3, 3) covariance."""
+    for i in range(3):
+        for j in range(3):
+            if not np.isfinite(covariance[i, j]):
+                return np.inf
+    return np.sqrt(max(np.linalg.eigvalsh(covariance)[-1], 0.0))
 
 
 def _largest_sigma(covariance: np.ndarray) -> np.ndarray:
