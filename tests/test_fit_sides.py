@@ -137,3 +137,42 @@ def test_a_lost_hands_label_on_the_other_hand_goes_back_to_its_limb(spread_stanc
     err_plain = min(np.linalg.norm(plain[f].joints[J["r_wrist"]] - joints[f, J["r_wrist"]]) for f in settled)
     assert err < 0.05, f"the left wrist up to {err * 100:.1f} cm off"
     assert err_plain > 0.4, "without the exchange the right arm must reach across to the left hand"
+
+
+def test_measured_feet_in_their_natural_order_are_not_exchanged_into_a_cross(spread_stance):
+    """A hull that the crossed labels fill better, with two measured feet whose labels stand in the natural order
+    (the left one on the person's left): the exchange would cross them, and FitParams.side_swap_cross_m keeps
+    them. Here the legs really are crossed and the tracker swapped the feet, so the rule costs this stance its
+    correction (a person standing cross-legged); without it, the same frames exchange them. The crossed labels
+    fill these thick legs only 0.11 better (exact occupancy), so the gain's gate is lowered for both."""
+    from vhcap.fitter.skeleton import rotation_about
+    from vhcap.synth.body import BodyShape, P
+    from vhcap.synth.motions import init_pose
+    from vhcap.tools.synthetic import body_frames
+
+    grid, _, _, _, body = spread_stance
+    shape = BodyShape()
+    rest = init_pose(shape)
+    poses = []
+    for f in range(N_FRAMES):
+        pose = rest.copy()
+        angle = math.radians(20.0) * min(max(f - N_INIT, 0) / SPREAD_FRAMES, 1.0)
+        for side, sign in (("l", 1.0), ("r", -1.0)):  # each foot swung across to the other side
+            hip = rest[P[f"{side}_hip"]]
+            turn = rotation_about(np.array([0.0, 1.0, 0.0]), sign * angle)
+            for name in (f"{side}_knee", f"{side}_ankle", f"{side}_toe"):
+                pose[P[name]] = hip + turn @ (rest[P[name]] - hip)
+        poses.append(pose)
+    assert poses[-1][P["r_ankle"]][0] - poses[-1][P["l_ankle"]][0] > 0.3  # crossed: the left foot on the right
+    occupancies, features = body_frames(np.array(poses), shape, grid)
+    orders = {}
+    for cross_m in (FitParams().side_swap_cross_m, 10.0):
+        fitter = Fitter(body, grid, FitParams(fps=FPS, side_swap_gain=0.05, side_swap_cross_m=cross_m))
+        for f, (occupancy, feats) in enumerate(zip(occupancies, features)):
+            feats = feats.copy()
+            if f >= SWAP_FROM:  # the tracker's labels: each foot named after the side it stands on
+                feats[[PART["l_foot"], PART["r_foot"]]] = feats[[PART["r_foot"], PART["l_foot"]]]
+            fitter.fit_frame(occupancy, feats, np.ones(len(PART_NAMES)))
+        orders[cross_m] = fitter.part_order.copy()
+    np.testing.assert_array_equal(orders[FitParams().side_swap_cross_m], np.arange(len(PART_NAMES)))
+    assert orders[10.0][PART["l_foot"]] == PART["r_foot"]  # the hull alone exchanges them

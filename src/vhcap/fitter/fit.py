@@ -135,6 +135,15 @@ class FitParams:
     side_swap_yaws_deg: tuple[float, ...] = (-45.0, -20.0, 20.0, 45.0)
     #: Nor in a fit's first seconds: the init pose gave the tracker its labels, and the torso's yaw is settling.
     side_swap_settle_s: float = 1.0
+    #: Nor for two measured feet that stand apart in their natural order, the left one at least this far (metres)
+    #: to the person's left of the right one: exchanged, they would stand crossed by as much. A hull fills crossed
+    #: legs as well as straight ones where the fitted pelvis lies off to one side: live, on the heavy body walking
+    #: CMU 131_01 with its feet near one line, the pelvis 5 cm off sideways, the exchanged feet filled the hull 0.34
+    #: better in every turned yaw and the fit crossed the legs for 50 frames (MPJPE 4.66 -> 6.82 cm). The tracker's
+    #: real swaps that the exchange undoes left the labelled feet crossed (CMU 131_01 charcoal_navy and
+    #: cap_stripes_webcam, offline and live: the same figures for any value from 0.05 to 0.15; 0.2 lets the heavy
+    #: body's through). Hands cross often, and are not held to it.
+    side_swap_cross_m: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -350,7 +359,8 @@ class Fitter:
 
         With both parts measured, the pair's two limbs are scored together, each on the other's target. With one
         measured and the other not (lost, or predicted), the measured point is scored on its own limb and on the
-        other: a tracker that lost one hand often reports the other hand's blob under its label."""
+        other: a tracker that lost one hand often reports the other hand's blob under its label. Two measured feet
+        that the exchange would cross (``side_swap_cross_m``) are not exchanged."""
         p = self.params
         limb_parts, search = targets["parts"], targets["search"]
         measured = status == MEASURED
@@ -384,6 +394,11 @@ class Fitter:
             return float(exchanged.filled[other] + (exchanged.filled[own] if both else 0.0))
 
         gains = {k: swapped(k) - labelled(limbs, k) for k in scored}
+        feet = 1  # _SIDE_PAIRS' index
+        if feet in scored and scored[feet][2]:
+            a, b = _SIDE_PAIRS[feet][1]
+            if float((limb_parts[a] - limb_parts[b]) @ r_torso[:, 0]) > p.side_swap_cross_m:
+                gains[feet] = 0.0  # exchanged, they would stand crossed (FitParams.side_swap_cross_m)
         if p.side_swap_yaws_deg and max(gains.values()) > p.side_swap_gain:
             # the labelled targets may fit better at another yaw: the exchanged ones must beat them there too
             centres = np.stack([layer1["neck"]] * 2 + [layer1["pelvis"]] * 2)
