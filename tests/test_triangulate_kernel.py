@@ -34,7 +34,6 @@ from vhcap.stages import triangulate as tri_module
 from vhcap.stages.triangulate import (
     Triangulation,
     _camera_parameters,
-    _largest_sigma,
     _solve,
     _undistort_kernel,
     triangulate_consistent,
@@ -46,6 +45,15 @@ SMALL = os.environ.get("VHCAP_SMALL_KERNEL_TESTS") == "1"
 
 
 # --- the slow reference (the Python path before the kernel) ----------------------------------------------------------
+
+def _largest_sigma(covariance: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) -> (N,) square root of the largest eigenvalue; inf where the covariance is undefined."""
+    out = np.full(covariance.shape[0], np.inf)
+    good = np.isfinite(covariance).all(axis=(1, 2))
+    if good.any():
+        out[good] = np.sqrt(np.maximum(np.linalg.eigvalsh(covariance[good])[:, -1], 0.0))
+    return out
+
 
 def reference_solve(pixels, cameras, used, *, min_views, refine, iterations, normalised=None) -> Triangulation:
     return _reference_solve(pixels, cameras, used, min_views=min_views, refine=refine, iterations=iterations)[0]
@@ -529,7 +537,7 @@ def reference_consistent_subsets(pixels, cameras, *, gate_px=3.0, min_views=2, r
     seen = np.isfinite(pixels).all(axis=-1)
     required_mask = np.zeros(n_views, bool)
     required_mask[list(required)] = True
-    anchor_set = set(int(a) for a in anchors)
+    anchor_set = {int(a) for a in anchors}
     need_anchor = np.ones(n_points, bool) if anchored is None else np.asarray(anchored, bool).reshape(n_points)
     best_used = np.zeros((n_views, n_points), bool)
     best_size = np.zeros(n_points, np.int64)

@@ -495,21 +495,14 @@ def _consistent_kernel(pixels_uv, normalised, seen, required_mask, anchor_mask, 
 
 @numba.njit(cache=True, nogil=True)
 def _largest_sigma_one(covariance):
-    """:func:`_largest_sigma` of one (3, 3) covariance."""
+    """The square root of the largest eigenvalue of one (3, 3) covariance; inf where it is undefined (the point's
+    largest standard deviation for one pixel of noise; tests/test_triangulate_kernel.py has the NumPy reference for
+    many)."""
     for i in range(3):
         for j in range(3):
             if not np.isfinite(covariance[i, j]):
                 return np.inf
     return np.sqrt(max(np.linalg.eigvalsh(covariance)[-1], 0.0))
-
-
-def _largest_sigma(covariance: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) -> (N,) square root of the largest eigenvalue; inf where the covariance is undefined."""
-    out = np.full(covariance.shape[0], np.inf)
-    good = np.isfinite(covariance).all(axis=(1, 2))
-    if good.any():
-        out[good] = np.sqrt(np.maximum(np.linalg.eigvalsh(covariance[good])[:, -1], 0.0))
-    return out
 
 
 def _squeezed(t: Triangulation) -> Triangulation:
