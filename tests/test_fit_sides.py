@@ -26,21 +26,13 @@ J = {name: i for i, name in enumerate(JOINT_NAMES)}
 PART = {name: i for i, name in enumerate(PART_NAMES)}
 
 
-@pytest.fixture(scope="module")
-def spread_stance():
-    """(grid, occupancies, features, joints, body): the studio body at 64^3, the init pose, then its legs turned 20
-    degrees out about the hips (the feet 0.75 m apart) with the arms held out; the body estimated from the init
-    pose."""
+def _swung_legs(shape, *, outward: bool) -> np.ndarray:
+    """Poses (N_FRAMES, X, 3): the init pose, then each leg turned 20 degrees about its hip over SPREAD_FRAMES and
+    held there, out to its own side (``outward``) or across to the other."""
     from vhcap.fitter.skeleton import rotation_about
-    from vhcap.formats.grid import floor_box
-    from vhcap.synth.body import BodyShape, P
+    from vhcap.synth.body import P
     from vhcap.synth.motions import init_pose
-    from vhcap.synth.studio import studio_rig
-    from vhcap.tools.synthetic import body_frames
 
-    lo, hi = floor_box(studio_rig())
-    grid = VoxelGrid(np.array(lo), np.array(hi), 64)
-    shape = BodyShape()
     rest = init_pose(shape)
     poses = []
     for f in range(N_FRAMES):
@@ -48,11 +40,27 @@ def spread_stance():
         angle = math.radians(20.0) * min(max(f - N_INIT, 0) / SPREAD_FRAMES, 1.0)
         for side, sign in (("l", -1.0), ("r", 1.0)):
             hip = rest[P[f"{side}_hip"]]
-            turn = rotation_about(np.array([0.0, 1.0, 0.0]), sign * angle)
+            turn = rotation_about(np.array([0.0, 1.0, 0.0]), (sign if outward else -sign) * angle)
             for name in (f"{side}_knee", f"{side}_ankle", f"{side}_toe"):
                 pose[P[name]] = hip + turn @ (rest[P[name]] - hip)
         poses.append(pose)
-    poses = np.array(poses)
+    return np.array(poses)
+
+
+@pytest.fixture(scope="module")
+def spread_stance():
+    """(grid, occupancies, features, joints, body): the studio body at 64^3, the init pose, then its legs turned 20
+    degrees out about the hips (the feet 0.75 m apart) with the arms held out; the body estimated from the init
+    pose."""
+    from vhcap.formats.grid import floor_box
+    from vhcap.synth.body import BodyShape, P
+    from vhcap.synth.studio import studio_rig
+    from vhcap.tools.synthetic import body_frames
+
+    lo, hi = floor_box(studio_rig())
+    grid = VoxelGrid(np.array(lo), np.array(hi), 64)
+    shape = BodyShape()
+    poses = _swung_legs(shape, outward=True)
     assert poses[-1, P["l_ankle"], 0] - poses[-1, P["r_ankle"], 0] > 0.6  # the feet are well apart
     occupancies, features = body_frames(poses, shape, grid)
     joints = poses[:, : len(JOINT_NAMES)].copy()
@@ -145,26 +153,14 @@ def test_measured_feet_in_their_natural_order_are_not_exchanged_into_a_cross(spr
     them. Here the legs really are crossed and the tracker swapped the feet, so the rule costs this stance its
     correction (a person standing cross-legged); without it, the same frames exchange them. The crossed labels
     fill these thick legs only 0.11 better (exact occupancy), so the gain's gate is lowered for both."""
-    from vhcap.fitter.skeleton import rotation_about
     from vhcap.synth.body import BodyShape, P
-    from vhcap.synth.motions import init_pose
     from vhcap.tools.synthetic import body_frames
 
     grid, _, _, _, body = spread_stance
     shape = BodyShape()
-    rest = init_pose(shape)
-    poses = []
-    for f in range(N_FRAMES):
-        pose = rest.copy()
-        angle = math.radians(20.0) * min(max(f - N_INIT, 0) / SPREAD_FRAMES, 1.0)
-        for side, sign in (("l", 1.0), ("r", -1.0)):  # each foot swung across to the other side
-            hip = rest[P[f"{side}_hip"]]
-            turn = rotation_about(np.array([0.0, 1.0, 0.0]), sign * angle)
-            for name in (f"{side}_knee", f"{side}_ankle", f"{side}_toe"):
-                pose[P[name]] = hip + turn @ (rest[P[name]] - hip)
-        poses.append(pose)
+    poses = _swung_legs(shape, outward=False)  # each foot swung across to the other side
     assert poses[-1][P["r_ankle"]][0] - poses[-1][P["l_ankle"]][0] > 0.3  # crossed: the left foot on the right
-    occupancies, features = body_frames(np.array(poses), shape, grid)
+    occupancies, features = body_frames(poses, shape, grid)
     orders = {}
     for cross_m in (FitParams().side_swap_cross_m, 10.0):
         fitter = Fitter(body, grid, FitParams(fps=FPS, side_swap_gain=0.05, side_swap_cross_m=cross_m))
