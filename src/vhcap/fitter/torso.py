@@ -50,7 +50,10 @@ class TorsoParams:
     #: horizontal directions (knees bent to less than ``knee_ratio`` of the leg's length). 0 turns it off.
     knee_yaw_gain: float = 0.3
     knee_ratio: float = 0.92
-    knee_gate_deg: float = 45.0  # knees farther than this from the torso's front are ignored
+    #: Knees farther than this from the torso's front are ignored (a failed twist search, not a turn). At 45 the
+    #: knees could not pull back a yaw that had run more than 45 degrees past a fast turn's end (CMU 131_01: live
+    #: cap_stripes_webcam 123 degrees off at frame 138); measured over 60-90 alike (see BENCHMARKS.md, session 14).
+    knee_gate_deg: float = 75.0
     #: Samples in a ball about each shoulder joint (this many per shoulder, radius = ``shoulder_radius`` x the upper
     #: arm's): the torso's cross-section is nearly round in a bloated 4-view hull, so the cylinder alone hardly
     #: tells the yaw of an upright person, but the shoulders stick out sideways and a wrong yaw puts them in the
