@@ -553,7 +553,8 @@ def reference_consistent_subsets(pixels, cameras, *, gate_px=3.0, min_views=2, r
             mask = np.zeros(n_views, bool)
             mask[list(subset)] = True
             usable = seen & mask[:, None]
-            ok = open_points & usable[list(subset)].all(axis=0) & ~(seen & required_mask[:, None] & ~mask[:, None]).any(0)
+            ok = (open_points & usable[list(subset)].all(axis=0)
+                  & ~(seen & required_mask[:, None] & ~mask[:, None]).any(axis=0))
             if unanchored:
                 ok &= ~need_anchor
             if not ok.any():
