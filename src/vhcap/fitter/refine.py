@@ -113,6 +113,10 @@ class RefineParams:
     #: change while it moves on through the hull's phantom volume around it: the fill's peak lies beyond the
     #: truth (see the module docstring). 0: the parabola's peak through the best candidate.
     plateau: float = 0.1
+    #: The torso's samples in the candidates' fits (:attr:`vhcap.fitter.torso.TorsoParams.span`), whatever the
+    #: fit's own: the samples near the pelvis, which steady the fit's torso, move the pelvis's candidates with it
+    #: (live jumping jacks: the pelvis refined 4 cm low, MPJPE 3.30 -> 3.92 cm with the fit's span).
+    torso_span: tuple[float, float] = (0.15, 0.85)
 
 
 @dataclass(frozen=True)
@@ -255,9 +259,12 @@ def refine_body(body: BodyDims, grid: VoxelGrid, hull_of: Callable[[int], npt.ND
     # not its peak (measured on the tall body: the peak went from -4.7 cm to the search's edge); the score and its
     # gate were measured without either. Nor do they exchange the sides (FitParams.side_swap_gain): on frames a
     # stride apart, with each candidate's state restarted, the exchange's evidence is too thin (measured: it crossed
-    # the heavy body's feet in the walking clip's first seconds and moved its legs' refinement).
-    fit_params = dataclasses.replace(fit_params or FitParams(), fps=fps / stride, knee_limit_deg=0.0,
-                                     straighten_ratio=1.0, side_swap_gain=0.0)
+    # the heavy body's feet in the walking clip's first seconds and moved its legs' refinement). Their torsos take
+    # RefineParams.torso_span.
+    fit_params = fit_params or FitParams()
+    fit_params = dataclasses.replace(fit_params, fps=fps / stride, knee_limit_deg=0.0, straighten_ratio=1.0,
+                                     side_swap_gain=0.0,
+                                     torso=dataclasses.replace(fit_params.torso, span=params.torso_span))
     sub_feats, sub_conf = feats[chosen], conf[chosen]
 
     _, bent0, states, reach0 = _fill(body, grid, fit_params, hulls, sub_feats, sub_conf, keep_states=True)

@@ -36,7 +36,10 @@ class TorsoParams:
     exponent: float = 6.0
     sweeps: int = 2
     width_fraction: float = 0.6  # samples fill this fraction of the torso's half-width and half-depth
-    span: tuple[float, float] = (0.15, 0.85)  # samples from/to these fractions of the torso, pelvis to neck
+    #: The cylinder's samples from/to these fractions of the torso, pelvis to neck. From the pelvis itself: from 0.15
+    #: up, nothing held the torso's lower end in the hull, and the fitted pelvis lay 2.0-2.7 cm from the truth on
+    #: average in motion (`mix` on four bodies, `step`), 1.6-2.4 cm from 0.0 (BENCHMARKS.md, session 14).
+    span: tuple[float, float] = (0.0, 0.85)
     limits_deg: tuple[float, float, float] = (180.0, 60.0, 45.0)  # |yaw|, |pitch|, |roll| never exceed these
     #: Yaw from the hull's cross-section: the major axis of the second moments of the occupied voxels in the
     #: torso's band (perpendicular to its axis) is the shoulders' line; the nearer of its two directions corrects
