@@ -89,6 +89,7 @@ _FOOT_REST = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]).T
 STRAIGHTEN_LIMBS = (2, 3)
 #: The pairs whose labels the fit may exchange (``FitParams.side_swap_gain``): (part, part), (limb, limb).
 _SIDE_PAIRS = (((_PART["l_hand"], _PART["r_hand"]), (0, 1)), ((_PART["l_foot"], _PART["r_foot"]), (2, 3)))
+_SIDE_PAIR_NAMES = ("hands", "feet")
 _TORSO_JOINTS = [J[n] for n in ("head", "neck", "pelvis", "l_shoulder", "r_shoulder", "l_hip", "r_hip")]
 
 
@@ -394,7 +395,7 @@ class Fitter:
             return float(exchanged.filled[other] + (exchanged.filled[own] if both else 0.0))
 
         gains = {k: swapped(k) - labelled(limbs, k) for k in scored}
-        feet = 1  # _SIDE_PAIRS' index
+        feet = _SIDE_PAIR_NAMES.index("feet")
         if feet in scored and scored[feet][2]:
             a, b = _SIDE_PAIRS[feet][1]
             if float((limb_parts[a] - limb_parts[b]) @ r_torso[:, 0]) > p.side_swap_cross_m:
@@ -417,7 +418,7 @@ class Fitter:
                 array[[i, j]] = array[[j, i]]
             self.filter.swap(i, j)
             log.debug("frame %d: the %s exchanged (they fill the hull %.2f better)", self.frames,
-                      "hands" if k == 0 else "feet", gain)
+                      _SIDE_PAIR_NAMES[k], gain)
             changed = True
         return changed
 

@@ -472,12 +472,17 @@ def bench_capture(*, frames: int = 150, captures=CAPTURES) -> list[Row]:
     warm their kernels up before the first trigger (not counted), the live view saves an .rrd."""
     bounds = ",".join(str(v) for v in (*STUDIO_BOX_LOWER, *STUDIO_BOX_UPPER))
     rows = []
+
+    def server_args(grid: int, tmp: str, *extra: str) -> list[str]:
+        """The server's arguments for a capture at ``grid``^3 into ``tmp``, its view saved as an .rrd."""
+        return ["--grid", str(grid), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd", *extra]
+
     for (w, h), n, cameras, suffix in captures:
         take = cached_take(TakeSettings(motion="mix", size=(w, h), frames=frames, n_cameras=cameras,
                                         appearance=Appearance(camera=WEBCAM)))
         with tempfile.TemporaryDirectory() as tmp:
             summary = capture_take(take, Path(tmp) / "rec.npz", client_args=["--track"],
-                                   server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd"])
+                                   server_args=server_args(n, tmp))
         clients = cameras // 2
         name = f"capture_fps_{w}x{h}_{n}" + ("_8cams" if cameras == 8 else "")
         rows.append(Row(name, summary["fps"], "fps",
@@ -499,15 +504,13 @@ def bench_capture(*, frames: int = 150, captures=CAPTURES) -> list[Row]:
                 curve = capture_take(take, Path(tmp) / "rec.npz", client_views=[["cam_0", "cam_1"], ["cam_2", "cam_3"]],
                                      client_args=["--track", "--keys", keys], per_client_args=[
                                          ["--key-name", "client_0"], ["--key-name", "client_1"]],
-                                     server_args=["--grid", str(n), f"--bounds={bounds}", "--save", f"{tmp}/view.rrd",
-                                                  "--keys", keys])
+                                     server_args=server_args(n, tmp, "--keys", keys))
             rows.append(Row(f"capture_fps_{w}x{h}_{n}_curve", curve["fps"], "fps",
                             f"the same with --keys (CURVE); {curve['complete']} of {curve['frames']} complete"))
             # The same with the live skeleton (vhcap-server --fit, on its own thread): what the live fit costs.
             with tempfile.TemporaryDirectory() as tmp:
                 fitted = capture_take(take, Path(tmp) / "rec.npz", client_args=["--track"],
-                                      server_args=["--grid", str(n), f"--bounds={bounds}", "--save",
-                                                   f"{tmp}/view.rrd", "--fit"])
+                                      server_args=server_args(n, tmp, "--fit"))
             rows.append(Row(f"capture_fps_{w}x{h}_{n}_fit", fitted["fps"], "fps",
                             f"the same with --fit; {fitted['complete']} of {fitted['frames']} complete"))
             if "fit" in fitted["latency_ms"]:
