@@ -399,3 +399,36 @@ def test_hull_refiner_puts_a_missed_leg_back_and_leaves_the_floor(views):
     assert masks[0, leg_uv[:, 1], leg_uv[:, 0]].mean() > 0.8
     shadow_uv = np.round(cams[0].project(shadow)).astype(int)
     assert masks[0, shadow_uv[:, 1], shadow_uv[:, 0]].mean() < 0.2
+
+
+def test_hull_refiner_erosion_takes_the_rim_beside_a_leg_and_keeps_the_leg():
+    # A leg (a cylinder 6 cm in radius, 0.3-0.9 m) that every view segments 1 px too fat, as an outline is; camera 0
+    # saw the leg and a 2 px ring around it as in between (the leg standing in its own shadow). The others' hull is
+    # fatter than the leg and its rim covers most of the ring; eroding their silhouettes by a pixel takes most of it,
+    # and the leg still comes back whole.
+    from vhcap.stages.shadow import HullRefiner
+
+    cams = studio_rig((320, 240)).cameras
+    w, h = cams[0].size
+    points = np.mgrid[-0.06:0.06:0.004, -0.06:0.06:0.004, 0.3:0.9:0.004].reshape(3, -1).T
+    points = points[np.hypot(points[:, 0], points[:, 1]) <= 0.06]
+    true = np.zeros((len(cams), h, w), np.uint8)
+    for c, cam in enumerate(cams):
+        uv = np.round(cam.project(points)).astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        true[c, uv[inside, 1], uv[inside, 0]] = 1
+    around = cv2.dilate(true[0], np.ones((5, 5), np.uint8)) > 0
+    leg, ring = true[0] > 0, around & (true[0] == 0)
+    kept = {}
+    for erode in (0, 1):
+        masks = np.stack([cv2.dilate(t, np.ones((3, 3), np.uint8)) for t in true])
+        labels = masks * 2
+        labels[0] = around.astype(np.uint8)  # in between
+        masks[0] = 0
+        HullRefiner(cams, ShadowParams(hull_erode_px=erode)).refine(labels, masks)
+        assert masks[0][leg].mean() > 0.95
+        kept[erode] = masks[0][ring].mean()
+    assert kept[0] > 0.8, kept
+    assert kept[1] < 0.5 and kept[1] < kept[0] - 0.3, kept
+    with pytest.raises(ShadowError, match="hull_erode_px"):
+        ShadowParams(hull_erode_px=-1)

@@ -31,9 +31,12 @@ With three or more cameras (offline, or a server that has them all), :class:`Hul
 (``ShadowParams.hull_refine``, off by default) at the in-between pixels left as shadow: a pixel whose ray passes
 through the visual hull of the *other* cameras' silhouettes higher than ``hull_slab_m`` above the floor is on the
 body. A cast shadow lies on the floor, below that; a trouser leg whose floor point every view saw darkened stands
-above it. Below 20 cm the hull of three views still holds the shadows' own ghosts; and at 160x120 the three-view
-hull's rim covers shadow pixels beside the legs (the tiny take's worst band IoU falls from 0.95 to 0.92), which is
-why it is not on by default.
+above it. Below 20 cm the hull of three views still holds the shadows' own ghosts. The three views' hull is fatter
+than the body, and its rim covers the shadow pixels beside the legs (at 160x120 the tiny take's worst band IoU fell
+from 0.95 to 0.92); ``hull_erode_px`` erodes the others' silhouettes before they carve it, which takes most of the
+rim (and trades the worst looks for the best, so it is 0 by default). The second look is off by default: through
+``vhcap process`` and the fit it moved 35 takes' MPJPE by +0.005 cm on average and lost three init poses, and the
+parts' 3D error rose on most looks (see :data:`vhcap.tools.process.HULL_LOOK`).
 
 Frames: pixels are indexed flat, ``row * W + col``; the tables' floor points use each camera's distorted projection
 (:meth:`vhcap.calib.Camera.project`), rounded to the nearest pixel.
@@ -96,6 +99,14 @@ class ShadowParams:
     hull_refine: bool = False
     hull_resolution: int = 128
     hull_slab_m: float = 0.2
+    #: The other views' silhouettes are eroded by this many pixels (a (2 k + 1) square) before they carve the
+    #: second look's hull (0: as they are). Their hull is fatter than the body where few views carve it, and its rim
+    #: covers shadow pixels beside the legs; a pixel off each silhouette takes most of the rim, and some of the thin
+    #: limbs' hull with it. On the appearance matrix at 320x240 (``views_hull``, one run) 1 px moved the median IoU
+    #: 0.926 -> 0.928 and the shadow kept as background up on every look, but the worst looks' IoU down (0.827 ->
+    #: 0.819, ``bright_150`` 0.901 -> 0.889) and the true body kept 0.979 -> 0.978 (worst 0.826 -> 0.813): the
+    #: looks that fail the targets fail more, so the default is 0 (see BENCHMARKS.md).
+    hull_erode_px: int = 0
     #: Near pixels too: cloth when more wide-angle views see the floor point darkened by a factor further than this
     #: from the first camera's than within it (0: off).
     near_tolerance: float = 0.25
@@ -117,6 +128,8 @@ class ShadowParams:
             raise ShadowError(f"shadow parameter min_angle_deg = {self.min_angle_deg!r}: need 0..90")
         if not self.ratio_tolerance > 0:
             raise ShadowError(f"shadow parameter ratio_tolerance = {self.ratio_tolerance!r}: must be positive")
+        if not isinstance(self.hull_erode_px, int) or self.hull_erode_px < 0:
+            raise ShadowError(f"shadow parameter hull_erode_px = {self.hull_erode_px!r}: must be an integer >= 0")
 
 
 @dataclass(frozen=True)
@@ -203,14 +216,22 @@ class HullRefiner:
         w, h = cameras[0].size
         self._hull = np.empty(self.grid.shape, np.bool_)
         self._masks = np.empty((len(cameras), h, w), np.uint8)
+        self._eroded = np.empty((len(cameras), h, w), np.uint8)
+        k = 2 * params.hull_erode_px + 1
+        self._erosion = np.ones((k, k), np.uint8) if params.hull_erode_px > 0 else None
         self._seen = np.empty(h * w, np.uint8)
 
     def refine(self, labels: npt.NDArray[np.uint8], masks: npt.NDArray[np.uint8]) -> int:
         """Set to 1 the in-between pixels (``labels`` == shadow) of ``masks`` ``(C, H, W)`` that the others' hull puts
         on the body, in place; returns how many pixels it set."""
+        if self._erosion is None:
+            np.copyto(self._eroded, masks)
+        else:
+            for c in range(len(masks)):  # OpenCV's erosion counts pixels beyond the image as foreground
+                cv2.erode(masks[c], self._erosion, dst=self._eroded[c])
         added = 0
         for a in range(len(self.pixel_of_voxel)):
-            np.copyto(self._masks, masks)
+            np.copyto(self._masks, self._eroded)
             self._masks[a] = 1
             self.carver(self._masks, out=self._hull)
             _seen_kernel(self._hull.reshape(-1), self.above, self.pixel_of_voxel[a], self._seen)

@@ -53,11 +53,14 @@ log = logging.getLogger(__name__)
 
 #: The views' shadow test with the hull's second look (:class:`vhcap.stages.shadow.HullRefiner`), which offline every
 #: view is at hand for (a live client's pair is not): a pixel left as shadow whose ray passes through the other views'
-#: hull is body. ``vhcap process --hull-look``; off by default. On the appearance matrix (``vhcap eval --matrix
-#: --features``, 320x240, our masks) the tracker then starts on 16 looks of 16 instead of 14 (grey trousers in bright
-#: light, grey cloth in dim light: their legs had been taken for shadow), 7 within issue 16's targets instead of 6; but
-#: the fit of the studio's own body, mix take, went from 2.19 to 3.32 cm MPJPE (its pelvis 7.3 cm low), long_torso
-#: 2.71 -> 2.76. It costs about twice the segmentation's time.
+#: hull is body. ``vhcap process --hull-look``; off by default. Measured in session 15 (320x240, 60 frames of
+#: ``mix``): the silhouettes are better (``vhcap eval --matrix``, median IoU 0.926 as with the views' test alone, the
+#: true body kept 0.963 -> 0.979) and the tracker starts on 16 looks of 16 instead of 14 (``vhcap eval --matrix
+#: --features``: ``bright_150`` then within issue 16's targets, 1.58 / 4.33 cm, but ``grey_white_dark_dim`` 40 cm
+#: off), yet the parts' 3D error rose on 9 of the 14 looks both start on (p95 on 12), and the fit of ``mix`` went
+#: 2.01 -> 2.09 cm MPJPE. With the others' silhouettes eroded by a pixel (``ShadowParams.hull_erode_px``) the 35
+#: takes of the fit runs moved by +0.005 cm on average and three lost their init pose. It costs about twice the
+#: segmentation's time.
 HULL_LOOK = ShadowParams(hull_refine=True)
 #: The tracker starts from this many leading frames (the init pose), as its own scorer does.
 TRACKER_INIT_FRAMES = 5
