@@ -167,11 +167,27 @@ def test_a_third_party_reader_loads_pose_bvh_with_our_joint_positions(tmp_path):
         np.testing.assert_allclose(0.01 * file_positions @ FILE_FROM_WORLD, joints[f], atol=1e-5)
 
 
+def test_the_init_pose_outlasts_a_foot_mislabelled_in_its_first_frames_and_ends_where_the_motion_starts():
+    # 30 still frames, then the hands rise 1 cm a frame. The right foot is lost in frame 0 and 14 cm off (on the
+    # other foot) in frames 1-2, as the tracker's first frames of the legs-together pose can have it; a hand jumps
+    # for one frame in frame 12. The init pose is the 30 frames, not the first one.
+    still = np.array([[0.0, 0, 1.6], [0.7, 0, 1.4], [-0.7, 0, 1.4], [0.1, 0, 0.1], [-0.1, 0, 0.1]])
+    feats = np.tile(still, (60, 1, 1))
+    feats[30:, 1:3, 2] += 0.01 * np.arange(1, 31)[:, None]
+    feats[0, 4] = np.nan
+    feats[1:3, 4] = feats[1:3, 3]
+    feats[12, 1, 0] += 0.1
+    assert detect_init_frames(feats) == 34  # the hands are 5 cm (the tolerance) from the still pose at frame 34
+    feats[30:, 1:3, 2] += 0.05  # a sudden start
+    assert detect_init_frames(feats) == 30
+    assert detect_init_frames(feats[:31]) == 30  # a run cut short by the recording's end still ends it
+
+
 def test_the_init_pose_is_refused_quietly_when_a_part_is_never_tracked_at_the_start():
     # The first frames hold no right hand at all: a clear refusal, and no numpy warning on stderr before it.
     feats = np.tile(np.array([[0.0, 0, 1.6], [0.7, 0, 1.4], [-0.7, 0, 1.4], [0.1, 0, 0.1], [-0.1, 0, 0.1]]), (6, 1, 1))
     assert detect_init_frames(feats) == 6
-    feats[:3, 2] = np.nan
+    feats[:, 2] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         with pytest.raises(BodyError, match="not tracked in the first frames"):

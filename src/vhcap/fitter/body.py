@@ -252,25 +252,37 @@ class InitPose:
     features: npt.NDArray[np.float64]  # (5, 3)
 
 
-def detect_init_frames(features3d: npt.NDArray[np.float64], *, tolerance_m: float = 0.03,
-                       max_frames: int = 90) -> int:
-    """How many leading frames show the init pose: every feature within ``tolerance_m`` of its median over frames
-    0..2 (the person holds still; METHOD.md "Every take starts with the init pose"). At least 1."""
+def detect_init_frames(features3d: npt.NDArray[np.float64], *, tolerance_m: float = 0.05, max_frames: int = 90,
+                       reference_frames: int = 10, leave_frames: int = 3) -> int:
+    """How many leading frames show the init pose (METHOD.md "Every take starts with the init pose"; the person
+    holds still): the frames before the first ``leave_frames`` in a row in which some feature lies more than
+    ``tolerance_m`` from its median over the first ``reference_frames``. At least 1.
+
+    The median, the run and the tolerance make it robust to the tracker's noise and to a part it gets wrong for a
+    frame or two: the feet of the legs-together pose are often mislabelled in their first frames (measured: a foot
+    13-15 cm off in frames 1-2 of a 30-frame init pose). The rule before (a reference of frames 0..2, 3 cm, one
+    frame's step ending the pose) found a median of 4 init frames on 38 takes of 30 (``vhcap process`` at 320x240,
+    session 15), 3 or fewer on 17 of them, so the body was measured from a frame or two, or not at all when those
+    had lost a part; this one finds 33 (the motion's first 3 frames stay within 5 cm), at least 25 on 26 takes."""
     feats = np.asarray(features3d, np.float64)
     if len(feats) == 0:
         raise BodyError("init pose: the recording has no frames")
-    first = feats[: min(3, len(feats))]
+    first = feats[: min(reference_frames, len(feats))]
+    # the first frames must hold every part somewhere (nanmedian of an all-NaN column warns)
     ref = np.nanmedian(first, axis=0) if np.isfinite(first).any(axis=0).all() else np.full(first.shape[1:], np.nan)
     if not np.isfinite(ref).all():
         raise BodyError("init pose: head, hands or feet are not tracked in the first frames, so the init pose "
                         "cannot be measured (give --body body.toml)")
-    n = 1
-    while n < min(len(feats), max_frames):
-        step = np.linalg.norm(feats[n] - ref, axis=-1)
-        if not np.all(np.nan_to_num(step, nan=0.0) < tolerance_m):
-            break
-        n += 1
-    return n
+    n_max = min(len(feats), max_frames)
+    step = np.linalg.norm(feats[:n_max] - ref, axis=-1)
+    away = ~np.all(np.nan_to_num(step, nan=0.0) < tolerance_m, axis=-1)  # a lost part does not end the pose
+    run = 0
+    for n in range(1, n_max):
+        run = run + 1 if away[n] else 0
+        if run >= leave_frames:
+            return n - leave_frames + 1
+    # the recording (or max_frames) ended first; a run cut short by the end still ends the pose
+    return max(1, n_max - run)
 
 
 #: The spread assumed for a dimension taken from a ratio of stature: about that of such ratios among adults.
