@@ -103,9 +103,9 @@ class ShadowParams:
     #: second look's hull (0: as they are). Their hull is fatter than the body where few views carve it, and its rim
     #: covers shadow pixels beside the legs; a pixel off each silhouette takes most of the rim, and some of the thin
     #: limbs' hull with it. On the appearance matrix at 320x240 (``views_hull``, one run) 1 px moved the median IoU
-    #: 0.926 -> 0.928 and the shadow kept as background up on every look, but the worst looks' IoU down (0.827 ->
-    #: 0.819, ``bright_150`` 0.901 -> 0.889) and the true body kept 0.979 -> 0.978 (worst 0.826 -> 0.813): the
-    #: looks that fail the targets fail more, so the default is 0 (see BENCHMARKS.md).
+    #: 0.926 -> 0.928 and the shadow kept as background up or the same on every look, but the worst looks' IoU down
+    #: (0.827 -> 0.819, ``bright_150`` 0.901 -> 0.889) and the true body kept 0.979 -> 0.978 (worst 0.826 ->
+    #: 0.813): the looks that fail the targets fail more, so the default is 0 (see BENCHMARKS.md).
     hull_erode_px: int = 0
     #: Near pixels too: cloth when more wide-angle views see the floor point darkened by a factor further than this
     #: from the first camera's than within it (0: off).
