@@ -39,6 +39,7 @@ SEGMENT = [f"tests/test_segment.py::{name}" for name in (
 SHADOW = [f"tests/test_shadow.py::{name}" for name in (
     "test_vote_kernel_matches_the_plain_loop", "test_kernel_texture_test_is_the_whole_image_one_away_from_edges",
     "test_hull_refiner_kernels_match_plain_loops", "test_ratios_kernel_is_brightness_planes_at_the_in_between_pixels",
+    "test_trim_kernel_matches_plain_loops",
     "test_background_brightness_follows_the_rows_that_changed",
     "test_shadow_test_keeps_the_backgrounds_and_equals_resolve_shadows")]
 GVD = [f"tests/test_gvd.py::{name}" for name in (

@@ -160,6 +160,19 @@ def test_process_help_says_what_it_does_and_the_layout(capsys):
         assert words in text, words
 
 
+def test_process_hull_flags_choose_the_shadow_test():
+    from vhcap.tools.cli import _process_shadow_params, build_parser
+
+    def params(*flags):
+        return _process_shadow_params(build_parser().parse_args(["process", "take", *flags]))
+
+    assert params() is None
+    assert params("--hull-look").hull_refine and not params("--hull-look").hull_trim
+    assert params("--hull-trim").hull_trim and not params("--hull-trim").hull_refine
+    both = params("--hull-look", "--hull-trim")
+    assert both.hull_refine and both.hull_trim
+
+
 def _rewrite_shorter(video: Path, drop: int) -> None:
     frames = read_video(video)
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (frames.shape[2], frames.shape[1]))

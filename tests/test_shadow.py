@@ -432,3 +432,76 @@ def test_hull_refiner_erosion_takes_the_rim_beside_a_leg_and_keeps_the_leg():
     assert kept[1] < 0.5 and kept[1] < kept[0] - 0.3, kept
     with pytest.raises(ShadowError, match="hull_erode_px"):
         ShadowParams(hull_erode_px=-1)
+
+
+def reference_trim_seen(pixel_of_voxel, masks, missing, xs, ys, zs, centres, cos_wide):
+    """Plain loops of :func:`vhcap.stages.shadow._trim_seen_kernel`."""
+    n_cams, n_voxels = pixel_of_voxel.shape
+    seen = np.zeros(masks.shape, np.uint8)
+    points = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), axis=-1).reshape(-1, 3)
+    for v in range(n_voxels):
+        holds = [pixel_of_voxel[c, v] < 0 or masks[c, pixel_of_voxel[c, v]] != 0 for c in range(n_cams)]
+        rays = points[v] - centres
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        for a in range(n_cams):
+            if pixel_of_voxel[a, v] < 0:
+                continue
+            others = [c for c in range(n_cams) if c != a and holds[c]]
+            if len(others) < n_cams - 1 - missing:
+                continue
+            wide = n_cams - 1 - missing < 2 or any(rays[b] @ rays[c] <= cos_wide for i, b in enumerate(others)
+                                                     for c in others[i + 1:])
+            if wide:
+                seen[a, pixel_of_voxel[a, v]] = 1
+    return seen
+
+
+def test_trim_kernel_matches_plain_loops():
+    from vhcap.stages.shadow import _trim_seen_kernel
+
+    rng = np.random.default_rng(11)
+    xs, ys, zs = np.linspace(-1, 1, 6), np.linspace(-1, 1, 5), np.linspace(0, 2, 4)
+    n_voxels, n_pixels = 6 * 5 * 4, 40
+    centres = rng.uniform(-4, 4, (4, 3))
+    for missing in (0, 1, 2):
+        pixel_of_voxel = rng.integers(-1, n_pixels, (4, n_voxels)).astype(np.int32)
+        masks = (rng.random((4, n_pixels)) < 0.7).astype(np.uint8)
+        seen = np.full((4, n_pixels), 9, np.uint8)
+        cos_wide = float(np.cos(np.radians(20.0)))
+        _trim_seen_kernel(pixel_of_voxel, masks, missing, xs, ys, zs, centres, cos_wide, seen)
+        expected = reference_trim_seen(pixel_of_voxel, masks, missing, xs, ys, zs, centres, cos_wide)
+        np.testing.assert_array_equal(seen, expected)
+        assert 0 < expected.sum() < expected.size  # the rules decide both ways here
+
+
+def test_hull_trim_takes_a_blob_off_the_hull_and_keeps_a_part_another_view_lost():
+    # Four views of a standing body (a cylinder 0.15 m in radius, 0-1.7 m). Camera 2 also sees a false blob (a
+    # shadow on the far wall, say) where no ray of it meets the body; camera 1 lost the body's lower half (its legs
+    # taken for shadow). The trim takes camera 2's blob, keeps every view's body, and keeps camera 0's legs: the side
+    # views, wide apart, still hold them.
+    from vhcap.stages.shadow import HullTrim
+
+    cams = studio_rig((160, 120)).cameras
+    w, h = cams[0].size
+    points = np.mgrid[-0.15:0.15:0.01, -0.15:0.15:0.01, 0.0:1.7:0.01].reshape(3, -1).T
+    points = points[np.hypot(points[:, 0], points[:, 1]) <= 0.15]
+    masks = np.zeros((len(cams), h, w), np.uint8)
+    for c, cam in enumerate(cams):
+        uv = np.round(cam.project(points)).astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        masks[c, uv[inside, 1], uv[inside, 0]] = 1
+    body = masks.copy()
+    legs_uv = np.round(cams[1].project(points[points[:, 2] < 0.8])).astype(int)
+    masks[1, legs_uv[:, 1], legs_uv[:, 0]] = 0
+    masks[2, 5:20, 5:25] = 1  # far from the body's projection
+    trimmed = masks.copy()
+    removed = HullTrim(cams, ShadowParams()).trim(trimmed)
+    assert trimmed[2, 5:20, 5:25].sum() == 0
+    assert removed >= 15 * 20
+    for c in range(len(cams)):
+        kept = masks[c] & body[c]
+        assert trimmed[c][kept > 0].mean() > 0.99, c
+    with pytest.raises(ShadowError, match="at least 3 cameras"):
+        HullTrim(cams[:2], ShadowParams())
+    with pytest.raises(ShadowError, match="trim_min_angle_deg"):
+        ShadowParams(trim_min_angle_deg=95)

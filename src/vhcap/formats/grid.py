@@ -255,10 +255,15 @@ def _grid_shape(value: Any) -> tuple[int, int, int]:
 def floor_box(rig, *, height: float = 2.2, margin: float = 0.1) -> tuple[list[float], list[float]]:
     """The capture box a rig covers: over the floor area every camera sees, at the floor and at ``height``
     (found on a 5 cm lattice, shrunk by ``margin``); ``(lower, upper)`` corners in world metres."""
+    return floor_box_of(rig.cameras, height=height, margin=margin)
+
+
+def floor_box_of(cameras, *, height: float = 2.2, margin: float = 0.1) -> tuple[list[float], list[float]]:
+    """:func:`floor_box` of a sequence of cameras."""
     xs, ys = np.meshgrid(np.linspace(-6, 6, 241), np.linspace(-6, 6, 241))
     pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
     seen = np.ones(len(pts), bool)
-    for cam in rig.cameras:
+    for cam in cameras:
         for z in (0.0, height):  # the box's top must be in view too
             pz = pts + [0, 0, z]
             uv = cam.project(pz)

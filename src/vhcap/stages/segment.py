@@ -63,6 +63,7 @@ from vhcap.stages.shadow import (
     SHADOW_METHODS,
     FloorViews,
     HullRefiner,
+    HullTrim,
     ShadowParams,
     ShadowTest,
 )
@@ -497,7 +498,9 @@ def segment_take(take: Take, *, params: SegmentParams | None = None, cameras: li
         shadow_params = shadow_params if shadow_params is not None else ShadowParams()
         refiner = HullRefiner(rig_cameras, shadow_params) if shadow_params.hull_refine and len(rig_cameras) >= 3 \
             else None
-        views = ViewsSegmenter(segmenters, FloorViews.of(rig_cameras, shadow_params), shadow_params, refiner=refiner)
+        trimmer = HullTrim(rig_cameras, shadow_params) if shadow_params.hull_trim and len(rig_cameras) >= 3 else None
+        views = ViewsSegmenter(segmenters, FloorViews.of(rig_cameras, shadow_params), shadow_params, refiner=refiner,
+                               trimmer=trimmer)
     index = 0
     try:
         while True:
@@ -534,10 +537,13 @@ class ViewsSegmenter:
     """
 
     def __init__(self, segmenters: Sequence[Segmenter], views: FloorViews,
-                 shadow_params: ShadowParams | None = None, *, refiner: HullRefiner | None = None) -> None:
+                 shadow_params: ShadowParams | None = None, *, refiner: HullRefiner | None = None,
+                 trimmer: HullTrim | None = None) -> None:
         self.segmenters = list(segmenters)
         #: The hull's second look (:class:`vhcap.stages.shadow.HullRefiner`), for three or more cameras; None: off.
         self.refiner = refiner
+        #: The hull's trim (:class:`vhcap.stages.shadow.HullTrim`), for three or more cameras; None: off.
+        self.trimmer = trimmer
         self.views = views
         self.shadow_params = shadow_params if shadow_params is not None else ShadowParams()
         if len(self.segmenters) != len(views.names):
@@ -573,6 +579,8 @@ class ViewsSegmenter:
         if self.refiner is not None and self.refiner.refine(self.labels, out):
             for c, seg in enumerate(self.segmenters):
                 seg._clean(out[c], seg.frame_used)
+        if self.trimmer is not None:
+            self.trimmer.trim(out)
         return out
 
 

@@ -38,12 +38,27 @@ rim (and trades the worst looks for the best, so it is 0 by default). The second
 ``vhcap process`` and the fit it moved 35 takes' MPJPE by +0.005 cm on average and lost three init poses, and the
 parts' 3D error rose on most looks (see :data:`vhcap.tools.process.HULL_LOOK`).
 
+What the views' test leaves as foreground and is no body, :class:`HullTrim` can take off (``ShadowParams.hull_trim``,
+off by default; three or more cameras' silhouettes): a cast shadow on a wall, where no floor point lies behind
+it to look up, or on the floor beyond the capture box; a reflection. Such a pixel's ray meets no voxel that the other
+views hold too. The visual hull carves those rays away anyway, so the hull keeps what it kept; the silhouettes, which
+the trackers read, lose what was never body. Its rules keep the body where one other view lost a part: a voxel needs
+all the other views but one (``trim_missing_views``), two of them at least ``trim_min_angle_deg`` apart (the front
+pair, 0.7 m apart at 4 m, holds the whole space between it and the person), and only the pixels of a blob that the
+others' hull reaches on less than half of it (``trim_min_support``) go. On the appearance matrix it raised the IoU
+of 12 looks and lowered none (median 0.926 -> 0.928, worst 5 % 0.868 -> 0.903, the cast shadow kept as background
+>= 0.97 on 15 of 16 looks, was 14); but through the tracker and the fit it was no better (MPJPE +0.02 cm on
+average over 37 takes), the
+``cap_stripes_webcam`` takes lost 0.9-1.5 cm, and ``dim_40`` lost its init pose (a foot cut off from its lost shin,
+which the other views had lost too), so it is off by default (``vhcap process --hull-trim``; see BENCHMARKS.md).
+
 Frames: pixels are indexed flat, ``row * W + col``; the tables' floor points use each camera's distorted projection
 (:meth:`vhcap.calib.Camera.project`), rounded to the nearest pixel.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -53,7 +68,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vhcap.calib.camera import Camera
-from vhcap.formats.grid import VoxelGrid
+from vhcap.formats.grid import VoxelGrid, floor_box_of
 from vhcap.stages.carve import Carver, build_projection_tables, projection_table
 
 #: The label codes of :mod:`vhcap.stages.segment` (repeated so the kernel sees plain numbers).
@@ -110,6 +125,27 @@ class ShadowParams:
     #: Near pixels too: cloth when more wide-angle views see the floor point darkened by a factor further than this
     #: from the first camera's than within it (0: off).
     near_tolerance: float = 0.25
+    #: The hull's trim (:class:`HullTrim`, three or more cameras): a foreground pixel whose ray meets no voxel that
+    #: the other views, all but ``trim_missing_views`` of those that see it, also hold is no body (a shadow on a
+    #: wall or on the floor beyond the capture box, the background's own change). Its box: the floor area every
+    #: camera sees (:func:`vhcap.formats.grid.floor_box`, the capture server's box) grown by ``trim_margin_m``
+    #: sideways, from the floor to ``trim_height_m`` (above the capture box's 2.2 m: a hand raised over a tall head),
+    #: in voxels of ``trim_voxel_m``.
+    #: The views that hold a voxel must include two whose rays to it are at least ``trim_min_angle_deg`` apart: two
+    #: cameras side by side (the front pair, 0.7 m apart at 4 m) hold the whole space between them and the person.
+    hull_trim: bool = False
+    trim_voxel_m: float = 0.04
+    trim_margin_m: float = 0.2
+    trim_height_m: float = 2.6
+    trim_missing_views: int = 1
+    trim_min_angle_deg: float = 20.0
+    #: Only a silhouette's 8-connected component that the others' hull reaches on less than this fraction of its
+    #: pixels is trimmed (of the pixels it does not reach): where another view lost a part (a side view the head's
+    #: edge), the body keeps its pixels; where the body joins a large shadow, the shadow goes.
+    trim_min_support: float = 0.5
+    #: ... and only one of at least this fraction of the image (0: any; 0.001, 77 pixels at 320x240, keeps a foot
+    #: cut off from its leg that the others lost too, and with it most of the small false blobs the trim is for).
+    trim_min_area: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.reach_m > 0:
@@ -130,6 +166,20 @@ class ShadowParams:
             raise ShadowError(f"shadow parameter ratio_tolerance = {self.ratio_tolerance!r}: must be positive")
         if not isinstance(self.hull_erode_px, int) or self.hull_erode_px < 0:
             raise ShadowError(f"shadow parameter hull_erode_px = {self.hull_erode_px!r}: must be an integer >= 0")
+        for name in ("trim_voxel_m", "trim_height_m"):
+            if not getattr(self, name) > 0:
+                raise ShadowError(f"shadow parameter {name} = {getattr(self, name)!r}: must be positive")
+        if not self.trim_margin_m >= 0:
+            raise ShadowError(f"shadow parameter trim_margin_m = {self.trim_margin_m!r}: must be >= 0")
+        if not 0 <= self.trim_min_area < 1:
+            raise ShadowError(f"shadow parameter trim_min_area = {self.trim_min_area!r}: need 0..1")
+        if not 0 <= self.trim_min_support <= 1:
+            raise ShadowError(f"shadow parameter trim_min_support = {self.trim_min_support!r}: need 0..1")
+        if not 0 <= self.trim_min_angle_deg < 90:
+            raise ShadowError(f"shadow parameter trim_min_angle_deg = {self.trim_min_angle_deg!r}: need 0..90")
+        if not isinstance(self.trim_missing_views, int) or self.trim_missing_views < 0:
+            raise ShadowError(f"shadow parameter trim_missing_views = {self.trim_missing_views!r}: must be an integer "
+                              ">= 0")
 
 
 @dataclass(frozen=True)
@@ -258,6 +308,120 @@ def _add_kernel(labels, seen, mask):
             mask[p] = 1
             added += 1
     return added
+
+
+class HullTrim:
+    """The hull's trim (``ShadowParams.hull_trim``): for each camera, the foreground pixels whose rays meet no voxel
+    of the trim box that the other cameras hold too (every one that sees the voxel but ``trim_missing_views``; a
+    camera that does not see a voxel cannot refute it) are set to background. The visual hull already carves those
+    rays away, so the hull loses nothing; the silhouette loses what was never body: a cast shadow on a wall with no
+    floor behind it for the views' test, the change of a far background. Allowing a view to miss keeps a part that
+    one other view lost.
+
+    The voxels' centres are splatted to their nearest pixel and the splats grown by half a voxel's footprint in the
+    camera (at the box's centre), so the test is as coarse as the voxels: it removes what lies clearly off the
+    others' hull, not the outline's last pixels."""
+
+    def __init__(self, cameras: Sequence[Camera], params: ShadowParams = ShadowParams()) -> None:
+        if len(cameras) < 3:
+            raise ShadowError(f"the hull's trim needs at least 3 cameras (the others' hull of one camera is its cone), "
+                              f"got {len(cameras)}")
+        try:
+            lower, upper = (np.array(corner) for corner in floor_box_of(cameras))
+        except ValueError as exc:
+            raise ShadowError(f"the hull's trim needs a floor area every camera sees: {exc}") from None
+        step, grow = params.trim_voxel_m, params.trim_margin_m
+        lower[:2] -= grow
+        upper[:2] += grow
+        upper[2] = params.trim_height_m
+        shape = tuple(max(1, int(np.ceil(extent / step))) for extent in upper - lower)
+        self.grid = VoxelGrid(lower=lower, upper=upper, shape=shape)
+        self.pixel_of_voxel = np.ascontiguousarray(np.stack([projection_table(cam, self.grid, "nearest")
+                                                             for cam in cameras]))
+        self.missing = params.trim_missing_views
+        self.min_support = params.trim_min_support
+        self.min_area_px = params.trim_min_area * cameras[0].size[0] * cameras[0].size[1]
+        self.cos_wide = float(np.cos(np.radians(params.trim_min_angle_deg)))
+        self.camera_centres = np.ascontiguousarray(np.stack([cam.centre_in_world for cam in cameras]), np.float64)
+        self._axes = tuple(np.ascontiguousarray(self.grid.axis_centres(k), np.float64) for k in range(3))
+        centre = (lower + upper) / 2
+        self.grow_px = []
+        for cam in cameras:
+            footprint = step * float(cam.matrix[0, 0]) / max(float(cam.depth(centre[None])[0]), 1e-6)
+            self.grow_px.append(max(1, int(np.ceil(footprint / 2))))
+        w, h = cameras[0].size
+        self._seen = np.empty((len(cameras), h * w), np.uint8)
+
+    def trim(self, masks: npt.NDArray[np.uint8]) -> int:
+        """Set to 0, in place, the pixels of the 0/1 ``masks`` ``(C, H, W)`` that the others' hull does not reach,
+        within the 8-connected components it reaches on less than ``min_support`` of their pixels; returns how
+        many."""
+        n, h, w = masks.shape
+        _trim_seen_kernel(self.pixel_of_voxel, masks.reshape(n, -1), self.missing, *self._axes, self.camera_centres,
+                          self.cos_wide, self._seen)
+        removed = 0
+        for c in range(n):
+            k = 2 * self.grow_px[c] + 1
+            reach = cv2.dilate(self._seen[c].reshape(h, w), np.ones((k, k), np.uint8))
+            count, labels = cv2.connectedComponents(masks[c], connectivity=8)
+            if count <= 1:
+                continue
+            flat = labels.reshape(-1)
+            size = np.bincount(flat, minlength=count)
+            held = np.bincount(flat, weights=reach.reshape(-1), minlength=count)
+            drop = (held < self.min_support * size) & (size >= self.min_area_px)
+            drop[0] = False
+            if drop.any():
+                gone = drop[labels] & (reach == 0)  # a body joined to a large shadow keeps what the hull reaches
+                removed += int(np.count_nonzero(gone))
+                masks[c][gone] = 0
+        return removed
+
+
+@numba.njit(cache=True)
+def _trim_seen_kernel(pixel_of_voxel, masks, missing, xs, ys, zs, centres, cos_wide, seen):
+    """seen[a, p] = 1 where some voxel whose centre's nearest pixel in camera a is p lies in the silhouettes
+    ``masks`` (C, H W) of all but ``missing`` of the other cameras (one that does not see it, -1 in
+    ``pixel_of_voxel`` (C, N), counts as holding it), two of which see it along rays at least acos(``cos_wide``)
+    apart. Voxels in C order over the axis centres ``xs``, ``ys``, ``zs``; ``centres`` (C, 3) the cameras'."""
+    n_cams, n_voxels = pixel_of_voxel.shape
+    ny, nz = ys.shape[0], zs.shape[0]
+    seen[:] = 0
+    need = n_cams - 1 - missing
+    holds = np.empty(n_cams, np.bool_)
+    rays = np.empty((n_cams, 3))
+    for v in range(n_voxels):
+        count = 0
+        for c in range(n_cams):
+            q = pixel_of_voxel[c, v]
+            holds[c] = q < 0 or masks[c, q] != 0
+            count += holds[c]
+        if count < need:
+            continue
+        ix, rest = divmod(v, ny * nz)
+        iy, iz = divmod(rest, nz)
+        point = (xs[ix], ys[iy], zs[iz])
+        for c in range(n_cams):
+            dx, dy, dz = point[0] - centres[c, 0], point[1] - centres[c, 1], point[2] - centres[c, 2]
+            norm = math.sqrt(dx * dx + dy * dy + dz * dz) + 1e-12
+            rays[c, 0], rays[c, 1], rays[c, 2] = dx / norm, dy / norm, dz / norm
+        for a in range(n_cams):
+            q = pixel_of_voxel[a, v]
+            if q < 0 or count - holds[a] < need:
+                continue
+            wide = need < 2
+            for b in range(n_cams):
+                if wide:
+                    break
+                if b == a or not holds[b]:
+                    continue
+                for c in range(b + 1, n_cams):
+                    if c != a and holds[c] and (rays[b, 0] * rays[c, 0] + rays[b, 1] * rays[c, 1]
+                                                + rays[b, 2] * rays[c, 2]) <= cos_wide:
+                        wide = True
+                        break
+            if wide:
+                seen[a, q] = 1
 
 
 def resolve_shadows(

@@ -6,12 +6,14 @@ import argparse
 import platform
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 from vhcap import __version__, console
 from vhcap.console import Row
 from vhcap.formats.keys import make_keys
 from vhcap.formats.take import Take
+from vhcap.stages.shadow import ShadowParams
 from vhcap.tools.bench import STAGES
 from vhcap.tools.demo import run_demo
 from vhcap.tools.evaluate import evaluate
@@ -85,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "hull is body): for grey or white trousers in bright light, whose legs are otherwise taken "
                          "for shadow; about twice the segmentation's time (default: the other views alone, as the "
                          "live clients)")
+    pr.add_argument("--hull-trim", action="store_true",
+                    help="take off the silhouettes what the other views' hull does not reach (a shadow on a wall, on "
+                         "the floor beyond the capture box): cleaner silhouettes, though no better fits in our "
+                         "studio (default: off)")
     pr.add_argument("--no-rrd", action="store_true", help="do not write fit.rrd")
     pr.add_argument("-v", "--verbose", action="store_true")
     ev = sub.add_parser("eval", help="score a take against its truth, or the whole appearance matrix",
@@ -228,6 +234,14 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def _process_shadow_params(args) -> ShadowParams | None:
+    """The segmentation's shadow test as ``vhcap process``'s --hull-look and --hull-trim ask (None: the default)."""
+    look = HULL_LOOK if args.hull_look else None
+    if args.hull_trim:
+        look = replace(look if look is not None else ShadowParams(), hull_trim=True)
+    return look
+
+
 def _process(args: argparse.Namespace) -> int:
     """``vhcap process``: exit code 2 for bad input, 1 when a stage refuses the take."""
     bars: dict[str, console.Progress] = {}
@@ -242,7 +256,7 @@ def _process(args: argparse.Namespace) -> int:
         take = open_take(args.take)
         done = process_take(take, args.out, resolution=args.resolution, fps=args.fps, n_frames=args.frames,
                             init_frames=args.init_frames, rerun=not args.no_rrd, progress=progress,
-                            shadow_params=HULL_LOOK if args.hull_look else None)
+                            shadow_params=_process_shadow_params(args))
     except ProcessInputError as exc:
         return console.fail(str(exc))
     except ValueError as exc:

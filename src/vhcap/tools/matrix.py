@@ -2,12 +2,13 @@
 
 Each variant of :data:`vhcap.synth.appearance.MATRIX` (clothes, skin, hair, lamps, floor, camera model) is rendered
 once into the take cache and scored with each shadow test (:data:`vhcap.stages.shadow.SHADOW_METHODS`: the paper's
-hue-and-brightness test, and the test by the other views), with the views' test and the hull's second look
-(``views_hull``, :class:`vhcap.stages.shadow.HullRefiner`), and with the views' test as the live clients apply it
-(``client_views``: each client's own pair of cameras, :func:`vhcap.server.merge.default_client_views`): silhouette IoU (median and worst 5 % of frame-camera
-pairs), band IoU (1 px around the true outline is don't-care), true cast-shadow pixels kept as background, and the
-fraction of true-body voxels the 64^3 hull keeps with the true masks and with ours.
-"""
+hue-and-brightness test, and the test by the other views, all four cameras), with the views' test and the hull's
+second look (``views_hull``, :class:`vhcap.stages.shadow.HullRefiner`) or its trim (``views_trim``,
+:class:`vhcap.stages.shadow.HullTrim`), and with the views' test as the live clients apply it (``client_views``: each
+client's own pair of cameras, :func:`vhcap.server.merge.default_client_views`):
+silhouette IoU (median and worst 5 % of frame-camera pairs), band IoU (1 px around the true outline is don't-care),
+true cast-shadow pixels kept as background, and the fraction of true-body voxels the 64^3 hull keeps with the true
+masks and with ours."""
 
 from __future__ import annotations
 
@@ -55,13 +56,14 @@ class VariantScore:
 
 #: The methods scored: each shadow test over all cameras, the views' test with the hull's second look, and the
 #: views' test within each client's pair.
-METHODS = (*SHADOW_METHODS, "views_hull", "client_views")
+METHODS = (*SHADOW_METHODS, "views_hull", "views_trim", "client_views")
 
 
 def masks_by_method(take: Take, method: str, params: SegmentParams):
     """(frame, masks (C, H, W)) of the take with ``method`` (a :data:`METHODS` name)."""
-    if method == "views_hull":
-        return segment_take(take, params=replace(params, shadows="views"), shadow_params=ShadowParams(hull_refine=True))
+    if method in ("views_hull", "views_trim"):
+        look = ShadowParams(hull_refine=True) if method == "views_hull" else ShadowParams(hull_trim=True)
+        return segment_take(take, params=replace(params, shadows="views"), shadow_params=look)
     if method != "client_views":
         return segment_take(take, params=replace(params, shadows=method))
     groups = default_client_views(take.rig)
