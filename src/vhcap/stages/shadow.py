@@ -48,9 +48,9 @@ pair, 0.7 m apart at 4 m, holds the whole space between it and the person), and 
 others' hull reaches on less than half of it (``trim_min_support``) go. On the appearance matrix it raised the IoU
 of 12 looks and lowered none (median 0.926 -> 0.928, worst 5 % 0.868 -> 0.903, the cast shadow kept as background
 >= 0.97 on 15 of 16 looks, was 14); but through the tracker and the fit it was no better (MPJPE +0.02 cm on
-average over 37 takes), the
-``cap_stripes_webcam`` takes lost 0.9-1.5 cm, and ``dim_40`` lost its init pose (a foot cut off from its lost shin,
-which the other views had lost too), so it is off by default (``vhcap process --hull-trim``; see BENCHMARKS.md).
+average over 37 takes), the ``cap_stripes_webcam`` takes lost 0.9-1.5 cm, and ``dim_40`` lost its init pose (a foot
+cut off from its lost shin, which the other views had lost too), so it is off by default (``vhcap process
+--hull-trim``; see BENCHMARKS.md).
 
 Frames: pixels are indexed flat, ``row * W + col``; the tables' floor points use each camera's distorted projection
 (:meth:`vhcap.calib.Camera.project`), rounded to the nearest pixel.
@@ -130,14 +130,14 @@ class ShadowParams:
     #: wall or on the floor beyond the capture box, the background's own change). Its box: the floor area every
     #: camera sees (:func:`vhcap.formats.grid.floor_box`, the capture server's box) grown by ``trim_margin_m``
     #: sideways, from the floor to ``trim_height_m`` (above the capture box's 2.2 m: a hand raised over a tall head),
-    #: in voxels of ``trim_voxel_m``.
-    #: The views that hold a voxel must include two whose rays to it are at least ``trim_min_angle_deg`` apart: two
-    #: cameras side by side (the front pair, 0.7 m apart at 4 m) hold the whole space between them and the person.
+    #: in voxels of ``trim_voxel_m``. Off by default (see the module docstring).
     hull_trim: bool = False
     trim_voxel_m: float = 0.04
     trim_margin_m: float = 0.2
     trim_height_m: float = 2.6
     trim_missing_views: int = 1
+    #: The views that hold a voxel must include two whose rays to it are at least this far apart: two cameras side
+    #: by side (the front pair, 0.7 m apart at 4 m) hold the whole space between them and the person.
     trim_min_angle_deg: float = 20.0
     #: Only a silhouette's 8-connected component that the others' hull reaches on less than this fraction of its
     #: pixels is trimmed (of the pixels it does not reach): where another view lost a part (a side view the head's
@@ -250,8 +250,9 @@ def _in_front(camera: Camera, points_in_world: npt.NDArray[np.float64]) -> npt.N
 
 class HullRefiner:
     """The second look of the module docstring: for each camera, the hull carved from the other cameras' silhouettes
-    (the camera's own replaced by an all-foreground mask, which carves nothing in its view), its voxels above the
-    floor slab projected to the camera's pixels (the nearest pixel of each voxel centre)."""
+    as the first look left them (eroded by ``hull_erode_px``; the camera's own replaced by an all-foreground mask,
+    which carves nothing in its view), its voxels above the floor slab projected to the camera's pixels (the nearest
+    pixel of each voxel centre)."""
 
     def __init__(self, cameras: Sequence[Camera], params: ShadowParams = ShadowParams(),
                  grid: VoxelGrid | None = None) -> None:
@@ -312,11 +313,12 @@ def _add_kernel(labels, seen, mask):
 
 class HullTrim:
     """The hull's trim (``ShadowParams.hull_trim``): for each camera, the foreground pixels whose rays meet no voxel
-    of the trim box that the other cameras hold too (every one that sees the voxel but ``trim_missing_views``; a
-    camera that does not see a voxel cannot refute it) are set to background. The visual hull already carves those
-    rays away, so the hull loses nothing; the silhouette loses what was never body: a cast shadow on a wall with no
-    floor behind it for the views' test, the change of a far background. Allowing a view to miss keeps a part that
-    one other view lost.
+    of the trim box that the other cameras hold too (every one that sees the voxel but ``trim_missing_views``, two of
+    them ``trim_min_angle_deg`` apart; a camera that does not see a voxel cannot refute it) are set to background,
+    within the blobs the others' hull reaches on less than ``trim_min_support`` of their pixels. The visual hull
+    already carves those rays away, so the hull loses nothing; the silhouette loses what was never body: a cast
+    shadow on a wall with no floor behind it for the views' test, the change of a far background. Allowing a view to
+    miss, and judging blobs, keeps a part that one other view lost.
 
     The voxels' centres are splatted to their nearest pixel and the splats grown by half a voxel's footprint in the
     camera (at the box's centre), so the test is as coarse as the voxels: it removes what lies clearly off the
@@ -354,8 +356,8 @@ class HullTrim:
 
     def trim(self, masks: npt.NDArray[np.uint8]) -> int:
         """Set to 0, in place, the pixels of the 0/1 ``masks`` ``(C, H, W)`` that the others' hull does not reach,
-        within the 8-connected components it reaches on less than ``min_support`` of their pixels; returns how
-        many."""
+        within the 8-connected components of at least ``trim_min_area`` it reaches on less than ``trim_min_support``
+        of their pixels; returns how many."""
         n, h, w = masks.shape
         _trim_seen_kernel(self.pixel_of_voxel, masks.reshape(n, -1), self.missing, *self._axes, self.camera_centres,
                           self.cos_wide, self._seen)
