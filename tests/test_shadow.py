@@ -401,6 +401,20 @@ def test_hull_refiner_puts_a_missed_leg_back_and_leaves_the_floor(views):
     assert masks[0, shadow_uv[:, 1], shadow_uv[:, 0]].mean() < 0.2
 
 
+def _cylinder_silhouettes(cams, radius, bottom, top, step):
+    """A standing cylinder's points (N, 3) on a ``step`` lattice and its silhouettes (C, H, W) uint8 in ``cams``
+    (each point's nearest pixel)."""
+    points = np.mgrid[-radius:radius:step, -radius:radius:step, bottom:top:step].reshape(3, -1).T
+    points = points[np.hypot(points[:, 0], points[:, 1]) <= radius]
+    w, h = cams[0].size
+    masks = np.zeros((len(cams), h, w), np.uint8)
+    for c, cam in enumerate(cams):
+        uv = np.round(cam.project(points)).astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        masks[c, uv[inside, 1], uv[inside, 0]] = 1
+    return points, masks
+
+
 def test_hull_refiner_erosion_takes_the_rim_beside_a_leg_and_keeps_the_leg():
     # A leg (a cylinder 6 cm in radius, 0.3-0.9 m) that every view segments 1 px too fat, as an outline is; camera 0
     # saw the leg and a 2 px ring around it as in between (the leg standing in its own shadow). The others' hull is
@@ -409,14 +423,7 @@ def test_hull_refiner_erosion_takes_the_rim_beside_a_leg_and_keeps_the_leg():
     from vhcap.stages.shadow import HullRefiner
 
     cams = studio_rig((320, 240)).cameras
-    w, h = cams[0].size
-    points = np.mgrid[-0.06:0.06:0.004, -0.06:0.06:0.004, 0.3:0.9:0.004].reshape(3, -1).T
-    points = points[np.hypot(points[:, 0], points[:, 1]) <= 0.06]
-    true = np.zeros((len(cams), h, w), np.uint8)
-    for c, cam in enumerate(cams):
-        uv = np.round(cam.project(points)).astype(int)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        true[c, uv[inside, 1], uv[inside, 0]] = 1
+    _, true = _cylinder_silhouettes(cams, 0.06, 0.3, 0.9, 0.004)
     around = cv2.dilate(true[0], np.ones((5, 5), np.uint8)) > 0
     leg, ring = true[0] > 0, around & (true[0] == 0)
     kept = {}
@@ -482,14 +489,7 @@ def test_hull_trim_takes_a_blob_off_the_hull_and_keeps_a_part_another_view_lost(
     from vhcap.stages.shadow import HullTrim
 
     cams = studio_rig((160, 120)).cameras
-    w, h = cams[0].size
-    points = np.mgrid[-0.15:0.15:0.01, -0.15:0.15:0.01, 0.0:1.7:0.01].reshape(3, -1).T
-    points = points[np.hypot(points[:, 0], points[:, 1]) <= 0.15]
-    masks = np.zeros((len(cams), h, w), np.uint8)
-    for c, cam in enumerate(cams):
-        uv = np.round(cam.project(points)).astype(int)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        masks[c, uv[inside, 1], uv[inside, 0]] = 1
+    points, masks = _cylinder_silhouettes(cams, 0.15, 0.0, 1.7, 0.01)
     body = masks.copy()
     legs_uv = np.round(cams[1].project(points[points[:, 2] < 0.8])).astype(int)
     masks[1, legs_uv[:, 1], legs_uv[:, 0]] = 0
