@@ -183,6 +183,19 @@ def test_the_init_pose_outlasts_a_foot_mislabelled_in_its_first_frames_and_ends_
     assert detect_init_frames(feats[:31]) == 30  # a run cut short by the recording's end still ends it
 
 
+def test_the_init_pose_lasts_until_every_part_was_seen_once():
+    # The right foot is lost in frame 0 and a hand drifts off 5 cm a frame from frame 1 (a tracker's hand sliding off
+    # in a still pose): the pose would end after frame 0, which holds no right foot, and the body could not be
+    # measured; it holds frame 1 too.
+    still = np.array([[0.0, 0, 1.6], [0.7, 0, 1.4], [-0.7, 0, 1.4], [0.1, 0, 0.1], [-0.1, 0, 0.1]])
+    feats = np.tile(still, (20, 1, 1))
+    feats[:, 1, 2] += 0.05 * np.arange(20)
+    feats[0, 4] = np.nan
+    assert detect_init_frames(feats) == 2
+    feats[0, 4] = feats[1, 4]
+    assert detect_init_frames(feats) == 1
+
+
 def test_the_init_pose_is_refused_quietly_when_a_part_is_never_tracked_at_the_start():
     # The first frames hold no right hand at all: a clear refusal, and no numpy warning on stderr before it.
     feats = np.tile(np.array([[0.0, 0, 1.6], [0.7, 0, 1.4], [-0.7, 0, 1.4], [0.1, 0, 0.1], [-0.1, 0, 0.1]]), (6, 1, 1))

@@ -256,14 +256,18 @@ def detect_init_frames(features3d: npt.NDArray[np.float64], *, tolerance_m: floa
                        reference_frames: int = 10, leave_frames: int = 3) -> int:
     """How many leading frames show the init pose (METHOD.md "Every take starts with the init pose"; the person
     holds still): the frames before the first ``leave_frames`` in a row in which some feature lies more than
-    ``tolerance_m`` from its median over the first ``reference_frames``. At least 1.
+    ``tolerance_m`` from its median over the first ``reference_frames``; at least until every part has been measured
+    once (the body needs each).
 
     The median, the run and the tolerance make it robust to the tracker's noise and to a part it gets wrong for a
     frame or two: the feet of the legs-together pose are often mislabelled in their first frames (measured: a foot
     13-15 cm off in frames 1-2 of a 30-frame init pose). The rule before (a reference of frames 0..2, 3 cm, one
     frame's step ending the pose) found a median of 4 init frames on 38 takes of 30 (``vhcap process`` at 320x240,
     session 15), 3 or fewer on 17 of them, so the body was measured from a frame or two, or not at all when those
-    had lost a part; this one finds 33 (the motion's first 3 frames stay within 5 cm), at least 25 on 26 takes."""
+    had lost a part; this one finds 33 (the motion's first 3 frames stay within 5 cm), at least 25 on 26 takes.
+    Where a hand slid off in the still pose while a foot was lost in frame 0 (three takes of 135 recordings, with the
+    hull's second look), the pose now holds the frame that has the foot, and those takes are fitted (4.13, 3.57,
+    4.27 cm MPJPE) instead of refused."""
     feats = np.asarray(features3d, np.float64)
     if len(feats) == 0:
         raise BodyError("init pose: the recording has no frames")
@@ -274,15 +278,17 @@ def detect_init_frames(features3d: npt.NDArray[np.float64], *, tolerance_m: floa
         raise BodyError("init pose: head, hands or feet are not tracked in the first frames, so the init pose "
                         "cannot be measured (give --body body.toml)")
     n_max = min(len(feats), max_frames)
+    # every part is measured on at least one frame: the pose lasts until each has been seen once
+    seen_by = int(np.max(np.argmax(np.isfinite(first).all(axis=-1), axis=0))) + 1
     step = np.linalg.norm(feats[:n_max] - ref, axis=-1)
     away = ~np.all(np.nan_to_num(step, nan=0.0) < tolerance_m, axis=-1)  # a lost part does not end the pose
     run = 0
     for n in range(1, n_max):
         run = run + 1 if away[n] else 0
         if run >= leave_frames:
-            return n - leave_frames + 1
+            return max(n - leave_frames + 1, seen_by)
     # the recording (or max_frames) ended first; a run cut short by the end still ends the pose
-    return max(1, n_max - run)
+    return max(1, n_max - run, min(seen_by, n_max))
 
 
 #: The spread assumed for a dimension taken from a ratio of stature: about that of such ratios among adults.
