@@ -351,6 +351,7 @@ class HullTrim:
         for cam in cameras:
             footprint = step * float(cam.matrix[0, 0]) / max(float(cam.depth(centre[None])[0]), 1e-6)
             self.grow_px.append(max(1, int(np.ceil(footprint / 2))))
+        self._grow = [np.ones((2 * g + 1, 2 * g + 1), np.uint8) for g in self.grow_px]
         w, h = cameras[0].size
         self._seen = np.empty((len(cameras), h * w), np.uint8)
 
@@ -363,8 +364,7 @@ class HullTrim:
                           self.cos_wide, self._seen)
         removed = 0
         for c in range(n):
-            k = 2 * self.grow_px[c] + 1
-            reach = cv2.dilate(self._seen[c].reshape(h, w), np.ones((k, k), np.uint8))
+            reach = cv2.dilate(self._seen[c].reshape(h, w), self._grow[c])
             count, labels = cv2.connectedComponents(masks[c], connectivity=8)
             if count <= 1:
                 continue
